@@ -1,0 +1,155 @@
+"""Stereo endoscope: two rectified parallel pinhole cameras.
+
+Pure numpy, batched over leading dimensions.
+
+Frames and conventions
+----------------------
+The camera frame {c} is the optical frame of the *left* camera (OpenCV convention: x right, y down,
+z forward along the optical axis). The right camera is the left one translated by the baseline ``b``
+along +x, with the same orientation, so ``X_right = X_c - [b, 0, 0]``. Both cameras share the
+intrinsic matrix::
+
+    K = [[f, 0, cx],
+         [0, f, cy],
+         [0, 0,  1]],
+
+and a point ``X = (x, y, z)`` in a camera's frame projects to ``u = f x / z + cx``,
+``v = f y / z + cy`` (continuous pixel coordinates: pixel ``i`` covers ``[i, i + 1)``, the image
+covers ``[0, W) x [0, H)`` and its centre is ``(W/2, H/2)``).
+
+Triangulation of a rectified pair is closed form: disparity ``delta = u_l - u_r``,
+``z = f b / delta``, ``x = (u_l - cx) z / f``, ``y = (v - cy) z / f`` with ``v`` the mean of the
+two rows. Depth resolution is ``dz = z^2 / (f b) * d(delta)``: about 4.4 mm per pixel of disparity
+error at the 10 cm working distance with the defaults, which is why a needle's depth is the hard
+part of the problem (paper Sec. III-C).
+
+Defaults (256 x 256 px, f = 450 px, b = 5 mm): at the 10 cm working distance the 10.8 mm diameter of
+the default needle spans about 49 px, the disparity is about 22 px and the field of view is
+31.7 deg (5.7 cm wide at 10 cm).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+DEFAULT_WORKING_DISTANCE = 0.10
+"""Distance (m) from the camera to the centre of the shared workspace."""
+
+
+@dataclass(frozen=True)
+class StereoCamera:
+    """A rectified stereo pair. All lengths in metres, focal length and image sizes in pixels."""
+
+    width: int = 256
+    height: int = 256
+    focal_px: float = 450.0
+    baseline: float = 5.0e-3
+    cx: float | None = None
+    cy: float | None = None
+    near: float = 1.0e-3
+
+    def __post_init__(self) -> None:
+        for name in ("width", "height"):
+            value = getattr(self, name)
+            if int(value) != value or value <= 0:
+                raise ValueError(f"StereoCamera.{name} must be a positive integer, got {value}")
+        for name in ("focal_px", "baseline", "near"):
+            value = getattr(self, name)
+            if not np.isfinite(value) or value <= 0:
+                raise ValueError(f"StereoCamera.{name} must be positive and finite, got {value}")
+        if self.cx is None:
+            object.__setattr__(self, "cx", self.width / 2.0)
+        if self.cy is None:
+            object.__setattr__(self, "cy", self.height / 2.0)
+        for name in ("cx", "cy"):
+            if not np.isfinite(getattr(self, name)):
+                raise ValueError(f"StereoCamera.{name} must be finite")
+
+    # ---------------------------------------------------------------- intrinsics / extrinsics
+    @property
+    def K(self) -> np.ndarray:
+        return np.array([[self.focal_px, 0.0, self.cx], [0.0, self.focal_px, self.cy],
+                         [0.0, 0.0, 1.0]])
+
+    @property
+    def offsets(self) -> np.ndarray:
+        """Position of each camera's centre in {c}, shape ``(2, 3)`` (left, right)."""
+        return np.array([[0.0, 0.0, 0.0], [self.baseline, 0.0, 0.0]])
+
+    def H_c_cam(self, index: int) -> np.ndarray:
+        """Pose of camera ``index`` (0 left, 1 right) in {c}."""
+        H = np.eye(4)
+        H[:3, 3] = self.offsets[int(index)]
+        return H
+
+    def projection_matrices(self) -> np.ndarray:
+        """``P_i = K [I | -c_i]``, shape ``(2, 3, 4)``, mapping homogeneous {c} points to pixels."""
+        P = np.zeros((2, 3, 4))
+        for i in range(2):
+            P[i, :, :3] = self.K
+            P[i, :, 3] = -self.K @ self.offsets[i]
+        return P
+
+    # --------------------------------------------------------------------------- projection
+    def to_camera(self, points) -> np.ndarray:
+        """Points in {c} ``(..., 3)`` expressed in both cameras' frames: ``(..., 2, 3)``."""
+        X = np.asarray(points, dtype=float)
+        if X.ndim == 0 or X.shape[-1] != 3:
+            raise ValueError(f"points must have shape (..., 3), got {X.shape}")
+        return X[..., None, :] - self.offsets
+
+    def project(self, points) -> np.ndarray:
+        """Pixels of {c} points in both images, shape ``(..., 2, 2)`` as ``[camera, (u, v)]``.
+
+        Points at or behind the near plane are projected with their depth clamped to ``near``;
+        they are reported invisible by :meth:`visible`.
+        """
+        Xc = self.to_camera(points)
+        z = np.maximum(Xc[..., 2], self.near)
+        u = self.focal_px * Xc[..., 0] / z + self.cx
+        v = self.focal_px * Xc[..., 1] / z + self.cy
+        return np.stack([u, v], axis=-1)
+
+    def in_image(self, uv) -> np.ndarray:
+        uv = np.asarray(uv, dtype=float)
+        with np.errstate(invalid="ignore"):
+            return ((uv[..., 0] >= 0.0) & (uv[..., 0] < self.width)
+                    & (uv[..., 1] >= 0.0) & (uv[..., 1] < self.height))
+
+    def visible(self, points) -> np.ndarray:
+        """Visibility per camera ``(..., 2)``: in front of the near plane and inside the image."""
+        Xc = self.to_camera(points)
+        return (Xc[..., 2] > self.near) & self.in_image(self.project(points))
+
+    def project_with_visibility(self, points) -> tuple[np.ndarray, np.ndarray]:
+        Xc = self.to_camera(points)
+        uv = self.project(points)
+        return uv, (Xc[..., 2] > self.near) & self.in_image(uv)
+
+    # ------------------------------------------------------------------------ triangulation
+    def triangulate(self, uv, min_disparity: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
+        """Triangulate matched stereo pixels ``uv`` of shape ``(..., 2, 2)`` (``[camera, (u, v)]``).
+
+        Returns ``(points (..., 3), valid (...))``; a pair is invalid (its point NaN) when a pixel
+        is not finite or the disparity is not positive (the point would be at or beyond infinity).
+        """
+        uv = np.asarray(uv, dtype=float)
+        if uv.ndim < 2 or uv.shape[-2:] != (2, 2):
+            raise ValueError(f"uv must have shape (..., 2, 2), got {uv.shape}")
+        disparity = uv[..., 0, 0] - uv[..., 1, 0]
+        with np.errstate(invalid="ignore"):
+            valid = np.all(np.isfinite(uv), axis=(-1, -2)) & (disparity > min_disparity)
+        safe = np.where(valid, disparity, 1.0)
+        z = self.focal_px * self.baseline / safe
+        x = (uv[..., 0, 0] - self.cx) * z / self.focal_px
+        y = (0.5 * (uv[..., 0, 1] + uv[..., 1, 1]) - self.cy) * z / self.focal_px
+        X = np.stack([x, y, z], axis=-1)
+        X[~valid] = np.nan
+        return X, valid
+
+    def as_dict(self) -> dict[str, float]:
+        return {"width": int(self.width), "height": int(self.height),
+                "focal_px": float(self.focal_px), "baseline": float(self.baseline),
+                "cx": float(self.cx), "cy": float(self.cy), "near": float(self.near)}
