@@ -1,0 +1,17 @@
+"""needle-regrasp environment package: geometry, camera, noise, PSM kinematics, simulation and the
+``NeedleRegrasp-v0`` Gymnasium environment (registered on import)."""
+
+from gymnasium.envs.registration import register
+
+ENV_IDS: list[str] = []
+
+_VARIANTS = {
+    "NeedleRegrasp-v0": {},
+}
+
+for _env_id, _kwargs in _VARIANTS.items():
+    register(id=_env_id, entry_point="regrasp_env.registration:make_env",
+             max_episode_steps=150, kwargs=dict(_kwargs))
+    ENV_IDS.append(_env_id)
+
+__all__ = ["ENV_IDS"]

@@ -1,0 +1,159 @@
+"""Layout of the policy-facing observation of ``NeedleRegrasp-v0`` (the one place it is defined).
+
+``observation["observation"]`` is a float32 vector; :data:`LAYOUT` maps names to slices and
+:func:`decode` splits a vector back into named arrays. Poses are given as position (m) and a 6-D
+rotation (the first two columns of the rotation matrix, row-major per column: ``R[:, 0], R[:, 1]``).
+
+=====================  ====  ==================================================================
+name                   size  content
+=====================  ====  ==================================================================
+q1, jaw1                6, 1  PSM1 joint positions (rad, m for insertion) and jaw angle (rad),
+                              exact (encoders)
+q2, jaw2                6, 1  the same for PSM2
+ee1_pos, ee1_rot        3, 6  PSM1 end-effector pose in the camera frame, *detected* (noisy)
+ee2_pos, ee2_rot        3, 6  PSM2 end-effector pose in the camera frame, detected (noisy)
+ee2_in_ee1_pos/_rot     3, 6  PSM2's detected pose relative to PSM1's detected pose
+keypoints              20     stereo needle keypoints ``[camera, point tail->tip, (u, v)]`` in
+                              units of the image size (u / W, v / H), noisy; 0 where invisible
+visible                10     visibility flags of the keypoints (1 visible)
+est_pos, est_rot        3, 6  estimated needle pose relative to PSM1's end-effector
+est_state               4     estimated grasp state normalised to [0, 1]^4 in the box G
+est_pos_std             1     spread of the estimate: position std (m)
+est_rot_std             1     orientation std (rad)
+est_ess                 1     effective sample size / number of particles (1 for the oracle)
+est_valid               1     1 when a tracker (or the oracle) filled the block, else 0
+goal_cos_sin            2     cos and sin of the goal needle angle alpha_goal
+goal_in_ee2             3     estimated goal point in PSM2's detected end-effector frame (m)
+tangent_in_ee2          3     estimated needle tangent at the goal, in PSM2's frame
+=====================  ====  ==================================================================
+
+``achieved_goal`` (4) = [PSM2's jaw grasp point (pivot + ``GRASP_DEPTH`` along its jaw) in PSM1's
+detected EE frame (3), handover flag (1: PSM2's jaw stopped on the wire while PSM1's jaw is open)];
+``desired_goal`` (4) = [estimated goal needle point in PSM1's EE frame (3), 1].
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from regrasp_env import kinematics as kin
+
+GRASP_DEPTH = 5.0e-3
+"""Distance (m) from the jaw pivot of the point of the jaw that grasps (the middle of G's d)."""
+
+_FIELDS = (
+    ("q1", 6), ("jaw1", 1), ("q2", 6), ("jaw2", 1),
+    ("ee1_pos", 3), ("ee1_rot", 6), ("ee2_pos", 3), ("ee2_rot", 6),
+    ("ee2_in_ee1_pos", 3), ("ee2_in_ee1_rot", 6),
+    ("keypoints", 20), ("visible", 10),
+    ("est_pos", 3), ("est_rot", 6), ("est_state", 4), ("est_pos_std", 1), ("est_rot_std", 1),
+    ("est_ess", 1), ("est_valid", 1),
+    ("goal_cos_sin", 2), ("goal_in_ee2", 3), ("tangent_in_ee2", 3),
+)
+
+
+def _build_layout():
+    out, i = {}, 0
+    for name, n in _FIELDS:
+        out[name] = slice(i, i + n)
+        i += n
+    return out, i
+
+
+LAYOUT, OBS_SIZE = _build_layout()
+ESTIMATE_FIELDS = ("est_pos", "est_rot", "est_state", "est_pos_std", "est_rot_std", "est_ess",
+                   "est_valid")
+GOAL_SIZE = 4
+
+
+def bounds() -> tuple[np.ndarray, np.ndarray]:
+    """Real bounds of every observation entry (float32 arrays)."""
+    lo = np.full(OBS_SIZE, -1.0)
+    hi = np.full(OBS_SIZE, 1.0)
+    jl, ju = kin.JOINT_LIMITS
+    jaw_lo, jaw_hi = kin.JAW_LIMITS
+    for arm in ("1", "2"):
+        lo[LAYOUT["q" + arm]], hi[LAYOUT["q" + arm]] = jl, ju
+        lo[LAYOUT["jaw" + arm]], hi[LAYOUT["jaw" + arm]] = jaw_lo, jaw_hi
+    for name in ("ee1_pos", "ee2_pos"):
+        lo[LAYOUT[name]], hi[LAYOUT[name]] = -0.5, 0.5
+    for name in ("ee2_in_ee1_pos", "est_pos", "goal_in_ee2"):
+        lo[LAYOUT[name]], hi[LAYOUT[name]] = -0.5, 0.5
+    lo[LAYOUT["keypoints"]], hi[LAYOUT["keypoints"]] = -1.0, 2.0
+    for name in ("visible", "est_state", "est_ess", "est_valid"):
+        lo[LAYOUT[name]], hi[LAYOUT[name]] = 0.0, 1.0
+    lo[LAYOUT["est_pos_std"]], hi[LAYOUT["est_pos_std"]] = 0.0, 0.1
+    lo[LAYOUT["est_rot_std"]], hi[LAYOUT["est_rot_std"]] = 0.0, math.pi
+    return lo.astype(np.float32), hi.astype(np.float32)
+
+
+def goal_bounds() -> tuple[np.ndarray, np.ndarray]:
+    lo = np.array([-0.5, -0.5, -0.5, 0.0], dtype=np.float32)
+    hi = np.array([0.5, 0.5, 0.5, 1.0], dtype=np.float32)
+    return lo, hi
+
+
+def rot6(R: np.ndarray) -> np.ndarray:
+    return np.concatenate([R[:3, 0], R[:3, 1]])
+
+
+def rot_from6(v: np.ndarray) -> np.ndarray:
+    """Rotation matrix from a 6-D representation (Gram-Schmidt of the two columns)."""
+    a = np.asarray(v[:3], dtype=float)
+    b = np.asarray(v[3:6], dtype=float)
+    x = a / max(np.linalg.norm(a), 1e-12)
+    b = b - x * (x @ b)
+    y = b / max(np.linalg.norm(b), 1e-12)
+    return np.column_stack([x, y, np.cross(x, y)])
+
+
+def pose_from(pos: np.ndarray, rot: np.ndarray) -> np.ndarray:
+    H = np.eye(4)
+    H[:3, :3] = rot_from6(rot)
+    H[:3, 3] = pos
+    return H
+
+
+def decode(obs: np.ndarray) -> dict[str, np.ndarray]:
+    """Split an observation vector (or a batch, last axis) into named arrays."""
+    obs = np.asarray(obs)
+    if obs.shape[-1] != OBS_SIZE:
+        raise ValueError(f"observation vector must have {OBS_SIZE} entries, got {obs.shape[-1]}")
+    return {name: obs[..., s] for name, s in LAYOUT.items()}
+
+
+@dataclass(frozen=True)
+class NeedleEstimate:
+    """What the environment needs of a needle estimate (trackers convert theirs to this).
+
+    :param H_e_n: needle pose relative to the holding (PSM1) end-effector, (4, 4).
+    :param state_normalized: grasp state in G's unit cube, (4,), or None.
+    """
+
+    H_e_n: np.ndarray
+    state_normalized: np.ndarray | None = None
+    pos_std: float = 0.0
+    rot_std: float = 0.0
+    ess_fraction: float = 1.0
+    valid: bool = True
+
+    def as_dict(self) -> dict:
+        return {"H_e_n": np.array(self.H_e_n, dtype=float),
+                "state_normalized": None if self.state_normalized is None
+                else np.array(self.state_normalized, dtype=float),
+                "pos_std": float(self.pos_std), "rot_std": float(self.rot_std),
+                "ess_fraction": float(self.ess_fraction), "valid": bool(self.valid)}
+
+    def block(self) -> np.ndarray:
+        """The ``est_*`` entries of the observation, in layout order (20 values)."""
+        if not self.valid:
+            return np.zeros(20)
+        s = np.full(4, 0.5) if self.state_normalized is None else np.clip(
+            np.nan_to_num(self.state_normalized, nan=0.5), 0.0, 1.0)
+        out = np.concatenate([self.H_e_n[:3, 3], rot6(self.H_e_n), s,
+                              [min(self.pos_std, 0.1), min(self.rot_std, math.pi),
+                               float(np.clip(self.ess_fraction, 0.0, 1.0)), 1.0]])
+        return np.nan_to_num(out, nan=0.0, posinf=0.0, neginf=0.0)
