@@ -12,6 +12,8 @@ estimate, the goal angle) and never the true needle pose:
 3. ``insert``: slide along the jaw axis onto the goal point.
 4. ``close``: close PSM2's jaws until they rest on the wire.
 5. ``release``: open PSM1's jaws; the environment ends the episode when the needle has passed.
+   If PSM2's jaws shut on nothing, it re-opens and re-approaches (``max_retries``), then holds
+   the needle rather than drop it.
 
 Servoing is re-evaluated every step from the newest estimate (closed loop): the target is
 ``H_e1_n_est H_n_e2*`` in PSM1's detected frame, the error is taken in PSM2's own frame (the
@@ -33,7 +35,7 @@ from regrasp_env.env import MAX_STEP_M, MAX_STEP_RAD
 from regrasp_env.psm import Psm
 from regrasp_env.task import GraspCandidates, feasible_psm2_grasps
 
-PHASES = ("plan", "approach_far", "approach", "insert", "close", "release")
+PHASES = ("plan", "approach_far", "approach", "insert", "close", "release", "hold")
 
 
 class ScriptedPlanner(Policy):
@@ -42,6 +44,11 @@ class ScriptedPlanner(Policy):
 
     :param pos_tol: servo convergence tolerance (m).
     :param rot_tol: servo convergence tolerance (rad).
+    :param phase_budget: steps after which ``approach_far``, ``approach`` and ``insert`` end even
+        if the servo has not converged: with noisy end-effector detections (white noise each
+        step, the paper's setting) the servo error never falls below the noise, so the planner
+        commits to the last target, as a policy acting on raw detections would.
+    :param max_retries: how often to re-open and re-approach after PSM2's jaws shut on nothing.
     """
 
     name = "scripted"
@@ -49,13 +56,17 @@ class ScriptedPlanner(Policy):
     def __init__(self, needle_radius: float = geo.DEFAULT_NEEDLE_RADIUS,
                  wire_radius: float = 0.2e-3, box: geo.GraspBox | None = None,
                  pos_tol: float = 0.15e-3, rot_tol: float = 0.01,
-                 candidates: GraspCandidates | None = None) -> None:
+                 candidates: GraspCandidates | None = None,
+                 phase_budget: tuple[int, int, int] = (40, 15, 12), max_retries: int = 1) -> None:
         self.needle_radius = needle_radius
         self.wire_radius = wire_radius
         self.box = box or geo.DEFAULT_BOX
         self.pos_tol = pos_tol
         self.rot_tol = rot_tol
         self.cands = candidates or GraspCandidates()
+        self.phase_budget = dict(zip(("approach_far", "approach", "insert"), phase_budget,
+                                     strict=True))
+        self.max_retries = max_retries
         self.reset()
 
     @classmethod
@@ -65,6 +76,8 @@ class ScriptedPlanner(Policy):
 
     def reset(self) -> None:
         self.phase = "plan"
+        self.phase_steps = 0
+        self.retries = 0
         self.grasp_H_n_e: np.ndarray | None = None
         self.close_steps = 0
         self.last_jaw2 = math.nan
@@ -120,31 +133,32 @@ class ScriptedPlanner(Policy):
             if not self._plan(o):
                 return a.astype(np.float32)  # nothing reachable: hold still
             self.phase = "approach_far"
-        if self.phase == "approach_far":
-            u, done = self._servo(o, self.cands.far)
-            a[7:13] = u
-            if done:
-                self.phase = "approach"
-            return a.astype(np.float32)
-        if self.phase == "approach":
-            u, done = self._servo(o, self.cands.approach)
-            a[7:13] = u
-            if done:
-                self.phase = "insert"
-            return a.astype(np.float32)
-        if self.phase == "insert":
-            u, done = self._servo(o, 0.0)
-            a[7:13] = u
-            if done:
-                self.phase = "close"
-            return a.astype(np.float32)
+        for phase, back, nxt in (("approach_far", self.cands.far, "approach"),
+                                 ("approach", self.cands.approach, "insert"),
+                                 ("insert", 0.0, "close")):
+            if self.phase == phase:
+                u, done = self._servo(o, back)
+                a[7:13] = u
+                self.phase_steps += 1
+                if done or self.phase_steps >= self.phase_budget[phase]:
+                    self.phase, self.phase_steps = nxt, 0
+                return a.astype(np.float32)
         if self.phase == "close":
             a[13] = -1.0
             jaw2 = float(o["jaw2"][0])
             self.close_steps += 1
             if abs(jaw2 - self.last_jaw2) < 1e-9:  # the jaw has stopped (on the wire or shut)
-                self.phase = "release"
+                if jaw2 <= 1e-9 and self.retries < self.max_retries:
+                    # shut on nothing: open again and re-approach from the near pre-grasp
+                    self.retries += 1
+                    self.phase, self.phase_steps, self.last_jaw2 = "approach", 0, math.nan
+                    a[13] = 1.0
+                    return a.astype(np.float32)
+                self.phase = "release" if jaw2 > 1e-9 else "hold"
             self.last_jaw2 = jaw2
+            return a.astype(np.float32)
+        if self.phase == "hold":  # nothing in PSM2's jaws: never drop the needle
+            a[13] = -1.0
             return a.astype(np.float32)
         # release
         a[13] = -1.0

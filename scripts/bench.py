@@ -1,0 +1,93 @@
+"""Benchmarks of the environment (and trackers, where available). Prints figures; asserts nothing.
+
+    python scripts/bench.py            # readable table
+    python scripts/bench.py --json     # one JSON object
+
+``env_steps_per_s`` times ``step`` alone under uniformly random actions (resets excluded; random
+actions open PSM1's jaws within a few steps, so episodes are short); ``env_steps_per_s_with_resets``
+includes the resets; ``env_reset_ms`` is the median reset time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import sys
+import time
+
+import gymnasium as gym
+import numpy as np
+
+import regrasp_env  # noqa: F401  (registers the env)
+
+
+def bench_reset(tracker, n: int) -> float:
+    env = gym.make("NeedleRegrasp-v0", tracker=tracker)
+    env.reset(seed=0)
+    times = []
+    for seed in range(1, n + 1):
+        t0 = time.perf_counter()
+        env.reset(seed=seed)
+        times.append(time.perf_counter() - t0)
+    env.close()
+    return 1e3 * statistics.median(times)
+
+
+def bench_steps(tracker, n: int, keep_psm1_closed: bool = False) -> tuple[float, float]:
+    env = gym.make("NeedleRegrasp-v0", tracker=tracker)
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-1, 1, (n, 14)).astype(np.float32)
+    if keep_psm1_closed:
+        actions[:, 6] = -1.0
+    env.reset(seed=0)
+    step_time = 0.0
+    t_all = time.perf_counter()
+    for a in actions:
+        t0 = time.perf_counter()
+        _, _, term, trunc, _ = env.step(a)
+        step_time += time.perf_counter() - t0
+        if term or trunc:
+            env.reset()
+    total = time.perf_counter() - t_all
+    env.close()
+    return n / step_time, n / total
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--json", action="store_true", help="print one JSON object")
+    ap.add_argument("--steps", type=int, default=5000, help="steps per throughput figure")
+    ap.add_argument("--resets", type=int, default=200, help="resets for the reset figure")
+    ap.add_argument("--tracker-frames", type=int, default=50, help="frames per tracker timing")
+    args = ap.parse_args(argv)
+    out: dict = {"machine": {"python": platform.python_version(), "platform": platform.platform()}}
+    out["env_reset_ms"] = bench_reset(None, args.resets)
+    out["env_steps_per_s"], out["env_steps_per_s_with_resets"] = bench_steps(None, args.steps)
+    out["env_steps_per_s_oracle"], _ = bench_steps("oracle", args.steps)
+    out["env_steps_per_s_oracle_psm1_closed"], _ = bench_steps("oracle", args.steps, True)
+    try:
+        from trackers.benchmark import benchmark_trackers
+    except ImportError:
+        pass
+    else:
+        out["tracker_ms"] = benchmark_trackers(n_frames=args.tracker_frames)
+        try:
+            out["env_steps_per_s_cpfrp"], _ = bench_steps("cpfrp", max(200, args.steps // 10),
+                                                          True)
+        except Exception as exc:  # the tracker wrapper may not be installed yet
+            out["env_steps_per_s_cpfrp"] = f"unavailable: {exc}"
+    if args.json:
+        print(json.dumps(out))
+    else:
+        for k, v in out.items():
+            if isinstance(v, float):
+                print(f"{k:36s} {v:10.3f}")
+            else:
+                print(f"{k:36s} {v}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
