@@ -3,7 +3,8 @@
 It reads only what a policy may know (exact joints, detected end-effector poses, the needle
 estimate, the goal angle) and never the true needle pose:
 
-1. ``plan``: from the estimated needle pose, pick a PSM2 grasp at the goal point
+1. ``plan``: hold still until the tracker's spread has settled, then, from the estimated needle
+   pose, pick a PSM2 grasp at the goal point
    (:func:`regrasp_env.task.feasible_psm2_grasps`: reachable, collision-free approach, clear of
    PSM1's jaws, least rotation from where PSM2 is).
 2. ``approach_far`` then ``approach``: servo PSM2 to a far (15 mm) and a near (6 mm) pre-grasp
@@ -49,6 +50,13 @@ class ScriptedPlanner(Policy):
         step, the paper's setting) the servo error never falls below the noise, so the planner
         commits to the last target, as a policy acting on raw detections would.
     :param max_retries: how often to re-open and re-approach after PSM2's jaws shut on nothing.
+    :param settle_std: plan once the tracker's position spread is below this (m) ...
+    :param max_settle_steps: ... or after this many steps of holding still.
+    :param smoothing: ``"none"`` (default, the paper's setting: every step acts on the raw
+        detections) or ``"kinematic"``: the pose of PSM2's base relative to PSM1's base is
+        constant, and each step's detections give a sample of it through the exact joint
+        kinematics, ``fk(q1) H_e1_c H_c_e2 fk(q2)^-1``; their running mean (chordal mean of the
+        rotations) replaces the single-frame relative pose of the arms.
     """
 
     name = "scripted"
@@ -57,7 +65,9 @@ class ScriptedPlanner(Policy):
                  wire_radius: float = 0.2e-3, box: geo.GraspBox | None = None,
                  pos_tol: float = 0.15e-3, rot_tol: float = 0.01,
                  candidates: GraspCandidates | None = None,
-                 phase_budget: tuple[int, int, int] = (40, 15, 12), max_retries: int = 1) -> None:
+                 phase_budget: tuple[int, int, int] = (40, 15, 12), max_retries: int = 1,
+                 settle_std: float = 1.0e-3, max_settle_steps: int = 15,
+                 smoothing: str = "none") -> None:
         self.needle_radius = needle_radius
         self.wire_radius = wire_radius
         self.box = box or geo.DEFAULT_BOX
@@ -67,6 +77,11 @@ class ScriptedPlanner(Policy):
         self.phase_budget = dict(zip(("approach_far", "approach", "insert"), phase_budget,
                                      strict=True))
         self.max_retries = max_retries
+        self.settle_std = settle_std
+        self.max_settle_steps = max_settle_steps
+        if smoothing not in ("none", "kinematic"):
+            raise ValueError(f"smoothing must be 'none' or 'kinematic', got {smoothing!r}")
+        self.smoothing = smoothing
         self.reset()
 
     @classmethod
@@ -78,6 +93,10 @@ class ScriptedPlanner(Policy):
         self.phase = "plan"
         self.phase_steps = 0
         self.retries = 0
+        self.settle_steps = 0
+        self._b12_pos = np.zeros(3)
+        self._b12_rot = np.zeros((3, 3))
+        self._b12_n = 0
         self.grasp_H_n_e: np.ndarray | None = None
         self.close_steps = 0
         self.last_jaw2 = math.nan
@@ -107,14 +126,29 @@ class ScriptedPlanner(Policy):
         self.grasp_H_n_e = found[0].H_n_e
         return True
 
-    def _servo(self, o, back: float) -> tuple[np.ndarray, bool]:
+    def _arms_relative(self, o) -> np.ndarray:
+        """PSM2's pose in PSM1's end-effector frame: from this frame's detections, or (kinematic
+        smoothing) through the running mean of the base-to-base transform."""
+        H_e1_e2 = ob.pose_from(o["ee2_in_ee1_pos"], o["ee2_in_ee1_rot"])
+        if self.smoothing == "none":
+            return H_e1_e2
+        F1 = kin.fk(np.asarray(o["q1"], dtype=float))
+        F2 = kin.fk(np.asarray(o["q2"], dtype=float))
+        sample = F1 @ H_e1_e2 @ geo.invert_transform(F2)
+        self._b12_n += 1
+        self._b12_pos += (sample[:3, 3] - self._b12_pos) / self._b12_n
+        self._b12_rot += (sample[:3, :3] - self._b12_rot) / self._b12_n
+        U, _, Vt = np.linalg.svd(self._b12_rot)
+        R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+        return geo.invert_transform(F1) @ geo.make_transform(R, self._b12_pos) @ F2
+
+    def _servo(self, o, back: float, H_e1_e2: np.ndarray) -> tuple[np.ndarray, bool]:
         """Ego-centric PSM2 action toward the (pre-)grasp; and whether it has converged."""
         H_e1_n = self._estimate(o)
         target = H_e1_n @ self.grasp_H_n_e
         if back:
             target = target.copy()
             target[:3, 3] -= back * target[:3, 1]
-        H_e1_e2 = ob.pose_from(o["ee2_in_ee1_pos"], o["ee2_in_ee1_rot"])
         err = geo.invert_transform(H_e1_e2) @ target
         dp = err[:3, 3]
         dr = Rotation.from_matrix(err[:3, :3]).as_rotvec()
@@ -126,10 +160,17 @@ class ScriptedPlanner(Policy):
     # ------------------------------------------------------------------------------- act
     def act(self, observation: dict[str, np.ndarray]) -> np.ndarray:
         o = ob.decode(np.asarray(observation["observation"], dtype=float))
+        H_e1_e2 = self._arms_relative(o)
         a = np.zeros(14)
         a[6] = -1.0   # PSM1 keeps its jaw closed
         a[13] = 1.0   # PSM2 open
         if self.phase == "plan":
+            # hold still until the tracker has settled (or for at most max_settle_steps)
+            valid = o["est_valid"][0] > 0.5
+            if self.settle_steps < self.max_settle_steps and (
+                    not valid or o["est_pos_std"][0] > self.settle_std):
+                self.settle_steps += 1
+                return a.astype(np.float32)
             if not self._plan(o):
                 return a.astype(np.float32)  # nothing reachable: hold still
             self.phase = "approach_far"
@@ -137,7 +178,7 @@ class ScriptedPlanner(Policy):
                                  ("approach", self.cands.approach, "insert"),
                                  ("insert", 0.0, "close")):
             if self.phase == phase:
-                u, done = self._servo(o, back)
+                u, done = self._servo(o, back, H_e1_e2)
                 a[7:13] = u
                 self.phase_steps += 1
                 if done or self.phase_steps >= self.phase_budget[phase]:
