@@ -43,7 +43,8 @@ MAX_STEP_RAD = 0.08
 JAW_SPEED = 0.2
 JAW_OPEN = math.radians(40.0)
 ACTION_SIZE = 14
-MAX_RESET_TRIES = 500
+MAX_RESET_TRIES = 512
+RESET_BATCH = 16
 
 
 class SensorFrame:
@@ -220,41 +221,53 @@ class NeedleRegraspEnv(gym.Env):
         center = self.layout.center(self.camera)
         jitter = np.asarray(self.layout.center_jitter)
         min_sep = 4.5e-3 / self.needle_radius
-        for _ in range(MAX_RESET_TRIES):
-            s1 = self.box.sample(rng)
-            H_n_e1 = geo.state_to_pose(s1, self.needle_radius)
-            tilt_axis = rng.normal(size=3)
-            tilt_axis[2] = 0.0
-            tilt_axis /= np.linalg.norm(tilt_axis)
-            R = (Rotation.from_rotvec(tilt_axis * rng.uniform(0.0, self.layout.max_tilt))
+        lo, hi = self.box.alpha_min + 0.15, self.box.alpha_max - 0.15
+        found = None
+        for _ in range(MAX_RESET_TRIES // RESET_BATCH):
+            # a batch of candidate scenes; the cheap vectorised checks first
+            s1b = self.box.sample(rng, RESET_BATCH)
+            tilt_axis = rng.normal(size=(RESET_BATCH, 3))
+            tilt_axis[:, 2] = 0.0
+            tilt_axis /= np.linalg.norm(tilt_axis, axis=1, keepdims=True)
+            tilt = rng.uniform(0.0, self.layout.max_tilt, RESET_BATCH)
+            spin = rng.uniform(-np.pi, np.pi, RESET_BATCH)
+            offset = rng.uniform(-jitter, jitter, (RESET_BATCH, 3))
+            alpha_goal_b = rng.uniform(lo, hi, RESET_BATCH)
+            R = (Rotation.from_rotvec(tilt_axis * tilt[:, None])
                  * Rotation.from_matrix(np.diag([1.0, -1.0, -1.0]))
-                 * Rotation.from_rotvec([0.0, 0.0, rng.uniform(-np.pi, np.pi)])).as_matrix()
-            H_c_n = geo.make_transform(R, center + rng.uniform(-jitter, jitter))
-            H_c_e1 = H_c_n @ H_n_e1
-            res1 = psm1.solve(H_c_e1)
-            if not res1.success:
+                 * Rotation.from_rotvec(np.outer(spin, [0.0, 0.0, 1.0]))).as_matrix()
+            H_c_nb = geo.make_transform(R, center + offset)
+            kp = np.einsum("bij,kj->bki", R, self._kp_n) + H_c_nb[:, None, :3, 3]
+            ok = self.camera.visible(kp).all(axis=(1, 2))
+            ok &= np.abs(alpha_goal_b - s1b[:, 0]) >= min_sep
+            if not ok.any():
                 continue
-            kp = (self._kp_n @ R.T) + H_c_n[:3, 3]
-            if not self.camera.visible(kp).all():
-                continue
-            lo, hi = self.box.alpha_min + 0.15, self.box.alpha_max - 0.15
-            alpha_goal = rng.uniform(lo, hi)
-            if abs(alpha_goal - s1[0]) < min_sep:
-                continue
-            psm1.set_state(res1.q, 0.0)
-            psm2.set_state(self._home_q2, self.layout.psm2_home_jaw)
-            # PSM1's fingers may touch the wire only at the clamp
-            H_e1_n = geo.invert_transform(H_n_e1)
-            far = np.abs(self._wire_g - s1[0]) * self.needle_radius > 1.5e-3
-            wire_e1 = self._wire_n[far] @ H_e1_n[:3, :3].T + H_e1_n[:3, 3]
-            if psm1.finger_penetration(wire_e1, self.wire_radius, jaw_angle=0.0).max() > 0:
-                continue
-            if not feasible_psm2_grasps(H_c_n, alpha_goal, self.needle_radius, self.wire_radius,
-                                        psm2, H_c_e1, self.candidates, max_results=1):
-                continue
-            break
-        else:
+            H_n_e1b = geo.state_to_pose(s1b[ok], self.needle_radius)
+            for s1, H_c_n, H_n_e1, alpha_goal in zip(s1b[ok], H_c_nb[ok], H_n_e1b,
+                                                     alpha_goal_b[ok], strict=True):
+                H_c_e1 = H_c_n @ H_n_e1
+                res1 = psm1.solve(H_c_e1)
+                if not res1.success:
+                    continue
+                psm1.set_state(res1.q, 0.0)
+                psm2.set_state(self._home_q2, self.layout.psm2_home_jaw)
+                # PSM1's fingers may touch the wire only at the clamp
+                H_e1_n = geo.invert_transform(H_n_e1)
+                far = np.abs(self._wire_g - s1[0]) * self.needle_radius > 1.5e-3
+                wire_e1 = self._wire_n[far] @ H_e1_n[:3, :3].T + H_e1_n[:3, 3]
+                if psm1.finger_penetration(wire_e1, self.wire_radius, jaw_angle=0.0).max() > 0:
+                    continue
+                if not feasible_psm2_grasps(H_c_n, alpha_goal, self.needle_radius,
+                                            self.wire_radius, psm2, H_c_e1, self.candidates,
+                                            max_results=1):
+                    continue
+                found = (s1, H_c_n, H_e1_n, float(alpha_goal), res1)
+                break
+            if found is not None:
+                break
+        if found is None:
             raise RuntimeError("could not sample a feasible regrasp scene; check the layout")
+        s1, H_c_n, H_e1_n, alpha_goal, res1 = found
         jaw_contact = self._contact_angle(geo.state_to_params(s1)[1])
         psm1.set_state(res1.q, jaw_contact)
         self.state = EpisodeState(alpha_goal=float(alpha_goal), holder=0,
@@ -442,8 +455,11 @@ class NeedleRegraspEnv(gym.Env):
         return SensorFrame(H_det, uv, vis, holder)
 
     def _prior_estimate(self) -> np.ndarray:
-        centre = 0.5 * (self.box.s_min + self.box.s_max)
-        return geo.invert_transform(geo.state_to_pose(centre, self.needle_radius))
+        """Needle pose relative to PSM1 at the centre of G (used when no tracker runs)."""
+        if getattr(self, "_prior", None) is None:
+            centre = 0.5 * (self.box.s_min + self.box.s_max)
+            self._prior = geo.invert_transform(geo.state_to_pose(centre, self.needle_radius))
+        return self._prior
 
     def _observation(self) -> dict[str, np.ndarray]:
         f = self._frame
