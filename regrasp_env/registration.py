@@ -15,12 +15,17 @@ import gymnasium as gym
 from regrasp_env.env import NeedleRegraspEnv
 
 
-def make_env(tracker: Any = None, tracker_config: Any = None, **kwargs: Any) -> gym.Env:
-    builtin = tracker is None or (isinstance(tracker, str) and tracker.lower() in ("none",
-                                                                                   "oracle"))
-    if builtin and tracker_config is None:
-        return NeedleRegraspEnv(tracker=tracker, **kwargs)
+def make_env(tracker: Any = None, tracker_config: Any = None,
+             tracker_overrides: dict[str, Any] | None = None, **kwargs: Any) -> gym.Env:
+    """Build ``NeedleRegrasp-v0``; ``tracker_overrides`` replace tracker config fields (e.g.
+    ``{"n_particles": 500}``); ``tracker_config`` is a synonym of ``tracker`` for configs."""
+    spec = tracker if tracker_config is None else tracker_config
+    builtin = spec is None or (isinstance(spec, str) and spec.lower() in ("none", "oracle"))
+    if builtin:
+        if tracker_overrides:
+            raise ValueError("tracker_overrides need a tracker (not None or 'oracle')")
+        return NeedleRegraspEnv(tracker=spec, **kwargs)
     env = NeedleRegraspEnv(tracker=None, **kwargs)
     from trackers.wrapper import TrackerWrapper
 
-    return TrackerWrapper(env, tracker if tracker_config is None else tracker_config)
+    return TrackerWrapper(env, spec, **(tracker_overrides or {}))
