@@ -148,9 +148,9 @@ class NeedleEstimate:
                 "ess_fraction": float(self.ess_fraction), "valid": bool(self.valid)}
 
     def block(self) -> np.ndarray:
-        """The ``est_*`` entries of the observation, in layout order (20 values)."""
+        """The ``est_*`` entries of the observation, in layout order (17 values)."""
         if not self.valid:
-            return np.zeros(20)
+            return np.zeros(17)
         s = np.full(4, 0.5) if self.state_normalized is None else np.clip(
             np.nan_to_num(self.state_normalized, nan=0.5), 0.0, 1.0)
         out = np.concatenate([self.H_e_n[:3, 3], rot6(self.H_e_n), s,
