@@ -12,6 +12,19 @@ axis-angle vector times ``MAX_STEP_RAD`` = 0.08 rad), jaw command (1: < 0 close,
 jaw moves at ``JAW_SPEED`` = 0.2 rad per step toward 0 or ``JAW_OPEN`` = 40 deg). Ego-centric
 motion is exact (joint encoders); a pose the arm cannot reach leaves it where it is
 (``info["ik_failed"]``).
+
+Keypoints (``keypoints=``): ``"projected"`` (default, the fast path) projects the 5 needle points
+analytically (visible = in front of the camera and inside the image); ``"rendered"`` takes them
+from the stereo pair rendered by PyBullet's CPU renderer: the needle's segmentation mask per
+image, its centreline from the per-link mask centroids, and visibility from occlusion (a jaw or
+the tool in front) and the image border (see :mod:`regrasp_env.render`). Points not detected are
+flagged invisible and are NaN in :class:`SensorFrame` (0 in the observation, as in the projected
+mode). Both modes then add the same pixel noise from the same generator.
+
+Rendering (``render_mode="rgb_array"``): :meth:`NeedleRegraspEnv.render` returns the stereo pair,
+left and right side by side, ``(H, 2 W, 3)`` uint8, as of the last reset or step;
+``render_overlay`` draws the detected keypoints (green; filled if visible, hollow if flagged
+invisible), the tracker's estimated needle (magenta) and, on request, the true needle (amber).
 """
 
 from __future__ import annotations
@@ -26,6 +39,7 @@ from scipy.spatial.transform import Rotation
 
 from regrasp_env import geometry as geo
 from regrasp_env import observation as ob
+from regrasp_env import render as rd
 from regrasp_env.camera import StereoCamera
 from regrasp_env.noise import NoiseModel
 from regrasp_env.psm import Psm
@@ -45,6 +59,8 @@ JAW_OPEN = math.radians(40.0)
 ACTION_SIZE = 14
 MAX_RESET_TRIES = 512
 RESET_BATCH = 16
+KEYPOINT_MODES = ("projected", "rendered")
+_NEUTRAL_Q = np.zeros(6)
 
 
 class SensorFrame:
@@ -101,9 +117,15 @@ class NeedleRegraspEnv(gym.Env):
     :param goal_tolerance: success tolerance (m of arc) between PSM2's grasp and the goal point.
     :param reward_tolerance: distance (m) under which achieved and desired goals match.
     :param slip_step: if set, the needle slips in PSM1's jaws at this step to a new grasp in G.
+    :param render_mode: ``None`` or ``"rgb_array"`` (:meth:`render` returns the stereo pair).
+    :param keypoints: ``"projected"`` (analytic, default) or ``"rendered"`` (from the rendered
+        images' segmentation; see the module docstring).
+    :param render_overlay: what :meth:`render` draws over the images: ``False``, ``True``
+        (detected keypoints and the tracker's estimated needle), or layer names from
+        ``("keypoints", "estimate", "truth")`` (``"all"``: all three).
     """
 
-    metadata = {"render_modes": [], "render_fps": 10}
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
     def __init__(self, needle_radius: float = geo.DEFAULT_NEEDLE_RADIUS,
                  keypoint_noise_px: float = 0.0, ee_pos_noise_m: float = 0.0,
@@ -112,7 +134,8 @@ class NeedleRegraspEnv(gym.Env):
                  reward_tolerance: float = 2.5e-3, wire_radius: float = 0.2e-3,
                  slip_step: int | None = None, box: geo.GraspBox | None = None,
                  camera: StereoCamera | None = None, layout: SceneLayout | None = None,
-                 render_mode: str | None = None) -> None:
+                 render_mode: str | None = None, keypoints: str = "projected",
+                 render_overlay: Any = False) -> None:
         super().__init__()
         self.needle_radius = _check_nonneg("needle_radius", needle_radius, positive=True)
         if not 1e-3 <= self.needle_radius <= 0.05:
@@ -132,8 +155,13 @@ class NeedleRegraspEnv(gym.Env):
             raise ValueError(f"slip_step must be None or a positive integer, got {slip_step!r}")
         self.slip_step = slip_step
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']}")
+            raise ValueError(f"render_mode must be None or one of "
+                             f"{self.metadata['render_modes']}, got {render_mode!r}")
         self.render_mode = render_mode
+        if not isinstance(keypoints, str) or keypoints not in KEYPOINT_MODES:
+            raise ValueError(f"keypoints must be one of {KEYPOINT_MODES}, got {keypoints!r}")
+        self.keypoints_mode = keypoints
+        self.render_layers = rd.parse_overlay(render_overlay)
         self.box = box or geo.DEFAULT_BOX
         self.camera = camera or StereoCamera()
         self.layout = layout or SceneLayout()
@@ -149,6 +177,9 @@ class NeedleRegraspEnv(gym.Env):
         self._kp_n = geo.needle_points(self._kp_angles, self.needle_radius)
         self._home_q2 = self._home_configuration()
         self._sim = None  # PyBullet scene, created on first use (rendering, URDF checks)
+        self._gl = None  # (view matrices, projection matrix) for the renderer, built on first use
+        self._images = None  # (sense count, (2, H, W, 3) uint8) images of the last rendered frame
+        self._sense_count = 0
 
         lo, hi = ob.bounds()
         glo, ghi = ob.goal_bounds()
@@ -246,7 +277,7 @@ class NeedleRegraspEnv(gym.Env):
             for s1, H_c_n, H_n_e1, alpha_goal in zip(s1b[ok], H_c_nb[ok], H_n_e1b,
                                                      alpha_goal_b[ok], strict=True):
                 H_c_e1 = H_c_n @ H_n_e1
-                res1 = psm1.solve(H_c_e1)
+                res1 = psm1.solve(H_c_e1, q_ref=_NEUTRAL_Q)  # not the last episode's joints
                 if not res1.success:
                     continue
                 psm1.set_state(res1.q, 0.0)
@@ -445,14 +476,100 @@ class NeedleRegraspEnv(gym.Env):
     # --------------------------------------------------------------------------- sensors
     def _sense(self) -> SensorFrame:
         rng = self.np_random
+        self._sense_count += 1
         H_true = np.stack([self.psms[0].H_c_e, self.psms[1].H_c_e])
         H_det = self.noise.ee_pose(H_true, rng)
-        kp_c = self._kp_n @ self.H_c_n[:3, :3].T + self.H_c_n[:3, 3]
-        uv, vis = self.camera.project_with_visibility(kp_c)  # (5, 2, 2), (5, 2)
-        uv = self.noise.keypoints(np.swapaxes(uv, 0, 1), rng)
-        vis = np.swapaxes(vis, 0, 1).copy()
+        if self.keypoints_mode == "rendered":
+            uv, vis = self._rendered_keypoints()  # (2, 5, 2) NaN where not detected, (2, 5)
+            uv = self.noise.keypoints(uv, rng)
+        else:
+            kp_c = self._kp_n @ self.H_c_n[:3, :3].T + self.H_c_n[:3, 3]
+            uv, vis = self.camera.project_with_visibility(kp_c)  # (5, 2, 2), (5, 2)
+            uv = self.noise.keypoints(np.swapaxes(uv, 0, 1), rng)
+            vis = np.swapaxes(vis, 0, 1).copy()
         holder = 0 if self.state.holder is None else self.state.holder
         return SensorFrame(H_det, uv, vis, holder)
+
+    # ------------------------------------------------------------------------- rendering
+    def _gl_matrices(self):
+        if self._gl is None:
+            views = [rd.gl_list(rd.gl_view_matrix(self.camera, i)) for i in range(2)]
+            self._gl = (views, rd.gl_list(rd.gl_projection_matrix(self.camera)))
+        return self._gl
+
+    def _render_images(self, segmentation: bool):
+        """Render both cameras: ``(rgb (2, H, W, 3) uint8, depth (2, H, W) m or None,
+        segmentation (2, H, W) or None)``."""
+        sim = self.sim
+        views, proj = self._gl_matrices()
+        cam = self.camera
+        rgbs, depths, segs = [], [], []
+        for view in views:
+            rgb, buf, seg = sim.render(view, proj, cam.width, cam.height,
+                                       segmentation=segmentation)
+            rgbs.append(rgb)
+            if segmentation:
+                depths.append(rd.linear_depth(buf, cam.near, rd.DEFAULT_FAR))
+                segs.append(seg)
+        if not segmentation:
+            return np.stack(rgbs), None, None
+        return np.stack(rgbs), np.stack(depths), np.stack(segs)
+
+    def _rendered_keypoints(self) -> tuple[np.ndarray, np.ndarray]:
+        """Keypoints ``(2, K, 2)`` (NaN where not detected) and visibility ``(2, K)`` from the
+        rendered stereo pair; keeps the images for :meth:`render`."""
+        rgb, depth, seg = self._render_images(segmentation=True)
+        sim = self.sim
+        n_links = sim.n_needle_links
+        bounds = rd.keypoint_boundaries(self._kp_angles, n_links)
+        uv = np.full((2, len(bounds), 2), np.nan)
+        vis = np.zeros((2, len(bounds)), dtype=bool)
+        for i in range(2):
+            uv[i], vis[i] = rd.extract_keypoints(seg[i], depth[i], sim.bodies["needle"],
+                                                 n_links, bounds)
+        self._images = (self._sense_count, rgb)
+        return uv, vis
+
+    def _estimated_pose_c(self) -> np.ndarray | None:
+        """Camera-frame needle pose of the last estimate (the tracker's own if it has one)."""
+        last = getattr(self.estimator, "last", None)
+        H = getattr(last, "H_c_n", None)
+        if H is not None:
+            return np.asarray(H, dtype=float)
+        est, f = self._estimate, self._frame
+        if est is None or not est.valid or f is None:
+            return None
+        return f.H_c_e[f.holder] @ est.H_e_n
+
+    def render(self):
+        """The stereo pair of the last reset/step, left | right, ``(H, 2 W, 3)`` uint8, with the
+        overlays of ``render_overlay``; ``None`` (with a warning) when ``render_mode`` is None."""
+        if self.render_mode is None:
+            gym.logger.warn("render() called with render_mode=None; pass "
+                            "render_mode='rgb_array' to the constructor")
+            return None
+        if self._closed:
+            raise RuntimeError("environment is closed")
+        if self._images is not None and self._images[0] == self._sense_count:
+            images = self._images[1].copy()  # rendered for this frame's keypoints
+        else:
+            images = self._render_images(segmentation=False)[0]
+        f = self._frame
+        for layer in self.render_layers:
+            color = rd.COLORS[layer]
+            if layer == "keypoints":
+                if f is None:
+                    continue
+                for i in range(2):
+                    rd.draw_keypoints(images[i], f.keypoints[i], f.visible[i], color)
+                continue
+            H = self.H_c_n if layer == "truth" else self._estimated_pose_c()
+            if H is None:
+                continue
+            uv, ok = rd.needle_arc_pixels(self.camera, H, self.needle_radius)
+            for i in range(2):
+                rd.draw_curve(images[i], uv[i], ok[i], color)
+        return np.concatenate([images[0], images[1]], axis=1)
 
     def _prior_estimate(self) -> np.ndarray:
         """Needle pose relative to PSM1 at the centre of G (used when no tracker runs)."""

@@ -56,9 +56,10 @@ class Psm:
         """True camera-frame pose of the end-effector (tool tip) frame."""
         return self._H_c_e
 
-    def solve(self, H_c_e: np.ndarray) -> kin.IKResult:
-        """IK for a camera-frame tool-tip pose, nearest to the current joints."""
-        return kin.ik(self.H_base_c @ H_c_e, q_ref=self.q)
+    def solve(self, H_c_e: np.ndarray, q_ref: np.ndarray | None = None) -> kin.IKResult:
+        """IK for a camera-frame tool-tip pose, nearest to ``q_ref`` (default: the current
+        joints)."""
+        return kin.ik(self.H_base_c @ H_c_e, q_ref=self.q if q_ref is None else q_ref)
 
     def move_to(self, H_c_e: np.ndarray) -> kin.IKResult:
         """Move to ``H_c_e`` if reachable; otherwise stay and return the failed result."""

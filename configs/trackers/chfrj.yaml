@@ -1,0 +1,19 @@
+# cHFrj: histogram filter over feasible needle poses relative to the end-effector, pre-collected
+# once per config by rejection sampling (cached), with a Gaussian transition kernel in pose space.
+method: chfrj
+
+n_particles: 2000           # pre-collected states (paper: 2000)
+sigma_o: 3.0                # observation-model std (px)
+recovery_loglik: -708.0     # reset to uniform weights when max(log w + log L) < this
+feasible_pos_tol: 0.0005    # acceptance: EE pivot within 0.5 mm of its grasp projection
+feasible_rot_tol: 0.0873    # acceptance: EE rotation within 5 deg of its grasp projection
+
+# proposal: the box-centre grasp pose with Gaussian pose noise (accepts ~0.15%)
+proposal_pos_std: 0.004     # needle-centre noise (m)
+proposal_rot_std: 0.6       # needle rotation noise (rad)
+max_proposals: 2000000      # rejection budget
+collection_seed: 0          # seed of the pre-collection (a fixed part of the model)
+
+kernel_pos_std: 0.001       # transition-kernel position std (m)
+kernel_rot_std: 0.1         # transition-kernel rotation std (rad, chordal approximation)
+kernel_cutoff: 3.0          # truncate the kernel at this many stds (sparse matrix)

@@ -1,0 +1,13 @@
+# cHFrp: histogram filter over n_particles fixed states drawn uniformly in the grasp box G at
+# reset; predict = Gaussian transition kernel between the fixed states in normalised box units
+# (G mapped to the unit hypercube); output = weighted mean state.
+method: chfrp
+
+n_particles: 2000           # fixed states (paper: 2000)
+sigma_o: 3.0                # observation-model std (px)
+recovery_loglik: -708.0     # reset to uniform weights when max(log w + log L) < this
+feasible_pos_tol: 0.0005    # contact tolerance (m) of the `feasible` flag (always true here)
+feasible_rot_tol: 0.0873    # contact tolerance (rad) of the `feasible` flag
+
+kernel_std: 0.05            # transition-kernel std (normalised box units)
+kernel_cutoff: 3.0          # truncate the kernel at this many stds (sparse matrix)

@@ -1,0 +1,18 @@
+# cPFrj: pose-state particle filter (as PF) whose motion-model outputs are rejection-sampled
+# until feasible (grasp projection in G and contact within the tolerances below).
+method: cpfrj
+
+n_particles: 2000           # particles (paper: 2000)
+sigma_o: 3.0                # observation-model std (px)
+resample_threshold: 0.5     # resample when N_eff < 0.5 N
+resampling: stratified      # stratified | systematic | multinomial
+recovery_loglik: -708.0     # re-initialise when max(log w + log L) < this
+feasible_pos_tol: 0.0005    # acceptance: EE pivot within 0.5 mm of its grasp projection
+feasible_rot_tol: 0.0873    # acceptance: EE rotation within 5 deg of its grasp projection
+
+motion_pos_std: 0.0005      # per-step position noise (m)
+motion_rot_std: 0.03        # per-step rotation noise (rad)
+init_pos_std: 0.003         # proposal spread (m) at (re-)initialisation
+init_rot_std: 0.3           # proposal spread (rad) at (re-)initialisation
+max_rounds: 20              # rejection rounds per step; still infeasible -> noise-free prediction
+init_rounds: 50             # rejection rounds (of n_particles proposals) at initialisation

@@ -1,0 +1,17 @@
+# cPFrp: the paper's constrained particle filter over the reparameterised grasp state
+# s = (alpha, w, u, v) (Eq. (5)), initialised uniformly in the grasp box G, motion
+# s <- clip(s + N(0, diag(motion_std^2)), G), stratified resampling, output = weighted mean state.
+# Units: alpha rad, w = d^3 in m^3, u = theta / 2pi, v = (cos phi + 1) / 2; pixels (px).
+method: cpfrp
+
+n_particles: 2000           # particles (paper: 2000)
+sigma_o: 3.0                # observation-model std (px)
+resample_threshold: 0.5     # resample when N_eff < 0.5 N
+resampling: stratified      # stratified (paper) | systematic | multinomial
+recovery_loglik: -708.0     # re-draw from G when max(log w + log L) < this (float64 underflow)
+feasible_pos_tol: 0.0005    # contact tolerance (m) of the `feasible` flag (always true here)
+feasible_rot_tol: 0.0873    # contact tolerance (rad) of the `feasible` flag
+
+# per-step std of (alpha, w, u, v): 1% of the default box ranges (pi, 7.21e-7 m^3, 0.5, 0.233).
+# Scale these with the box if you change GraspBox.
+motion_std: [0.0314, 7.21e-9, 0.005, 0.00233]

@@ -1,0 +1,18 @@
+# Unconstrained pose-state particle filter (the paper's baseline "PF").
+# State: needle pose in the camera frame. Motion: the detected end-effector motion since the
+# previous frame, plus the Gaussian noise below. Init: around a stereo reconstruction.
+# Units: metres, radians, pixels (px). Loaded by trackers.config.load_config / make_tracker.
+method: pf
+
+n_particles: 2000           # particles (paper: 2000)
+sigma_o: 3.0                # observation-model std (px) for tail/tip and points-to-ellipse residuals
+resample_threshold: 0.5     # resample when N_eff < 0.5 N
+resampling: stratified      # stratified (paper) | systematic | multinomial
+recovery_loglik: -708.0     # re-initialise when max(log w + log L) < this (float64 underflow)
+feasible_pos_tol: 0.0005    # contact tolerance (m) used for the estimate's `feasible` flag
+feasible_rot_tol: 0.0873    # contact tolerance (rad, 5 deg) used for the `feasible` flag
+
+motion_pos_std: 0.0005      # per-step position noise (m), added after the EE motion
+motion_rot_std: 0.03        # per-step rotation noise (rad), body frame, about the needle centre
+init_pos_std: 0.003         # initial spread (m) around the stereo reconstruction
+init_rot_std: 0.3           # initial spread (rad) around the stereo reconstruction

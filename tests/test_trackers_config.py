@@ -1,0 +1,106 @@
+"""Tracker configs (validation, YAML files) and the registry."""
+
+import dataclasses
+import math
+import pathlib
+
+import pytest
+import yaml
+
+from regrasp_env.camera import StereoCamera
+from trackers import TRACKERS, make_tracker, tracker_class
+from trackers import config as cfgmod
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+CONFIG_DIR = ROOT / "configs" / "trackers"
+
+
+@pytest.mark.parametrize("method", TRACKERS)
+def test_yaml_file_loads_and_equals_the_dataclass_defaults(method):
+    path = CONFIG_DIR / f"{method}.yaml"
+    raw = yaml.safe_load(path.read_text())
+    assert raw["method"] == method
+    cfg = cfgmod.load_config(path)
+    default = cfgmod.config_class(method)()
+    assert cfg == default
+    # every field is spelled out in the file (hand-editable, nothing hidden)
+    assert set(raw) - {"method"} == {f.name for f in dataclasses.fields(default)}
+
+
+@pytest.mark.parametrize("method", TRACKERS)
+def test_to_dict_round_trip_and_save(method, tmp_path):
+    cfg = cfgmod.config_class(method)(n_particles=123)
+    assert cfgmod.config_from_dict(cfg.to_dict()) == cfg
+    path = tmp_path / "c.yaml"
+    cfgmod.save_yaml(cfg, path)
+    assert cfgmod.load_config(path) == cfg
+
+
+def test_unknown_key_is_named():
+    with pytest.raises(ValueError, match="n_particle"):
+        cfgmod.config_from_dict({"method": "cpfrp", "n_particle": 10})
+    with pytest.raises(ValueError, match="kernel_std"):  # valid for chfrp, not for cpfrp
+        cfgmod.config_from_dict({"method": "cpfrp", "kernel_std": 0.1})
+    with pytest.raises(ValueError, match="method"):
+        cfgmod.config_from_dict({"n_particles": 10})
+    with pytest.raises(ValueError, match="unknown tracker method"):
+        cfgmod.config_from_dict({"method": "kalman"})
+
+
+@pytest.mark.parametrize("key, value", [
+    ("n_particles", 0), ("n_particles", -5), ("n_particles", 2.5), ("n_particles", "10"),
+    ("n_particles", True), ("sigma_o", -1.0), ("sigma_o", 0.0), ("sigma_o", math.nan),
+    ("sigma_o", "3"), ("resample_threshold", 0.0), ("resample_threshold", 1.5),
+    ("resample_threshold", math.nan), ("resampling", "residual"), ("recovery_loglik", 1.0),
+    ("motion_std", [0.1, 0.1, 0.1]), ("motion_std", [0.1, -0.1, 0.1, 0.1]),
+    ("motion_std", [0.1, math.inf, 0.1, 0.1]), ("motion_std", "abcd"),
+    ("feasible_pos_tol", -1e-3),
+])
+def test_invalid_values_raise_naming_the_key(key, value):
+    with pytest.raises(ValueError, match=key):
+        cfgmod.config_from_dict({"method": "cpfrp", key: value})
+
+
+@pytest.mark.parametrize("method, key, value", [
+    ("pf", "motion_pos_std", -1.0), ("pf", "init_rot_std", math.nan),
+    ("chfrp", "kernel_std", 0.0), ("cpfrj", "max_rounds", 0), ("chfrj", "collection_seed", -1),
+    ("chfrj", "max_proposals", 0), ("chfrj", "kernel_rot_std", -0.1),
+])
+def test_method_specific_validation(method, key, value):
+    with pytest.raises(ValueError, match=key):
+        cfgmod.config_from_dict({"method": method, key: value})
+
+
+def test_valid_coercions():
+    cfg = cfgmod.config_from_dict({"method": "CPFrp", "sigma_o": 2, "n_particles": 100.0,
+                                   "resampling": "Systematic"})
+    assert cfg.sigma_o == 2.0 and isinstance(cfg.sigma_o, float)
+    assert cfg.n_particles == 100 and isinstance(cfg.n_particles, int)
+    assert cfg.resampling == "systematic"
+    assert cfg.replace(n_particles=7).n_particles == 7
+    with pytest.raises(ValueError, match="n_particles"):
+        cfg.replace(n_particles=0)
+    with pytest.raises(ValueError, match="bogus"):
+        cfg.replace(bogus=1)
+
+
+def test_registry_by_name_dict_config_and_path(tmp_path):
+    cam = StereoCamera(focal_px=500.0)
+    for name in TRACKERS:
+        t = make_tracker(name.upper(), camera=cam, radius=7e-3)
+        assert t.name == name and t.camera is cam and t.radius == 7e-3
+        assert isinstance(t, tracker_class(name))
+    t = make_tracker({"method": "chfrp", "kernel_std": 0.1})
+    assert t.config.kernel_std == 0.1
+    t = make_tracker(cfgmod.PFConfig(n_particles=10))
+    assert t.n_particles == 10
+    path = tmp_path / "mine.yaml"
+    path.write_text("method: cpfrj\nmax_rounds: 3\n")
+    t = make_tracker(path, n_particles=50)
+    assert t.name == "cpfrj" and t.config.max_rounds == 3 and t.n_particles == 50
+    t = make_tracker(str(path))
+    assert t.config.max_rounds == 3
+    with pytest.raises(ValueError, match="unknown tracker"):
+        make_tracker("kalman")
+    with pytest.raises(ValueError, match="cpfrp"):
+        tracker_class("cpfrp")(cfgmod.PFConfig())  # wrong config for the class

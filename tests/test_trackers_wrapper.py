@@ -1,0 +1,82 @@
+"""The tracker wrapper inside NeedleRegrasp-v0."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import regrasp_env  # noqa: F401
+from policies import load_policy
+from regrasp_env import observation as ob
+from trackers import TRACKERS
+from trackers.wrapper import TrackerWrapper
+
+FAST = {"n_particles": 200}
+
+
+@pytest.mark.parametrize("name", TRACKERS)
+def test_make_with_tracker_passes_check_env(name):
+    env = gym.make("NeedleRegrasp-v0", tracker=name, tracker_overrides=FAST,
+                   keypoint_noise_px=1.0)
+    assert isinstance(env.env.env.env, TrackerWrapper) or "TrackerWrapper" in str(env)
+    check_env(env.unwrapped, skip_render_check=True)
+    obs, info = env.reset(seed=0)
+    o = ob.decode(obs["observation"])
+    assert o["est_valid"][0] == 1.0
+    assert np.all(np.isfinite(obs["observation"]))
+    assert "tracking_error" in info and info["tracker_estimate"].n_particles == 200
+    env.close()
+
+
+def test_tracker_rollouts_are_deterministic_and_seed_dependent():
+    def roll(seed):
+        env = gym.make("NeedleRegrasp-v0", tracker="cpfrp", tracker_overrides=FAST,
+                       keypoint_noise_px=2.0, ee_pos_noise_m=1e-3, ee_rot_noise_rad=0.05)
+        policy = load_policy("scripted", env)
+        obs, _ = env.reset(seed=seed)
+        policy.reset()
+        out = [obs["observation"]]
+        for _ in range(30):
+            obs, r, term, trunc, info = env.step(policy.act(obs))
+            out.append(obs["observation"])
+            if term or trunc:
+                break
+        return np.array(out)
+
+    a, b, c = roll(4), roll(4), roll(5)
+    np.testing.assert_array_equal(a, b)
+    assert a.shape != c.shape or not np.array_equal(a, c)
+
+
+def test_config_path_and_dict_are_accepted(tmp_path):
+    import pathlib
+
+    cfg = pathlib.Path(__file__).resolve().parent.parent / "configs" / "trackers" / "cpfrp.yaml"
+    env = gym.make("NeedleRegrasp-v0", tracker=str(cfg), tracker_overrides=FAST)
+    env.reset(seed=0)
+    env2 = gym.make("NeedleRegrasp-v0", tracker={"method": "pf", "n_particles": 100})
+    _, info = env2.reset(seed=0)
+    assert info["tracker_estimate"].n_particles == 100
+    with pytest.raises(ValueError):
+        gym.make("NeedleRegrasp-v0", tracker={"method": "cpfrp", "n_particlez": 5})
+
+
+@pytest.mark.parametrize("name", ["pf", "cpfrp"])
+def test_scripted_planner_runs_unchanged_on_trackers(name):
+    env = gym.make("NeedleRegrasp-v0", tracker=name, tracker_overrides={"n_particles": 500},
+                   keypoint_noise_px=1.0)
+    policy = load_policy("scripted", env)
+    successes = 0
+    for seed in range(4):
+        obs, _ = env.reset(seed=seed)
+        policy.reset()
+        while True:
+            obs, r, term, trunc, info = env.step(policy.act(obs))
+            err = info["tracking_error"]
+            assert np.isfinite(list(err.values())).all()
+            if term or trunc:
+                break
+        successes += info["is_success"]
+        assert info["is_success"] or info["failure_reason"] in (
+            "missed", "collision", "dropped", "timeout", "unreachable")
+    assert successes >= 1  # 1 px keypoint noise, no EE noise: the trackers are usable

@@ -1,0 +1,284 @@
+"""Validated, frozen tracker configurations: one dataclass per method, loadable from YAML.
+
+Every tunable of a tracker lives here (DESIGN section 5: "Put every tunable in a config"). The
+hand-editable defaults are ``configs/trackers/<method>.yaml``; the test suite checks that each
+file equals its dataclass defaults. Units are SI (metres, radians); pixel quantities say ``px``.
+
+Shared by all methods (:class:`TrackerConfig`)
+    ``n_particles`` (2000, the paper's count of particles or pre-collected states),
+    ``sigma_o`` (observation-model std, px), ``recovery_loglik`` (see below), and the contact-grasp
+    tolerances ``feasible_pos_tol`` / ``feasible_rot_tol`` used for the ``feasible`` flag of every
+    estimate and as the acceptance test of the rejection-sampling trackers.
+
+Particle filters (:class:`ParticleFilterConfig`)
+    ``resample_threshold`` (resample when ``N_eff < threshold * N``) and ``resampling``
+    (``'stratified'``, the paper's choice, ``'systematic'`` or ``'multinomial'``).
+
+Recovery
+    If, after a likelihood update, the best posterior log-weight ``max_i(log w_i + log L_i)``
+    (log-weights normalised, ``log L`` = 0 for a perfect match) is below ``recovery_loglik``, the
+    weights of a linear-domain filter would all have underflowed (``log`` of the smallest normal
+    float64 is -708.4): the tracker re-initialises and flags ``recovered``.
+
+Load with :func:`load_config` from a method name, a dict, a config object or a YAML path.
+Unknown keys and invalid values raise ``ValueError`` naming the key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import yaml
+
+METHODS: tuple[str, ...] = ("pf", "cpfrp", "chfrp", "cpfrj", "chfrj")
+"""Tracker method names, in the order of the paper's comparison."""
+
+RESAMPLING_SCHEMES: tuple[str, ...] = ("stratified", "systematic", "multinomial")
+
+# validation kinds, stored in each field's metadata under "check"
+_POS = "positive"  # finite float > 0
+_NONNEG = "nonneg"  # finite float >= 0
+_NEG = "negative"  # finite float < 0
+_FRAC = "fraction"  # finite float in (0, 1]
+_INT1 = "int>=1"
+_INT0 = "int>=0"
+_VEC4 = "vec4>=0"  # four finite floats >= 0
+_SCHEME = "scheme"
+
+
+def _f(default: Any, check: str, doc: str) -> Any:
+    return field(default=default, metadata={"check": check, "doc": doc})
+
+
+def _check_value(cls_name: str, key: str, check: str, value: Any) -> Any:
+    where = f"{cls_name}.{key}"
+    if check in (_INT1, _INT0):
+        if isinstance(value, bool) or not isinstance(value, int):
+            if isinstance(value, float) and value.is_integer():
+                value = int(value)
+            else:
+                raise ValueError(f"{where} ('{key}') must be an integer, got {value!r}")
+        low = 1 if check == _INT1 else 0
+        if value < low:
+            raise ValueError(f"{where} ('{key}') must be >= {low}, got {value}")
+        return int(value)
+    if check == _SCHEME:
+        if not isinstance(value, str) or value.lower() not in RESAMPLING_SCHEMES:
+            raise ValueError(f"{where} ('{key}') must be one of {RESAMPLING_SCHEMES}, "
+                             f"got {value!r}")
+        return value.lower()
+    if check == _VEC4:
+        if isinstance(value, (str, bytes)) or not hasattr(value, "__len__") or len(value) != 4:
+            raise ValueError(f"{where} ('{key}') must be a list of 4 numbers, got {value!r}")
+        return tuple(_check_value(cls_name, key, _NONNEG, x) for x in value)
+    # scalar float kinds
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ValueError(f"{where} ('{key}') must be a number, got {value!r}")
+    value = float(value)
+    if not math.isfinite(value):
+        raise ValueError(f"{where} ('{key}') must be finite, got {value}")
+    if check == _POS and not value > 0.0:
+        raise ValueError(f"{where} ('{key}') must be > 0, got {value}")
+    if check == _NONNEG and not value >= 0.0:
+        raise ValueError(f"{where} ('{key}') must be >= 0, got {value}")
+    if check == _NEG and not value < 0.0:
+        raise ValueError(f"{where} ('{key}') must be < 0, got {value}")
+    if check == _FRAC and not 0.0 < value <= 1.0:
+        raise ValueError(f"{where} ('{key}') must lie in (0, 1], got {value}")
+    return value
+
+
+@dataclass(frozen=True, kw_only=True)
+class TrackerConfig:
+    """Fields shared by every tracker. Subclasses set ``method``."""
+
+    method: ClassVar[str] = ""
+
+    n_particles: int = _f(2000, _INT1, "number of particles / pre-collected states (paper: 2000)")
+    sigma_o: float = _f(3.0, _POS, "observation-model std (px) of tail/tip and body residuals")
+    recovery_loglik: float = _f(-708.0, _NEG,
+                                "re-initialise when max(log w + log L) falls below this")
+    feasible_pos_tol: float = _f(0.5e-3, _POS,
+                                 "contact tolerance (m): EE pivot vs. its grasp projection")
+    feasible_rot_tol: float = _f(0.0873, _POS,
+                                 "contact tolerance (rad, 5 deg): EE rotation vs. projection")
+
+    def __post_init__(self) -> None:
+        name = type(self).__name__
+        for f in dataclasses.fields(self):
+            check = f.metadata.get("check")
+            if check is not None:
+                object.__setattr__(self, f.name,
+                                   _check_value(name, f.name, check, getattr(self, f.name)))
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain dict with the ``method`` key (YAML-serialisable; tuples become lists)."""
+        out: dict[str, Any] = {"method": self.method}
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            out[f.name] = list(value) if isinstance(value, tuple) else value
+        return out
+
+    def replace(self, **changes: Any) -> TrackerConfig:
+        """A validated copy with some fields changed."""
+        _reject_unknown(type(self), changes)
+        return dataclasses.replace(self, **changes)
+
+
+@dataclass(frozen=True, kw_only=True)
+class ParticleFilterConfig(TrackerConfig):
+    """Fields of the particle filters (PF, cPFrp, cPFrj)."""
+
+    resample_threshold: float = _f(0.5, _FRAC, "resample when N_eff < threshold * N")
+    resampling: str = _f("stratified", _SCHEME, "resampling scheme")
+
+
+@dataclass(frozen=True, kw_only=True)
+class PFConfig(ParticleFilterConfig):
+    """Unconstrained pose-state PF (camera frame).
+
+    Motion noise per step is added after applying the detected EE motion: position ``N(0,
+    motion_pos_std^2 I)`` and a body-frame rotation ``exp(omega)``, ``omega ~ N(0,
+    motion_rot_std^2 I)``. Initial particles are drawn with the same model and the ``init_*``
+    spreads around the stereo reconstruction of the first frame.
+    """
+
+    method: ClassVar[str] = "pf"
+    motion_pos_std: float = _f(0.5e-3, _NONNEG, "per-step position noise (m)")
+    motion_rot_std: float = _f(0.03, _NONNEG, "per-step rotation noise (rad)")
+    init_pos_std: float = _f(3.0e-3, _NONNEG, "initial position spread (m)")
+    init_rot_std: float = _f(0.3, _NONNEG, "initial rotation spread (rad)")
+
+
+@dataclass(frozen=True, kw_only=True)
+class CPFrpConfig(ParticleFilterConfig):
+    """The paper's reparameterised-state PF: ``s <- clip(s + N(0, diag(motion_std^2)), G)``.
+
+    ``motion_std`` is in state units of ``(alpha [rad], w [m^3], u [1], v [1])``. The defaults
+    are 1% of the default box's ranges (pi, 7.21e-7 m^3, 0.5, 0.233): the grasped needle does not
+    move in the jaw, the noise only keeps the particle set diverse.
+    """
+
+    method: ClassVar[str] = "cpfrp"
+    motion_std: tuple[float, float, float, float] = _f(
+        (0.0314, 7.21e-9, 0.005, 0.00233), _VEC4, "per-step std of (alpha, w, u, v)")
+
+
+@dataclass(frozen=True, kw_only=True)
+class CHFrpConfig(TrackerConfig):
+    """Histogram filter over ``n_particles`` fixed states sampled uniformly in G at reset.
+
+    Transition kernel ``T_ij ~ exp(-|s_i - s_j|^2 / (2 kernel_std^2))`` in normalised box units
+    (G mapped to the unit hypercube), truncated at ``kernel_cutoff`` standard deviations, columns
+    normalised.
+    """
+
+    method: ClassVar[str] = "chfrp"
+    kernel_std: float = _f(0.05, _POS, "transition-kernel std (normalised box units)")
+    kernel_cutoff: float = _f(3.0, _POS, "kernel truncation radius (in kernel stds)")
+
+
+@dataclass(frozen=True, kw_only=True)
+class CPFrjConfig(PFConfig):
+    """Pose-state PF whose motion-model outputs are rejection-sampled until feasible.
+
+    Each step, the particles still infeasible redraw their motion noise, in up to ``max_rounds``
+    vectorised rounds; those still infeasible keep the noise-free prediction (feasible). The
+    initial particles are drawn from the PF initialisation distribution (mixed 50/50 with the same
+    spread around the box-centre grasp) in up to ``init_rounds`` rounds.
+    """
+
+    method: ClassVar[str] = "cpfrj"
+    max_rounds: int = _f(20, _INT1, "rejection rounds per step")
+    init_rounds: int = _f(50, _INT1, "rejection rounds at (re-)initialisation")
+
+
+@dataclass(frozen=True, kw_only=True)
+class CHFrjConfig(TrackerConfig):
+    """Histogram filter over feasible relative poses pre-collected by rejection sampling.
+
+    Proposal (end-effector frame): the needle pose of the box-centre grasp with its centre moved
+    by ``N(0, proposal_pos_std^2 I)`` and its rotation right-multiplied by ``exp(omega)``,
+    ``omega ~ N(0, proposal_rot_std^2 I)``; accepted when feasible. At most ``max_proposals``
+    proposals, from a generator seeded with ``collection_seed`` (the set is cached per config).
+    Transition kernel: Gaussian in pose space with ``kernel_pos_std`` and ``kernel_rot_std``
+    (chordal rotation distance), truncated at ``kernel_cutoff`` stds.
+    """
+
+    method: ClassVar[str] = "chfrj"
+    proposal_pos_std: float = _f(4.0e-3, _POS, "proposal position spread (m)")
+    proposal_rot_std: float = _f(0.6, _POS, "proposal rotation spread (rad)")
+    max_proposals: int = _f(2_000_000, _INT1, "rejection-sampling budget")
+    collection_seed: int = _f(0, _INT0, "seed of the pre-collection (cached per config)")
+    kernel_pos_std: float = _f(1.0e-3, _POS, "transition-kernel position std (m)")
+    kernel_rot_std: float = _f(0.1, _POS, "transition-kernel rotation std (rad)")
+    kernel_cutoff: float = _f(3.0, _POS, "kernel truncation radius (in kernel stds)")
+
+
+CONFIG_CLASSES: dict[str, type[TrackerConfig]] = {
+    cls.method: cls for cls in (PFConfig, CPFrpConfig, CHFrpConfig, CPFrjConfig, CHFrjConfig)}
+
+
+def _reject_unknown(cls: type[TrackerConfig], data: Mapping[str, Any]) -> None:
+    known = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ValueError(f"unknown key(s) {unknown} for tracker '{cls.method}'; "
+                         f"valid keys: {sorted(known)}")
+
+
+def config_class(method: str) -> type[TrackerConfig]:
+    """The config dataclass of a method name (case-insensitive)."""
+    key = str(method).lower()
+    if key not in CONFIG_CLASSES:
+        raise ValueError(f"unknown tracker method {method!r}; choose from {METHODS}")
+    return CONFIG_CLASSES[key]
+
+
+def config_from_dict(data: Mapping[str, Any]) -> TrackerConfig:
+    """Build a config from a mapping with a ``method`` key and any subset of the fields."""
+    if not isinstance(data, Mapping):
+        raise ValueError(f"a tracker config must be a mapping, got {type(data).__name__}")
+    data = dict(data)
+    if "method" not in data:
+        raise ValueError("a tracker config needs a 'method' key, one of " + ", ".join(METHODS))
+    cls = config_class(data.pop("method"))
+    _reject_unknown(cls, data)
+    return cls(**data)
+
+
+def load_yaml(path: str | os.PathLike) -> TrackerConfig:
+    """Load a tracker config from a YAML file."""
+    with open(path, encoding="utf-8") as fh:
+        data = yaml.safe_load(fh)
+    if data is None:
+        raise ValueError(f"{path}: empty tracker config")
+    return config_from_dict(data)
+
+
+def load_config(source: str | os.PathLike | Mapping[str, Any] | TrackerConfig) -> TrackerConfig:
+    """A config from a method name, a mapping, a config object or a YAML path."""
+    if isinstance(source, TrackerConfig):
+        return source
+    if isinstance(source, Mapping):
+        return config_from_dict(source)
+    if isinstance(source, (str, os.PathLike)):
+        text = os.fspath(source)
+        if isinstance(source, str) and text.lower() in CONFIG_CLASSES:
+            return CONFIG_CLASSES[text.lower()]()
+        if text.lower().endswith((".yaml", ".yml")) or os.path.isfile(text):
+            return load_yaml(text)
+        raise ValueError(f"unknown tracker {source!r}: not a method name in {METHODS} "
+                         "and not a YAML file")
+    raise ValueError(f"cannot build a tracker config from {type(source).__name__}")
+
+
+def save_yaml(config: TrackerConfig, path: str | os.PathLike) -> None:
+    """Write ``config`` (all fields, with ``method``) to a YAML file."""
+    with open(path, "w", encoding="utf-8") as fh:
+        yaml.safe_dump(config.to_dict(), fh, sort_keys=False)

@@ -1,0 +1,160 @@
+"""The paper's reparameterised constrained trackers: cPFrp and cHFrp (Algorithm 1).
+
+State space
+    ``s = (alpha, w, u, v)`` (paper Eq. (5)): the grasped needle point ``alpha`` and the jaw
+    pivot's spherical coordinates around it, ``w = d^3``, ``u = theta / 2pi``,
+    ``v = (cos phi + 1) / 2``. The feasible set G (:class:`regrasp_env.geometry.GraspBox`) is a
+    box, so uniform sampling is trivial (paper Eqs. (15)-(19)), clipping keeps particles feasible
+    and weighted means of states are feasible (G is convex; Algorithm 1, line "Return Mean").
+
+Observation
+    A state is turned into the camera-frame needle pose through the *detected* EE pose,
+    ``H_c_n = H_c_e H_e_n(s)`` with ``H_e_n(s) = state_to_pose(s)^-1`` (``alpha wuv 2 pose`` in
+    Algorithm 1; fused as :func:`trackers.poses.grasp_axes`), and weighed with the
+    points-to-ellipse likelihood (:mod:`trackers.likelihood`).
+
+cPFrp (particle filter)
+    init ``s_i ~ U(G)``; predict ``s_i <- clip(s_i + N(0, diag(motion_std^2)), G)`` (the paper's
+    zero-action Gaussian motion model, clipped to stay in G); update the log-weights; stratified
+    resampling when ``N_eff < resample_threshold * N``; output ``s = sum_i w_i s_i``.
+    Recovery: re-draw the particles from ``U(G)``.
+
+cHFrp (histogram filter)
+    ``N`` fixed states ``s_i ~ U(G)`` drawn at reset; predict ``w <- T w`` with the column-
+    stochastic Gaussian kernel ``T_ij ~ exp(-|u_i - u_j|^2 / (2 kernel_std^2))`` between the
+    fixed states in normalised box units ``u = (s - s_min) / (s_max - s_min)``, truncated at
+    ``kernel_cutoff`` stds and stored as a sparse matrix (a KD-tree finds the pairs); update and
+    output as cPFrp; no resampling (the states never move). Recovery: uniform weights.
+
+Shapes: states ``(N, 4)``; EE-frame and camera-frame poses ``(3, 4, N)`` axes.
+"""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar
+
+import numpy as np
+from scipy import sparse
+from scipy.spatial import cKDTree
+
+from trackers.base import Estimate, Measurement, register_tracker
+from trackers.config import CHFrpConfig, CPFrpConfig
+from trackers.filtering import FilterTracker, weighted_state_mean
+from trackers.poses import axes_to_matrices, grasp_axes, transform_axes
+
+
+class _ReparameterisedTracker(FilterTracker):
+    """Shared parts of cPFrp and cHFrp: states ``_S`` and their EE-frame poses ``_F_e``."""
+
+    def _camera_axes(self, m: Measurement) -> np.ndarray:
+        self._refresh_ee_axes()
+        return transform_axes(m.H_c_e, self._F_e, out=self._F_c)
+
+    def _refresh_ee_axes(self) -> None:
+        if not self._axes_fresh:
+            grasp_axes(self._S, self.radius, out=self._F_e)
+            self._axes_fresh = True
+
+    def _allocate(self) -> None:
+        n = self._S.shape[0]
+        self._F_e = np.empty((3, 4, n))
+        self._F_c = np.empty((3, 4, n))
+        self._axes_fresh = False
+
+    def _output(self, m: Measurement, w: np.ndarray, ess: float, updated: bool,
+                recovered: bool, info: dict[str, Any]) -> Estimate:
+        self._refresh_ee_axes()
+        state, state_std = weighted_state_mean(self._S, w, self.box)
+        H_e_n = axes_to_matrices(grasp_axes(state[None], self.radius))[0]  # state_to_pose^-1
+        return self._estimate_from_relative(m, H_e_n, self._F_e, w, ess, updated, recovered,
+                                            info, state=state, state_std=state_std)
+
+    @property
+    def states(self) -> np.ndarray:
+        """Current particle / grid states ``(N, 4)`` (a copy)."""
+        return self._S.copy()
+
+
+@register_tracker
+class CPFrp(_ReparameterisedTracker):
+    """cPFrp: the paper's particle filter over ``(alpha, w, u, v)`` (module docstring)."""
+
+    name: ClassVar[str] = "cpfrp"
+    config_class = CPFrpConfig
+
+    def _initialise(self, m: Measurement, recovery: bool, info: dict[str, Any]) -> None:
+        self._S = self.box.sample(self._rng, self.n_particles)
+        self._allocate()
+        self._std = np.asarray(self.config.motion_std, dtype=float)
+        self._noise = np.empty_like(self._S)
+
+    def _predict(self, m: Measurement, info: dict[str, Any]) -> None:
+        S, noise = self._S, self._noise
+        self._rng.standard_normal(out=noise)
+        noise *= self._std
+        S += noise
+        np.minimum(np.maximum(S, self.box.s_min, out=S), self.box.s_max, out=S)
+        self._axes_fresh = False
+
+    def _apply_resample(self, idx: np.ndarray) -> None:
+        self._S = self._S[idx]
+        self._axes_fresh = False  # the next prediction recomputes the poses anyway
+
+
+@register_tracker
+class CHFrp(_ReparameterisedTracker):
+    """cHFrp: histogram filter over fixed states drawn uniformly in G (module docstring)."""
+
+    name: ClassVar[str] = "chfrp"
+    config_class = CHFrpConfig
+    resamples: ClassVar[bool] = False
+
+    def _initialise(self, m: Measurement, recovery: bool, info: dict[str, Any]) -> None:
+        if recovery:
+            return  # the grid stays; the template resets the weights to uniform
+        self._S = self.box.sample(self._rng, self.n_particles)
+        self._allocate()
+        self._refresh_ee_axes()
+        self._T = gaussian_kernel_matrix(self.box.normalize(self._S) / self.config.kernel_std,
+                                         self.config.kernel_cutoff)
+        info["kernel_nnz"] = int(self._T.nnz)
+
+    def _predict(self, m: Measurement, info: dict[str, Any]) -> None:
+        self._log_w = kernel_predict(self._T, self._log_w)
+
+    def _apply_resample(self, idx: np.ndarray) -> None:  # pragma: no cover - never resamples
+        raise RuntimeError("histogram filters do not resample")
+
+    @property
+    def transition_matrix(self) -> sparse.csr_matrix:
+        """Column-stochastic sparse transition kernel ``T`` ``(N, N)``."""
+        return self._T
+
+
+def gaussian_kernel_matrix(X: np.ndarray, cutoff: float) -> sparse.csr_matrix:
+    """Column-stochastic truncated Gaussian kernel between the rows of ``X`` ``(N, D)``.
+
+    ``X`` is already scaled by the kernel std, so ``K_ij = exp(-|x_i - x_j|^2 / 2)`` for
+    ``|x_i - x_j| <= cutoff`` (the diagonal always included), columns normalised so that
+    ``T @ w`` conserves total weight.
+    """
+    n = X.shape[0]
+    pairs = cKDTree(X).query_pairs(cutoff, output_type="ndarray")
+    diff = X[pairs[:, 0]] - X[pairs[:, 1]]
+    k = np.exp(-0.5 * np.einsum("ij,ij->i", diff, diff))
+    rows = np.concatenate([pairs[:, 0], pairs[:, 1], np.arange(n)])
+    cols = np.concatenate([pairs[:, 1], pairs[:, 0], np.arange(n)])
+    vals = np.concatenate([k, k, np.ones(n)])
+    K = sparse.csr_matrix((vals, (rows, cols)), shape=(n, n))
+    col_sum = np.asarray(K.sum(axis=0)).ravel()
+    return sparse.csr_matrix(K @ sparse.diags(1.0 / col_sum))
+
+
+def kernel_predict(T: sparse.csr_matrix, log_w: np.ndarray) -> np.ndarray:
+    """Histogram-filter prediction in the log domain: ``log(T @ exp(log_w))``."""
+    mx = log_w.max()
+    if not np.isfinite(mx):
+        return np.full(log_w.shape, -np.log(log_w.size))
+    p = T @ np.exp(log_w - mx)
+    with np.errstate(divide="ignore"):
+        return np.log(p) + mx

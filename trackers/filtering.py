@@ -1,0 +1,196 @@
+"""The filter loop shared by every tracker (Algorithm 1 of the paper), as a template class.
+
+:class:`FilterTracker` owns the log-weights ``log_w`` ``(N,)`` and runs, per frame::
+
+    predict (motion model; skipped at reset)
+    obs = prepare_observation(keypoints, visible)         # None if < 2 usable points
+    if obs: log_w <- normalise(log_w + log L(poses))      # likelihood, log-sum-exp
+            (recover if max(log_w + log L) < recovery_loglik)
+    estimate = output(weights)                            # before resampling
+    if resampling filter and N_eff < threshold * N: resample, log_w <- -log N
+
+Subclasses supply the model through five hooks: ``_initialise`` (first frame and recovery),
+``_predict``, ``_camera_axes`` (needle poses in the camera frame as ``(3, 4, N)`` axes, see
+:mod:`trackers.poses`), ``_apply_resample`` and ``_output``. The estimate is computed from the
+weighted set *before* resampling (same expectation as after, lower variance).
+
+Recovery: if every posterior weight would underflow (``max(log_w + log L)`` below
+``config.recovery_loglik``; this includes every particle being behind the camera, whose
+log-likelihood is :data:`trackers.likelihood.LOG_LIK_PENALTY`), the tracker re-initialises
+(``_initialise(recovery=True)``), weighs the new set with the same frame and flags
+``recovered``; if even the new set matches nothing the weights stay uniform (``updated`` False).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, ClassVar
+
+import numpy as np
+
+from regrasp_env import geometry as geo
+from trackers.base import Estimate, Measurement, Tracker
+from trackers.config import ParticleFilterConfig
+from trackers.feasibility import grasp_feasibility, project_states
+from trackers.likelihood import StereoObservation, log_likelihood_axes, prepare_observation
+from trackers.poses import axes_to_matrices, pose_spread
+from trackers.resampling import get_resampler, normalize_log_weights, weights_from_log
+
+
+class FilterTracker(Tracker):
+    """Template for the particle and histogram filters (see the module docstring)."""
+
+    resamples: ClassVar[bool] = True
+
+    def __init__(self, config: Any = None, camera: Any = None,
+                 radius: float = geo.DEFAULT_NEEDLE_RADIUS,
+                 box: geo.GraspBox = geo.DEFAULT_BOX) -> None:
+        super().__init__(config, camera=camera, radius=radius, box=box)
+        self._rng: np.random.Generator | None = None
+        self._log_w = np.zeros(0)
+        self._prev_H_c_e = np.eye(4)
+        self._last: Estimate | None = None
+        if self.resamples:
+            assert isinstance(self.config, ParticleFilterConfig)
+            self._resampler = get_resampler(self.config.resampling)
+
+    # ------------------------------------------------------------------ public interface
+    @property
+    def log_weights(self) -> np.ndarray:
+        """Current normalised log-weights ``(N,)`` (a copy)."""
+        return self._log_w.copy()
+
+    @property
+    def last_estimate(self) -> Estimate | None:
+        return self._last
+
+    def reset(self, measurement: Measurement, rng: np.random.Generator) -> Estimate:
+        if not isinstance(rng, np.random.Generator):
+            raise TypeError("rng must be a numpy.random.Generator")
+        if not isinstance(measurement, Measurement):
+            raise TypeError("measurement must be a trackers.Measurement")
+        self._rng = rng
+        self._last = None
+        self._prev_H_c_e = measurement.H_c_e
+        info: dict[str, Any] = {}
+        self._initialise(measurement, recovery=False, info=info)
+        self._log_w = np.full(self._size(), -math.log(self._size()))
+        return self._step(measurement, predict=False, info=info)
+
+    def update(self, measurement: Measurement) -> Estimate:
+        if self._rng is None:
+            raise RuntimeError(f"{type(self).__name__}.update called before reset")
+        if not isinstance(measurement, Measurement):
+            raise TypeError("measurement must be a trackers.Measurement")
+        return self._step(measurement, predict=True, info={})
+
+    # ------------------------------------------------------------------------ the loop
+    def _step(self, m: Measurement, predict: bool, info: dict[str, Any]) -> Estimate:
+        if predict:
+            self._predict(m, info)
+        self._prev_H_c_e = m.H_c_e
+        obs = prepare_observation(m.keypoints, m.visible, self.camera)
+        updated = recovered = False
+        if obs is not None:
+            updated, recovered = self._weigh(m, obs, info)
+        w = weights_from_log(self._log_w)
+        ess = float(1.0 / np.dot(w, w))
+        est = self._output(m, w, ess, updated, recovered, info)
+        if self.resamples and ess < self.config.resample_threshold * w.size:
+            self._apply_resample(self._resampler(w, self._rng))
+            self._log_w = np.full(w.size, -math.log(w.size))
+        self._last = est
+        return est
+
+    def _loglik(self, m: Measurement, obs: StereoObservation) -> np.ndarray:
+        return log_likelihood_axes(self._camera_axes(m), obs, self.camera, self.radius,
+                                   self.config.sigma_o)
+
+    def _weigh(self, m: Measurement, obs: StereoObservation,
+               info: dict[str, Any]) -> tuple[bool, bool]:
+        post = self._log_w + self._loglik(m, obs)
+        recovered = False
+        if not post.max() >= self.config.recovery_loglik:
+            recovered = True
+            self._initialise(m, recovery=True, info=info)
+            self._log_w = np.full(self._size(), -math.log(self._size()))
+            post = self._log_w + self._loglik(m, obs)
+            if not post.max() >= self.config.recovery_loglik:
+                return False, True
+        self._log_w, _ = normalize_log_weights(post)
+        return True, recovered
+
+    # --------------------------------------------------------------------------- hooks
+    def _size(self) -> int:
+        return self.n_particles
+
+    def _initialise(self, m: Measurement, recovery: bool, info: dict[str, Any]) -> None:
+        raise NotImplementedError
+
+    def _predict(self, m: Measurement, info: dict[str, Any]) -> None:
+        raise NotImplementedError
+
+    def _camera_axes(self, m: Measurement) -> np.ndarray:
+        raise NotImplementedError
+
+    def _apply_resample(self, idx: np.ndarray) -> None:
+        raise NotImplementedError
+
+    def _output(self, m: Measurement, w: np.ndarray, ess: float, updated: bool,
+                recovered: bool, info: dict[str, Any]) -> Estimate:
+        raise NotImplementedError
+
+    # ------------------------------------------------------------------ output helpers
+    def _state_unit(self, state: np.ndarray | None) -> np.ndarray | None:
+        if state is None:
+            return None
+        return np.clip(self.box.normalize(state), 0.0, 1.0)
+
+    def _estimate_from_relative(self, m: Measurement, H_e_n: np.ndarray, F_rel: np.ndarray,
+                                w: np.ndarray, ess: float, updated: bool, recovered: bool,
+                                info: dict[str, Any], state: np.ndarray | None = None,
+                                state_std: np.ndarray | None = None) -> Estimate:
+        """Estimate from the output pose relative to the EE and the particles' relative poses
+        ``F_rel`` (any frame rigidly attached to the EE gives the same spread).
+
+        With ``state`` given (reparameterised trackers) the pose is a contact grasp by
+        construction and ``feasible`` is ``state in G``; otherwise the pose is projected and
+        tested with :func:`trackers.feasibility.grasp_feasibility`. ``state_std`` (normalised box
+        units) goes into the spread when given.
+        """
+        pos_std, rot_std = pose_spread(F_rel, w, H_e_n[:3, :3], H_e_n[:3, 3])
+        spread: dict[str, Any] = {"pos_std_m": pos_std, "rot_std_rad": rot_std}
+        if state_std is not None:
+            spread["state_std"] = state_std
+        if state is not None:
+            feasible = bool(self.box.contains(state))
+        else:
+            fz = grasp_feasibility(geo.invert_transform(H_e_n), self.radius, self.box,
+                                   self.config.feasible_pos_tol, self.config.feasible_rot_tol)
+            state = fz.states[0] if fz.defined[0] else None
+            feasible = bool(fz.feasible[0])
+            info["pos_residual_m"] = float(fz.pos_err[0])
+            info["rot_residual_rad"] = float(fz.rot_err[0])
+        return Estimate(H_c_n=m.H_c_e @ H_e_n, H_e_n=H_e_n, state=state,
+                        state_unit=self._state_unit(state), feasible=feasible, spread=spread,
+                        ess=ess, n_particles=int(w.size), updated=updated, recovered=recovered,
+                        info=info)
+
+
+def projected_state_std(F_rel: np.ndarray, w: np.ndarray, box: geo.GraspBox) -> np.ndarray:
+    """Weighted std ``(4,)`` (normalised box units) of the grasp projections of relative poses
+    ``F_rel`` (``H_e_n`` axes); poses without a projection are left out."""
+    states, defined = project_states(geo.invert_transform(axes_to_matrices(F_rel)), box)
+    if not defined.any():
+        return np.zeros(4)
+    wd = w[defined] / max(w[defined].sum(), 1e-300)
+    return weighted_state_mean(states[defined], wd, box)[1]
+
+
+def weighted_state_mean(S: np.ndarray, w: np.ndarray,
+                        box: geo.GraspBox) -> tuple[np.ndarray, np.ndarray]:
+    """Weighted mean ``(4,)`` of states ``S`` ``(N, 4)`` and its std ``(4,)`` in box units."""
+    mean = w @ S
+    var = w @ (S * S) - mean * mean  # raw moments: one pass, fine in float64 at these scales
+    std = np.sqrt(np.maximum(var, 0.0)) / box.s_range
+    return np.clip(mean, box.s_min, box.s_max), std

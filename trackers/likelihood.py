@@ -1,0 +1,257 @@
+"""The "Points Matching to Ellipse" observation model (Chiu et al., ICRA 2021), in closed form.
+
+The paper's trackers all weigh needle poses with this model (Sec. II-C, "Observation Model";
+Algorithm 1, ``weightUpdate``). The detections of one stereo frame are ``K`` keypoints per image,
+ordered from the tail (index 0) to the tip (index ``K - 1``); here they are compared with a needle
+pose ``H_c_n`` (centre ``t``, axes ``r1, r2, r3`` in the left camera frame {c}) as follows.
+
+Tail and tip (pixels)
+    The tail ``p(3pi/2) = -r y_n`` and the tip ``p(pi/2) = +r y_n`` project to
+    ``pi_c(t -+ r r2)`` in camera ``c``. Each visible tail/tip detection ``x`` contributes
+    ``-|x - pi_c(.)|^2 / (2 sigma_o^2)``.
+
+Body (points to ellipse)
+    The needle circle ``{t + r (cos g r1 + sin g r2)}`` images, through the plane homography
+    ``H_c = K [r1 r2 t_c]`` (``t_c`` the centre in camera ``c``'s frame; for the right camera
+    ``t_c = t - [b, 0, 0]``), to the conic ``C = H_c^-T diag(1, 1, -r^2) H_c^-1``: a pixel ``x``
+    (homogeneous) lies on the projected circle iff ``x^T C x = 0``. A body detection's residual
+    is the first-order geometric (Sampson) distance
+
+        e(x) = x^T C x / |grad_x (x^T C x)|,   grad over the pixel coordinates (u, v),
+
+    and contributes ``-e^2 / (2 sigma_o^2)``. The conic is the *full* circle: the half-circle
+    restriction (which half carries the needle, which end is the tip) is carried by the tail and
+    tip terms, exactly as in the original model.
+
+Stereo: the log-likelihoods of both images add. Points that are not visible (or whose pixel is not
+finite) are skipped; if fewer than :data:`MIN_POINTS` points are visible in the two images
+together, :func:`prepare_observation` returns ``None`` and the trackers skip the update.
+Constants that do not depend on the pose are dropped, so 0 is a perfect match.
+
+Closed form and cost
+    ``e(x)`` is invariant to the scale of ``C``, so ``H_c^-1`` is replaced by the adjugate
+    ``adj(M)`` of ``M = [r1 r2 t_c]`` (no division, no ``np.linalg.inv``), whose rows are
+    ``a1 = r2 x t_c``, ``a2 = t_c x r1`` and ``a3 = r1 x r2 = r3``; in normalised image
+    coordinates ``xn = K^-1 x`` the conic is ``C_n = a1 a1^T + a2 a2^T - r^2 a3 a3^T`` (six
+    coefficients per particle and camera, elementwise on contiguous ``(N,)`` rows), and with
+    ``C = K^-T C_n K^-1``::
+
+        x^T C x = xn^T C_n xn,    grad_(u,v) = (2 / f) (C_n xn)_{0,1},
+        e = f (xn^T C_n xn) / (2 |(C_n xn)_{0,1}|).
+
+    ``xn^T C_n xn`` and ``(C_n xn)_{0,1}`` are linear in the six coefficients, so all body
+    detections of a camera are evaluated by one BLAS product ``(3P, 6) @ (6, N)`` with the
+    detections' monomials (built once per frame by :func:`prepare_observation`). The adjugate
+    form stays finite when the camera sees the needle plane edge-on (the conic degenerates to a
+    double line and ``e`` to half the distance to that line). About 0.2 ms for 2000 particles and
+    10 detections on the project's 2-core machine.
+
+Poses whose needle circle reaches behind the near plane get the finite log-likelihood
+:data:`LOG_LIK_PENALTY` (never NaN or -inf).
+
+Shapes: poses as ``(3, 4, N)`` axes (see :mod:`trackers.poses`) or ``(N, 4, 4)`` matrices;
+keypoints ``(2, K, 2)`` = ``[camera (0 left, 1 right), keypoint, (u, v)]``; visibility ``(2, K)``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from regrasp_env.camera import StereoCamera
+from trackers.poses import matrices_to_axes
+
+MIN_POINTS = 2
+"""Fewest visible keypoints (both images together) for a likelihood update (DESIGN section 5)."""
+
+LOG_LIK_PENALTY = -1.0e6
+"""Log-likelihood of a pose whose needle is (partly) behind the camera or otherwise degenerate."""
+
+_TINY = 1e-300
+
+
+@dataclass(frozen=True)
+class StereoObservation:
+    """One frame's detections, preprocessed once for all particles.
+
+    :param n_points: number of usable (visible, finite) keypoints in both images.
+    :param ends: usable tail/tip detections as ``(camera, sign, u, v)`` with ``sign`` -1 for the
+        tail (``t - r r2``) and +1 for the tip (``t + r r2``).
+    :param body_rows: per camera, a ``(3 P_c, 6)`` matrix for its ``P_c`` usable body detections:
+        the monomials that turn the six conic coefficients ``(c00, c01, c02, c11, c12, c22)`` of a
+        particle into ``x^T C x`` (rows ``0..P_c-1``) and the gradient components ``(C x)_0``
+        (rows ``P_c..2P_c-1``) and ``(C x)_1`` (rows ``2P_c..``), in normalised image
+        coordinates ``x = K^-1 [u, v, 1]``.
+    """
+
+    n_points: int
+    ends: tuple[tuple[int, float, float, float], ...]
+    body_rows: tuple[np.ndarray, np.ndarray]
+
+    @property
+    def n_body(self) -> tuple[int, int]:
+        return (self.body_rows[0].shape[0] // 3, self.body_rows[1].shape[0] // 3)
+
+
+def usable_mask(keypoints: np.ndarray, visible: np.ndarray) -> np.ndarray:
+    """``(2, K)`` mask of detections that are flagged visible and have finite pixels."""
+    return np.asarray(visible, dtype=bool) & np.isfinite(keypoints).all(axis=-1)
+
+
+def _body_rows(uv: np.ndarray, camera: StereoCamera) -> np.ndarray:
+    p = uv.shape[0]
+    x = (uv[:, 0] - camera.cx) / camera.focal_px
+    y = (uv[:, 1] - camera.cy) / camera.focal_px
+    rows = np.zeros((3 * p, 6))
+    # x^T C x = c00 x^2 + 2 c01 x y + 2 c02 x + c11 y^2 + 2 c12 y + c22
+    q = rows[:p]
+    q[:, 0], q[:, 1], q[:, 2], q[:, 3], q[:, 4], q[:, 5] = x * x, 2 * x * y, 2 * x, y * y, 2 * y, 1
+    # (C x)_0 = c00 x + c01 y + c02 ;  (C x)_1 = c01 x + c11 y + c12
+    g0, g1 = rows[p:2 * p], rows[2 * p:]
+    g0[:, 0], g0[:, 1], g0[:, 2] = x, y, 1.0
+    g1[:, 1], g1[:, 3], g1[:, 4] = x, y, 1.0
+    return rows
+
+
+def prepare_observation(keypoints: np.ndarray, visible: np.ndarray,
+                        camera: StereoCamera) -> StereoObservation | None:
+    """Split a frame's detections into tail/tip pixels and body-point monomials.
+
+    :return: the observation, or ``None`` when fewer than :data:`MIN_POINTS` points are usable.
+    """
+    kp = np.asarray(keypoints, dtype=float)
+    if kp.ndim != 3 or kp.shape[0] != 2 or kp.shape[2] != 2 or kp.shape[1] < 2:
+        raise ValueError(f"keypoints must have shape (2, K, 2) with K >= 2, got {kp.shape}")
+    vis = np.asarray(visible, dtype=bool)
+    if vis.shape != kp.shape[:2]:
+        raise ValueError(f"visible must have shape {kp.shape[:2]}, got {vis.shape}")
+    ok = usable_mask(kp, vis)
+    n_points = int(ok.sum())
+    if n_points < MIN_POINTS:
+        return None
+    last = kp.shape[1] - 1
+    ends = tuple((c, sign, float(kp[c, k, 0]), float(kp[c, k, 1]))
+                 for c in range(2) for k, sign in ((0, -1.0), (last, 1.0)) if ok[c, k])
+    body = tuple(_body_rows(kp[c, 1:last][ok[c, 1:last]], camera) for c in range(2))
+    return StereoObservation(n_points=n_points, ends=ends, body_rows=(body[0], body[1]))
+
+
+def log_likelihood_axes(F: np.ndarray, obs: StereoObservation, camera: StereoCamera,
+                        radius: float, sigma_o: float) -> np.ndarray:
+    """Log-likelihood ``(N,)`` of needle poses ``F`` (``(3, 4, N)`` axes in {c}) for ``obs``.
+
+    Vectorised over particles; the Python-level branches run over the (at most 2 x K)
+    detections and the two cameras, never over particles.
+    """
+    n = F.shape[-1]
+    f, base = camera.focal_px, camera.baseline
+    r1x, r1y, r1z = F[0, 0], F[1, 0], F[2, 0]
+    r2x, r2y, r2z = F[0, 1], F[1, 1], F[2, 1]
+    r3x, r3y, r3z = F[0, 2], F[1, 2], F[2, 2]
+    tx, ty, tz = F[0, 3], F[1, 3], F[2, 3]
+    sq = np.zeros(n)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        # ---- tail / tip: reprojection error in pixels
+        proj: dict[float, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        for cam, sign, u_obs, v_obs in obs.ends:
+            if sign not in proj:
+                sr = sign * radius
+                iz = f / (tz + sr * r2z)
+                proj[sign] = ((tx + sr * r2x) * iz, (ty + sr * r2y) * iz, iz)
+            xf, yf, iz = proj[sign]
+            du = xf + (camera.cx - u_obs) if cam == 0 else xf - base * iz + (camera.cx - u_obs)
+            dv = yf + (camera.cy - v_obs)
+            sq += du * du
+            sq += dv * dv
+        # ---- body: first-order geometric distance to the projected circle
+        if obs.body_rows[0].size or obs.body_rows[1].size:
+            # adjugate rows of M_c = [r1 r2 t_c]: a1 = r2 x t_c, a2 = t_c x r1, a3 = r3.
+            # Camera 1 (t_c = t - [b, 0, 0]) changes only the y, z components of a1 and a2.
+            r_sq = radius * radius
+            a1x = r2y * tz - r2z * ty
+            a2x = ty * r1z - tz * r1y
+            a1y = r2z * tx - r2x * tz
+            a1z = r2x * ty - r2y * tx
+            a2y = tz * r1x - tx * r1z
+            a2z = tx * r1y - ty * r1x
+            m3x, m3y, m3z = r_sq * r3x, r_sq * r3y, r_sq * r3z
+            c00 = a1x * a1x + a2x * a2x - m3x * r3x  # camera independent
+            s33 = (m3x * r3y, m3x * r3z, m3y * r3y, m3y * r3z, m3z * r3z)
+            Cc = np.empty((6, n))
+            for c, rows in enumerate(obs.body_rows):
+                if c == 1:
+                    a1y = a1y - base * r2z
+                    a1z = a1z + base * r2y
+                    a2y = a2y + base * r1z
+                    a2z = a2z - base * r1y
+                p = rows.shape[0] // 3
+                if p == 0:
+                    continue
+                # conic C ~ a1 a1^T + a2 a2^T - r^2 a3 a3^T (normalised image coordinates)
+                Cc[0] = c00
+                Cc[1] = a1x * a1y + a2x * a2y - s33[0]
+                Cc[2] = a1x * a1z + a2x * a2z - s33[1]
+                Cc[3] = a1y * a1y + a2y * a2y - s33[2]
+                Cc[4] = a1y * a1z + a2y * a2z - s33[3]
+                Cc[5] = a1z * a1z + a2z * a2z - s33[4]
+                R = rows @ Cc  # (3P, N): x^T C x, (C x)_0, (C x)_1
+                q, g0, g1 = R[:p], R[p:2 * p], R[2 * p:]
+                g0 *= g0
+                g1 *= g1
+                g0 += g1
+                np.maximum(g0, _TINY, out=g0)
+                q *= q
+                q /= g0
+                # e^2 = (f (x^T C x) / (2 |(C x)_{0,1}|))^2   (pixel units)
+                sq += (0.25 * f * f) * q.sum(axis=0)
+        ll = sq * (-0.5 / (sigma_o * sigma_o))
+        # ---- the whole circle must be in front of the near plane
+        z_min = tz - radius * np.sqrt(r1z * r1z + r2z * r2z)
+        ok = (z_min > camera.near) & np.isfinite(ll)
+    return np.where(ok, ll, LOG_LIK_PENALTY)
+
+
+def log_likelihood(H_c_n: np.ndarray, keypoints: np.ndarray, visible: np.ndarray,
+                   camera: StereoCamera, radius: float, sigma_o: float) -> np.ndarray | None:
+    """Log-likelihood ``(N,)`` of camera-frame needle poses ``H_c_n`` ``(N, 4, 4)``.
+
+    Returns ``None`` when fewer than :data:`MIN_POINTS` detections are usable (skip the update).
+    """
+    obs = prepare_observation(keypoints, visible, camera)
+    if obs is None:
+        return None
+    return log_likelihood_axes(matrices_to_axes(H_c_n), obs, camera, radius, sigma_o)
+
+
+# --------------------------------------------------------------------------------------------
+# reference forms (tests, plots): the conic itself and its residuals
+# --------------------------------------------------------------------------------------------
+def projected_circle_conic(H_c_n: np.ndarray, radius: float, camera: StereoCamera,
+                           cam_index: int) -> np.ndarray:
+    """Pixel conic ``C = H^-T diag(1, 1, -r^2) H^-1`` of the needle circle in camera ``cam_index``.
+
+    ``H = K [r1 r2 t_c]`` is the homography from the needle plane (coordinates ``(x, y, 1)`` in
+    {n}) to the image. Batched: ``H_c_n`` of shape ``(..., 4, 4)`` gives ``(..., 3, 3)``.
+    """
+    H_c_n = np.asarray(H_c_n, dtype=float)
+    t = H_c_n[..., :3, 3] - camera.offsets[int(cam_index)]
+    M = np.stack([H_c_n[..., :3, 0], H_c_n[..., :3, 1], t], axis=-1)
+    Hh = camera.K @ M
+    Hinv = np.linalg.inv(Hh)
+    D = np.diag([1.0, 1.0, -radius * radius])
+    return np.swapaxes(Hinv, -1, -2) @ D @ Hinv
+
+
+def conic_residuals(C: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """First-order geometric distance (px) of pixels ``uv`` ``(..., 2)`` to the conic ``C``.
+
+    ``e = x^T C x / |grad_(u, v) x^T C x|`` with ``x = [u, v, 1]``; signed (negative inside an
+    ellipse whose ``C`` has the sign convention of :func:`projected_circle_conic`).
+    """
+    uv = np.asarray(uv, dtype=float)
+    x = np.concatenate([uv, np.ones(uv.shape[:-1] + (1,))], axis=-1)
+    Cx = np.einsum("...ij,...j->...i", C, x)
+    val = np.einsum("...i,...i->...", x, Cx)
+    grad = 2.0 * Cx[..., :2]
+    return val / np.linalg.norm(grad, axis=-1)
