@@ -474,6 +474,12 @@ class NeedleRegraspEnv(gym.Env):
                 st.done_reason = "collision"
 
     # --------------------------------------------------------------------------- sensors
+    @property
+    def sensor_frame(self) -> SensorFrame | None:
+        """The perception of the last reset or step (detected EE poses, noisy keypoints): what a
+        tracker consumes. Offline tracking experiments replay these."""
+        return self._frame
+
     def _sense(self) -> SensorFrame:
         rng = self.np_random
         self._sense_count += 1
