@@ -79,6 +79,7 @@ class Grid:
     seed: int = 0
     n_particles: int | None = 2000
     max_steps: int = 150
+    keypoints: str = "projected"
 
     @classmethod
     def from_mapping(cls, data: dict[str, Any], source: str = "grid") -> Grid:
@@ -114,6 +115,9 @@ class Grid:
             raise ValueError(f"{source}: trials must be >= 1, got {self.trials}")
         if self.max_steps < 1:
             raise ValueError(f"{source}: max_steps must be >= 1, got {self.max_steps}")
+        if self.keypoints not in ("projected", "rendered"):
+            raise ValueError(f"{source}: keypoints must be 'projected' or 'rendered', "
+                             f"got {self.keypoints!r}")
         if self.n_particles is not None and self.n_particles < 1:
             raise ValueError(f"{source}: n_particles must be >= 1, got {self.n_particles}")
         for name, values in (("keypoint_noise_px", self.keypoint_noise_px),
@@ -146,7 +150,8 @@ class Grid:
                                     "keypoint_noise_px": kp, "trial": trial,
                                     "seed": self.seed + trial, "policy": self.policy,
                                     "n_particles": self.n_particles,
-                                    "max_steps": self.max_steps})
+                                    "max_steps": self.max_steps,
+                                    "keypoints": self.keypoints})
         return out
 
 
@@ -192,7 +197,7 @@ def _make_env_and_policy(task: dict[str, Any]):
 
     key = (task["tracker_spec"], task["ee_pos_noise_mm"], task["ee_rot_noise_deg"],
            task["keypoint_noise_px"], task["policy"], task.get("n_particles"),
-           task["max_steps"])
+           task["max_steps"], task.get("keypoints", "projected"))
     if key not in _ENV_CACHE:
         while len(_ENV_CACHE) >= 4:
             _, (old_env, _) = _ENV_CACHE.popitem()
@@ -202,6 +207,8 @@ def _make_env_and_policy(task: dict[str, Any]):
         kwargs = {}
         if task.get("n_particles") and spec is not None and str(spec).lower() != "oracle":
             kwargs["tracker_overrides"] = {"n_particles": int(task["n_particles"])}
+        if task.get("keypoints", "projected") != "projected":
+            kwargs["keypoints"] = task["keypoints"]
         env = gym.make("NeedleRegrasp-v0", tracker=spec,
                        keypoint_noise_px=task["keypoint_noise_px"],
                        ee_pos_noise_m=task["ee_pos_noise_mm"] * 1e-3,
@@ -236,7 +243,7 @@ def run_task(task: dict[str, Any]) -> dict[str, Any]:
     reason = None if info["is_success"] else (info.get("failure_reason") or "timeout")
     rec = {k: task[k] for k in ("tracker", "tracker_spec", "ee_pos_noise_mm",
                                 "ee_rot_noise_deg", "keypoint_noise_px", "trial", "seed",
-                                "policy", "n_particles", "max_steps")}
+                                "policy", "n_particles", "max_steps", "keypoints")}
     rec.update({"success": bool(info["is_success"]), "failure_reason": reason, "steps": steps,
                 "seconds": seconds, "ms_per_step": 1e3 * seconds / steps, "scene": scene})
     if errors:
@@ -508,6 +515,8 @@ def parse_args(argv=None):
     ap.add_argument("--ee-rot-noise-deg", type=float, default=None, help="sigma_eo (deg)")
     ap.add_argument("--max-steps", type=int, default=None, help="episode length (default 150)")
     ap.add_argument("--n-particles", type=int, default=None, help="particles per tracker")
+    ap.add_argument("--keypoints", choices=("projected", "rendered"), default=None,
+                    help="keypoints from the analytic projection (default) or rendered images")
     ap.add_argument("--json", action="store_true", help="single cell: print one JSON object")
     ap.add_argument("--grid", default=None,
                     help="grid: a name in configs/experiments (paper, quick) or a YAML path")
@@ -558,6 +567,8 @@ def grid_from_args(args) -> Grid:
         kw["max_steps"] = args.max_steps
     if args.n_particles is not None:
         kw["n_particles"] = args.n_particles
+    if args.keypoints is not None:
+        kw["keypoints"] = args.keypoints
     grid = dataclasses.replace(grid, **kw)
     grid.validate("command line")
     return grid
