@@ -513,6 +513,7 @@ class NeedleRegraspEnv(gym.Env):
         for view in views:
             rgb, buf, seg = sim.render(view, proj, cam.width, cam.height,
                                        segmentation=segmentation)
+            rgb[buf >= 1.0] = rd.BACKGROUND_RGB  # nothing rendered there (far plane)
             rgbs.append(rgb)
             if segmentation:
                 depths.append(rd.linear_depth(buf, cam.near, rd.DEFAULT_FAR))
@@ -557,9 +558,10 @@ class NeedleRegraspEnv(gym.Env):
         if self._closed:
             raise RuntimeError("environment is closed")
         if self._images is not None and self._images[0] == self._sense_count:
-            images = self._images[1].copy()  # rendered for this frame's keypoints
+            images = self._images[1].copy()  # already rendered for this frame
         else:
             images = self._render_images(segmentation=False)[0]
+            self._images = (self._sense_count, images.copy())
         f = self._frame
         for layer in self.render_layers:
             color = rd.COLORS[layer]

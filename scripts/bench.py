@@ -5,7 +5,10 @@
 
 ``env_steps_per_s`` times ``step`` alone under uniformly random actions (resets excluded; random
 actions open PSM1's jaws within a few steps, so episodes are short); ``env_steps_per_s_with_resets``
-includes the resets; ``env_reset_ms`` is the median reset time.
+includes the resets; ``env_reset_ms`` is the median reset time. ``render_ms`` is the median time of
+one ``env.render()`` (the stereo pair, PyBullet's CPU renderer, no overlay) and
+``env_steps_per_s_rendered`` the step rate with ``keypoints="rendered"`` (two rendered images with
+segmentation per step; tracker None), PSM1's jaw kept closed.
 """
 
 from __future__ import annotations
@@ -55,18 +58,60 @@ def bench_steps(tracker, n: int, keep_psm1_closed: bool = False) -> tuple[float,
     return n / step_time, n / total
 
 
+def bench_render(n: int) -> float:
+    env = gym.make("NeedleRegrasp-v0", render_mode="rgb_array")
+    env.reset(seed=0)
+    env.render()  # builds the PyBullet scene
+    a = np.zeros(14, dtype=np.float32)
+    a[6] = -1.0
+    times = []
+    for _ in range(n):
+        env.step(a)  # a new frame each time: render() must not reuse images
+        t0 = time.perf_counter()
+        env.render()
+        times.append(time.perf_counter() - t0)
+    env.close()
+    return 1e3 * statistics.median(times)
+
+
+def bench_rendered_steps(n: int) -> float:
+    env = gym.make("NeedleRegrasp-v0", keypoints="rendered")
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-1, 1, (n, 14)).astype(np.float32)
+    actions[:, 6] = -1.0
+    env.reset(seed=0)
+    step_time = 0.0
+    for a in actions:
+        t0 = time.perf_counter()
+        _, _, term, trunc, _ = env.step(a)
+        step_time += time.perf_counter() - t0
+        if term or trunc:
+            env.reset()
+    env.close()
+    return n / step_time
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--steps", type=int, default=5000, help="steps per throughput figure")
     ap.add_argument("--resets", type=int, default=200, help="resets for the reset figure")
     ap.add_argument("--tracker-frames", type=int, default=50, help="frames per tracker timing")
+    ap.add_argument("--renders", type=int, default=None,
+                    help="render() calls for render_ms (default: steps / 50, at least 10)")
+    ap.add_argument("--rendered-steps", type=int, default=None,
+                    help="steps for env_steps_per_s_rendered (default: steps / 10, at least 20)")
     args = ap.parse_args(argv)
     out: dict = {"machine": {"python": platform.python_version(), "platform": platform.platform()}}
     out["env_reset_ms"] = bench_reset(None, args.resets)
     out["env_steps_per_s"], out["env_steps_per_s_with_resets"] = bench_steps(None, args.steps)
     out["env_steps_per_s_oracle"], _ = bench_steps("oracle", args.steps)
     out["env_steps_per_s_oracle_psm1_closed"], _ = bench_steps("oracle", args.steps, True)
+    n_render = args.renders if args.renders is not None else max(10, args.steps // 50)
+    n_rendered = (args.rendered_steps if args.rendered_steps is not None
+                  else max(20, args.steps // 10))
+    out["render_ms"] = bench_render(n_render)
+    out["env_steps_per_s_rendered"] = bench_rendered_steps(n_rendered)
     try:
         from trackers.benchmark import benchmark_trackers
     except ImportError:
