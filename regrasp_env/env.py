@@ -38,6 +38,7 @@ from gymnasium import spaces
 from scipy.spatial.transform import Rotation
 
 from regrasp_env import geometry as geo
+from regrasp_env import kinematics as kin
 from regrasp_env import observation as ob
 from regrasp_env import render as rd
 from regrasp_env.camera import StereoCamera
@@ -60,6 +61,7 @@ ACTION_SIZE = 14
 MAX_RESET_TRIES = 512
 RESET_BATCH = 16
 KEYPOINT_MODES = ("projected", "rendered")
+EE_FILTERS = ("none", "kinematic")
 _NEUTRAL_Q = np.zeros(6)
 
 
@@ -123,6 +125,13 @@ class NeedleRegraspEnv(gym.Env):
     :param render_overlay: what :meth:`render` draws over the images: ``False``, ``True``
         (detected keypoints and the tracker's estimated needle), or layer names from
         ``("keypoints", "estimate", "truth")`` (``"all"``: all three).
+    :param ee_filter: ``"none"`` (default, the paper's setting: every step reports a fresh noisy
+        detection of each end-effector) or ``"kinematic"``: each arm's base (RCM) is fixed in the
+        camera frame and its joints are read exactly, so every detection gives a sample
+        ``H_c_e_det fk(q)^-1`` of the base pose; the reported detection is the running mean of
+        those samples (position mean, chordal mean of the rotations) composed with ``fk(q)``.
+        Its error shrinks with the episode's length; trackers and policies see it instead of the
+        raw detection.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
@@ -135,7 +144,7 @@ class NeedleRegraspEnv(gym.Env):
                  slip_step: int | None = None, box: geo.GraspBox | None = None,
                  camera: StereoCamera | None = None, layout: SceneLayout | None = None,
                  render_mode: str | None = None, keypoints: str = "projected",
-                 render_overlay: Any = False) -> None:
+                 render_overlay: Any = False, ee_filter: str = "none") -> None:
         super().__init__()
         self.needle_radius = _check_nonneg("needle_radius", needle_radius, positive=True)
         if not 1e-3 <= self.needle_radius <= 0.05:
@@ -161,6 +170,11 @@ class NeedleRegraspEnv(gym.Env):
         if not isinstance(keypoints, str) or keypoints not in KEYPOINT_MODES:
             raise ValueError(f"keypoints must be one of {KEYPOINT_MODES}, got {keypoints!r}")
         self.keypoints_mode = keypoints
+        if ee_filter not in EE_FILTERS:
+            raise ValueError(f"ee_filter must be one of {EE_FILTERS}, got {ee_filter!r}")
+        self.ee_filter = ee_filter
+        self._base_sum = np.zeros((2, 4, 4))
+        self._base_n = 0
         self.render_layers = rd.parse_overlay(render_overlay)
         self.box = box or geo.DEFAULT_BOX
         self.camera = camera or StereoCamera()
@@ -306,6 +320,8 @@ class NeedleRegraspEnv(gym.Env):
                                   grasp_alpha=[float(s1[0]), math.nan])
         self.true_grasp_state = s1
         self.H_c_n = H_c_n
+        self._base_sum[:] = 0.0
+        self._base_n = 0
         self._frame = self._sense()
         if self.estimator is not None:
             est_rng = np.random.default_rng(int(rng.integers(0, 2**63 - 1)))
@@ -480,11 +496,24 @@ class NeedleRegraspEnv(gym.Env):
         tracker consumes. Offline tracking experiments replay these."""
         return self._frame
 
+    def _filter_detections(self, H_det: np.ndarray) -> np.ndarray:
+        """Running mean of the base poses implied by the detections (``ee_filter``)."""
+        F = np.stack([kin.fk(psm.q) for psm in self.psms])
+        self._base_sum += H_det @ geo.invert_transform(F)
+        self._base_n += 1
+        mean = self._base_sum / self._base_n
+        U, _, Vt = np.linalg.svd(mean[:, :3, :3])
+        d = np.linalg.det(U @ Vt)
+        R = U @ (np.eye(3) * np.stack([np.ones(2), np.ones(2), d], axis=-1)[:, None, :]) @ Vt
+        return geo.make_transform(R, mean[:, :3, 3]) @ F
+
     def _sense(self) -> SensorFrame:
         rng = self.np_random
         self._sense_count += 1
         H_true = np.stack([self.psms[0].H_c_e, self.psms[1].H_c_e])
         H_det = self.noise.ee_pose(H_true, rng)
+        if self.ee_filter == "kinematic":
+            H_det = self._filter_detections(H_det)
         if self.keypoints_mode == "rendered":
             uv, vis = self._rendered_keypoints()  # (2, 5, 2) NaN where not detected, (2, 5)
             uv = self.noise.keypoints(uv, rng)

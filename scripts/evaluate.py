@@ -80,6 +80,7 @@ class Grid:
     n_particles: int | None = 2000
     max_steps: int = 150
     keypoints: str = "projected"
+    ee_filter: str = "none"
 
     @classmethod
     def from_mapping(cls, data: dict[str, Any], source: str = "grid") -> Grid:
@@ -118,6 +119,9 @@ class Grid:
         if self.keypoints not in ("projected", "rendered"):
             raise ValueError(f"{source}: keypoints must be 'projected' or 'rendered', "
                              f"got {self.keypoints!r}")
+        if self.ee_filter not in ("none", "kinematic"):
+            raise ValueError(f"{source}: ee_filter must be 'none' or 'kinematic', "
+                             f"got {self.ee_filter!r}")
         if self.n_particles is not None and self.n_particles < 1:
             raise ValueError(f"{source}: n_particles must be >= 1, got {self.n_particles}")
         for name, values in (("keypoint_noise_px", self.keypoint_noise_px),
@@ -151,7 +155,8 @@ class Grid:
                                     "seed": self.seed + trial, "policy": self.policy,
                                     "n_particles": self.n_particles,
                                     "max_steps": self.max_steps,
-                                    "keypoints": self.keypoints})
+                                    "keypoints": self.keypoints,
+                                    "ee_filter": self.ee_filter})
         return out
 
 
@@ -197,7 +202,8 @@ def _make_env_and_policy(task: dict[str, Any]):
 
     key = (task["tracker_spec"], task["ee_pos_noise_mm"], task["ee_rot_noise_deg"],
            task["keypoint_noise_px"], task["policy"], task.get("n_particles"),
-           task["max_steps"], task.get("keypoints", "projected"))
+           task["max_steps"], task.get("keypoints", "projected"),
+           task.get("ee_filter", "none"))
     if key not in _ENV_CACHE:
         while len(_ENV_CACHE) >= 4:
             _, (old_env, _) = _ENV_CACHE.popitem()
@@ -209,6 +215,8 @@ def _make_env_and_policy(task: dict[str, Any]):
             kwargs["tracker_overrides"] = {"n_particles": int(task["n_particles"])}
         if task.get("keypoints", "projected") != "projected":
             kwargs["keypoints"] = task["keypoints"]
+        if task.get("ee_filter", "none") != "none":
+            kwargs["ee_filter"] = task["ee_filter"]
         env = gym.make("NeedleRegrasp-v0", tracker=spec,
                        keypoint_noise_px=task["keypoint_noise_px"],
                        ee_pos_noise_m=task["ee_pos_noise_mm"] * 1e-3,
@@ -243,7 +251,8 @@ def run_task(task: dict[str, Any]) -> dict[str, Any]:
     reason = None if info["is_success"] else (info.get("failure_reason") or "timeout")
     rec = {k: task[k] for k in ("tracker", "tracker_spec", "ee_pos_noise_mm",
                                 "ee_rot_noise_deg", "keypoint_noise_px", "trial", "seed",
-                                "policy", "n_particles", "max_steps", "keypoints")}
+                                "policy", "n_particles", "max_steps", "keypoints",
+                                "ee_filter")}
     rec.update({"success": bool(info["is_success"]), "failure_reason": reason, "steps": steps,
                 "seconds": seconds, "ms_per_step": 1e3 * seconds / steps, "scene": scene})
     if errors:
@@ -517,6 +526,9 @@ def parse_args(argv=None):
     ap.add_argument("--n-particles", type=int, default=None, help="particles per tracker")
     ap.add_argument("--keypoints", choices=("projected", "rendered"), default=None,
                     help="keypoints from the analytic projection (default) or rendered images")
+    ap.add_argument("--ee-filter", choices=("none", "kinematic"), default=None,
+                    help="EE detections raw each step (default, the paper's) or filtered "
+                         "through the exact kinematics")
     ap.add_argument("--json", action="store_true", help="single cell: print one JSON object")
     ap.add_argument("--grid", default=None,
                     help="grid: a name in configs/experiments (paper, quick) or a YAML path")
@@ -569,6 +581,8 @@ def grid_from_args(args) -> Grid:
         kw["n_particles"] = args.n_particles
     if args.keypoints is not None:
         kw["keypoints"] = args.keypoints
+    if args.ee_filter is not None:
+        kw["ee_filter"] = args.ee_filter
     grid = dataclasses.replace(grid, **kw)
     grid.validate("command line")
     return grid

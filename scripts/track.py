@@ -58,12 +58,14 @@ def smooth_trajectory(rng: np.random.Generator, n_steps: int, pos_amp: float = 3
 
 def record_sequence(seed: int, n_steps: int, keypoint_noise_px: float, ee_pos_noise_mm: float,
                     ee_rot_noise_deg: float, slip_step: int | None = None,
-                    keypoints: str = "projected"):
+                    keypoints: str = "projected", ee_filter: str = "none"):
     """Run PSM1 along a smooth trajectory; return the frames and the truth per step."""
     from regrasp_env import geometry as geo
     from regrasp_env.env import MAX_STEP_M, MAX_STEP_RAD, NeedleRegraspEnv
 
     kw = {} if keypoints == "projected" else {"keypoints": keypoints}
+    if ee_filter != "none":
+        kw["ee_filter"] = ee_filter
     env = NeedleRegraspEnv(tracker=None, keypoint_noise_px=keypoint_noise_px,
                            ee_pos_noise_m=ee_pos_noise_mm * 1e-3,
                            ee_rot_noise_rad=math.radians(ee_rot_noise_deg),
@@ -233,6 +235,8 @@ def parse_args(argv=None):
     ap.add_argument("--slip", type=int, default=None, metavar="STEP",
                     help="the needle slips in PSM1's jaws to a new grasp at this step")
     ap.add_argument("--keypoints", choices=("projected", "rendered"), default="projected")
+    ap.add_argument("--ee-filter", choices=("none", "kinematic"), default="none",
+                    help="EE detections raw (default) or filtered through the kinematics")
     ap.add_argument("--quick", action="store_true", help="a small run (seconds)")
     ap.add_argument("--out", default=None, help="output directory (default runs/track)")
     ap.add_argument("--no-progress", action="store_true")
@@ -282,7 +286,7 @@ def main(argv=None) -> int:
         for trial in range(args.trials):
             seed = args.seed + trial
             frames, truth = record_sequence(seed, args.steps, kp, ep, eo, args.slip,
-                                            args.keypoints)
+                                            args.keypoints, args.ee_filter)
             for name in args.tracker_list:
                 rows = run_tracker(name, frames, truth, seed, args.n_particles)
                 for r in rows:

@@ -210,3 +210,31 @@ def test_slip_changes_grasp():
         _, _, _, _, info = env.step(a)
     assert not np.allclose(info["true_grasp_state"], info0["true_grasp_state"])
     assert env.box.contains(info["true_grasp_state"])
+
+
+def test_kinematic_ee_filter():
+    with pytest.raises(ValueError, match="ee_filter"):
+        NeedleRegraspEnv(ee_filter="kalman")
+    # zero noise: the filter reproduces the true poses exactly
+    env = NeedleRegraspEnv(ee_filter="kinematic")
+    env.reset(seed=0)
+    a = np.zeros(14)
+    a[6], a[7], a[10] = -1.0, 0.5, 0.3
+    for _ in range(5):
+        env.step(a)
+    for k in range(2):
+        np.testing.assert_allclose(env.sensor_frame.H_c_e[k], env.psms[k].H_c_e, atol=1e-12)
+    # noise: after 60 moving steps the filtered detection is several times better than raw
+    errs = {}
+    for filt in ("none", "kinematic"):
+        env = NeedleRegraspEnv(ee_filter=filt, ee_pos_noise_m=2e-3, ee_rot_noise_rad=0.17)
+        env.reset(seed=1)
+        e = []
+        for t in range(60):
+            a = np.zeros(14)
+            a[6] = -1.0
+            a[7:10] = 0.5 * np.sin(0.1 * t + np.arange(3))
+            env.step(a)
+            e.append(np.linalg.norm(env.sensor_frame.H_c_e[1][:3, 3] - env.psms[1].H_c_e[:3, 3]))
+        errs[filt] = np.mean(e[-20:])
+    assert errs["kinematic"] < 0.3 * errs["none"]
