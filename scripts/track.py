@@ -114,7 +114,7 @@ def run_tracker(name: str, frames, truth, seed: int, n_particles: int | None):
             "rel_pos_err_mm": 1e3 * float(np.linalg.norm(est.H_e_n[:3, 3] - H_rel_true[:3, 3])),
             "rel_rot_err_deg": math.degrees(float(geo.rotation_angle(est.H_e_n[:3, :3],
                                                                       H_rel_true[:3, :3]))),
-            "feasible": bool(est.feasible), "ms": ms,
+            "feasible": bool(est.feasible), "recovered": bool(est.recovered), "ms": ms,
         })
     return rows
 

@@ -103,6 +103,14 @@ class TrackerConfig:
     sigma_o: float = _f(3.0, _POS, "observation-model std (px) of tail/tip and body residuals")
     recovery_loglik: float = _f(-708.0, _NEG,
                                 "re-initialise when max(log w + log L) falls below this")
+    lost_loglik_per_point: float = _f(-18.0, _NEG,
+                                      "lost when the best particle's log-likelihood per usable "
+                                      "keypoint stays below this (-18: a 6 sigma_o residual)")
+    lost_drop: float = _f(10.0, _POS,
+                          "also lost when the best per-keypoint log-likelihood falls this far "
+                          "below its median over the frames since the last (re)initialisation")
+    lost_patience: int = _f(3, _INT0, "consecutive lost frames before re-initialising "
+                                      "(0 disables)")
     feasible_pos_tol: float = _f(0.5e-3, _POS,
                                  "contact tolerance (m): EE pivot vs. its grasp projection")
     feasible_rot_tol: float = _f(0.0873, _POS,

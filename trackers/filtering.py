@@ -14,6 +14,11 @@ Subclasses supply the model through five hooks: ``_initialise`` (first frame and
 :mod:`trackers.poses`), ``_apply_resample`` and ``_output``. The estimate is computed from the
 weighted set *before* resampling (same expectation as after, lower variance).
 
+Lost: if the best particle's log-likelihood per usable keypoint stays below
+``config.lost_loglik_per_point``, or more than ``config.lost_drop`` below its median over the
+frames since the last (re)initialisation, for ``config.lost_patience`` consecutive frames (the
+needle slipped in the jaws, say), the tracker re-initialises the same way (``info["lost"]``).
+
 Recovery: if every posterior weight would underflow (``max(log_w + log L)`` below
 ``config.recovery_loglik``; this includes every particle being behind the camera, whose
 log-likelihood is :data:`trackers.likelihood.LOG_LIK_PENALTY`), the tracker re-initialises
@@ -71,6 +76,8 @@ class FilterTracker(Tracker):
             raise TypeError("measurement must be a trackers.Measurement")
         self._rng = rng
         self._last = None
+        self._lost = 0
+        self._fit_history: list[float] = []
         self._prev_H_c_e = measurement.H_c_e
         info: dict[str, Any] = {}
         self._initialise(measurement, recovery=False, info=info)
@@ -108,8 +115,29 @@ class FilterTracker(Tracker):
 
     def _weigh(self, m: Measurement, obs: StereoObservation,
                info: dict[str, Any]) -> tuple[bool, bool]:
-        post = self._log_w + self._loglik(m, obs)
+        ll = self._loglik(m, obs)
+        post = self._log_w + ll
         recovered = False
+        # lost: even the best particle explains the detections badly for several frames (e.g.
+        # the needle slipped in the jaws to a grasp far from every particle)
+        cfg = self.config
+        best = float(ll.max()) / max(obs.n_points, 1)
+        history = self._fit_history
+        typical = float(np.median(history)) if len(history) >= 5 else 0.0
+        lost_now = cfg.lost_patience > 0 and (
+            best < cfg.lost_loglik_per_point
+            or (len(history) >= 5 and best < min(typical - cfg.lost_drop, -2.0)))
+        if lost_now:
+            self._lost += 1
+        else:
+            self._lost = 0
+            history.append(best)
+            del history[:-50]
+        if self._lost >= max(cfg.lost_patience, 1):
+            info["lost"] = True
+            self._lost = 0
+            history.clear()
+            post = np.full_like(post, -np.inf)  # re-initialise below
         if not post.max() >= self.config.recovery_loglik:
             recovered = True
             self._initialise(m, recovery=True, info=info)

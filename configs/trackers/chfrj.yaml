@@ -5,6 +5,9 @@ method: chfrj
 n_particles: 2000           # pre-collected states (paper: 2000)
 sigma_o: 3.0                # observation-model std (px)
 recovery_loglik: -708.0     # reset to uniform weights when max(log w + log L) < this
+lost_loglik_per_point: -18.0  # lost when the best particle explains the keypoints worse than this per point (6 sigma_o)
+lost_drop: 10.0             # ... or when it falls this far below its median since the last (re)initialisation
+lost_patience: 3            # consecutive lost frames before re-initialising (0 disables)
 feasible_pos_tol: 0.0005    # acceptance: EE pivot within 0.5 mm of its grasp projection
 feasible_rot_tol: 0.0873    # acceptance: EE rotation within 5 deg of its grasp projection
 

@@ -9,6 +9,9 @@ sigma_o: 3.0                # observation-model std (px)
 resample_threshold: 0.5     # resample when N_eff < 0.5 N
 resampling: stratified      # stratified (paper) | systematic | multinomial
 recovery_loglik: -708.0     # re-draw from G when max(log w + log L) < this (float64 underflow)
+lost_loglik_per_point: -18.0  # lost when the best particle explains the keypoints worse than this per point (6 sigma_o)
+lost_drop: 10.0             # ... or when it falls this far below its median since the last (re)initialisation
+lost_patience: 3            # consecutive lost frames before re-initialising (0 disables)
 feasible_pos_tol: 0.0005    # contact tolerance (m) of the `feasible` flag (always true here)
 feasible_rot_tol: 0.0873    # contact tolerance (rad) of the `feasible` flag
 
