@@ -388,3 +388,24 @@ def test_benchmark_function_runs():
 
     out = benchmark_trackers(n_frames=2, n_particles=50, names=("cpfrp", "pf"))
     assert set(out) == {"cpfrp", "pf"} and all(v > 0 for v in out.values())
+
+
+def test_fused_feasibility_matches_general_projection():
+    """cPFrj's fused rejection test equals grasp_feasibility on poses around the boundary."""
+    from scipy.spatial.transform import Rotation
+
+    from regrasp_env import geometry as geo
+    from trackers.pf import perturb_poses
+    from trackers.poses import grasp_axes, transform_axes
+    from trackers.rejection import feasible_mask, feasible_mask_reference
+
+    rng = np.random.default_rng(0)
+    box = geo.DEFAULT_BOX
+    for k in range(3):
+        H_c_e = geo.make_transform(Rotation.random(random_state=k).as_matrix(), [0.01, 0, 0.1])
+        F = transform_axes(H_c_e, grasp_axes(box.sample(rng, 5000), 5.4e-3))
+        cand = perturb_poses(F, 0.5e-3, 0.03, rng)
+        fast = feasible_mask(cand, H_c_e, 5.4e-3, box, 0.5e-3, 0.0873)
+        ref = feasible_mask_reference(cand, H_c_e, 5.4e-3, box, 0.5e-3, 0.0873)
+        np.testing.assert_array_equal(fast, ref)
+        assert 0.05 < fast.mean() < 0.95  # the test set straddles the boundary

@@ -56,7 +56,47 @@ from trackers.poses import axes_to_matrices, grasp_axes, transform_axes, weighte
 
 def feasible_mask(F_c: np.ndarray, H_c_e: np.ndarray, radius: float, box: geo.GraspBox,
                   pos_tol: float, rot_tol: float) -> np.ndarray:
-    """Feasibility ``(N,)`` of camera-frame needle poses ``F_c`` held by an EE at ``H_c_e``."""
+    """Feasibility ``(N,)`` of camera-frame needle poses ``F_c`` held by an EE at ``H_c_e``.
+
+    The same test as :func:`trackers.feasibility.grasp_feasibility`, fused into elementwise
+    operations (it runs on every proposal of the rejection sampler). With the EE pose
+    ``(x, y, b)`` in the needle frame, the jaw axis meets the needle plane at
+    ``g = b + beta y``, ``beta = -b_z / y_z`` (must be > 0: the plane is ahead of the pivot).
+    The grasp projection keeps ``y`` and ``beta = d``, so its residuals are the radial miss
+    ``| |g_xy| - r |`` (position) and the angle between ``x`` and ``normalize(y x t(alpha))``
+    (rotation); the projection's ``(alpha, d, theta, phi)`` must lie in G.
+    """
+    R = F_c[:, :3]                                      # (3, 3, N): R_c_n
+    dp = H_c_e[:3, 3, None] - F_c[:, 3]                 # (3, N)
+    # EE position and axes in the needle frame: R_c_n^T (.)
+    b = np.einsum("jin,jn->in", R, dp)
+    y = np.einsum("jin,j->in", R, H_c_e[:3, 1])
+    x = np.einsum("jin,j->in", R, H_c_e[:3, 0])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        beta = -b[2] / y[2]
+        gx = b[0] + beta * y[0]
+        gy = b[1] + beta * y[1]
+        rho = np.hypot(gx, gy)
+        pos_err = np.abs(rho - radius)
+        tx, ty = -gy / rho, gx / rho                    # tangent at alpha (unit)
+        cx, cy, cz = -y[2] * ty, y[2] * tx, y[0] * ty - y[1] * tx   # y x t
+        cn = np.sqrt(cx * cx + cy * cy + cz * cz)
+        cos_rot = (x[0] * cx + x[1] * cy + x[2] * cz) / cn
+        alpha = geo.wrap_to_window(np.arctan2(gy, gx), box.alpha_center)
+        theta = geo.wrap_to_window(np.arctan2(-y[1], -y[0]), box.theta_center)
+        phi = np.arccos(np.clip(-y[2], -1.0, 1.0))
+        ok = ((np.abs(y[2]) >= 1e-9) & (beta > 0.0) & (cn > 1e-9)
+              & (alpha >= box.alpha_min) & (alpha <= box.alpha_max)
+              & (beta >= box.d_min) & (beta <= box.d_max)
+              & (theta >= box.theta_min) & (theta <= box.theta_max)
+              & (phi >= box.phi_min) & (phi <= box.phi_max)
+              & (pos_err <= pos_tol) & (cos_rot >= np.cos(rot_tol)))
+    return ok
+
+
+def feasible_mask_reference(F_c: np.ndarray, H_c_e: np.ndarray, radius: float,
+                            box: geo.GraspBox, pos_tol: float, rot_tol: float) -> np.ndarray:
+    """:func:`feasible_mask` through the general projection (for tests)."""
     H_n_e = geo.invert_transform(axes_to_matrices(F_c)) @ H_c_e
     return grasp_feasibility(H_n_e, radius, box, pos_tol, rot_tol).feasible
 
@@ -132,13 +172,18 @@ class CPFrj(PF):
         pending = np.arange(F.shape[-1])
         proposals = rounds = 0
         while pending.size and rounds < cfg.max_rounds:
-            cand = perturb_poses(F[:, :, pending], cfg.motion_pos_std, cfg.motion_rot_std,
+            copies = 1 if rounds == 0 else cfg.copies_per_round
+            src = np.tile(pending, copies)               # copy c of particle j at c * P + j
+            cand = perturb_poses(F[:, :, src], cfg.motion_pos_std, cfg.motion_rot_std,
                                  self._rng)
-            ok = self._feasible(cand, m.H_c_e)
-            F[:, :, pending[ok]] = cand[:, :, ok]
-            proposals += pending.size
+            ok = self._feasible(cand, m.H_c_e).reshape(copies, pending.size)
+            proposals += src.size
             rounds += 1
-            pending = pending[~ok]
+            hit = ok.any(axis=0)
+            first = np.argmax(ok, axis=0)                # first accepted copy per particle
+            cols = first[hit] * pending.size + np.flatnonzero(hit)
+            F[:, :, pending[hit]] = cand[:, :, cols]
+            pending = pending[~hit]
         info["proposals"] = proposals
         info["rejection_rounds"] = rounds
         info["kept_previous"] = int(pending.size)
