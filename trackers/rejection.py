@@ -172,7 +172,10 @@ class CPFrj(PF):
         pending = np.arange(F.shape[-1])
         proposals = rounds = 0
         while pending.size and rounds < cfg.max_rounds:
-            copies = 1 if rounds == 0 else cfg.copies_per_round
+            # later rounds: more i.i.d. proposals per straggler, keeping each round's batch
+            # near n / 2 (fewer rounds of numpy overhead for the same distribution)
+            copies = 1 if rounds == 0 else max(cfg.copies_per_round,
+                                               min(16, F.shape[-1] // (2 * pending.size)))
             src = np.tile(pending, copies)               # copy c of particle j at c * P + j
             cand = perturb_poses(F[:, :, src], cfg.motion_pos_std, cfg.motion_rot_std,
                                  self._rng)
