@@ -158,3 +158,9 @@ def test_parallel_and_ray_match_serial(tmp_path):
         outs[name] = sorted((r["tracker"], r["trial"], r["success"], r["steps"],
                              r["scene"]["alpha_goal"]) for r in _lines(out))
     assert outs["serial"] == outs["jobs"] == outs["ray"]
+
+
+def test_every_experiment_config_loads():
+    for path in sorted((ROOT / "configs" / "experiments").glob("*.yaml")):
+        grid = ev.load_grid(str(path))
+        assert grid.tasks(), path
