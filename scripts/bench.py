@@ -91,12 +91,34 @@ def bench_rendered_steps(n: int) -> float:
     return n / step_time
 
 
+def bench_full_grid(policy: str | None) -> float:
+    """Wall time (s) of ``scripts/evaluate.py --grid paper --jobs 2`` into a fresh directory."""
+    import pathlib
+    import subprocess
+    import tempfile
+
+    script = pathlib.Path(__file__).resolve().parent / "evaluate.py"
+    with tempfile.TemporaryDirectory(prefix="regrasp_grid_") as tmp:
+        cmd = [sys.executable, str(script), "--grid", "paper", "--out", tmp, "--jobs", "2",
+               "--no-progress"]
+        if policy:
+            cmd += ["--policy", policy]
+        t0 = time.perf_counter()
+        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        return time.perf_counter() - t0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--steps", type=int, default=5000, help="steps per throughput figure")
     ap.add_argument("--resets", type=int, default=200, help="resets for the reset figure")
     ap.add_argument("--tracker-frames", type=int, default=50, help="frames per tracker timing")
+    ap.add_argument("--full-grid", action="store_true",
+                    help="also time the full default evaluation grid (900 episodes, --jobs 2, "
+                         "minutes) as eval_full_grid_s")
+    ap.add_argument("--grid-policy", default=None,
+                    help="policy for --full-grid (default: the grid's own)")
     ap.add_argument("--renders", type=int, default=None,
                     help="render() calls for render_ms (default: steps / 50, at least 10)")
     ap.add_argument("--rendered-steps", type=int, default=None,
@@ -123,6 +145,8 @@ def main(argv=None) -> int:
                                                           True)
         except Exception as exc:  # the tracker wrapper may not be installed yet
             out["env_steps_per_s_cpfrp"] = f"unavailable: {exc}"
+    if args.full_grid:
+        out["eval_full_grid_s"] = bench_full_grid(args.grid_policy)
     if args.json:
         print(json.dumps(out))
     else:
