@@ -205,11 +205,12 @@ def plot(path, summary, trackers, levels) -> None:
             for name in trackers:
                 ys = [summary.get((name, ep, eo, k)) for k in kps]
                 x = [k for k, s in zip(kps, ys, strict=True) if s]
-                m = [s[key][0] for s in ys if s]
-                e = [s[key][1] for s in ys if s]
-                ax.errorbar(x, m, yerr=e, marker="o", capsize=3, label=name)
-            if "rot" in key:
-                ax.set_yscale("log")
+                m = np.array([s[key][0] for s in ys if s])
+                e = np.array([s[key][1] for s in ys if s])
+                # log axes: the lower bar stops short of zero
+                ax.errorbar(x, m, yerr=[np.minimum(e, 0.9 * m), e], marker="o", capsize=3,
+                            label=name)
+            ax.set_yscale("log")
             ax.set_xlabel("keypoint noise sigma_n (px)")
             ax.set_ylabel(label)
             ax.set_title(f"EE noise {ep:g} mm, {eo:g} deg")
