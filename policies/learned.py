@@ -1,0 +1,372 @@
+"""A regrasping policy learned with stable-baselines3 (TD3 + HER, warm-started from the planner).
+
+The network is an SB3 ``MultiInputPolicy`` (TD3 actor, deterministic) on ``NeedleRegrasp-v0``'s
+goal-conditioned ``Dict`` observation. Two additions are part of the policy and are applied
+identically in training (:class:`LearnedObservation`, a gym wrapper) and in
+:meth:`LearnedPolicy.act` (both run :class:`PolicyInputs`):
+
+1. **Its own inputs** (:class:`PolicyInputs`): seven entries appended to
+   ``observation["observation"]`` (96 -> :data:`AUGMENTED_SIZE` = 103):
+
+   * ``jaw1_prev, jaw2_prev``: the previous step's jaw angles (rad; at reset the current ones).
+     Whether PSM2's jaw has stopped on the wire (time to release PSM1) is not visible in one
+     observation: a jaw resting at 0.10 rad and a jaw passing 0.10 rad while closing look alike.
+   * ``planned, cos theta, sin theta, cos phi, sin phi``: PSM2's grasp *approach*, chosen once
+     per episode exactly as the scripted planner chooses it (``ScriptedPlanner._plan``: the
+     reachable grasp at the goal point with a collision-free approach, clear of PSM1, with the
+     least rotation; planned once the estimate has settled), given as the spherical angles
+     ``(theta, phi)`` of the grasp (paper Sec. II-B; ``d`` is the candidates' 5 mm);
+     ``planned = 0`` (and zeros) until then. This is the goal-conditioning that carries the grasp
+     choice. Which of the 72 candidate approaches is feasible is a discontinuous function of the
+     scene: a behaviour-cloned MLP without this input averages neighbouring choices into
+     approaches that collide, and reached 91 % at best. What the network learns is everything
+     else: the closed-loop servo onto the grasp from the newest needle estimate, the approach
+     funnel, when to close PSM2's jaw and when to release PSM1's.
+
+2. **Features** (:class:`RegraspFeatures`, a parameter-free SB3 features extractor in torch):
+   scaled geometry computed from the dict. Every goal-dependent feature is computed from
+   ``desired_goal`` (the goal point in PSM1's detected end-effector frame), not copied from the
+   observation's ``goal_*`` entries, so that transitions whose goal HER relabels stay
+   consistent. Positions are in cm, with fine copies ``tanh(x / 2 mm)``:
+
+   =========================  ====  ==========================================================
+   feature                    size  content
+   =========================  ====  ==========================================================
+   needle in ee2              3, 9  estimated needle centre and rotation in PSM2's frame
+   goal in ee2                3, 3  ``desired_goal`` point in PSM2's frame, and its fine copy
+   tangent in ee2                3  needle tangent at the goal's angle on the needle
+   goal angle                    2  cos, sin of that angle
+   target in ee2          3, 3, 9, 3  the planned grasp pose at the goal in PSM2's frame:
+                                    position, fine copy, rotation, rotation vector
+   plan                          5  ``planned``, cos/sin theta, cos/sin phi
+   ee1 in ee2                 3, 9  PSM1's detected pose in PSM2's frame
+   joints                     6, 6  q1, q2 (insertion in dm)
+   jaws                          6  jaw1, jaw2, their previous values, their changes (x5)
+   estimate                      8  est_state (4), est_valid, est_ess, pos_std (cm), rot_std
+   goal error                    3  achieved minus desired goal point (PSM1's frame)
+   flags                         2  achieved and desired handover flags
+   =========================  ====  ==========================================================
+
+:class:`LearnedPolicy` loads a checkpoint (the SB3 ``.zip`` written by ``scripts/train.py``, or
+its run directory) and acts deterministically; ``policies.load_policy("learned", env)`` loads the
+committed one, :data:`DEFAULT_CHECKPOINT`.
+"""
+
+from __future__ import annotations
+
+import math
+import pathlib
+import zipfile
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+
+from policies.base import Policy
+from regrasp_env import geometry as geo
+from regrasp_env import observation as ob
+
+CHECKPOINT_DIR = pathlib.Path(__file__).resolve().parent / "checkpoints"
+DEFAULT_CHECKPOINT = CHECKPOINT_DIR / "td3_her_oracle" / "model.zip"
+
+HISTORY_SIZE = 2
+PLAN_SIZE = 5
+AUGMENTED_SIZE = ob.OBS_SIZE + HISTORY_SIZE + PLAN_SIZE
+"""Length of the policy's observation vector (the environment's plus :class:`PolicyInputs`)."""
+
+POS_SCALE = 100.0
+"""Positions enter the network in cm."""
+FINE_SCALE = 500.0
+"""Fine copies of positions are ``tanh(x / 2 mm)``."""
+
+
+# ------------------------------------------------------------------------------ inputs
+class PolicyInputs:
+    """The learned policy's per-episode state: the jaw history and PSM2's planned grasp.
+
+    Call :meth:`reset` at the start of an episode and the instance on every observation (in
+    order); it returns the observation dict with the :data:`AUGMENTED_SIZE` vector.
+
+    :param needle_radius, wire_radius, box: the environment's constants (for the planning).
+    """
+
+    def __init__(self, needle_radius: float = geo.DEFAULT_NEEDLE_RADIUS,
+                 wire_radius: float = 0.2e-3, box: geo.GraspBox | None = None) -> None:
+        from policies.scripted import ScriptedPlanner
+
+        self.planner = ScriptedPlanner(needle_radius, wire_radius, box)
+        self.reset()
+
+    @classmethod
+    def for_env(cls, env: gym.Env | None) -> PolicyInputs:
+        if env is None:
+            return cls()
+        u = env.unwrapped
+        return cls(u.needle_radius, u.wire_radius, u.box)
+
+    def reset(self) -> None:
+        self._prev: np.ndarray | None = None
+        self._plan: np.ndarray = np.zeros(PLAN_SIZE, dtype=np.float32)
+        self._steps = 0
+
+    @property
+    def planned(self) -> bool:
+        return bool(self._plan[0] > 0.5)
+
+    def __call__(self, observation: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        raw = np.asarray(observation["observation"], dtype=np.float32)
+        if raw.shape != (ob.OBS_SIZE,):
+            raise ValueError(f"observation vector must have {ob.OBS_SIZE} entries, "
+                             f"got shape {raw.shape}")
+        o = ob.decode(raw.astype(float))
+        jaws = np.array([o["jaw1"][0], o["jaw2"][0]], dtype=np.float32)
+        prev = jaws if self._prev is None else self._prev
+        self._prev = jaws
+        if not self.planned:
+            self._try_plan(o)
+        self._steps += 1
+        out = dict(observation)
+        out["observation"] = np.concatenate([raw, prev, self._plan]).astype(np.float32)
+        return out
+
+    def _try_plan(self, o: dict[str, np.ndarray]) -> None:
+        """Plan as the scripted planner does: once the estimate has settled (or after its
+        settling budget), the feasible grasp with the least rotation."""
+        p = self.planner
+        settled = o["est_valid"][0] > 0.5 and o["est_pos_std"][0] <= p.settle_std
+        if not (settled or self._steps >= p.max_settle_steps) or not p._plan(o):
+            return
+        H_n_e = p.grasp_H_n_e
+        alpha = p._alpha_goal(o)
+        v = H_n_e[:3, 3] - geo.needle_points(alpha, p.needle_radius)
+        v /= np.linalg.norm(v)
+        theta, phi = math.atan2(v[1], v[0]), math.acos(float(np.clip(v[2], -1.0, 1.0)))
+        self._plan = np.array([1.0, math.cos(theta), math.sin(theta), math.cos(phi),
+                               math.sin(phi)], dtype=np.float32)
+
+
+class LearnedObservation(gym.ObservationWrapper):
+    """The environment as the learned policy sees it: :class:`PolicyInputs` on every
+    observation (stateful; :meth:`reset` restarts it)."""
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        space = env.observation_space["observation"]
+        lo, hi = ob.bounds()
+        jlo = [lo[ob.LAYOUT["jaw1"]][0], lo[ob.LAYOUT["jaw2"]][0]]
+        jhi = [hi[ob.LAYOUT["jaw1"]][0], hi[ob.LAYOUT["jaw2"]][0]]
+        self.observation_space = spaces.Dict({
+            **env.observation_space.spaces,
+            "observation": spaces.Box(
+                np.concatenate([space.low, jlo, [0.0], -np.ones(4)]).astype(np.float32),
+                np.concatenate([space.high, jhi, [1.0], np.ones(4)]).astype(np.float32),
+                dtype=np.float32),
+        })
+        self.inputs = PolicyInputs.for_env(env)
+
+    def reset(self, **kwargs: Any):
+        self.inputs.reset()
+        return super().reset(**kwargs)
+
+    def observation(self, observation: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        return self.inputs(observation)
+
+
+def wrap_env(env: gym.Env) -> gym.Env:
+    """The environment as the learned policy sees it (training and evaluation)."""
+    return LearnedObservation(env)
+
+
+# ----------------------------------------------------------------------------- features
+def _rot_from6(v: th.Tensor) -> th.Tensor:
+    """Batched rotation matrices (..., 3, 3) from the 6-D representation (two columns)."""
+    a, b = v[..., :3], v[..., 3:6]
+    x = a / a.norm(dim=-1, keepdim=True).clamp_min(1e-8)
+    b = b - x * (x * b).sum(-1, keepdim=True)
+    y = b / b.norm(dim=-1, keepdim=True).clamp_min(1e-8)
+    z = th.linalg.cross(x, y)
+    return th.stack([x, y, z], dim=-1)
+
+
+def _apply(R: th.Tensor, p: th.Tensor) -> th.Tensor:
+    return (R @ p.unsqueeze(-1)).squeeze(-1)
+
+
+def _unit(v: th.Tensor) -> th.Tensor:
+    return v / v.norm(dim=-1, keepdim=True).clamp_min(1e-8)
+
+
+def _rotvec(R: th.Tensor) -> th.Tensor:
+    """Batched rotation vectors (log map) of rotation matrices."""
+    w = 0.5 * th.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0],
+                        R[:, 1, 0] - R[:, 0, 1]], dim=-1)
+    s = w.norm(dim=-1, keepdim=True)
+    c = ((R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2] - 1.0) * 0.5).unsqueeze(-1)
+    angle = th.atan2(s, c)
+    return w * th.where(s > 1e-6, angle / s.clamp_min(1e-6), th.ones_like(s))
+
+
+FEATURES_DIM = 12 + 6 + 3 + 2 + 18 + 5 + 12 + 12 + 6 + 8 + 3 + 2
+GRASP_D = 5.0e-3
+"""Grasp depth ``d`` of the planned approaches (``GraspCandidates.d``)."""
+
+
+class RegraspFeatures(BaseFeaturesExtractor):
+    """Parameter-free geometric features of the policy's observation dict.
+
+    An SB3 features extractor (batched tensors in, ``(batch, FEATURES_DIM)`` out); see the
+    module docstring for the list.
+    """
+
+    def __init__(self, observation_space: spaces.Dict) -> None:
+        super().__init__(observation_space, FEATURES_DIM)
+        n = observation_space["observation"].shape[0]
+        if n != AUGMENTED_SIZE:
+            raise ValueError(f"RegraspFeatures expects the policy's observation "
+                             f"({AUGMENTED_SIZE} entries), got {n}")
+
+    def forward(self, observations: dict[str, th.Tensor]) -> th.Tensor:
+        o = observations["observation"]
+        ag, dg = observations["achieved_goal"], observations["desired_goal"]
+        L, S, F = ob.LAYOUT, POS_SCALE, FINE_SCALE
+        n = ob.OBS_SIZE
+        p1n, R1n = o[:, L["est_pos"]], _rot_from6(o[:, L["est_rot"]])
+        p12, R12 = o[:, L["ee2_in_ee1_pos"]], _rot_from6(o[:, L["ee2_in_ee1_rot"]])
+        R21 = R12.transpose(-1, -2)
+        p21 = -_apply(R21, p12)
+        R2n = R21 @ R1n
+        p2n = _apply(R21, p1n) + p21
+        g1 = dg[:, :3]
+        g2 = _apply(R21, g1) + p21
+        gn = _apply(R1n.transpose(-1, -2), g1 - p1n)             # goal in the needle frame
+        cs = _unit(gn[:, :2])
+        zero = th.zeros_like(cs[:, 0])
+        t_n = th.stack([-cs[:, 1], cs[:, 0], zero], dim=-1)
+        t2 = _apply(R2n, t_n)
+        # the planned grasp at the goal: b_e - g = d [sin phi cos theta, sin phi sin theta, cos phi]
+        plan = o[:, n + HISTORY_SIZE:n + HISTORY_SIZE + PLAN_SIZE]
+        planned = plan[:, 0:1]
+        ct, st, cp, sp = plan[:, 1], plan[:, 2], plan[:, 3], plan[:, 4]
+        v = th.stack([sp * ct, sp * st, cp], dim=-1)
+        y_e = -v
+        x_e = _unit(th.linalg.cross(y_e, t_n))
+        z_e = th.linalg.cross(x_e, y_e)
+        R_ne = th.stack([x_e, y_e, z_e], dim=-1)
+        R2t = R2n @ R_ne
+        p2t = g2 + GRASP_D * _apply(R2n, v)
+        R2t = R2t * planned.unsqueeze(-1)                        # zero until planned
+        p2t = p2t * planned
+        q1, q2 = o[:, L["q1"]].clone(), o[:, L["q2"]].clone()
+        q1[:, 2] = q1[:, 2] * 10.0
+        q2[:, 2] = q2[:, 2] * 10.0
+        jaw1, jaw2 = o[:, L["jaw1"]], o[:, L["jaw2"]]
+        prev1, prev2 = o[:, n:n + 1], o[:, n + 1:n + 2]
+        est = th.cat([o[:, L["est_state"]], o[:, L["est_valid"]], o[:, L["est_ess"]],
+                      o[:, L["est_pos_std"]] * S, o[:, L["est_rot_std"]]], dim=-1)
+        eye = th.eye(3, dtype=o.dtype).expand_as(R2t)
+        rv = _rotvec(th.where(planned.unsqueeze(-1) > 0.5, R2t, eye))
+        return th.cat([
+            p2n * S, R2n.flatten(1), g2 * S, th.tanh(g2 * F), t2, cs,
+            p2t * S, th.tanh(p2t * F), R2t.flatten(1), rv, plan,
+            p21 * S, R21.flatten(1), q1, q2,
+            jaw1, jaw2, prev1, prev2, (jaw2 - prev2) * 5.0, (jaw1 - prev1) * 5.0, est,
+            (ag[:, :3] - g1) * S, ag[:, 3:4], dg[:, 3:4],
+        ], dim=-1)
+
+
+# ------------------------------------------------------------------------------ policy
+class LearnedPolicy(Policy):
+    """Deterministic policy from an SB3 checkpoint saved by ``scripts/train.py``.
+
+    :param path: the checkpoint: a ``.zip`` file, or a directory holding ``model.zip``.
+    :param env: the environment it will act in (its needle/wire constants are used for the grasp
+        planning of :class:`PolicyInputs`; default: the package defaults).
+    :param sb3_policy: instead of ``path``, an in-memory SB3 policy (used during training).
+    :raises FileNotFoundError: the checkpoint does not exist.
+    :raises ValueError: the file is not a readable checkpoint of this environment's policy.
+    """
+
+    name = "learned"
+
+    def __init__(self, path: str | pathlib.Path | None = DEFAULT_CHECKPOINT,
+                 env: gym.Env | None = None, sb3_policy: Any = None) -> None:
+        if sb3_policy is not None:
+            self.path, self.policy = None, sb3_policy
+        else:
+            self.path = resolve_checkpoint(path)
+            self.policy = load_sb3_policy(self.path)
+        self.inputs = PolicyInputs.for_env(env)
+        if env is not None:
+            self.check_env(env)
+
+    def reset(self) -> None:
+        self.inputs.reset()
+
+    def check_env(self, env: gym.Env) -> None:
+        """Raise ``ValueError`` unless ``env``'s spaces are the ones this policy was trained on."""
+        space = env.observation_space
+        where = self.path if self.path is not None else "the learned policy"
+        if (not isinstance(space, spaces.Dict) or "observation" not in space.spaces
+                or space["observation"].shape != (ob.OBS_SIZE,)):
+            raise ValueError(f"{where}: the environment's observation space {space} is not the "
+                             f"NeedleRegrasp-v0 layout ({ob.OBS_SIZE} entries)")
+        if env.action_space.shape != self.policy.action_space.shape:
+            raise ValueError(f"{where}: action space {env.action_space} does not match the "
+                             f"policy's {self.policy.action_space}")
+
+    def act(self, observation: dict[str, np.ndarray]) -> np.ndarray:
+        return self.act_augmented(self.inputs(observation))
+
+    def act_augmented(self, observation: dict[str, np.ndarray]) -> np.ndarray:
+        """The action for an observation already passed through :class:`PolicyInputs`."""
+        batch = {k: th.as_tensor(np.asarray(v, dtype=np.float32)[None])
+                 for k, v in observation.items()}
+        with th.no_grad():
+            a = self.policy._predict(batch, deterministic=True)
+        a = a[0].cpu().numpy().astype(np.float32)
+        if not np.all(np.isfinite(a)):
+            raise RuntimeError("learned policy produced a non-finite action")
+        return np.clip(a, -1.0, 1.0)
+
+
+def resolve_checkpoint(path: str | pathlib.Path | None) -> pathlib.Path:
+    """The checkpoint file for ``path`` (a ``.zip``, or a directory holding ``model.zip``)."""
+    if path is None:
+        raise ValueError("no checkpoint path given")
+    p = pathlib.Path(path)
+    if p.is_dir():
+        p = p / "model.zip"
+    if not p.is_file():
+        raise FileNotFoundError(f"learned-policy checkpoint not found: {p}")
+    return p
+
+
+def load_sb3_policy(path: str | pathlib.Path):
+    """The SB3 policy network stored in a checkpoint zip (any off-policy algorithm), in eval mode
+    on the CPU. Only the policy is rebuilt: no replay buffer, no environment."""
+    from stable_baselines3.common.save_util import load_from_zip_file
+
+    path = resolve_checkpoint(path)
+    if not zipfile.is_zipfile(path):
+        raise ValueError(f"learned-policy checkpoint {path} is not an SB3 zip archive "
+                         "(corrupt or wrong file)")
+    try:
+        data, params, _ = load_from_zip_file(path, device="cpu")
+        policy_class = data["policy_class"]
+        policy = policy_class(data["observation_space"], data["action_space"],
+                              lambda _: 0.0, **dict(data.get("policy_kwargs") or {}))
+        policy.load_state_dict(params["policy"])
+    except Exception as exc:  # corrupt archive, missing entries, shape mismatch
+        raise ValueError(f"could not load learned-policy checkpoint {path}: "
+                         f"{type(exc).__name__}: {exc}") from exc
+    space = data["observation_space"]
+    got = space["observation"].shape[0] if isinstance(space, spaces.Dict) else None
+    if got != AUGMENTED_SIZE or data["action_space"].shape != (14,):
+        raise ValueError(f"checkpoint {path} was trained for another observation/action layout "
+                         f"(observation {got} entries, expected {AUGMENTED_SIZE}; action "
+                         f"{data['action_space'].shape}, expected (14,))")
+    policy.set_training_mode(False)
+    return policy
