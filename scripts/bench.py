@@ -38,8 +38,10 @@ def bench_reset(tracker, n: int) -> float:
     return 1e3 * statistics.median(times)
 
 
-def bench_steps(tracker, n: int, keep_psm1_closed: bool = False) -> tuple[float, float]:
-    env = gym.make("NeedleRegrasp-v0", tracker=tracker)
+def bench_steps(tracker, n: int, keep_psm1_closed: bool = False,
+                **env_kwargs) -> tuple[float, float]:
+    """Steps/s of ``step`` alone and including resets, under uniformly random actions."""
+    env = gym.make("NeedleRegrasp-v0", tracker=tracker, **env_kwargs)
     rng = np.random.default_rng(0)
     actions = rng.uniform(-1, 1, (n, 14)).astype(np.float32)
     if keep_psm1_closed:
@@ -75,20 +77,7 @@ def bench_render(n: int) -> float:
 
 
 def bench_rendered_steps(n: int) -> float:
-    env = gym.make("NeedleRegrasp-v0", keypoints="rendered")
-    rng = np.random.default_rng(0)
-    actions = rng.uniform(-1, 1, (n, 14)).astype(np.float32)
-    actions[:, 6] = -1.0
-    env.reset(seed=0)
-    step_time = 0.0
-    for a in actions:
-        t0 = time.perf_counter()
-        _, _, term, trunc, _ = env.step(a)
-        step_time += time.perf_counter() - t0
-        if term or trunc:
-            env.reset()
-    env.close()
-    return n / step_time
+    return bench_steps(None, n, True, keypoints="rendered")[0]
 
 
 def bench_full_grid(policy: str | None) -> float:
