@@ -138,8 +138,7 @@ class ScriptedPlanner(Policy):
         self._b12_n += 1
         self._b12_pos += (sample[:3, 3] - self._b12_pos) / self._b12_n
         self._b12_rot += (sample[:3, :3] - self._b12_rot) / self._b12_n
-        U, _, Vt = np.linalg.svd(self._b12_rot)
-        R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+        R = geo.project_to_so3(self._b12_rot)
         return geo.invert_transform(F1) @ geo.make_transform(R, self._b12_pos) @ F2
 
     def _servo(self, o, back: float, H_e1_e2: np.ndarray) -> tuple[np.ndarray, bool]:

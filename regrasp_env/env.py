@@ -502,10 +502,7 @@ class NeedleRegraspEnv(gym.Env):
         self._base_sum += H_det @ geo.invert_transform(F)
         self._base_n += 1
         mean = self._base_sum / self._base_n
-        U, _, Vt = np.linalg.svd(mean[:, :3, :3])
-        d = np.linalg.det(U @ Vt)
-        R = U @ (np.eye(3) * np.stack([np.ones(2), np.ones(2), d], axis=-1)[:, None, :]) @ Vt
-        return geo.make_transform(R, mean[:, :3, 3]) @ F
+        return geo.make_transform(geo.project_to_so3(mean[:, :3, :3]), mean[:, :3, 3]) @ F
 
     def _sense(self) -> SensorFrame:
         rng = self.np_random

@@ -410,6 +410,16 @@ def rotation_angle(R_a, R_b) -> np.ndarray:
     return np.arctan2(sin, cos)  # accurate near 0 and pi, unlike arccos alone
 
 
+def project_to_so3(M) -> np.ndarray:
+    """Nearest rotation(s) in the Frobenius norm to 3x3 matrices ``(..., 3, 3)`` (SVD with the
+    determinant correction): the chordal mean of rotations is ``project_to_so3(mean(R_i))``."""
+    U, _, Vt = np.linalg.svd(np.asarray(M, dtype=float))
+    d = np.sign(np.linalg.det(U @ Vt))
+    U = U.copy()
+    U[..., :, 2] *= np.where(d == 0.0, 1.0, d)[..., None]
+    return U @ Vt
+
+
 def rot_y(angle) -> np.ndarray:
     """Rotation matrices about the y axis, shape ``angle.shape + (3, 3)``."""
     a = np.asarray(angle, dtype=float)

@@ -188,3 +188,15 @@ def test_bad_input_raises():
     batch = np.concatenate([good, H[None]], axis=0)
     with pytest.raises(ValueError):
         G.pose_to_state(batch)
+
+
+def test_project_to_so3():
+    from scipy.spatial.transform import Rotation
+
+    R = Rotation.random(20, random_state=2).as_matrix()
+    np.testing.assert_allclose(G.project_to_so3(R), R, atol=1e-12)      # rotations are fixed
+    P = G.project_to_so3(-np.eye(3))                                      # a reflection input
+    np.testing.assert_allclose(np.linalg.det(P), 1.0, atol=1e-12)
+    # the chordal mean of rotations about one axis is the rotation by the mean angle
+    mean = np.mean(G.rot_y(np.array([0.1, 0.3])), axis=0)
+    np.testing.assert_allclose(G.project_to_so3(mean), G.rot_y(0.2), atol=1e-12)

@@ -26,6 +26,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from regrasp_env.geometry import project_to_so3
+from regrasp_env.observation import rot_from6
+
 TWO_PI = 2.0 * np.pi
 
 
@@ -170,21 +173,9 @@ def rotate_body(F: np.ndarray, omega: np.ndarray) -> np.ndarray:
     return F
 
 
-def project_to_so3(M: np.ndarray) -> np.ndarray:
-    """Nearest rotation (Frobenius) to a 3x3 matrix: SVD with determinant correction."""
-    U, _, Vt = np.linalg.svd(M)
-    S = np.eye(3)
-    S[2, 2] = np.sign(np.linalg.det(U @ Vt)) or 1.0
-    return U @ S @ Vt
-
-
-def rotation_from_6d(v: np.ndarray) -> np.ndarray:
-    """Rotation from the 6-D representation (first two columns; Gram-Schmidt), Zhou et al. 2019."""
-    a, b = np.asarray(v[:3], dtype=float), np.asarray(v[3:6], dtype=float)
-    x = a / np.linalg.norm(a)
-    y = b - x * np.dot(x, b)
-    y /= np.linalg.norm(y)
-    return np.stack([x, y, np.cross(x, y)], axis=1)
+# project_to_so3 (nearest rotation) and rotation_from_6d (Gram-Schmidt of the 6-D
+# representation) are the environment's own: regrasp_env.geometry / regrasp_env.observation.
+rotation_from_6d = rot_from6
 
 
 # --------------------------------------------------------------------------------------------
