@@ -11,6 +11,12 @@ from abc import ABC, abstractmethod
 
 import numpy as np
 
+from regrasp_env import geometry as geo
+from regrasp_env import observation as ob
+from regrasp_env.ee_filter import KinematicEEFilter
+
+SMOOTHING = ("none", "kinematic")
+
 
 class Policy(ABC):
     name: str = "policy"
@@ -21,3 +27,38 @@ class Policy(ABC):
     @abstractmethod
     def act(self, observation: dict[str, np.ndarray]) -> np.ndarray:
         """Action (14,) float32 in [-1, 1] for one (unbatched) observation."""
+
+
+class ArmsRelativeFilter:
+    """PSM2's pose in PSM1's end-effector frame, filtered through the exact kinematics.
+
+    Each arm's base (its remote centre of motion) is fixed and the joints are read exactly, so
+    every observation's detections are samples of the two base poses; the running estimate of
+    the bases (:class:`regrasp_env.ee_filter.KinematicEEFilter`) composed with the current
+    forward kinematics replaces the single-frame detections. With noise-free detections it
+    returns the raw relative pose.
+
+    This is policy-side memory: it uses only the observation (joints and detected poses).
+    Call :meth:`reset` at the start of an episode and the instance on every decoded observation,
+    in order.
+    """
+
+    def __init__(self) -> None:
+        self._filter = KinematicEEFilter(2)
+
+    def reset(self) -> None:
+        self._filter.reset()
+
+    def __call__(self, o: dict[str, np.ndarray]) -> np.ndarray:
+        """The filtered ``H_e1_e2`` (4, 4) after adding this observation's detections."""
+        H = np.stack([ob.pose_from(o["ee1_pos"], o["ee1_rot"]),
+                      ob.pose_from(o["ee2_pos"], o["ee2_rot"])])
+        q = np.stack([np.asarray(o["q1"], dtype=float), np.asarray(o["q2"], dtype=float)])
+        E = self._filter.update(H, q)
+        return geo.invert_transform(E[0]) @ E[1]
+
+
+def check_smoothing(smoothing: str) -> str:
+    if smoothing not in SMOOTHING:
+        raise ValueError(f"smoothing must be 'none' or 'kinematic', got {smoothing!r}")
+    return smoothing

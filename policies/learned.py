@@ -65,7 +65,7 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 
-from policies.base import Policy
+from policies.base import ArmsRelativeFilter, Policy, check_smoothing
 from regrasp_env import geometry as geo
 from regrasp_env import observation as ob
 
@@ -94,20 +94,24 @@ class PolicyInputs:
     """
 
     def __init__(self, needle_radius: float = geo.DEFAULT_NEEDLE_RADIUS,
-                 wire_radius: float = 0.2e-3, box: geo.GraspBox | None = None) -> None:
+                 wire_radius: float = 0.2e-3, box: geo.GraspBox | None = None,
+                 smoothing: str = "kinematic") -> None:
         from policies.scripted import ScriptedPlanner
 
         self.planner = ScriptedPlanner(needle_radius, wire_radius, box)
+        self.smoothing = check_smoothing(smoothing)
+        self._filter = ArmsRelativeFilter()
         self.reset()
 
     @classmethod
-    def for_env(cls, env: gym.Env | None) -> PolicyInputs:
+    def for_env(cls, env: gym.Env | None, smoothing: str = "kinematic") -> PolicyInputs:
         if env is None:
-            return cls()
+            return cls(smoothing=smoothing)
         u = env.unwrapped
-        return cls(u.needle_radius, u.wire_radius, u.box)
+        return cls(u.needle_radius, u.wire_radius, u.box, smoothing=smoothing)
 
     def reset(self) -> None:
+        self._filter.reset()
         self._prev: np.ndarray | None = None
         self._plan: np.ndarray = np.zeros(PLAN_SIZE, dtype=np.float32)
         self._steps = 0
@@ -129,8 +133,30 @@ class PolicyInputs:
             self._try_plan(o)
         self._steps += 1
         out = dict(observation)
+        if self.smoothing == "kinematic":
+            raw, out["achieved_goal"] = self._smoothed(raw, o, observation["achieved_goal"])
         out["observation"] = np.concatenate([raw, prev, self._plan]).astype(np.float32)
         return out
+
+    def _smoothed(self, raw: np.ndarray, o: dict[str, np.ndarray], achieved: np.ndarray):
+        """The observation vector and achieved goal with the arms' relative pose replaced by the
+        kinematically filtered one (:class:`policies.base.ArmsRelativeFilter`): the relative pose
+        itself, the goal point and tangent in PSM2's frame, and PSM2's grasp point in PSM1's
+        frame."""
+        H12_raw = ob.pose_from(o["ee2_in_ee1_pos"], o["ee2_in_ee1_rot"])
+        H12 = self._filter(o)
+        C = geo.invert_transform(H12) @ H12_raw      # raw PSM2 frame -> filtered PSM2 frame
+        L = ob.LAYOUT
+        vec = raw.astype(float)
+        vec[L["ee2_in_ee1_pos"]], vec[L["ee2_in_ee1_rot"]] = H12[:3, 3], ob.rot6(H12)
+        vec[L["goal_in_ee2"]] = C[:3, :3] @ o["goal_in_ee2"] + C[:3, 3]
+        vec[L["tangent_in_ee2"]] = C[:3, :3] @ o["tangent_in_ee2"]
+        lo, hi = ob.bounds()
+        ag = np.array(achieved, dtype=float)
+        ag[:3] = H12[:3, :3] @ np.array([0.0, ob.GRASP_DEPTH, 0.0]) + H12[:3, 3]
+        glo, ghi = ob.goal_bounds()
+        return (np.clip(vec, lo, hi).astype(np.float32),
+                np.clip(ag, glo, ghi).astype(np.float32))
 
     def _try_plan(self, o: dict[str, np.ndarray]) -> None:
         """Plan as the scripted planner does: once the estimate has settled (or after its

@@ -28,7 +28,7 @@ import math
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from policies.base import Policy
+from policies.base import ArmsRelativeFilter, Policy, check_smoothing
 from regrasp_env import geometry as geo
 from regrasp_env import kinematics as kin
 from regrasp_env import observation as ob
@@ -55,8 +55,8 @@ class ScriptedPlanner(Policy):
     :param smoothing: ``"none"`` (default, the paper's setting: every step acts on the raw
         detections) or ``"kinematic"``: the pose of PSM2's base relative to PSM1's base is
         constant, and each step's detections give a sample of it through the exact joint
-        kinematics, ``fk(q1) H_e1_c H_c_e2 fk(q2)^-1``; their running mean (chordal mean of the
-        rotations) replaces the single-frame relative pose of the arms.
+        kinematics (:class:`policies.base.ArmsRelativeFilter`); their running mean replaces the
+        single-frame relative pose of the arms.
     """
 
     name = "scripted"
@@ -79,9 +79,8 @@ class ScriptedPlanner(Policy):
         self.max_retries = max_retries
         self.settle_std = settle_std
         self.max_settle_steps = max_settle_steps
-        if smoothing not in ("none", "kinematic"):
-            raise ValueError(f"smoothing must be 'none' or 'kinematic', got {smoothing!r}")
-        self.smoothing = smoothing
+        self.smoothing = check_smoothing(smoothing)
+        self._filter = ArmsRelativeFilter()
         self.reset()
 
     @classmethod
@@ -94,9 +93,7 @@ class ScriptedPlanner(Policy):
         self.phase_steps = 0
         self.retries = 0
         self.settle_steps = 0
-        self._b12_pos = np.zeros(3)
-        self._b12_rot = np.zeros((3, 3))
-        self._b12_n = 0
+        self._filter.reset()
         self.grasp_H_n_e: np.ndarray | None = None
         self.close_steps = 0
         self.last_jaw2 = math.nan
@@ -129,17 +126,9 @@ class ScriptedPlanner(Policy):
     def _arms_relative(self, o) -> np.ndarray:
         """PSM2's pose in PSM1's end-effector frame: from this frame's detections, or (kinematic
         smoothing) through the running mean of the base-to-base transform."""
-        H_e1_e2 = ob.pose_from(o["ee2_in_ee1_pos"], o["ee2_in_ee1_rot"])
         if self.smoothing == "none":
-            return H_e1_e2
-        F1 = kin.fk(np.asarray(o["q1"], dtype=float))
-        F2 = kin.fk(np.asarray(o["q2"], dtype=float))
-        sample = F1 @ H_e1_e2 @ geo.invert_transform(F2)
-        self._b12_n += 1
-        self._b12_pos += (sample[:3, 3] - self._b12_pos) / self._b12_n
-        self._b12_rot += (sample[:3, :3] - self._b12_rot) / self._b12_n
-        R = geo.project_to_so3(self._b12_rot)
-        return geo.invert_transform(F1) @ geo.make_transform(R, self._b12_pos) @ F2
+            return ob.pose_from(o["ee2_in_ee1_pos"], o["ee2_in_ee1_rot"])
+        return self._filter(o)
 
     def _servo(self, o, back: float, H_e1_e2: np.ndarray) -> tuple[np.ndarray, bool]:
         """Ego-centric PSM2 action toward the (pre-)grasp; and whether it has converged."""

@@ -38,10 +38,10 @@ from gymnasium import spaces
 from scipy.spatial.transform import Rotation
 
 from regrasp_env import geometry as geo
-from regrasp_env import kinematics as kin
 from regrasp_env import observation as ob
 from regrasp_env import render as rd
 from regrasp_env.camera import StereoCamera
+from regrasp_env.ee_filter import KinematicEEFilter
 from regrasp_env.noise import NoiseModel
 from regrasp_env.psm import Psm
 from regrasp_env.task import (
@@ -127,11 +127,10 @@ class NeedleRegraspEnv(gym.Env):
         ``("keypoints", "estimate", "truth")`` (``"all"``: all three).
     :param ee_filter: ``"none"`` (default, the paper's setting: every step reports a fresh noisy
         detection of each end-effector) or ``"kinematic"``: each arm's base (RCM) is fixed in the
-        camera frame and its joints are read exactly, so every detection gives a sample
-        ``H_c_e_det fk(q)^-1`` of the base pose; the reported detection is the running mean of
-        those samples (position mean, chordal mean of the rotations) composed with ``fk(q)``.
-        Its error shrinks with the episode's length; trackers and policies see it instead of the
-        raw detection.
+        camera frame and its joints are read exactly, so every detection is a sample of the base
+        pose; the reported detection is the running estimate of the base composed with
+        ``fk(q)`` (:class:`regrasp_env.ee_filter.KinematicEEFilter`). Its error shrinks with the
+        episode's length; trackers and policies see it instead of the raw detection.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
@@ -173,8 +172,7 @@ class NeedleRegraspEnv(gym.Env):
         if ee_filter not in EE_FILTERS:
             raise ValueError(f"ee_filter must be one of {EE_FILTERS}, got {ee_filter!r}")
         self.ee_filter = ee_filter
-        self._base_sum = np.zeros((2, 4, 4))
-        self._base_n = 0
+        self._ee_filter = KinematicEEFilter(2)
         self.render_layers = rd.parse_overlay(render_overlay)
         self.box = box or geo.DEFAULT_BOX
         self.camera = camera or StereoCamera()
@@ -320,8 +318,7 @@ class NeedleRegraspEnv(gym.Env):
                                   grasp_alpha=[float(s1[0]), math.nan])
         self.true_grasp_state = s1
         self.H_c_n = H_c_n
-        self._base_sum[:] = 0.0
-        self._base_n = 0
+        self._ee_filter.reset()
         self._frame = self._sense()
         if self.estimator is not None:
             est_rng = np.random.default_rng(int(rng.integers(0, 2**63 - 1)))
@@ -496,21 +493,13 @@ class NeedleRegraspEnv(gym.Env):
         tracker consumes. Offline tracking experiments replay these."""
         return self._frame
 
-    def _filter_detections(self, H_det: np.ndarray) -> np.ndarray:
-        """Running mean of the base poses implied by the detections (``ee_filter``)."""
-        F = np.stack([kin.fk(psm.q) for psm in self.psms])
-        self._base_sum += H_det @ geo.invert_transform(F)
-        self._base_n += 1
-        mean = self._base_sum / self._base_n
-        return geo.make_transform(geo.project_to_so3(mean[:, :3, :3]), mean[:, :3, 3]) @ F
-
     def _sense(self) -> SensorFrame:
         rng = self.np_random
         self._sense_count += 1
         H_true = np.stack([self.psms[0].H_c_e, self.psms[1].H_c_e])
         H_det = self.noise.ee_pose(H_true, rng)
         if self.ee_filter == "kinematic":
-            H_det = self._filter_detections(H_det)
+            H_det = self._ee_filter.update(H_det, np.stack([psm.q for psm in self.psms]))
         if self.keypoints_mode == "rendered":
             uv, vis = self._rendered_keypoints()  # (2, 5, 2) NaN where not detected, (2, 5)
             uv = self.noise.keypoints(uv, rng)

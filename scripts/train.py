@@ -282,6 +282,12 @@ class Teacher(ScriptedPlanner):
       ``m = max(offset from the jaw axis / 1 mm, rotation error / 0.1 rad)``: the far pre-grasp
       while PSM2 is misaligned, sliding continuously onto the grasp as it aligns.
 
+    Under noise the tolerances (the funnel's 1 mm / 0.1 rad scales, convergence, "at the grasp")
+    widen by ``spread_gain`` times the tracker's reported spread (``est_pos_std``,
+    ``est_rot_std``; zero for the oracle, so there the teacher is unchanged): a tracked estimate
+    jitters from frame to frame by about its spread, and a teacher that waits for convergence
+    below that jitter never closes.
+
     The grasp (chosen by the planner's ``_plan``, in the observation), the servo (``_servo``) and
     the jaw commands are the planner's.
     """
@@ -290,6 +296,7 @@ class Teacher(ScriptedPlanner):
     funnel_hi = 1.0
     at_grasp_pos = 0.5e-3   # keep closing while within these of the grasp (m, rad)
     at_grasp_rot = 0.05
+    spread_gain = 3.0       # tolerances + spread_gain * the estimate's reported spread
 
     def reset(self) -> None:
         super().reset()
@@ -326,15 +333,22 @@ class Teacher(ScriptedPlanner):
         lateral = math.hypot(E[0, 3], E[2, 3])
         rot = float(geo.rotation_angle(E[:3, :3], np.eye(3)))
         closing = jaw2 < prev2 - 1e-9
-        if closing and np.linalg.norm(E[:3, 3]) < self.at_grasp_pos and rot < self.at_grasp_rot:
+        # tolerances widen with the tracker's reported spread (zero for the oracle), so that a
+        # jittering estimate does not keep PSM2 from committing
+        valid = o["est_valid"][0] > 0.5
+        s_pos = self.spread_gain * float(o["est_pos_std"][0]) if valid else 0.0
+        s_rot = self.spread_gain * float(o["est_rot_std"][0]) if valid else 0.0
+        dist = float(np.linalg.norm(E[:3, 3]))
+        if closing and dist < self.at_grasp_pos + s_pos and rot < self.at_grasp_rot + s_rot:
             self.decision = "close"              # the jaw is closing at the grasp: go on
             a[13] = -1.0
             return a.astype(np.float32)
-        m = max(lateral / 1.0e-3, rot / 0.1)
+        m = max(lateral / (1.0e-3 + s_pos), rot / (0.1 + s_rot))
         back = self.cands.far * min(max((m - self.funnel_lo) / (self.funnel_hi - self.funnel_lo),
                                         0.0), 1.0)
         self.last_back = back
         u, done = self._servo(o, back, H_e1_e2)
+        done = done or (dist < self.pos_tol + s_pos and rot < self.rot_tol + s_rot)
         if done and back == 0.0 and jaw2 > JAW_OPEN - 1e-6:
             self.decision = "close"              # converged onto the grasp, jaw open: close
             a[13] = -1.0

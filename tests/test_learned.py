@@ -193,6 +193,56 @@ def test_features_reproduce_the_environment_geometry(env):
     wrapped.close()
 
 
+def _arm_steps(env_kwargs, seed, steps=25):
+    """Observations of one episode in which PSM1 holds still and PSM2 moves."""
+    e = gym.make("NeedleRegrasp-v0", tracker="oracle", **env_kwargs)
+    obs, info = e.reset(seed=seed)
+    out = [(obs, e.unwrapped.psms[0].H_c_e, e.unwrapped.psms[1].H_c_e)]
+    a = np.zeros(14, dtype=np.float32)
+    a[6], a[13], a[7], a[11] = -1.0, 1.0, 0.3, 0.2
+    for _ in range(steps - 1):
+        obs, *_ = e.step(a)
+        out.append((obs, e.unwrapped.psms[0].H_c_e, e.unwrapped.psms[1].H_c_e))
+    e.close()
+    return out
+
+
+def test_smoothed_inputs_equal_the_raw_ones_without_noise():
+    """With exact detections the kinematic filter's samples are all the same base-to-base pose,
+    so the smoothed policy inputs are the raw ones."""
+    smooth, raw = PolicyInputs(smoothing="kinematic"), PolicyInputs(smoothing="none")
+    for obs, *_ in _arm_steps({}, seed=3):
+        a, b = smooth(obs), raw(obs)
+        np.testing.assert_allclose(a["observation"], b["observation"], atol=2e-6)
+        np.testing.assert_allclose(a["achieved_goal"], b["achieved_goal"], atol=2e-6)
+
+
+def test_smoothed_relative_pose_converges_to_the_truth_under_ee_noise():
+    """Under 1 mm / 5 deg detection noise the filtered relative pose of the arms approaches the
+    true one (~1/sqrt(n)), while the raw single-frame pose keeps its noise."""
+    from regrasp_env import geometry as geo
+
+    inputs = PolicyInputs(smoothing="kinematic")
+    raw_err, smooth_err = [], []
+    for obs, H1, H2 in _arm_steps({"ee_pos_noise_m": 1e-3, "ee_rot_noise_rad": np.radians(5)},
+                                  seed=4, steps=40):
+        true12 = geo.invert_transform(H1) @ H2
+        o_raw = ob.decode(obs["observation"].astype(float))
+        o_s = ob.decode(inputs(obs)["observation"][:ob.OBS_SIZE].astype(float))
+        for o, errs in ((o_raw, raw_err), (o_s, smooth_err)):
+            errs.append(np.linalg.norm(o["ee2_in_ee1_pos"] - true12[:3, 3]))
+        # the goal point moves with the relative pose: raw frame -> filtered frame
+        H12 = ob.pose_from(o_s["ee2_in_ee1_pos"], o_s["ee2_in_ee1_rot"])
+        goal_e1 = ob.pose_from(o_raw["ee2_in_ee1_pos"], o_raw["ee2_in_ee1_rot"]) @ np.r_[
+            o_raw["goal_in_ee2"], 1.0]
+        np.testing.assert_allclose(H12 @ np.r_[o_s["goal_in_ee2"], 1.0], goal_e1, atol=1e-5)
+    raw_late, smooth_late = np.mean(raw_err[20:]), np.mean(smooth_err[20:])
+    assert raw_late > 1.0e-3                # two independent 1 mm / 5 deg detections
+    assert smooth_late < 0.35 * raw_late    # a mean of 20-40 samples: ~1/sqrt(30) of it
+    with pytest.raises(ValueError, match="smoothing"):
+        PolicyInputs(smoothing="kalman")
+
+
 def test_teacher_is_a_function_of_the_policy_inputs_and_succeeds(env):
     teacher = train.Teacher.for_env(env)
     data, outcomes = train.rollout(env, range(300, 303), teacher, None, 0.0, 0.0,
