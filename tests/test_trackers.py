@@ -409,3 +409,45 @@ def test_fused_feasibility_matches_general_projection():
         ref = feasible_mask_reference(cand, H_c_e, 5.4e-3, box, 0.5e-3, 0.0873)
         np.testing.assert_array_equal(fast, ref)
         assert 0.05 < fast.mean() < 0.95  # the test set straddles the boundary
+
+
+def test_rodrigues_series_and_closed_form_match_the_exponential():
+    """The series branch (all angles < 0.5 rad) and the closed form (larger angles, with
+    near-zero ones) both equal scipy's rotation-vector exponential."""
+    from trackers.poses import rodrigues
+
+    rng = np.random.default_rng(4)
+    for std in (1e-9, 0.03, 0.2, 1.5):
+        omega = rng.normal(0, std, (3, 2000))
+        E = np.stack(rodrigues(omega)).reshape(3, 3, -1).transpose(2, 0, 1)
+        np.testing.assert_allclose(E, Rotation.from_rotvec(omega.T).as_matrix(), atol=1e-14)
+
+
+def test_cpfrj_proposals_are_tested_in_the_needle_frame_exactly():
+    """The rejection sampler tests a proposal (t + R dt, R exp(omega)) without building it,
+    from the EE seen in the particle's needle frame; that equals feasible_mask of the built
+    pose."""
+    from regrasp_env import geometry as geo
+    from trackers.poses import grasp_axes, rodrigues, transform_axes
+    from trackers.rejection import (
+        ee_in_needle_frames,
+        feasible_in_needle_frame,
+        feasible_mask,
+    )
+
+    rng = np.random.default_rng(5)
+    box = geo.DEFAULT_BOX
+    for k in range(3):
+        H_c_e = geo.make_transform(Rotation.random(random_state=k).as_matrix(), [0.01, 0, 0.1])
+        F = transform_axes(H_c_e, grasp_axes(box.sample(rng, 5000), 5.4e-3))
+        dt = rng.normal(0, 0.5e-3, (3, 5000))
+        omega = rng.normal(0, 0.03, (3, 5000))
+        built = F.copy()
+        built[:, 3] += np.einsum("ijn,jn->in", F[:, :3], dt)            # t + R dt
+        rotate_body(built, omega)                                        # R exp(omega)
+        ref = feasible_mask(built, H_c_e, 5.4e-3, box, 0.5e-3, 0.0873)
+        b, y, x = ee_in_needle_frames(F, H_c_e)
+        fast = feasible_in_needle_frame(b - dt, y, x, 5.4e-3, box, 0.5e-3, 0.0873,
+                                        E=rodrigues(omega))
+        np.testing.assert_array_equal(fast, ref)
+        assert 0.05 < fast.mean() < 0.95

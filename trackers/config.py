@@ -196,18 +196,19 @@ class CPFrjConfig(PFConfig):
     """Pose-state PF whose motion-model outputs are rejection-sampled until feasible.
 
     Each step, the particles still infeasible redraw their motion noise, in up to ``max_rounds``
-    vectorised rounds (one proposal per particle in the first, ``copies_per_round`` i.i.d.
-    proposals per still-infeasible particle in the later ones, of which the first feasible is
-    kept: the same truncated distribution as one-at-a-time rejection, in fewer numpy calls);
-    those still infeasible keep the noise-free prediction (feasible). The
+    vectorised rounds (each still-infeasible particle draws about ``n_particles / pending``
+    i.i.d. proposals per round, at least ``copies_per_round``, of which the first feasible is
+    kept: the same truncated distribution as one-at-a-time rejection, in fewer numpy calls;
+    :data:`trackers.rejection.BATCH`); those still infeasible keep the noise-free prediction
+    (feasible). The
     initial particles are drawn from the PF initialisation distribution (mixed 50/50 with the same
     spread around the box-centre grasp) in up to ``init_rounds`` rounds.
     """
 
     method: ClassVar[str] = "cpfrj"
     max_rounds: int = _f(20, _INT1, "rejection rounds per step")
-    copies_per_round: int = _f(1, _INT1, "proposals per still-infeasible particle in each round "
-                                         "after the first (the first accepted is kept)")
+    copies_per_round: int = _f(1, _INT1, "minimum proposals per still-infeasible particle in "
+                                         "each round (the first accepted is kept)")
     init_rounds: int = _f(50, _INT1, "rejection rounds at (re-)initialisation")
 
 

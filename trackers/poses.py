@@ -24,6 +24,8 @@ takes about 0.8 ms for 2000 states, this one about 0.05 ms. The test suite pins 
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from regrasp_env.geometry import project_to_so3
@@ -140,32 +142,60 @@ def grasp_axes(states: np.ndarray, radius: float, out: np.ndarray | None = None)
 # --------------------------------------------------------------------------------------------
 # rotations
 # --------------------------------------------------------------------------------------------
+def _series(first: int) -> tuple[float, ...]:
+    """Coefficients of ``sum_k (-1)^k x^k / (2k + first)!`` for k = 0..5."""
+    return tuple((-1.0) ** k / math.factorial(2 * k + first) for k in range(6))
+
+
+_SINC_SERIES = _series(1)   # sin(th) / th         = sum (-1)^k th^2k / (2k + 1)!
+_COSC_SERIES = _series(2)   # (1 - cos th) / th^2  = sum (-1)^k th^2k / (2k + 2)!
+
+
+def _horner(x: np.ndarray, coeffs: tuple[float, ...]) -> np.ndarray:
+    out = np.full_like(x, coeffs[-1])
+    for c in coeffs[-2::-1]:
+        out *= x
+        out += c
+    return out
+
+
+def rodrigues(omega: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Entries of ``E = exp([omega_i]x)`` for every column of ``omega`` ``(3, N)``, row-major:
+    ``(e00, e01, e02, e10, e11, e12, e20, e21, e22)``, each ``(N,)``.
+
+    Rodrigues: ``E = I + a [w]x + b [w]x^2`` with ``a = sin th / th``, ``b = (1 - cos th)/th^2``
+    and ``[w]x^2 = w w^T - th^2 I``. When every angle is below 0.5 rad (motion noise) ``a`` and
+    ``b`` are their Taylor series in ``th^2`` to ``th^10``, exact to ~1e-13 there and
+    without transcendental functions; otherwise the closed forms (series near 0).
+    """
+    wx, wy, wz = omega
+    th2 = wx * wx + wy * wy + wz * wz
+    if th2.size and float(th2.max()) < 0.25:
+        a = _horner(th2, _SINC_SERIES)
+        b = _horner(th2, _COSC_SERIES)
+    else:
+        th = np.sqrt(th2)
+        small = th < 1e-6
+        safe = np.where(small, 1.0, th)
+        a = np.where(small, 1.0 - th2 / 6.0, np.sin(safe) / safe)
+        b = np.where(small, 0.5 - th2 / 24.0, (1.0 - np.cos(safe)) / (safe * safe))
+    c = 1.0 - b * th2
+    bxy, bxz, byz = b * wx * wy, b * wx * wz, b * wy * wz
+    awx, awy, awz = a * wx, a * wy, a * wz
+    return (c + b * wx * wx, bxy - awz, bxz + awy,
+            bxy + awz, c + b * wy * wy, byz - awx,
+            bxz - awy, byz + awx, c + b * wz * wz)
+
+
 def rotate_body(F: np.ndarray, omega: np.ndarray) -> np.ndarray:
     """Right-multiply every rotation by ``exp([omega_i]x)`` (in place on ``F``; returns ``F``).
 
     :param F: ``(3, 4, N)`` poses; only the rotation blocks ``F[:, :3]`` change.
     :param omega: ``(3, N)`` rotation vectors in the body (needle) frame (rad).
 
-    Rodrigues: ``E = I + a [w]x + b [w]x^2`` with ``a = sin th / th``, ``b = (1 - cos th)/th^2``
-    (series near 0), and ``[w]x^2 = w w^T - th^2 I``. The new column ``k`` is
-    ``sum_j r_j E[j, k]``.
+    The new column ``k`` is ``sum_j r_j E[j, k]`` (:func:`rodrigues`).
     """
-    wx, wy, wz = omega
-    th2 = wx * wx + wy * wy + wz * wz
-    th = np.sqrt(th2)
-    small = th < 1e-6
-    safe = np.where(small, 1.0, th)
-    a = np.where(small, 1.0 - th2 / 6.0, np.sin(safe) / safe)
-    b = np.where(small, 0.5 - th2 / 24.0, (1.0 - np.cos(safe)) / (safe * safe))
-    c = 1.0 - b * th2
-    e00 = c + b * wx * wx
-    e11 = c + b * wy * wy
-    e22 = c + b * wz * wz
-    bxy, bxz, byz = b * wx * wy, b * wx * wz, b * wy * wz
-    awx, awy, awz = a * wx, a * wy, a * wz
-    e01, e10 = bxy - awz, bxy + awz
-    e02, e20 = bxz + awy, bxz - awy
-    e12, e21 = byz - awx, byz + awx
+    e00, e01, e02, e10, e11, e12, e20, e21, e22 = rodrigues(omega)
     r1, r2, r3 = F[:, 0].copy(), F[:, 1].copy(), F[:, 2].copy()
     F[:, 0] = r1 * e00 + r2 * e10 + r3 * e20
     F[:, 1] = r1 * e01 + r2 * e11 + r3 * e21

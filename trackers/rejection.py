@@ -50,8 +50,84 @@ from trackers.config import CHFrjConfig, CPFrjConfig
 from trackers.constrained import gaussian_kernel_matrix, kernel_predict
 from trackers.feasibility import grasp_feasibility, project_states
 from trackers.filtering import FilterTracker, projected_state_std, weighted_state_mean
-from trackers.pf import PF, box_centre_grasp, perturb_poses, sample_poses_around
-from trackers.poses import axes_to_matrices, grasp_axes, transform_axes, weighted_mean_pose
+from trackers.pf import PF, box_centre_grasp, sample_poses_around
+from trackers.poses import (
+    axes_to_matrices,
+    grasp_axes,
+    rodrigues,
+    rotate_body,
+    transform_axes,
+    weighted_mean_pose,
+)
+
+BATCH = 1.0
+"""cPFrj proposes about ``BATCH * n_particles`` poses per rejection round: each still-infeasible
+particle draws ``ceil(BATCH n / pending)`` i.i.d. proposals (at least ``copies_per_round``, at
+most :data:`MAX_COPIES`) and keeps the first feasible one. The accepted proposal's law is the
+same for any number of copies; fewer, larger rounds cost less numpy overhead per proposal."""
+MAX_COPIES = 64
+
+
+def ee_in_needle_frames(F_c: np.ndarray, H_c_e: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The EE's position ``b`` and axes ``y``, ``x`` in each needle frame of ``F_c``:
+    ``R_c_n^T (p_e - t)``, ``R_c_n^T y_e``, ``R_c_n^T x_e``, each ``(3, N)``."""
+    R = F_c[:, :3]                                      # (3, 3, N): R_c_n
+    dp = H_c_e[:3, 3, None] - F_c[:, 3]                 # (3, N)
+    b = np.einsum("jin,jn->in", R, dp)
+    y = np.einsum("jin,j->in", R, H_c_e[:3, 1])
+    x = np.einsum("jin,j->in", R, H_c_e[:3, 0])
+    return b, y, x
+
+
+def feasible_in_needle_frame(b, y, x, radius: float, box: geo.GraspBox, pos_tol: float,
+                             rot_tol: float, E: tuple[np.ndarray, ...] | None = None
+                             ) -> np.ndarray:
+    """Feasibility ``(N,)`` from the EE's position ``b`` and axes ``y``, ``x`` in the needle
+    frame (``(3, N)`` arrays; :func:`feasible_mask` has the geometry).
+
+    With ``E`` (row-major entries of per-column rotations, :func:`trackers.poses.rodrigues`),
+    the needle frames are first rotated by ``E``: the EE is seen as ``E^T b``, ``E^T y``,
+    ``E^T x``. Evaluated in two stages: the position tests (cheap, and the ones most proposals
+    fail) on all columns, the orientation and angle tests on the survivors only.
+    """
+    if E is not None:
+        b, y = _apply_transposed(E, b), _apply_transposed(E, y)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        beta = -b[2] / y[2]
+        gx = b[0] + beta * y[0]
+        gy = b[1] + beta * y[1]
+        rho = np.hypot(gx, gy)
+        # phi = arccos(-y_z) in [phi_min, phi_max]  <=>  -y_z in [cos phi_max, cos phi_min]
+        stage1 = ((np.abs(rho - radius) <= pos_tol) & (beta >= box.d_min) & (beta <= box.d_max)
+                  & (beta > 0.0) & (np.abs(y[2]) >= 1e-9)
+                  & (-y[2] >= math.cos(box.phi_max)) & (-y[2] <= math.cos(box.phi_min)))
+        idx = np.flatnonzero(stage1)
+        ok = np.zeros(stage1.shape, dtype=bool)
+        if idx.size == 0:
+            return ok
+        gx, gy, rho = gx.take(idx), gy.take(idx), rho.take(idx)
+        y0, y1, y2 = y[0].take(idx), y[1].take(idx), y[2].take(idx)
+        xs = np.take(x, idx, axis=1)
+        if E is not None:
+            xs = _apply_transposed(tuple(e.take(idx) for e in E), xs)
+        tx, ty = -gy / rho, gx / rho                    # tangent at alpha (unit)
+        cx, cy, cz = -y2 * ty, y2 * tx, y0 * ty - y1 * tx   # y x t
+        cn = np.sqrt(cx * cx + cy * cy + cz * cz)
+        cos_rot = (xs[0] * cx + xs[1] * cy + xs[2] * cz) / cn
+        # alpha = atan2(gy, gx) and theta = atan2(-y1, -y0) in their windows of G: the angle to
+        # the window's centre at most its half-width (no arctan2 on every proposal)
+        ok[idx] = ((cn > 1e-9) & (cos_rot >= np.cos(rot_tol))
+                   & _in_window(gx, gy, rho, box.alpha_min, box.alpha_max)
+                   & _in_window(-y0, -y1, np.hypot(y0, y1), box.theta_min, box.theta_max))
+    return ok
+
+
+def _in_window(c: np.ndarray, s: np.ndarray, norm: np.ndarray, lo: float,
+               hi: float) -> np.ndarray:
+    """Whether the angle of the vectors ``(c, s)`` (of length ``norm``) lies in ``[lo, hi]``
+    (mod 2 pi): its cosine to the window's centre is at least the cosine of the half-width."""
+    centre, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
+    return c * math.cos(centre) + s * math.sin(centre) >= norm * math.cos(min(half, math.pi))
 
 
 def feasible_mask(F_c: np.ndarray, H_c_e: np.ndarray, radius: float, box: geo.GraspBox,
@@ -66,32 +142,15 @@ def feasible_mask(F_c: np.ndarray, H_c_e: np.ndarray, radius: float, box: geo.Gr
     ``| |g_xy| - r |`` (position) and the angle between ``x`` and ``normalize(y x t(alpha))``
     (rotation); the projection's ``(alpha, d, theta, phi)`` must lie in G.
     """
-    R = F_c[:, :3]                                      # (3, 3, N): R_c_n
-    dp = H_c_e[:3, 3, None] - F_c[:, 3]                 # (3, N)
-    # EE position and axes in the needle frame: R_c_n^T (.)
-    b = np.einsum("jin,jn->in", R, dp)
-    y = np.einsum("jin,j->in", R, H_c_e[:3, 1])
-    x = np.einsum("jin,j->in", R, H_c_e[:3, 0])
-    with np.errstate(divide="ignore", invalid="ignore"):
-        beta = -b[2] / y[2]
-        gx = b[0] + beta * y[0]
-        gy = b[1] + beta * y[1]
-        rho = np.hypot(gx, gy)
-        pos_err = np.abs(rho - radius)
-        tx, ty = -gy / rho, gx / rho                    # tangent at alpha (unit)
-        cx, cy, cz = -y[2] * ty, y[2] * tx, y[0] * ty - y[1] * tx   # y x t
-        cn = np.sqrt(cx * cx + cy * cy + cz * cz)
-        cos_rot = (x[0] * cx + x[1] * cy + x[2] * cz) / cn
-        alpha = geo.wrap_to_window(np.arctan2(gy, gx), box.alpha_center)
-        theta = geo.wrap_to_window(np.arctan2(-y[1], -y[0]), box.theta_center)
-        phi = np.arccos(np.clip(-y[2], -1.0, 1.0))
-        ok = ((np.abs(y[2]) >= 1e-9) & (beta > 0.0) & (cn > 1e-9)
-              & (alpha >= box.alpha_min) & (alpha <= box.alpha_max)
-              & (beta >= box.d_min) & (beta <= box.d_max)
-              & (theta >= box.theta_min) & (theta <= box.theta_max)
-              & (phi >= box.phi_min) & (phi <= box.phi_max)
-              & (pos_err <= pos_tol) & (cos_rot >= np.cos(rot_tol)))
-    return ok
+    return feasible_in_needle_frame(*ee_in_needle_frames(F_c, H_c_e), radius, box, pos_tol,
+                                    rot_tol)
+
+
+def _apply_transposed(E: tuple[np.ndarray, ...], v) -> tuple[np.ndarray, ...]:
+    """``E^T v`` per column for the row-major entries ``E`` of :func:`rodrigues`."""
+    return (E[0] * v[0] + E[3] * v[1] + E[6] * v[2],
+            E[1] * v[0] + E[4] * v[1] + E[7] * v[2],
+            E[2] * v[0] + E[5] * v[1] + E[8] * v[2])
 
 
 def feasible_mask_reference(F_c: np.ndarray, H_c_e: np.ndarray, radius: float,
@@ -166,27 +225,54 @@ class CPFrj(PF):
         return projected_state_std(F_e, w, self.box)
 
     def _predict(self, m: Measurement, info: dict[str, Any]) -> None:
+        """Noise-free motion, then motion noise redrawn until feasible.
+
+        A proposal is ``t' = t + R dt``, ``R' = R exp([omega]x)`` with ``dt ~ N(0, pos_std^2 I)``
+        in the needle frame (the same law as in the camera frame: the Gaussian is isotropic)
+        and ``omega ~ N(0, rot_std^2 I)`` in the body frame, as :func:`trackers.pf.perturb_poses`.
+        It is tested without being built: the EE seen from the proposed needle frame is
+        ``E^T (b - dt)``, ``E^T y``, ``E^T x`` (``E = exp([omega]x)``, ``b, y, x`` the EE in the
+        particle's needle frame, computed once per frame), and only accepted proposals are
+        composed into poses.
+        """
         cfg = self.config
+        rng = self._rng
         motion = m.H_c_e @ geo.invert_transform(self._prev_H_c_e)
         F = transform_axes(motion, self._F, out=self._F)  # noise-free: stays feasible
-        pending = np.arange(F.shape[-1])
+        b0, y0, x0 = (np.ascontiguousarray(v) for v in ee_in_needle_frames(F, m.H_c_e))
+        n = F.shape[-1]
+        pending = np.arange(n)
         proposals = rounds = 0
+        tol = (self.radius, self.box, cfg.feasible_pos_tol, cfg.feasible_rot_tol)
+        dt_acc = np.zeros((3, n))                        # accepted noise (0: noise-free)
+        omega_acc = np.zeros((3, n))
         while pending.size and rounds < cfg.max_rounds:
-            # later rounds: more i.i.d. proposals per straggler, keeping each round's batch
-            # near n / 2 (fewer rounds of numpy overhead for the same distribution)
-            copies = 1 if rounds == 0 else max(cfg.copies_per_round,
-                                               min(16, F.shape[-1] // (2 * pending.size)))
+            copies = max(cfg.copies_per_round,
+                         min(MAX_COPIES, -(-int(BATCH * n) // pending.size)))
             src = np.tile(pending, copies)               # copy c of particle j at c * P + j
-            cand = perturb_poses(F[:, :, src], cfg.motion_pos_std, cfg.motion_rot_std,
-                                 self._rng)
-            ok = self._feasible(cand, m.H_c_e).reshape(copies, pending.size)
-            proposals += src.size
+            k = src.size
+            dt = (rng.normal(0.0, cfg.motion_pos_std, size=(3, k)) if cfg.motion_pos_std > 0
+                  else np.zeros((3, k)))
+            omega = (rng.normal(0.0, cfg.motion_rot_std, size=(3, k)) if cfg.motion_rot_std > 0
+                     else np.zeros((3, k)))
+            b = np.take(b0, src, axis=1)
+            b -= dt
+            ok = feasible_in_needle_frame(b, np.take(y0, src, axis=1), np.take(x0, src, axis=1),
+                                          *tol, E=rodrigues(omega))
+            ok = ok.reshape(copies, pending.size)
+            proposals += k
             rounds += 1
             hit = ok.any(axis=0)
-            first = np.argmax(ok, axis=0)                # first accepted copy per particle
-            cols = first[hit] * pending.size + np.flatnonzero(hit)
-            F[:, :, pending[hit]] = cand[:, :, cols]
-            pending = pending[~hit]
+            if hit.any():
+                first = np.argmax(ok, axis=0)            # first accepted copy per particle
+                cols = first[hit] * pending.size + np.flatnonzero(hit)
+                idx = pending[hit]
+                dt_acc[:, idx] = np.take(dt, cols, axis=1)
+                omega_acc[:, idx] = np.take(omega, cols, axis=1)
+                pending = pending[~hit]
+        # compose the accepted proposals into the poses, all at once: t + R dt, R exp(omega)
+        F[:, 3] += F[:, 0] * dt_acc[0] + F[:, 1] * dt_acc[1] + F[:, 2] * dt_acc[2]
+        rotate_body(F, omega_acc)
         info["proposals"] = proposals
         info["rejection_rounds"] = rounds
         info["kept_previous"] = int(pending.size)

@@ -18,5 +18,5 @@ motion_rot_std: 0.03        # per-step rotation noise (rad)
 init_pos_std: 0.003         # proposal spread (m) at (re-)initialisation
 init_rot_std: 0.3           # proposal spread (rad) at (re-)initialisation
 max_rounds: 20              # rejection rounds per step; still infeasible -> noise-free prediction
-copies_per_round: 1         # proposals per still-infeasible particle in rounds after the first
+copies_per_round: 1         # minimum proposals per still-infeasible particle in each round
 init_rounds: 50             # rejection rounds (of n_particles proposals) at initialisation
