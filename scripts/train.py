@@ -26,6 +26,11 @@ fixed seeds ``eval_seed + i`` (a row of ``log.csv``):
    time-out (:class:`FailureAsTimeout`), otherwise a failure that ends the episode early would
    be worth more than the -1s on the way to a success.
 
+Conditions: ``tracker`` and ``env_kwargs`` make one environment; ``variants`` (a list of
+``{tracker, env_kwargs}`` mappings over those) makes every episode run in one of several, drawn
+from its seed (:class:`EnvVariants`): ``configs/train/td3_her_noisy.yaml`` trains the committed
+noise-robust policy this way over the trackers and noise levels of the paper's Table I.
+
 Outputs in ``--out`` (default ``runs/td3_her_<tracker>_seed<seed>``): ``model.zip`` (the best
 evaluation, ties to the later; an SB3 zip without replay buffer and optimiser moments),
 ``last_model.zip``, ``config.yaml`` (the exact resolved config), ``meta.json`` (command, seed,
@@ -77,6 +82,7 @@ DEFAULTS: dict[str, Any] = {
     "seed": 0,                    # seeds SB3/torch/numpy and the training environment
     "max_episode_steps": 150,
     "env_kwargs": {},             # extra gym.make kwargs (noise levels, ...)
+    "variants": [],               # per-episode [{tracker, env_kwargs}, ...] (EnvVariants)
     "demo_episodes": 2000,
     "demo_seed": 100000,
     "demo_noise": 0.3,
@@ -208,6 +214,15 @@ def validate_config(cfg: dict[str, Any]) -> dict[str, Any]:
             bad(key, "must be true or false")
     if cfg["tracker"] is not None and not isinstance(cfg["tracker"], (str, dict)):
         bad("tracker", "must be a tracker name, a config path or a mapping")
+    variants = cfg["variants"]
+    if not isinstance(variants, list):
+        bad("variants", "must be a list of mappings with keys tracker and/or env_kwargs")
+    for i, v in enumerate(variants):
+        if not isinstance(v, dict) or set(v) - {"tracker", "env_kwargs"}:
+            raise ValueError(f"training option variants[{i}]={v!r}: must be a mapping with keys "
+                             "tracker and/or env_kwargs")
+        if not isinstance(v.get("env_kwargs", {}), dict):
+            raise ValueError(f"training option variants[{i}].env_kwargs must be a mapping")
     if cfg["demo_episodes"] == 0 and cfg["total_timesteps"] == 0:
         raise ValueError("nothing to train: demo_episodes and total_timesteps are both 0")
     return cfg
@@ -248,12 +263,86 @@ class FailureAsTimeout(gym.Wrapper):
         return obs, reward, terminated, truncated, info
 
 
-def make_raw_env(cfg: dict[str, Any], env_id: str) -> gym.Env:
-    tracker = cfg["tracker"]
+class EnvVariants(gym.Env):
+    """One environment made of several variants of it (trackers, noise levels): each episode
+    runs in one variant, drawn from the reset seed (so a seeded episode is reproducible and the
+    same seed always gives the same variant); an unseeded reset draws a seed from the mixture's
+    own generator, which every seeded reset re-seeds (as gymnasium's ``np_random``). Variants
+    are created on first use.
+
+    Spaces, the reward function and the constants a policy reads (``needle_radius``,
+    ``wire_radius``, ``box``) are the first variant's; all variants must share the spaces.
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, makers: list) -> None:
+        if not makers:
+            raise ValueError("EnvVariants needs at least one variant")
+        self._makers = list(makers)
+        self._envs: list[gym.Env | None] = [None] * len(makers)
+        first = self._get(0)
+        self.observation_space = first.observation_space
+        self.action_space = first.action_space
+        u = first.unwrapped
+        self.needle_radius, self.wire_radius, self.box = u.needle_radius, u.wire_radius, u.box
+        self._rng: np.random.Generator | None = None
+        self.current = 0
+
+    def _get(self, i: int) -> gym.Env:
+        if self._envs[i] is None:
+            env = self._makers[i]()
+            if i and (env.observation_space != self._envs[0].observation_space
+                      or env.action_space != self._envs[0].action_space):
+                raise ValueError(f"variant {i} has other spaces than variant 0")
+            self._envs[i] = env
+        return self._envs[i]
+
+    def variant_of(self, seed: int) -> int:
+        return int(np.random.default_rng([int(seed), 7919]).integers(len(self._makers)))
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        if seed is None:
+            if self._rng is None:
+                self._rng = np.random.default_rng()
+            seed = int(self._rng.integers(2**31 - 1))
+        else:
+            self._rng = np.random.default_rng(int(seed))
+        self.current = self.variant_of(seed)
+        obs, info = self._get(self.current).reset(seed=int(seed), options=options)
+        info["variant"] = self.current
+        return obs, info
+
+    def step(self, action):
+        return self._get(self.current).step(action)
+
+    def compute_reward(self, achieved_goal, desired_goal, info):
+        return self._get(0).unwrapped.compute_reward(achieved_goal, desired_goal, info)
+
+    def close(self) -> None:
+        for env in self._envs:
+            if env is not None:
+                env.close()
+
+
+def _make_one(env_id: str, tracker, max_steps: int, env_kwargs: dict[str, Any]) -> gym.Env:
     if isinstance(tracker, str) and tracker.lower() == "none":
         tracker = None
-    return gym.make(env_id, tracker=tracker, max_episode_steps=cfg["max_episode_steps"],
-                    **cfg["env_kwargs"])
+    return gym.make(env_id, tracker=tracker, max_episode_steps=max_steps, **env_kwargs)
+
+
+def make_raw_env(cfg: dict[str, Any], env_id: str) -> gym.Env:
+    """The environment of ``cfg``: one ``gym.make``, or :class:`EnvVariants` over
+    ``cfg["variants"]`` (each a ``tracker`` and ``env_kwargs`` over the base config's)."""
+    if not cfg["variants"]:
+        return _make_one(env_id, cfg["tracker"], cfg["max_episode_steps"], cfg["env_kwargs"])
+    makers = []
+    for v in cfg["variants"]:
+        tracker = v.get("tracker", cfg["tracker"])
+        kwargs = {**cfg["env_kwargs"], **(v.get("env_kwargs") or {})}
+        makers.append(lambda t=tracker, k=kwargs: _make_one(env_id, t, cfg["max_episode_steps"],
+                                                            k))
+    return EnvVariants(makers)
 
 
 def make_train_env(cfg: dict[str, Any], env_id: str) -> gym.Env:

@@ -278,6 +278,48 @@ def test_config_defaults_overrides_and_errors(tmp_path):
     assert train.main(["--set", "batch_size=0", "--out", str(tmp_path / "x")]) == 2
 
 
+def test_variants_config_is_validated():
+    cfg = train.load_config(ROOT / "configs" / "train" / "td3_her_noisy.yaml", "NeedleRegrasp-v0")
+    train.validate_config(cfg)
+    assert len(cfg["variants"]) == 21
+    assert {v["tracker"] for v in cfg["variants"]} == {"oracle", "cpfrp", "pf"}
+    with pytest.raises(ValueError, match="variants"):
+        train.validate_config(train.apply_overrides(cfg, ["variants=3"]))
+    with pytest.raises(ValueError, match=r"variants\[0\]"):
+        train.validate_config(train.apply_overrides(cfg, ["variants=[{noise: 1}]"]))
+
+
+def test_env_variants_pick_the_variant_from_the_seed():
+    """Each seeded episode runs in the variant its seed selects, exactly as that variant made
+    on its own would run it; every variant gets episodes; unseeded resets stay reproducible."""
+    kwargs = [{}, {"ee_pos_noise_m": 2e-3, "ee_rot_noise_rad": 0.17}]
+    cfg = {**train.DEFAULTS, "tracker": "oracle", "max_episode_steps": 20,
+           "variants": [{"env_kwargs": k} for k in kwargs]}
+    mix = train.make_raw_env(cfg, "NeedleRegrasp-v0")
+    alone = [gym.make("NeedleRegrasp-v0", tracker="oracle", max_episode_steps=20, **k)
+             for k in kwargs]
+    picks = [mix.variant_of(s) for s in range(200)]
+    assert 60 < sum(picks) < 140, "both variants are drawn"
+    for seed in (0, 1, 2, 3, 4, 5):
+        obs, info = mix.reset(seed=seed)
+        ref, _ = alone[info["variant"]].reset(seed=seed)
+        assert info["variant"] == mix.variant_of(seed)
+        np.testing.assert_array_equal(obs["observation"], ref["observation"])
+        a = np.zeros(14, dtype=np.float32)
+        a[6] = -1.0
+        np.testing.assert_array_equal(mix.step(a)[0]["observation"],
+                                      alone[info["variant"]].step(a)[0]["observation"])
+    mix2 = train.make_raw_env(cfg, "NeedleRegrasp-v0")
+    for m in (mix, mix2):
+        m.reset(seed=9)
+    for _ in range(3):
+        np.testing.assert_array_equal(mix.reset()[0]["observation"],
+                                      mix2.reset()[0]["observation"])
+    assert mix.needle_radius == alone[0].unwrapped.needle_radius
+    for e in (mix, mix2, *alone):
+        e.close()
+
+
 # --------------------------------------------------------------------- tiny training run
 TINY = ["demo_episodes=3", "bc_epochs=2", "dagger_rounds=1", "dagger_episodes=1",
         "dagger_epochs=1", "net_arch=[16, 16]", "buffer_size=4000", "batch_size=32",

@@ -1,0 +1,32 @@
+# The committed noise-robust learned policy (policies/checkpoints/td3_her_noisy): the same
+# pipeline as td3_her.yaml, but every episode (demonstrations, DAgger, TD3, evaluations) runs in
+# one of the variants below, drawn from its seed: the trackers of the paper's Table I with the
+# three end-effector noise levels and three keypoint noise levels, plus the oracle with
+# end-effector noise. Each variant sets a tracker and env_kwargs over the ones here.
+#   python scripts/train.py --config configs/train/td3_her_noisy.yaml --out policies/checkpoints/td3_her_noisy
+default:
+  tracker: cpfrp
+  variants:
+    - {tracker: oracle, env_kwargs: {ee_pos_noise_m: 0.0, ee_rot_noise_rad: 0.0}}
+    - {tracker: oracle, env_kwargs: {ee_pos_noise_m: 0.001, ee_rot_noise_rad: 0.0872665}}
+    - {tracker: oracle, env_kwargs: {ee_pos_noise_m: 0.002, ee_rot_noise_rad: 0.1745329}}
+    - {tracker: cpfrp, env_kwargs: {keypoint_noise_px: 1.0}}
+    - {tracker: cpfrp, env_kwargs: {keypoint_noise_px: 3.0}}
+    - {tracker: cpfrp, env_kwargs: {keypoint_noise_px: 5.0}}
+    - {tracker: cpfrp, env_kwargs: {keypoint_noise_px: 1.0, ee_pos_noise_m: 0.001, ee_rot_noise_rad: 0.0872665}}
+    - {tracker: cpfrp, env_kwargs: {keypoint_noise_px: 3.0, ee_pos_noise_m: 0.001, ee_rot_noise_rad: 0.0872665}}
+    - {tracker: cpfrp, env_kwargs: {keypoint_noise_px: 5.0, ee_pos_noise_m: 0.001, ee_rot_noise_rad: 0.0872665}}
+    - {tracker: cpfrp, env_kwargs: {keypoint_noise_px: 1.0, ee_pos_noise_m: 0.002, ee_rot_noise_rad: 0.1745329}}
+    - {tracker: cpfrp, env_kwargs: {keypoint_noise_px: 3.0, ee_pos_noise_m: 0.002, ee_rot_noise_rad: 0.1745329}}
+    - {tracker: cpfrp, env_kwargs: {keypoint_noise_px: 5.0, ee_pos_noise_m: 0.002, ee_rot_noise_rad: 0.1745329}}
+    - {tracker: pf, env_kwargs: {keypoint_noise_px: 1.0}}
+    - {tracker: pf, env_kwargs: {keypoint_noise_px: 3.0}}
+    - {tracker: pf, env_kwargs: {keypoint_noise_px: 5.0}}
+    - {tracker: pf, env_kwargs: {keypoint_noise_px: 1.0, ee_pos_noise_m: 0.001, ee_rot_noise_rad: 0.0872665}}
+    - {tracker: pf, env_kwargs: {keypoint_noise_px: 3.0, ee_pos_noise_m: 0.001, ee_rot_noise_rad: 0.0872665}}
+    - {tracker: pf, env_kwargs: {keypoint_noise_px: 5.0, ee_pos_noise_m: 0.001, ee_rot_noise_rad: 0.0872665}}
+    - {tracker: pf, env_kwargs: {keypoint_noise_px: 1.0, ee_pos_noise_m: 0.002, ee_rot_noise_rad: 0.1745329}}
+    - {tracker: pf, env_kwargs: {keypoint_noise_px: 3.0, ee_pos_noise_m: 0.002, ee_rot_noise_rad: 0.1745329}}
+    - {tracker: pf, env_kwargs: {keypoint_noise_px: 5.0, ee_pos_noise_m: 0.002, ee_rot_noise_rad: 0.1745329}}
+
+NeedleRegrasp-v0: {}
