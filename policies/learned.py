@@ -70,7 +70,12 @@ from regrasp_env import geometry as geo
 from regrasp_env import observation as ob
 
 CHECKPOINT_DIR = pathlib.Path(__file__).resolve().parent / "checkpoints"
-DEFAULT_CHECKPOINT = CHECKPOINT_DIR / "td3_her_oracle" / "model.zip"
+DEFAULT_CHECKPOINT = CHECKPOINT_DIR / "td3_her_noisy" / "model.zip"
+"""The committed policy, trained over the trackers and noise levels of the paper's Table I
+(``configs/train/td3_her_noisy.yaml``)."""
+ORACLE_CHECKPOINT = CHECKPOINT_DIR / "td3_her_oracle" / "model.zip"
+"""The policy trained with the oracle tracker and no noise (``configs/train/td3_her.yaml``):
+200/200 there, but it fails under noise."""
 
 HISTORY_SIZE = 2
 PLAN_SIZE = 5

@@ -17,6 +17,7 @@ from policies import load_policy
 from policies.learned import (
     AUGMENTED_SIZE,
     DEFAULT_CHECKPOINT,
+    ORACLE_CHECKPOINT,
     LearnedObservation,
     LearnedPolicy,
     PolicyInputs,
@@ -50,10 +51,11 @@ def _episode_actions(env, policy, seed, steps=30):
 
 
 # ------------------------------------------------------------------ committed checkpoint
-def test_committed_checkpoint_and_its_records_exist():
-    run = DEFAULT_CHECKPOINT.parent
-    assert DEFAULT_CHECKPOINT.is_file()
-    assert DEFAULT_CHECKPOINT.stat().st_size < 5e6, "the committed checkpoint must stay small"
+@pytest.mark.parametrize("checkpoint", [DEFAULT_CHECKPOINT, ORACLE_CHECKPOINT])
+def test_committed_checkpoint_and_its_records_exist(checkpoint):
+    run = checkpoint.parent
+    assert checkpoint.is_file()
+    assert checkpoint.stat().st_size < 5e6, "the committed checkpoint must stay small"
     meta = json.loads((run / "meta.json").read_text())
     for key in ("command", "seed", "config", "versions", "evaluations", "wall_seconds"):
         assert key in meta
@@ -76,8 +78,9 @@ def test_committed_checkpoint_acts_finite_in_range(env):
     np.testing.assert_array_equal(acts, again)
 
 
-def test_committed_checkpoint_succeeds_on_a_few_episodes(env):
-    policy = load_policy(str(DEFAULT_CHECKPOINT), env)
+@pytest.mark.parametrize("checkpoint", [DEFAULT_CHECKPOINT, ORACLE_CHECKPOINT])
+def test_committed_checkpoint_succeeds_on_a_few_episodes(env, checkpoint):
+    policy = load_policy(str(checkpoint), env)
     wins = 0
     for seed in range(2000, 2004):
         obs, _ = env.reset(seed=seed)

@@ -1,8 +1,8 @@
 # The paper's Table I grid: trackers x end-effector noise x keypoint noise x trials.
 # Edit a copy and pass it with: python scripts/evaluate.py --grid my_grid.yaml --out runs/mine
 name: paper
-policy: scripted           # scripted, learned, or a checkpoint path (the committed learned
-                           # checkpoint was trained without noise and fails under it)
+policy: learned            # learned (policies/checkpoints/td3_her_noisy), scripted, or a
+                           # checkpoint path
 trackers: [pf, cpfrp]      # names, or paths to configs in configs/trackers/
 ee_noise:                  # (sigma_ep [mm], sigma_eo [deg])
   - [0, 0]

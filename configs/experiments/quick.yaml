@@ -1,6 +1,6 @@
 # A small grid that exercises every part of the evaluation in well under a minute.
 name: quick
-policy: scripted
+policy: learned
 trackers: [pf, cpfrp]
 ee_noise:
   - [0, 0]
