@@ -47,6 +47,13 @@ identically in training (:class:`LearnedObservation`, a gym wrapper) and in
    flags                         2  achieved and desired handover flags
    =========================  ====  ==========================================================
 
+3. **Smoothing** of two inputs (policy-side memory, from the observation only; the trackers
+   still get the raw detections): the relative pose of the arms is replaced by a kinematic filter
+   of the detections (:class:`policies.base.ArmsRelativeFilter`; ``smoothing="kinematic"``), and
+   the tracker's estimate of the needle in PSM1's frame by its exponential moving average
+   (:data:`ESTIMATE_SMOOTHING` = 0.3 on the newest), with the goal entries that depend on them.
+   Both are identities for exact inputs (no noise, the oracle).
+
 :class:`LearnedPolicy` loads a checkpoint (the SB3 ``.zip`` written by ``scripts/train.py``, or
 its run directory) and acts deterministically; ``policies.load_policy("learned", env)`` loads the
 committed one, :data:`DEFAULT_CHECKPOINT`.
@@ -82,6 +89,10 @@ PLAN_SIZE = 5
 AUGMENTED_SIZE = ob.OBS_SIZE + HISTORY_SIZE + PLAN_SIZE
 """Length of the policy's observation vector (the environment's plus :class:`PolicyInputs`)."""
 
+ESTIMATE_SMOOTHING = 0.3
+"""Weight of the newest tracker estimate in the policy's moving average of it
+(:meth:`PolicyInputs._smoothed_estimate`; 1 = no smoothing)."""
+
 POS_SCALE = 100.0
 """Positions enter the network in cm."""
 FINE_SCALE = 500.0
@@ -100,23 +111,30 @@ class PolicyInputs:
 
     def __init__(self, needle_radius: float = geo.DEFAULT_NEEDLE_RADIUS,
                  wire_radius: float = 0.2e-3, box: geo.GraspBox | None = None,
-                 smoothing: str = "kinematic") -> None:
+                 smoothing: str = "kinematic",
+                 estimate_smoothing: float = ESTIMATE_SMOOTHING) -> None:
         from policies.scripted import ScriptedPlanner
 
         self.planner = ScriptedPlanner(needle_radius, wire_radius, box)
         self.smoothing = check_smoothing(smoothing)
+        a = estimate_smoothing
+        if isinstance(a, bool) or not isinstance(a, (int, float)) or not 0.0 < a <= 1.0:
+            raise ValueError(f"estimate_smoothing must be in (0, 1], got {a!r}")
+        self.estimate_smoothing = float(a)
         self._filter = ArmsRelativeFilter()
         self.reset()
 
     @classmethod
-    def for_env(cls, env: gym.Env | None, smoothing: str = "kinematic") -> PolicyInputs:
+    def for_env(cls, env: gym.Env | None, **kwargs: Any) -> PolicyInputs:
         if env is None:
-            return cls(smoothing=smoothing)
+            return cls(**kwargs)
         u = env.unwrapped
-        return cls(u.needle_radius, u.wire_radius, u.box, smoothing=smoothing)
+        return cls(u.needle_radius, u.wire_radius, u.box, **kwargs)
 
     def reset(self) -> None:
         self._filter.reset()
+        self._est_pos: np.ndarray | None = None
+        self._est_rot = np.zeros((3, 3))
         self._prev: np.ndarray | None = None
         self._plan: np.ndarray = np.zeros(PLAN_SIZE, dtype=np.float32)
         self._steps = 0
@@ -130,6 +148,9 @@ class PolicyInputs:
         if raw.shape != (ob.OBS_SIZE,):
             raise ValueError(f"observation vector must have {ob.OBS_SIZE} entries, "
                              f"got shape {raw.shape}")
+        out = dict(observation)
+        if self.estimate_smoothing < 1.0:
+            raw, out["desired_goal"] = self._smoothed_estimate(raw, out["desired_goal"])
         o = ob.decode(raw.astype(float))
         jaws = np.array([o["jaw1"][0], o["jaw2"][0]], dtype=np.float32)
         prev = jaws if self._prev is None else self._prev
@@ -137,11 +158,47 @@ class PolicyInputs:
         if not self.planned:
             self._try_plan(o)
         self._steps += 1
-        out = dict(observation)
         if self.smoothing == "kinematic":
             raw, out["achieved_goal"] = self._smoothed(raw, o, observation["achieved_goal"])
         out["observation"] = np.concatenate([raw, prev, self._plan]).astype(np.float32)
         return out
+
+    def _smoothed_estimate(self, raw: np.ndarray, desired: np.ndarray):
+        """The observation vector and desired goal with the tracker's estimate of the needle in
+        PSM1's frame replaced by its exponential moving average (weight
+        ``estimate_smoothing`` on the newest; rotations by the chordal mean): the needle pose
+        in PSM1's jaws is constant between slips, while a tracked estimate jitters from frame to
+        frame with the end-effector noise. Also updates the goal point and tangent that depend
+        on it. Invalid estimates pass unchanged; a constant estimate (the oracle's) is returned
+        as it is."""
+        o = ob.decode(raw.astype(float))
+        if o["est_valid"][0] <= 0.5:
+            return raw, desired
+        H = ob.pose_from(o["est_pos"], o["est_rot"])
+        a = self.estimate_smoothing
+        if self._est_pos is None:
+            self._est_pos, self._est_rot = H[:3, 3].copy(), H[:3, :3].copy()
+        else:
+            self._est_pos += a * (H[:3, 3] - self._est_pos)
+            self._est_rot += a * (H[:3, :3] - self._est_rot)
+        S = geo.make_transform(geo.project_to_so3(self._est_rot), self._est_pos)
+        L = ob.LAYOUT
+        vec = raw.astype(float)
+        vec[L["est_pos"]], vec[L["est_rot"]] = S[:3, 3], ob.rot6(S)
+        # goal point and tangent, in PSM1's frame (desired goal) and in PSM2's (observation)
+        c, s_ = o["goal_cos_sin"]
+        alpha = math.atan2(s_, c)
+        goal_e1 = S[:3, :3] @ geo.needle_points(alpha, self.planner.needle_radius) + S[:3, 3]
+        tangent_e1 = S[:3, :3] @ geo.needle_tangents(alpha)
+        H21 = geo.invert_transform(ob.pose_from(o["ee2_in_ee1_pos"], o["ee2_in_ee1_rot"]))
+        vec[L["goal_in_ee2"]] = H21[:3, :3] @ goal_e1 + H21[:3, 3]
+        vec[L["tangent_in_ee2"]] = H21[:3, :3] @ tangent_e1
+        dg = np.array(desired, dtype=float)
+        dg[:3] = goal_e1
+        lo, hi = ob.bounds()
+        glo, ghi = ob.goal_bounds()
+        return (np.clip(vec, lo, hi).astype(np.float32),
+                np.clip(dg, glo, ghi).astype(np.float32))
 
     def _smoothed(self, raw: np.ndarray, o: dict[str, np.ndarray], achieved: np.ndarray):
         """The observation vector and achieved goal with the arms' relative pose replaced by the

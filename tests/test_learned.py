@@ -246,6 +246,53 @@ def test_smoothed_relative_pose_converges_to_the_truth_under_ee_noise():
         PolicyInputs(smoothing="kalman")
 
 
+def test_estimate_smoothing_is_an_exponential_moving_average():
+    """Position: the EMA of the tracker's estimates (an analytic recursion); a constant estimate
+    (the oracle's) and an invalid one (no tracker) pass unchanged; the goal follows the
+    smoothed estimate; bad weights are refused."""
+    from regrasp_env import geometry as geo
+
+    e = gym.make("NeedleRegrasp-v0", tracker="cpfrp", keypoint_noise_px=3,
+                 ee_pos_noise_m=2e-3, ee_rot_noise_rad=0.17)
+    inputs = PolicyInputs(estimate_smoothing=0.3, smoothing="none")
+    obs, _ = e.reset(seed=2)
+    a = np.zeros(14, dtype=np.float32)
+    a[6], a[13] = -1.0, 1.0
+    ema = None
+    raw_jit, smooth_jit, prev = [], [], None
+    for _ in range(25):
+        o = ob.decode(obs["observation"].astype(float))
+        ema = o["est_pos"] if ema is None else ema + 0.3 * (o["est_pos"] - ema)
+        out = inputs(obs)
+        s_ = ob.decode(out["observation"][:ob.OBS_SIZE].astype(float))
+        np.testing.assert_allclose(s_["est_pos"], ema, atol=1e-6)
+        # the desired goal is the goal point on the smoothed needle
+        H = ob.pose_from(s_["est_pos"], s_["est_rot"])
+        c, sn = o["goal_cos_sin"]
+        g = H[:3, :3] @ geo.needle_points(np.arctan2(sn, c), 5.4e-3) + H[:3, 3]
+        np.testing.assert_allclose(out["desired_goal"][:3], g, atol=1e-6)
+        if prev is not None:
+            raw_jit.append(np.linalg.norm(o["est_pos"] - prev[0]))
+            smooth_jit.append(np.linalg.norm(s_["est_pos"] - prev[1]))
+        prev = (o["est_pos"], s_["est_pos"])
+        obs, *_ = e.step(a)
+    assert np.median(smooth_jit) < 0.6 * np.median(raw_jit)
+    e.close()
+    for tracker in ("oracle", None):
+        e = gym.make("NeedleRegrasp-v0", tracker=tracker)
+        smooth, plain = PolicyInputs(), PolicyInputs(estimate_smoothing=1.0)
+        obs, _ = e.reset(seed=4)
+        for _ in range(5):
+            x, y = smooth(obs), plain(obs)
+            np.testing.assert_allclose(x["observation"], y["observation"], atol=2e-6)
+            np.testing.assert_allclose(x["desired_goal"], y["desired_goal"], atol=2e-6)
+            obs, *_ = e.step(a)
+        e.close()
+    for bad in (0.0, 1.5, True):
+        with pytest.raises(ValueError, match="estimate_smoothing"):
+            PolicyInputs(estimate_smoothing=bad)
+
+
 def test_teacher_is_a_function_of_the_policy_inputs_and_succeeds(env):
     teacher = train.Teacher.for_env(env)
     data, outcomes = train.rollout(env, range(300, 303), teacher, None, 0.0, 0.0,
