@@ -135,7 +135,7 @@ def feasible_mask(F_c: np.ndarray, H_c_e: np.ndarray, radius: float, box: geo.Gr
     """Feasibility ``(N,)`` of camera-frame needle poses ``F_c`` held by an EE at ``H_c_e``.
 
     The same test as :func:`trackers.feasibility.grasp_feasibility`, fused into elementwise
-    operations (it runs on every proposal of cPFrj's initialisation and cHFrj's collection;
+    operations (it runs on every proposal of cPFrj's initialisation;
     cPFrj's motion step calls :func:`feasible_in_needle_frame` directly). With the EE pose
     ``(x, y, b)`` in the needle frame, the jaw axis meets the needle plane at
     ``g = b + beta y``, ``beta = -b_z / y_z`` (must be > 0: the plane is ahead of the pivot).
