@@ -91,7 +91,7 @@ AUGMENTED_SIZE = ob.OBS_SIZE + HISTORY_SIZE + PLAN_SIZE
 
 ESTIMATE_SMOOTHING = 0.3
 """Weight of the newest tracker estimate in the policy's moving average of it
-(:meth:`PolicyInputs._smoothed_estimate`; 1 = no smoothing)."""
+(:meth:`PolicyInputs._smoothed`; 1 = no smoothing)."""
 
 POS_SCALE = 100.0
 """Positions enter the network in cm."""
@@ -149,8 +149,8 @@ class PolicyInputs:
             raise ValueError(f"observation vector must have {ob.OBS_SIZE} entries, "
                              f"got shape {raw.shape}")
         out = dict(observation)
-        if self.estimate_smoothing < 1.0:
-            raw, out["desired_goal"] = self._smoothed_estimate(raw, out["desired_goal"])
+        if self.estimate_smoothing < 1.0 or self.smoothing == "kinematic":
+            raw, out["achieved_goal"], out["desired_goal"] = self._smoothed(observation, raw)
         o = ob.decode(raw.astype(float))
         jaws = np.array([o["jaw1"][0], o["jaw2"][0]], dtype=np.float32)
         prev = jaws if self._prev is None else self._prev
@@ -158,67 +158,58 @@ class PolicyInputs:
         if not self.planned:
             self._try_plan(o)
         self._steps += 1
-        if self.smoothing == "kinematic":
-            raw, out["achieved_goal"] = self._smoothed(raw, o, observation["achieved_goal"])
         out["observation"] = np.concatenate([raw, prev, self._plan]).astype(np.float32)
         return out
 
-    def _smoothed_estimate(self, raw: np.ndarray, desired: np.ndarray):
-        """The observation vector and desired goal with the tracker's estimate of the needle in
-        PSM1's frame replaced by its exponential moving average (weight
-        ``estimate_smoothing`` on the newest; rotations by the chordal mean): the needle pose
-        in PSM1's jaws is constant between slips, while a tracked estimate jitters from frame to
-        frame with the end-effector noise. Also updates the goal point and tangent that depend
-        on it. Invalid estimates pass unchanged; a constant estimate (the oracle's) is returned
-        as it is."""
-        o = ob.decode(raw.astype(float))
-        if o["est_valid"][0] <= 0.5:
-            return raw, desired
-        H = ob.pose_from(o["est_pos"], o["est_rot"])
-        a = self.estimate_smoothing
-        if self._est_pos is None:
-            self._est_pos, self._est_rot = H[:3, 3].copy(), H[:3, :3].copy()
-        else:
-            self._est_pos += a * (H[:3, 3] - self._est_pos)
-            self._est_rot += a * (H[:3, :3] - self._est_rot)
-        S = geo.make_transform(geo.project_to_so3(self._est_rot), self._est_pos)
-        L = ob.LAYOUT
-        vec = raw.astype(float)
-        vec[L["est_pos"]], vec[L["est_rot"]] = S[:3, 3], ob.rot6(S)
-        # goal point and tangent, in PSM1's frame (desired goal) and in PSM2's (observation)
-        c, s_ = o["goal_cos_sin"]
-        alpha = math.atan2(s_, c)
-        goal_e1 = S[:3, :3] @ geo.needle_points(alpha, self.planner.needle_radius) + S[:3, 3]
-        tangent_e1 = S[:3, :3] @ geo.needle_tangents(alpha)
-        H21 = geo.invert_transform(ob.pose_from(o["ee2_in_ee1_pos"], o["ee2_in_ee1_rot"]))
-        vec[L["goal_in_ee2"]] = H21[:3, :3] @ goal_e1 + H21[:3, 3]
-        vec[L["tangent_in_ee2"]] = H21[:3, :3] @ tangent_e1
-        dg = np.array(desired, dtype=float)
-        dg[:3] = goal_e1
-        lo, hi = ob.bounds()
-        glo, ghi = ob.goal_bounds()
-        return (np.clip(vec, lo, hi).astype(np.float32),
-                np.clip(dg, glo, ghi).astype(np.float32))
+    def _smoothed(self, observation: dict[str, np.ndarray], raw: np.ndarray):
+        """The observation vector, achieved goal and desired goal with the two smoothed inputs:
 
-    def _smoothed(self, raw: np.ndarray, o: dict[str, np.ndarray], achieved: np.ndarray):
-        """The observation vector and achieved goal with the arms' relative pose replaced by the
-        kinematically filtered one (:class:`policies.base.ArmsRelativeFilter`): the relative pose
-        itself, the goal point and tangent in PSM2's frame, and PSM2's grasp point in PSM1's
-        frame."""
-        H12_raw = ob.pose_from(o["ee2_in_ee1_pos"], o["ee2_in_ee1_rot"])
-        H12 = self._filter(o)
-        C = geo.invert_transform(H12) @ H12_raw      # raw PSM2 frame -> filtered PSM2 frame
+        * the tracker's estimate of the needle in PSM1's frame by its exponential moving average
+          (weight ``estimate_smoothing`` on the newest; rotations by the chordal mean): the
+          needle pose in PSM1's jaws is constant between slips, while a tracked estimate
+          jitters from frame to frame with the end-effector noise. Invalid estimates pass
+          unchanged; a constant one (the oracle's) is returned as it is;
+        * the arms' relative pose by the kinematic filter (``smoothing="kinematic"``,
+          :class:`policies.base.ArmsRelativeFilter`);
+
+        and the entries that depend on them (goal point and tangent in PSM2's frame, the goal
+        point in PSM1's frame, PSM2's grasp point in PSM1's frame), recomputed as the
+        environment computes them (:func:`regrasp_env.observation.goal_entries`).
+        """
+        o = ob.decode(raw.astype(float))
         L = ob.LAYOUT
         vec = raw.astype(float)
-        vec[L["ee2_in_ee1_pos"]], vec[L["ee2_in_ee1_rot"]] = H12[:3, 3], ob.rot6(H12)
-        vec[L["goal_in_ee2"]] = C[:3, :3] @ o["goal_in_ee2"] + C[:3, 3]
-        vec[L["tangent_in_ee2"]] = C[:3, :3] @ o["tangent_in_ee2"]
+        achieved = np.array(observation["achieved_goal"], dtype=float)
+        desired = np.array(observation["desired_goal"], dtype=float)
+        H12 = ob.pose_from(o["ee2_in_ee1_pos"], o["ee2_in_ee1_rot"])
+        # the goal point and tangent in PSM1's frame, as the environment computed them
+        goal_e1 = H12[:3, :3] @ o["goal_in_ee2"] + H12[:3, 3]
+        tangent_e1 = H12[:3, :3] @ o["tangent_in_ee2"]
+        if self.estimate_smoothing < 1.0 and o["est_valid"][0] > 0.5:
+            H = ob.pose_from(o["est_pos"], o["est_rot"])
+            a = self.estimate_smoothing
+            if self._est_pos is None:
+                self._est_pos, self._est_rot = H[:3, 3].copy(), H[:3, :3].copy()
+            else:
+                self._est_pos += a * (H[:3, 3] - self._est_pos)
+                self._est_rot += a * (H[:3, :3] - self._est_rot)
+            R = geo.project_to_so3(self._est_rot)
+            vec[L["est_pos"]], vec[L["est_rot"]] = self._est_pos, ob.rot6(R)
+            c, s_ = o["goal_cos_sin"]
+            alpha = math.atan2(s_, c)
+            goal_e1 = R @ geo.needle_points(alpha, self.planner.needle_radius) + self._est_pos
+            tangent_e1 = R @ geo.needle_tangents(alpha)
+            desired[:3] = goal_e1
+        if self.smoothing == "kinematic":
+            H12 = self._filter(o)
+            vec[L["ee2_in_ee1_pos"]], vec[L["ee2_in_ee1_rot"]] = H12[:3, 3], ob.rot6(H12)
+        vec[L["goal_in_ee2"]], vec[L["tangent_in_ee2"]], achieved[:3] = ob.goal_entries(
+            goal_e1, tangent_e1, H12)
         lo, hi = ob.bounds()
-        ag = np.array(achieved, dtype=float)
-        ag[:3] = H12[:3, :3] @ np.array([0.0, ob.GRASP_DEPTH, 0.0]) + H12[:3, 3]
         glo, ghi = ob.goal_bounds()
         return (np.clip(vec, lo, hi).astype(np.float32),
-                np.clip(ag, glo, ghi).astype(np.float32))
+                np.clip(achieved, glo, ghi).astype(np.float32),
+                np.clip(desired, glo, ghi).astype(np.float32))
 
     def _try_plan(self, o: dict[str, np.ndarray]) -> None:
         """Plan as the scripted planner does: once the estimate has settled (or after its

@@ -125,7 +125,7 @@ class ScriptedPlanner(Policy):
 
     def _arms_relative(self, o) -> np.ndarray:
         """PSM2's pose in PSM1's end-effector frame: from this frame's detections, or (kinematic
-        smoothing) through the running mean of the base-to-base transform."""
+        smoothing) through the running estimate of the arms' bases."""
         if self.smoothing == "none":
             return ob.pose_from(o["ee2_in_ee1_pos"], o["ee2_in_ee1_rot"])
         return self._filter(o)

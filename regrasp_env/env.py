@@ -628,12 +628,10 @@ class NeedleRegraspEnv(gym.Env):
         goal_n = geo.needle_points(ag, self.needle_radius)
         tangent_n = geo.needle_tangents(ag)
         goal_e1 = H_e1_n[:3, :3] @ goal_n + H_e1_n[:3, 3]
-        H21 = geo.invert_transform(H12)
-        o[L["goal_in_ee2"]] = H21[:3, :3] @ goal_e1 + H21[:3, 3]
-        o[L["tangent_in_ee2"]] = H21[:3, :3] @ (H_e1_n[:3, :3] @ tangent_n)
+        o[L["goal_in_ee2"]], o[L["tangent_in_ee2"]], grasp_pt = ob.goal_entries(
+            goal_e1, H_e1_n[:3, :3] @ tangent_n, H12)
         lo, hi = self.observation_space["observation"].low, self.observation_space[
             "observation"].high
-        grasp_pt = H12[:3, :3] @ np.array([0.0, ob.GRASP_DEPTH, 0.0]) + H12[:3, 3]
         # handover flag: PSM2's jaw rests on the wire (its encoder reads closed-but-not-shut)
         # while PSM1's jaw has opened
         handover = float(self.state.holds[1] and not self.state.holds[0])

@@ -117,6 +117,18 @@ def pose_from(pos: np.ndarray, rot: np.ndarray) -> np.ndarray:
     return H
 
 
+def goal_entries(goal_e1: np.ndarray, tangent_e1: np.ndarray,
+                 H_e1_e2: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The goal-dependent entries from the goal point and tangent in PSM1's frame and PSM2's
+    pose in it: ``(goal_in_ee2, tangent_in_ee2, PSM2's grasp point in PSM1's frame)``, the last
+    ``GRASP_DEPTH`` along PSM2's jaw axis (the ``achieved_goal`` point)."""
+    R, t = H_e1_e2[:3, :3], H_e1_e2[:3, 3]
+    goal_e2 = R.T @ (goal_e1 - t)
+    tangent_e2 = R.T @ tangent_e1
+    grasp_e1 = R[:, 1] * GRASP_DEPTH + t
+    return goal_e2, tangent_e2, grasp_e1
+
+
 def decode(obs: np.ndarray) -> dict[str, np.ndarray]:
     """Split an observation vector (or a batch, last axis) into named arrays."""
     obs = np.asarray(obs)
