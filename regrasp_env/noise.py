@@ -23,7 +23,11 @@ from regrasp_env.geometry import rot_y
 
 PAPER_KEYPOINT_NOISE_PX = (1.0, 2.0, 3.0, 4.0, 5.0)
 PAPER_EE_NOISE = ((0.0, 0.0), (1.0e-3, math.radians(5.0)), (2.0e-3, math.radians(10.0)))
-"""``(sigma_ep [m], sigma_eo [rad])`` levels of the paper's Table I."""
+"""``(sigma_ep [m], sigma_eo [rad])`` levels of the paper's Table I (the one place they are
+written; grids, configs and scripts derive theirs from these)."""
+PAPER_EE_NOISE_MM_DEG = tuple((round(p * 1e3, 9), round(math.degrees(o), 9))
+                              for p, o in PAPER_EE_NOISE)
+"""The same levels in the units of the command line and the tables: ``(mm, deg)``."""
 
 
 def _check_sigma(name: str, value) -> float:
