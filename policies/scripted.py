@@ -32,7 +32,7 @@ from policies.base import ArmsRelativeFilter, Policy, check_smoothing
 from regrasp_env import geometry as geo
 from regrasp_env import kinematics as kin
 from regrasp_env import observation as ob
-from regrasp_env.env import MAX_STEP_M, MAX_STEP_RAD
+from regrasp_env.actions import MAX_STEP_M, MAX_STEP_RAD
 from regrasp_env.psm import Psm
 from regrasp_env.task import GraspCandidates, feasible_psm2_grasps
 

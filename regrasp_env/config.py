@@ -1,4 +1,4 @@
-"""The one configuration mechanism of the project: frozen, validated dataclasses, loadable from YAML.
+"""The one configuration mechanism of the project: frozen, validated dataclasses, from YAML.
 
 Every configurable part (the trackers, the scene layout, the grasp judge, the evaluation grids,
 training) declares its tunables as a frozen dataclass derived from :class:`Config`, each field
@@ -32,6 +32,7 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
+import numpy as np
 import yaml
 
 Check = Callable[[str, Any], Any]
@@ -51,7 +52,8 @@ def param(default: Any, check: Check | None, doc: str) -> Any:
 
 # ------------------------------------------------------------------------------ validators
 def _number(where: str, value: Any) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer,
+                                                                      np.floating)):
         raise ConfigError(f"{where} must be a number, got {value!r}")
     value = float(value)
     if not math.isfinite(value):
@@ -120,9 +122,11 @@ def integer(min: int | None = None) -> Check:  # noqa: A002 (reads well at the c
     """An integer (an integral float is accepted), at least ``min``."""
 
     def check(where: str, value: Any) -> int:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
+        if isinstance(value, (bool, np.bool_)) or not isinstance(
+                value, (int, float, np.integer, np.floating)):
             raise ConfigError(f"{where} must be an integer, got {value!r}")
-        if isinstance(value, float):
+        if isinstance(value, (float, np.floating)):
+            value = float(value)
             if not value.is_integer():
                 raise ConfigError(f"{where} must be an integer, got {value!r}")
             value = int(value)
@@ -135,9 +139,9 @@ def integer(min: int | None = None) -> Check:  # noqa: A002 (reads well at the c
 
 def boolean(where: str, value: Any) -> bool:
     """``true`` or ``false`` (not 0/1, not a string)."""
-    if not isinstance(value, bool):
+    if not isinstance(value, (bool, np.bool_)):
         raise ConfigError(f"{where} must be true or false, got {value!r}")
-    return value
+    return bool(value)
 
 
 def string(where: str, value: Any) -> str:

@@ -69,6 +69,12 @@ DEFAULT_NEEDLE_RADIUS = 5.4e-3
 TAIL_ANGLE = 1.5 * np.pi
 TIP_ANGLE = 0.5 * np.pi
 
+WIRE_RADIUS = 0.2e-3
+"""Radius (m) of the needle's wire (its cross-section), the default of the environment."""
+GRASP_DEPTH = 5.0e-3
+"""Distance (m) from the jaw pivot of the point of the jaw that grasps: PSM2's planned grasps
+use ``d = GRASP_DEPTH`` (inside G's ``d`` range) and ``achieved_goal`` is that point."""
+
 
 # --------------------------------------------------------------------------------------------
 # small validated helpers
@@ -242,6 +248,16 @@ class GraspBox:
     def normalize(self, s) -> np.ndarray:
         """Map G to the unit hypercube (for kernels and spreads)."""
         return (np.asarray(s, dtype=float) - self.s_min) / self.s_range
+
+    @property
+    def centre(self) -> np.ndarray:
+        """The state at the centre of the box, ``(s_min + s_max) / 2``."""
+        return 0.5 * (self.s_min + self.s_max)
+
+    def centre_needle_pose(self, radius: float) -> np.ndarray:
+        """``H_e_n`` of the grasp at the centre of G: the prior needle pose relative to the
+        holding end-effector when nothing better is known."""
+        return invert_transform(state_to_pose(self.centre, radius))
 
     def as_dict(self) -> dict[str, float]:
         return {k: float(getattr(self, k)) for k in (

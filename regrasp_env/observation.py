@@ -35,14 +35,17 @@ detected EE frame (3), handover flag (1: PSM2's jaw stopped on the wire while PS
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 
 from regrasp_env import kinematics as kin
-
-GRASP_DEPTH = 5.0e-3
-"""Distance (m) from the jaw pivot of the point of the jaw that grasps (the middle of G's d)."""
+from regrasp_env.geometry import (
+    GRASP_DEPTH,
+    invert_transform,
+    needle_points,
+    needle_tangents,
+)
+from regrasp_env.perception import Measurement, NeedleEstimate
 
 _FIELDS = (
     ("q1", 6), ("jaw1", 1), ("q2", 6), ("jaw2", 1),
@@ -66,6 +69,7 @@ def _build_layout():
 LAYOUT, OBS_SIZE = _build_layout()
 ESTIMATE_FIELDS = ("est_pos", "est_rot", "est_state", "est_pos_std", "est_rot_std", "est_ess",
                    "est_valid")
+ESTIMATE_SIZE = sum(LAYOUT[name].stop - LAYOUT[name].start for name in ESTIMATE_FIELDS)
 GOAL_SIZE = 4
 
 
@@ -137,35 +141,72 @@ def decode(obs: np.ndarray) -> dict[str, np.ndarray]:
     return {name: obs[..., s] for name, s in LAYOUT.items()}
 
 
-@dataclass(frozen=True)
-class NeedleEstimate:
-    """What the environment needs of a needle estimate (trackers convert theirs to this).
+def estimate_block(estimate: NeedleEstimate | None) -> np.ndarray:
+    """The ``est_*`` entries (:data:`ESTIMATE_FIELDS`, 17 values, in layout order) for an
+    estimate: relative pose, grasp state in G's unit cube (0.5 where undefined, clipped), spread
+    (capped at the bounds), ``ess / N`` and ``est_valid = 1``; all zeros for ``None`` (no tracker
+    ran). Never NaN."""
+    if estimate is None:
+        return np.zeros(ESTIMATE_SIZE)
+    su = estimate.state_unit
+    s = np.full(4, 0.5) if su is None else np.clip(np.nan_to_num(su, nan=0.5), 0.0, 1.0)
+    H = estimate.H_e_n
+    out = np.concatenate([H[:3, 3], rot6(H), s,
+                          [min(estimate.pos_std, 0.1), min(estimate.rot_std, math.pi),
+                           float(np.clip(estimate.ess_fraction, 0.0, 1.0)), 1.0]])
+    return np.nan_to_num(out, nan=0.0, posinf=0.0, neginf=0.0)
 
-    :param H_e_n: needle pose relative to the holding (PSM1) end-effector, (4, 4).
-    :param state_normalized: grasp state in G's unit cube, (4,), or None.
+
+_LO, _HI = bounds()
+_GLO, _GHI = goal_bounds()
+
+
+def assemble(q: np.ndarray, jaws: np.ndarray, measurement: Measurement,
+             estimate: NeedleEstimate | None, prior_H_e1_n: np.ndarray, alpha_goal: float,
+             needle_radius: float, image_size: tuple[int, int], handover: bool
+             ) -> dict[str, np.ndarray]:
+    """The goal-conditioned observation dict of one step (the layout of this module).
+
+    :param q: exact joints ``(2, 6)`` of PSM1 and PSM2.
+    :param jaws: exact jaw angles ``(2,)``.
+    :param measurement: this step's perception (detected EE poses of both arms, keypoints).
+    :param estimate: the tracker's needle estimate relative to PSM1, or ``None``.
+    :param prior_H_e1_n: the needle pose relative to PSM1 assumed when there is no estimate.
+    :param alpha_goal: the goal needle angle (rad).
+    :param needle_radius: needle radius (m).
+    :param image_size: ``(width, height)`` of the images (px), to scale the keypoints.
+    :param handover: PSM2 holds the needle and PSM1 has let go (the achieved flag).
     """
-
-    H_e_n: np.ndarray
-    state_normalized: np.ndarray | None = None
-    pos_std: float = 0.0
-    rot_std: float = 0.0
-    ess_fraction: float = 1.0
-    valid: bool = True
-
-    def as_dict(self) -> dict:
-        return {"H_e_n": np.array(self.H_e_n, dtype=float),
-                "state_normalized": None if self.state_normalized is None
-                else np.array(self.state_normalized, dtype=float),
-                "pos_std": float(self.pos_std), "rot_std": float(self.rot_std),
-                "ess_fraction": float(self.ess_fraction), "valid": bool(self.valid)}
-
-    def block(self) -> np.ndarray:
-        """The ``est_*`` entries of the observation, in layout order (17 values)."""
-        if not self.valid:
-            return np.zeros(17)
-        s = np.full(4, 0.5) if self.state_normalized is None else np.clip(
-            np.nan_to_num(self.state_normalized, nan=0.5), 0.0, 1.0)
-        out = np.concatenate([self.H_e_n[:3, 3], rot6(self.H_e_n), s,
-                              [min(self.pos_std, 0.1), min(self.rot_std, math.pi),
-                               float(np.clip(self.ess_fraction, 0.0, 1.0)), 1.0]])
-        return np.nan_to_num(out, nan=0.0, posinf=0.0, neginf=0.0)
+    o = np.zeros(OBS_SIZE)
+    L = LAYOUT
+    o[L["q1"]], o[L["jaw1"]] = q[0], jaws[0]
+    o[L["q2"]], o[L["jaw2"]] = q[1], jaws[1]
+    H1, H2 = measurement.ee_poses[0], measurement.ee_poses[1]
+    o[L["ee1_pos"]], o[L["ee1_rot"]] = H1[:3, 3], rot6(H1)
+    o[L["ee2_pos"]], o[L["ee2_rot"]] = H2[:3, 3], rot6(H2)
+    H12 = invert_transform(H1) @ H2
+    o[L["ee2_in_ee1_pos"]], o[L["ee2_in_ee1_rot"]] = H12[:3, 3], rot6(H12)
+    size = np.array(image_size, dtype=float)
+    vis = measurement.visible
+    assert vis is not None
+    kp = np.where(vis[..., None], measurement.keypoints / size, 0.0)
+    o[L["keypoints"]] = np.clip(kp, -1.0, 2.0).ravel()
+    o[L["visible"]] = vis.ravel()
+    if estimate is not None:
+        o[slice(L["est_pos"].start, L["est_valid"].stop)] = estimate_block(estimate)
+        H_e1_n = estimate.H_e_n
+    else:
+        H_e1_n = prior_H_e1_n
+    o[L["goal_cos_sin"]] = math.cos(alpha_goal), math.sin(alpha_goal)
+    goal_n = needle_points(alpha_goal, needle_radius)
+    tangent_n = needle_tangents(alpha_goal)
+    goal_e1 = H_e1_n[:3, :3] @ goal_n + H_e1_n[:3, 3]
+    o[L["goal_in_ee2"]], o[L["tangent_in_ee2"]], grasp_pt = goal_entries(
+        goal_e1, H_e1_n[:3, :3] @ tangent_n, H12)
+    achieved = np.concatenate([grasp_pt, [float(handover)]])
+    desired = np.concatenate([goal_e1, [1.0]])
+    return {
+        "observation": np.clip(o, _LO, _HI).astype(np.float32),
+        "achieved_goal": np.clip(achieved, _GLO, _GHI).astype(np.float32),
+        "desired_goal": np.clip(desired, _GLO, _GHI).astype(np.float32),
+    }

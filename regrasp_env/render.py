@@ -382,3 +382,27 @@ def needle_arc_pixels(camera: StereoCamera, H_c_n: np.ndarray, radius: float,
     uv = np.swapaxes(camera.project(pts_c), 0, 1)
     front = np.swapaxes(camera.to_camera(pts_c)[..., 2] > camera.near, 0, 1)
     return uv, front
+
+
+def draw_overlays(images: np.ndarray, layers: Iterable[str], camera: StereoCamera,
+                  radius: float, measurement=None, estimate_pose: np.ndarray | None = None,
+                  truth_pose: np.ndarray | None = None) -> None:
+    """Draw the overlay ``layers`` (in the given order) onto the stereo ``images``
+    ``(2, H, W, 3)`` in place: ``"keypoints"`` the measurement's detections (filled if visible,
+    hollow if flagged invisible), ``"estimate"`` and ``"truth"`` the needle arc at those poses.
+    Layers whose input is ``None`` are skipped."""
+    for layer in layers:
+        color = COLORS[layer]
+        if layer == "keypoints":
+            if measurement is None:
+                continue
+            for i in range(2):
+                draw_keypoints(images[i], measurement.keypoints[i], measurement.visible[i],
+                               color)
+            continue
+        H = truth_pose if layer == "truth" else estimate_pose
+        if H is None:
+            continue
+        uv, ok = needle_arc_pixels(camera, H, radius)
+        for i in range(2):
+            draw_curve(images[i], uv[i], ok[i], color)

@@ -1,5 +1,14 @@
 """The regrasp task: scene layout, reset sampling, grasp candidates, and the true-state judge.
 
+Three parts, each with a narrow interface, composed by :class:`regrasp_env.env.NeedleRegraspEnv`:
+
+* :class:`SceneLayout` (a frozen config): where the arms and the workspace are, how the needle is
+  presented at reset.
+* :class:`SceneSampler`: the reset scene (PSM1's grasp, the needle pose, the goal).
+* :class:`GraspJudge` with :class:`JudgeConfig` (a frozen config whose every threshold is a named
+  field with its physical reason): jaws, clamps, collisions, success and the failure reasons, on
+  the true state only (:class:`EpisodeState`).
+
 Scene
 -----
 World = camera frame {c}. The workspace centre ``W`` lies on the stereo midline at the working
@@ -11,21 +20,26 @@ Reset
 PSM1 holds the needle at a grasp ``s1`` sampled uniformly in G; the needle centre is placed within a
 few millimetres of ``W`` with its plane facing the camera (tilted up to 35 deg, any in-plane
 rotation); the sample is kept only if PSM1 reaches it, all five keypoints are visible in both
-images,
-PSM1's jaws touch the wire only at the clamp, and PSM2 has at least one reachable, collision-free
-grasp at the goal. The goal is a needle angle ``alpha_goal`` at least ``min_goal_separation`` of arc
-away from PSM1's grasp, so that both jaws fit.
+images, PSM1's jaws touch the wire only at the clamp, and PSM2 has at least one reachable,
+collision-free grasp at the goal. The goal is a needle angle ``alpha_goal`` at least
+``min_goal_separation`` of arc away from PSM1's grasp, so that both jaws fit.
 
 Judging (true state only)
 -------------------------
 A closing jaw grasps the needle when part of the wire lies between its fingers (inside the jaw
 rectangle and the opening, :func:`wire_in_jaws`): the fingers stop at the first contact and the
-needle is re-seated to the contact
-grasp obtained by projecting its pose (:func:`regrasp_env.geometry.pose_to_params`), as a real jaw
-seats a wire. A finger that penetrates the wire (by more than 0.05 mm) while its arm is not holding
-the needle is a collision. When PSM1 opens with PSM2 holding, the needle passes to PSM2 and the
-episode ends: a success if PSM2's grasped point is within ``goal_tolerance`` of arc length from the
-goal point, else "missed". PSM1 opening with no other holder drops the needle.
+needle is re-seated to the contact grasp obtained by projecting its pose
+(:func:`regrasp_env.geometry.pose_to_params`), as a real jaw seats a wire, unless the jaw axis
+meets the wire more than ``max_pinch_offset`` of arc from the clamped point (then the fingers
+rest on the wire without a grasp). While both arms hold, PSM2's clamp slips off if PSM2 moves
+relative to the needle by more than ``max_drift_pos`` / ``max_drift_rot``. A finger that
+penetrates the wire (by more than ``penetration_tol``) while its arm is not holding the needle is
+a collision. When PSM1 opens with PSM2 holding, the needle passes to PSM2 and the episode ends: a
+success if PSM2's grasped point is within ``goal_tolerance`` of arc length from the goal point,
+else "missed". PSM1 opening with no other holder drops the needle. An episode that reaches its
+length is "unreachable" when PSM2's IK failed in more than ``unreachable_fraction`` of the steps,
+"missed" when PSM2 closed on the wire without a grasp (or held it without a handover), else
+"timeout".
 """
 
 from __future__ import annotations
@@ -34,13 +48,17 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from regrasp_env import geometry as geo
 from regrasp_env import kinematics as kin
+from regrasp_env.actions import JAW_OPEN, JAW_SPEED
 from regrasp_env.camera import DEFAULT_WORKING_DISTANCE, StereoCamera
+from regrasp_env.config import Config, integer, nonneg, number, param, positive, sequence
 from regrasp_env.psm import Psm
 
-FAILURE_REASONS = ("missed", "collision", "dropped", "timeout", "unreachable")
+FAILURE_REASONS: tuple[str, ...] = ("missed", "collision", "dropped", "timeout", "unreachable")
+"""Every failed episode has exactly one of these reasons (see the module docstring)."""
 
 
 def _normalize(v: np.ndarray) -> np.ndarray:
@@ -55,16 +73,37 @@ def rcm_pose(rcm: np.ndarray, target: np.ndarray) -> np.ndarray:
     return geo.make_transform(np.column_stack([x, y, z]), rcm)
 
 
-@dataclass(frozen=True)
-class SceneLayout:
-    working_distance: float = DEFAULT_WORKING_DISTANCE
-    rcm_distance: float = 0.12
-    psm1_direction: tuple[float, float, float] = (-1.0, -0.7, -0.6)
-    psm2_direction: tuple[float, float, float] = (1.0, -0.7, -0.6)
-    center_jitter: tuple[float, float, float] = (4e-3, 4e-3, 5e-3)
-    max_tilt: float = math.radians(35.0)
-    psm2_home_offset: tuple[float, float, float] = (0.022, -0.008, -0.004)
-    psm2_home_jaw: float = math.radians(40.0)
+_vec3 = sequence(number, length=3)
+
+
+@dataclass(frozen=True, kw_only=True)
+class SceneLayout(Config):
+    """Where the arms and the workspace are, and how the needle is presented at reset."""
+
+    working_distance: float = param(DEFAULT_WORKING_DISTANCE, positive,
+                                    "camera to workspace centre W (m)")
+    rcm_distance: float = param(0.12, positive, "W to each arm's remote centre of motion (m)")
+    psm1_direction: tuple[float, float, float] = param((-1.0, -0.7, -0.6), _vec3,
+                                                       "direction from W to PSM1's RCM (camera)")
+    psm2_direction: tuple[float, float, float] = param((1.0, -0.7, -0.6), _vec3,
+                                                       "direction from W to PSM2's RCM (camera)")
+    center_jitter: tuple[float, float, float] = param(
+        (4e-3, 4e-3, 5e-3), sequence(nonneg, length=3),
+        "half-width (m) of the uniform jitter of the needle centre about W")
+    max_tilt: float = param(math.radians(35.0), nonneg,
+                            "largest tilt (rad) of the needle plane away from facing the camera")
+    psm2_home_offset: tuple[float, float, float] = param(
+        (0.022, -0.008, -0.004), _vec3, "PSM2's home tool tip relative to W (m)")
+    psm2_home_jaw: float = param(JAW_OPEN, nonneg, "PSM2's jaw angle at home (rad): open")
+    min_goal_separation: float = param(
+        4.5e-3, positive, "arc (m) between PSM1's grasp and the goal, so that both jaws fit")
+    goal_margin: float = param(0.15, nonneg, "the goal angle keeps this far (rad) from the "
+                                             "needle's tip and tail")
+    psm1_clamp_clearance: float = param(
+        1.5e-3, positive, "PSM1's fingers may touch the wire only within this arc (m) of its "
+                          "clamp point")
+    max_reset_tries: int = param(512, integer(min=1), "candidate scenes before reset gives up")
+    reset_batch: int = param(16, integer(min=1), "candidate scenes tested together")
 
     def center(self, camera: StereoCamera) -> np.ndarray:
         return np.array([0.5 * camera.baseline, 0.0, self.working_distance])
@@ -78,17 +117,20 @@ class SceneLayout:
         return out[0], out[1]
 
 
-@dataclass(frozen=True)
-class GraspCandidates:
+@dataclass(frozen=True, kw_only=True)
+class GraspCandidates(Config):
     """Approach grasps PSM2 may use at the goal: ``(d, theta, phi)`` combinations."""
 
-    d: float = 5.0e-3
-    thetas: tuple[float, ...] = tuple(np.linspace(0.0, 2 * np.pi, 12, endpoint=False))
-    phis: tuple[float, ...] = tuple(np.radians([25.0, 40.0, 55.0, 125.0, 140.0, 155.0]))
-    approach: float = 6.0e-3
-    far: float = 15.0e-3
-    open_jaw: float = math.radians(40.0)
-    min_clearance: float = 3.0e-3
+    d: float = param(geo.GRASP_DEPTH, positive, "grasp depth along the jaw (m)")
+    thetas: tuple[float, ...] = param(tuple(np.linspace(0.0, 2 * np.pi, 12, endpoint=False)),
+                                      sequence(number, min_length=1), "azimuths (rad)")
+    phis: tuple[float, ...] = param(tuple(np.radians([25.0, 40.0, 55.0, 125.0, 140.0, 155.0])),
+                                    sequence(number, min_length=1), "polar angles (rad)")
+    approach: float = param(6.0e-3, positive, "near pre-grasp distance along the jaw axis (m)")
+    far: float = param(15.0e-3, positive, "far pre-grasp distance along the jaw axis (m)")
+    open_jaw: float = param(JAW_OPEN, positive, "jaw opening during the approach (rad)")
+    min_clearance: float = param(3.0e-3, nonneg, "least distance (m) of PSM2's jaw axis from "
+                                                 "PSM1's at the grasp")
 
     def params(self, alpha: float) -> np.ndarray:
         th, ph = np.meshgrid(self.thetas, self.phis, indexing="ij")
@@ -227,8 +269,280 @@ class EpisodeState:
     H_e_n: list = field(default_factory=lambda: [None, None])  # grasp pose per holding arm
     holds: list = field(default_factory=lambda: [False, False])
     grasp_alpha: list = field(default_factory=lambda: [math.nan, math.nan])
+    H_c_n: np.ndarray = field(default_factory=lambda: np.eye(4))  # true needle pose
+    grasp_state: np.ndarray = field(default_factory=lambda: np.full(4, np.nan))  # PSM1's grasp
     missed_close: bool = False
     ik_failures: int = 0
     steps: int = 0
     done_reason: str | None = None
     success: bool = False
+
+    @property
+    def over(self) -> bool:
+        """The episode has ended (success or a failure)."""
+        return self.success or self.done_reason is not None
+
+    def carry_needle(self, psms: tuple[Psm, ...]) -> None:
+        """The needle follows the arm that holds it."""
+        if self.holder is not None:
+            self.H_c_n = psms[self.holder].H_c_e @ self.H_e_n[self.holder]
+
+    def needle_in(self, psm: Psm) -> np.ndarray:
+        """True needle pose relative to ``psm``'s end-effector."""
+        return geo.invert_transform(psm.H_c_e) @ self.H_c_n
+
+
+# ------------------------------------------------------------------------------ reset
+@dataclass
+class ResetScene:
+    """A sampled reset: PSM1's grasp state, the needle pose, PSM1's joints, the goal angle."""
+
+    grasp_state: np.ndarray
+    H_c_n: np.ndarray
+    H_e1_n: np.ndarray
+    alpha_goal: float
+    q1: np.ndarray
+
+
+class SceneSampler:
+    """Samples reset scenes (see the module docstring) in batches, cheapest tests first.
+
+    :param layout: the scene layout.
+    :param box: the grasp box G PSM1's grasp is drawn from.
+    :param camera: the stereo camera (all keypoints must be visible).
+    :param needle_radius: needle radius (m).
+    :param wire_radius: wire radius (m).
+    :param candidates: PSM2's candidate grasps (one must be feasible at the goal).
+    """
+
+    _NEUTRAL_Q = np.zeros(6)
+
+    def __init__(self, layout: SceneLayout, box: geo.GraspBox, camera: StereoCamera,
+                 needle_radius: float, wire_radius: float, candidates: GraspCandidates) -> None:
+        self.layout = layout
+        self.box = box
+        self.camera = camera
+        self.needle_radius = needle_radius
+        self.wire_radius = wire_radius
+        self.candidates = candidates
+        self.wire_g, self.wire_n = wire_points(needle_radius)
+        self.keypoints_n = geo.needle_points(geo.keypoint_angles(5), needle_radius)
+
+    def sample(self, rng: np.random.Generator, psm1: Psm, psm2: Psm,
+               home_q2: np.ndarray) -> ResetScene:
+        """A feasible scene; leaves PSM1 at the grasp (jaw 0) and PSM2 at home.
+
+        :raises RuntimeError: no feasible scene within ``layout.max_reset_tries`` candidates.
+        """
+        L = self.layout
+        center = L.center(self.camera)
+        jitter = np.asarray(L.center_jitter)
+        min_sep = L.min_goal_separation / self.needle_radius
+        lo, hi = self.box.alpha_min + L.goal_margin, self.box.alpha_max - L.goal_margin
+        n = L.reset_batch
+        for _ in range(L.max_reset_tries // n):
+            # a batch of candidate scenes; the cheap vectorised checks first
+            s1b = self.box.sample(rng, n)
+            tilt_axis = rng.normal(size=(n, 3))
+            tilt_axis[:, 2] = 0.0
+            tilt_axis /= np.linalg.norm(tilt_axis, axis=1, keepdims=True)
+            tilt = rng.uniform(0.0, L.max_tilt, n)
+            spin = rng.uniform(-np.pi, np.pi, n)
+            offset = rng.uniform(-jitter, jitter, (n, 3))
+            alpha_goal_b = rng.uniform(lo, hi, n)
+            R = (Rotation.from_rotvec(tilt_axis * tilt[:, None])
+                 * Rotation.from_matrix(np.diag([1.0, -1.0, -1.0]))
+                 * Rotation.from_rotvec(np.outer(spin, [0.0, 0.0, 1.0]))).as_matrix()
+            H_c_nb = geo.make_transform(R, center + offset)
+            kp = np.einsum("bij,kj->bki", R, self.keypoints_n) + H_c_nb[:, None, :3, 3]
+            ok = self.camera.visible(kp).all(axis=(1, 2))
+            ok &= np.abs(alpha_goal_b - s1b[:, 0]) >= min_sep
+            if not ok.any():
+                continue
+            H_n_e1b = geo.state_to_pose(s1b[ok], self.needle_radius)
+            for s1, H_c_n, H_n_e1, alpha_goal in zip(s1b[ok], H_c_nb[ok], H_n_e1b,
+                                                     alpha_goal_b[ok], strict=True):
+                H_c_e1 = H_c_n @ H_n_e1
+                res1 = psm1.solve(H_c_e1, q_ref=self._NEUTRAL_Q)  # not the last episode's
+                if not res1.success:
+                    continue
+                psm1.set_state(res1.q, 0.0)
+                psm2.set_state(home_q2, L.psm2_home_jaw)
+                # PSM1's fingers may touch the wire only at the clamp
+                H_e1_n = geo.invert_transform(H_n_e1)
+                far = (np.abs(self.wire_g - s1[0]) * self.needle_radius
+                       > L.psm1_clamp_clearance)
+                wire_e1 = self.wire_n[far] @ H_e1_n[:3, :3].T + H_e1_n[:3, 3]
+                if psm1.finger_penetration(wire_e1, self.wire_radius, jaw_angle=0.0).max() > 0:
+                    continue
+                if not feasible_psm2_grasps(H_c_n, alpha_goal, self.needle_radius,
+                                            self.wire_radius, psm2, H_c_e1, self.candidates,
+                                            max_results=1):
+                    continue
+                return ResetScene(s1, H_c_n, H_e1_n, float(alpha_goal), res1.q)
+        raise RuntimeError("could not sample a feasible regrasp scene; check the layout")
+
+
+def home_configuration(layout: SceneLayout, camera: StereoCamera, psm2: Psm) -> np.ndarray:
+    """PSM2's home joints: tool tip at ``layout.psm2_home_offset`` from W, jaw axis pointing away
+    from the RCM, level."""
+    target = layout.center(camera) + np.asarray(layout.psm2_home_offset)
+    rcm = psm2.H_c_base[:3, 3]
+    y = target - rcm
+    y /= np.linalg.norm(y)
+    x = np.cross(y, [0.0, 0.0, 1.0])
+    x /= np.linalg.norm(x)
+    H = geo.make_transform(np.column_stack([x, y, np.cross(x, y)]), target)
+    res = psm2.solve(H)
+    if not res.success:
+        raise RuntimeError(f"PSM2 home pose unreachable: {res.reason}")
+    return res.q
+
+
+# ------------------------------------------------------------------------------ the judge
+@dataclass(frozen=True, kw_only=True)
+class JudgeConfig(Config):
+    """Every threshold of the grasp judge, with the physical reason for it."""
+
+    goal_tolerance: float = param(
+        2.5e-3, positive, "arc (m) between PSM2's clamp and the goal that still counts as a "
+                          "success: half a jaw length, where a surgeon would accept the grasp")
+    max_pinch_offset: float = param(
+        1.5e-3, positive, "arc (m) between the clamped wire point and where the jaw axis meets "
+                          "the wire beyond which the fingers cannot seat the wire: about the "
+                          "finger width")
+    max_drift_pos: float = param(
+        1.5e-3, positive, "relative motion (m) of PSM2 against the needle that PSM2's clamp "
+                          "survives while PSM1 still holds it")
+    max_drift_rot: float = param(
+        0.2, positive, "relative rotation (rad) of PSM2 against the needle that PSM2's clamp "
+                       "survives while PSM1 still holds it")
+    penetration_tol: float = param(
+        0.05e-3, nonneg, "depth (m) a finger may graze the wire without it being a collision")
+    unreachable_fraction: float = param(
+        0.2, nonneg, "an episode whose PSM2 motion failed IK in more than this fraction of its "
+                     "steps ends as 'unreachable'")
+    min_contact_y: float = param(
+        1e-4, positive, "smallest pivot distance (m) used for the contact angle of a clamp")
+
+
+class GraspJudge:
+    """Jaws, clamps, collisions and the episode's outcome on the true state.
+
+    :param config: the thresholds.
+    :param needle_radius: needle radius (m).
+    :param wire_radius: wire radius (m).
+    """
+
+    def __init__(self, config: JudgeConfig, needle_radius: float, wire_radius: float) -> None:
+        self.config = config
+        self.needle_radius = needle_radius
+        self.wire_radius = wire_radius
+        self.wire_g, self.wire_n = wire_points(needle_radius)
+
+    def contact_angle(self, y_contact: float) -> float:
+        """Jaw angle at which both fingers touch a wire at distance ``y_contact`` from the
+        pivot."""
+        return 2.0 * math.atan2(self.wire_radius, max(y_contact, self.config.min_contact_y))
+
+    def wire_in_ee(self, H_e_n: np.ndarray) -> np.ndarray:
+        """The wire centreline samples in an end-effector frame ``(M, 3)``."""
+        return self.wire_n @ H_e_n[:3, :3].T + H_e_n[:3, 3]
+
+    def _contact(self, psm: Psm, H_e_n: np.ndarray) -> JawContact | None:
+        return wire_in_jaws(self.wire_g, self.wire_in_ee(H_e_n), psm.jaw,
+                            psm.jaw_geometry.length, psm.jaw_geometry.width, self.wire_radius)
+
+    def jaw_step(self, st: EpisodeState, psms: tuple[Psm, ...], k: int, close: bool) -> None:
+        """Move arm ``k``'s jaw one step (closing or opening) and judge what it does to the
+        needle: clamps, releases, handovers, drops."""
+        if st.over:
+            return
+        psm = psms[k]
+        if close:
+            if st.holds[k]:
+                return  # already clamped on the wire
+            new = max(0.0, psm.jaw - JAW_SPEED)
+            hit = None
+            if st.holder is not None:
+                H_e_n = st.needle_in(psm)
+                hit = self._contact(psm, H_e_n)
+            if hit is None or new > hit.stop_angle:
+                if new == 0.0 and psm.jaw > 0.0 and k == 1:
+                    st.missed_close = True
+                psm.jaw = new
+                return
+            params = geo.pose_to_params(geo.invert_transform(H_e_n))
+            if (not 0.0 < params[1] <= psm.jaw_geometry.length
+                    or abs(params[0] - hit.g) * self.needle_radius
+                    > self.config.max_pinch_offset):
+                # the fingers pinch the wire too far from their axis to seat it: not a stable
+                # grasp; they stay on the wire
+                if k == 1:
+                    st.missed_close = True
+                psm.jaw = hit.stop_angle
+                return
+            st.holds[k] = True
+            st.grasp_alpha[k] = float(params[0])
+            st.H_e_n[k] = geo.invert_transform(geo.params_to_pose(params, self.needle_radius))
+            psm.jaw = hit.stop_angle
+            if st.holder is None:
+                st.holder = k
+        else:
+            new = min(JAW_OPEN, psm.jaw + JAW_SPEED)
+            if st.holds[k]:
+                st.holds[k] = False
+                if st.holder == k:
+                    other = 1 - k
+                    if st.holds[other]:
+                        st.holder = other
+                        st.carry_needle(psms)
+                        if k == 0:
+                            arc = abs(st.grasp_alpha[1] - st.alpha_goal) * self.needle_radius
+                            if arc <= self.config.goal_tolerance:
+                                st.success = True
+                            else:
+                                st.done_reason = "missed"
+                    else:
+                        st.holder = None
+                        st.done_reason = "dropped"
+            psm.jaw = new
+
+    def check_second_grasp_drift(self, st: EpisodeState, psms: tuple[Psm, ...]) -> None:
+        """While both arms hold, PSM2's clamp slips off if PSM2 moves relative to the needle."""
+        if st.holds[0] and st.holds[1] and st.holder == 0:
+            H_c_n2 = psms[1].H_c_e @ st.H_e_n[1]
+            H_c_n1 = psms[0].H_c_e @ st.H_e_n[0]
+            dp = np.linalg.norm(H_c_n2[:3, 3] - H_c_n1[:3, 3])
+            dr = geo.rotation_angle(H_c_n2[:3, :3], H_c_n1[:3, :3])
+            if dp > self.config.max_drift_pos or dr > self.config.max_drift_rot:
+                st.holds[1] = False
+                st.missed_close = True
+
+    def check_collision(self, st: EpisodeState, psms: tuple[Psm, ...]) -> None:
+        """PSM2's fingers penetrating the wire while not clamping it end the episode."""
+        if st.over or st.holder is None:
+            return
+        for k in (1,):
+            if st.holds[k]:
+                continue
+            psm = psms[k]
+            H_e_n = st.needle_in(psm)
+            depth = psm.finger_penetration(self.wire_in_ee(H_e_n), self.wire_radius,
+                                           tol=self.config.penetration_tol)
+            if depth.max() <= 0.0:
+                continue
+            # wire between the fingers is clamped by closing jaws, not penetrated
+            hit = self._contact(psm, H_e_n)
+            if hit is not None:
+                depth = depth[~hit.between]
+            if depth.size and depth.max() > 0.0:
+                st.done_reason = "collision"
+
+    def classify_end(self, st: EpisodeState) -> str:
+        """The failure reason of an episode that reached its length without ending."""
+        if st.ik_failures > self.config.unreachable_fraction * st.steps:
+            return "unreachable"
+        if st.missed_close or st.holds[1]:
+            return "missed"
+        return "timeout"

@@ -164,8 +164,8 @@ def run_episode(tracker: str, seed: int, args) -> dict:
     obs, info = env.reset(seed=seed)
 
     def snapshot(info, steps):
-        est = info["tracker_estimate"]
-        f = base._frame
+        est = info["estimate"]
+        f = base.measurement
         return {"steps": steps, "image": env.render()[:, :base.camera.width].copy(),
                 "H_c_e": base.psms[0].H_c_e.copy(), "H_e_n_true": info["needle_pose_in_ee1"],
                 "H_e_n_est": np.array(est.H_e_n), "feasible": bool(est.feasible),

@@ -61,7 +61,8 @@ def record_sequence(seed: int, n_steps: int, keypoint_noise_px: float, ee_pos_no
                     keypoints: str = "projected", ee_filter: str = "none"):
     """Run PSM1 along a smooth trajectory; return the frames and the truth per step."""
     from regrasp_env import geometry as geo
-    from regrasp_env.env import MAX_STEP_M, MAX_STEP_RAD, NeedleRegraspEnv
+    from regrasp_env.actions import MAX_STEP_M, MAX_STEP_RAD
+    from regrasp_env.env import NeedleRegraspEnv
 
     kw = {} if keypoints == "projected" else {"keypoints": keypoints}
     if ee_filter != "none":
@@ -73,7 +74,7 @@ def record_sequence(seed: int, n_steps: int, keypoint_noise_px: float, ee_pos_no
     _, info = env.reset(seed=seed)
     traj = smooth_trajectory(np.random.default_rng([seed, 7]), n_steps)
     H0 = env.psms[0].H_c_e.copy()
-    frames = [env.sensor_frame]
+    frames = [env.measurement]
     truth = [(info["needle_pose_c"], info["needle_pose_in_ee1"])]
     for k in range(n_steps):
         target = H0 @ traj[k + 1]
@@ -84,7 +85,7 @@ def record_sequence(seed: int, n_steps: int, keypoint_noise_px: float, ee_pos_no
         a[6] = -1.0   # PSM1 holds
         a[13] = 1.0   # PSM2 open, idle
         _, _, term, _, info = env.step(np.clip(a, -1, 1))
-        frames.append(env.sensor_frame)
+        frames.append(env.measurement)
         truth.append((info["needle_pose_c"], info["needle_pose_in_ee1"]))
         if term:
             break
@@ -95,14 +96,14 @@ def record_sequence(seed: int, n_steps: int, keypoint_noise_px: float, ee_pos_no
 def run_tracker(name: str, frames, truth, seed: int, n_particles: int | None):
     from regrasp_env import geometry as geo
     from regrasp_env.camera import StereoCamera
-    from trackers import Measurement, make_tracker
+    from trackers import make_tracker
 
     overrides = {} if n_particles is None else {"n_particles": n_particles}
     tracker = make_tracker(name, camera=StereoCamera(), **overrides)
     rng = np.random.default_rng([seed, 11])
     rows = []
     for k, (frame, (H_true, H_rel_true)) in enumerate(zip(frames, truth, strict=True)):
-        m = Measurement(frame.H_c_e[0], frame.keypoints, frame.visible)
+        m = frame
         t0 = time.perf_counter()
         est = tracker.reset(m, rng) if k == 0 else tracker.update(m)
         ms = 1e3 * (time.perf_counter() - t0)

@@ -395,7 +395,7 @@ class Teacher(ScriptedPlanner):
     def act(self, observation: dict[str, np.ndarray]) -> np.ndarray:
         from regrasp_env import geometry as geo
         from regrasp_env import observation as ob
-        from regrasp_env.env import JAW_OPEN
+        from regrasp_env.actions import JAW_OPEN
 
         vec = np.asarray(observation["observation"], dtype=float)
         if vec.shape != (AUGMENTED_SIZE,):

@@ -223,7 +223,7 @@ def test_kinematic_ee_filter():
     for _ in range(5):
         env.step(a)
     for k in range(2):
-        np.testing.assert_allclose(env.sensor_frame.H_c_e[k], env.psms[k].H_c_e, atol=1e-12)
+        np.testing.assert_allclose(env.measurement.ee_poses[k], env.psms[k].H_c_e, atol=1e-12)
     # noise: after 60 moving steps the filtered detection is several times better than raw
     errs = {}
     for filt in ("none", "kinematic"):
@@ -235,6 +235,6 @@ def test_kinematic_ee_filter():
             a[6] = -1.0
             a[7:10] = 0.5 * np.sin(0.1 * t + np.arange(3))
             env.step(a)
-            e.append(np.linalg.norm(env.sensor_frame.H_c_e[1][:3, 3] - env.psms[1].H_c_e[:3, 3]))
+            e.append(np.linalg.norm(env.measurement.ee_poses[1][:3, 3] - env.psms[1].H_c_e[:3, 3]))
         errs[filt] = np.mean(e[-20:])
     assert errs["kinematic"] < 0.3 * errs["none"]

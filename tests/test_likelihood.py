@@ -127,7 +127,7 @@ def test_likelihood_is_maximal_at_the_true_grasp_state():
     kp, vis = _keypoints(H_c_n)
     states = np.vstack([box.sample(rng, 1999), s_true])
     F = transform_axes(H_c_e, grasp_axes(states, RADIUS))
-    obs = L.prepare_observation(kp, vis, CAM)
+    obs = L.prepare_keypoints(kp, vis, CAM)
     ll = L.log_likelihood_axes(F, obs, CAM, RADIUS, 3.0)
     assert np.argmax(ll) == len(states) - 1
     assert ll[-1] == pytest.approx(0.0, abs=1e-12)
@@ -150,15 +150,15 @@ def test_fewer_than_two_points_skip_the_update():
     kp, vis = _keypoints(_pose(rng))
     one = np.zeros_like(vis)
     one[0, 2] = True
-    assert L.prepare_observation(kp, one, CAM) is None
+    assert L.prepare_keypoints(kp, one, CAM) is None
     assert L.log_likelihood(np.eye(4)[None], kp, one, CAM, RADIUS, 3.0) is None
     two = one.copy()
     two[1, 4] = True
-    assert L.prepare_observation(kp, two, CAM).n_points == 2
+    assert L.prepare_keypoints(kp, two, CAM).n_points == 2
     # visible but not finite does not count
     kp_nan = kp.copy()
     kp_nan[1, 4] = np.nan
-    assert L.prepare_observation(kp_nan, two, CAM) is None
+    assert L.prepare_keypoints(kp_nan, two, CAM) is None
 
 
 def test_non_finite_keypoints_are_treated_as_missing():

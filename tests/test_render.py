@@ -175,10 +175,13 @@ def _hide_psms(env):
         env.sim.set_pose(name, far)
 
 
-def _analytic(env):
-    kp = env._kp_n @ env.H_c_n[:3, :3].T + env.H_c_n[:3, 3]
-    uv, vis = env.camera.project_with_visibility(kp)
-    return np.swapaxes(uv, 0, 1), np.swapaxes(vis, 0, 1)
+def _analytic(env, H_c_n=None):
+    return env.sensor.project(env.H_c_n if H_c_n is None else H_c_n)
+
+
+def _rendered(env, H_c_n=None):
+    H = env.H_c_n if H_c_n is None else H_c_n
+    return env.scene.rendered_keypoints(H, env.sensor.keypoint_angles)
 
 
 RENDERED_TOL_MEDIAN_PX = 0.3
@@ -191,7 +194,7 @@ def test_rendered_keypoints_match_analytic_without_occluders():
     for seed in range(24):
         env.reset(seed=seed)
         _hide_psms(env)
-        uv, vis = env._rendered_keypoints()
+        uv, vis = _rendered(env)
         ref, ref_vis = _analytic(env)
         assert ref_vis.all() and vis.all(), (seed, vis)
         errs.append(np.linalg.norm(uv - ref, axis=-1).ravel())
@@ -209,7 +212,7 @@ def test_rendered_keypoints_with_tools_in_view():
     errs, n_vis, n_all = [], 0, 0
     for seed in range(12):
         obs, _ = env.reset(seed=seed)
-        f = env._frame
+        f = env.measurement
         ref, ref_vis = _analytic(env)
         assert not np.any(f.visible & ~ref_vis)  # never visible where the analytic isn't
         assert np.all(np.isnan(f.keypoints[~f.visible]))
@@ -235,10 +238,10 @@ def test_rendered_mode_same_noise_stream_and_deterministic():
         a = np.zeros(14)
         a[6] = -1.0
         a[0] = 0.5
-        frames = [env._frame]
+        frames = [env.measurement]
         for _ in range(3):
             env.step(a)
-            frames.append(env._frame)
+            frames.append(env.measurement)
         state = env.np_random.bit_generator.state
         env.close()
         return frames, state
@@ -248,7 +251,7 @@ def test_rendered_mode_same_noise_stream_and_deterministic():
     rend2, _ = run("rendered")
     assert s1 == s2  # same number of draws
     for fp, fr, fr2 in zip(proj, rend, rend2, strict=True):
-        np.testing.assert_array_equal(fp.H_c_e, fr.H_c_e)
+        np.testing.assert_array_equal(fp.ee_poses, fr.ee_poses)
         np.testing.assert_array_equal(fr.keypoints, fr2.keypoints)
         both = fp.visible & fr.visible
         # same noise sample on both: the difference is the rendering error only
@@ -259,15 +262,18 @@ def test_needle_out_of_view_gives_all_invisible():
     env = NeedleRegraspEnv(keypoints="rendered", tracker="oracle")
     env.reset(seed=0)
     for shift in ([0.2, 0.0, 0.0], [0.0, 0.0, -0.2]):  # far to the side, behind the camera
-        env.H_c_n = env.H_c_n.copy()
-        env.H_c_n[:3, 3] += shift
-        frame = env._sense()
+        H = env.H_c_n.copy()
+        H[:3, 3] += shift
+        frame = env.sensor.sense(env.psms, H, 0, env.np_random)
         assert not frame.visible.any()
         assert np.all(np.isnan(frame.keypoints))
-        env._frame = frame
-        obs = env._observation()
+        obs = ob.assemble(np.stack([p.q for p in env.psms]), np.array([p.jaw for p in env.psms]),
+                          frame, None, env.box.centre_needle_pose(env.needle_radius),
+                          math.pi, env.needle_radius, (env.camera.width, env.camera.height),
+                          handover=False)
         assert np.all(obs["observation"][ob.LAYOUT["visible"]] == 0)
         assert np.all(obs["observation"][ob.LAYOUT["keypoints"]] == 0)
+        assert np.all(np.isfinite(obs["observation"]))
     env.close()
 
 
@@ -277,10 +283,10 @@ def test_needle_leaving_the_image_flags_the_points_outside():
     _hide_psms(env)
     ref, _ = _analytic(env)
     # move the needle left until its centre column sits on the left image border
-    env.H_c_n = env.H_c_n.copy()
-    env.H_c_n[0, 3] -= ref[0, :, 0].mean() / env.camera.focal_px * env.H_c_n[2, 3]
-    uv, vis = env._rendered_keypoints()
-    ref, ref_vis = _analytic(env)
+    H = env.H_c_n.copy()
+    H[0, 3] -= ref[0, :, 0].mean() / env.camera.focal_px * H[2, 3]
+    uv, vis = _rendered(env, H)
+    ref, ref_vis = _analytic(env, H)
     assert ref_vis[0].any() and not ref_vis[0].all()
     assert not np.any(vis & ~ref_vis)
     inside = ref_vis & (ref[..., 0] > 3.0)  # well inside the image: found
@@ -318,11 +324,11 @@ def test_jaw_over_the_needle_hides_points_and_tracker_keeps_working():
     target = 2  # the middle keypoint (g = pi)
     for seed in range(20):
         env.reset(seed=seed)
-        if base._frame.visible[:, target].all():
+        if base.measurement.visible[:, target].all():
             break
     else:
         pytest.skip("no scene with the middle keypoint visible")
-    g = base._kp_angles[target]
+    g = base.sensor.keypoint_angles[target]
     R, t = base.H_c_n[:3, :3], base.H_c_n[:3, 3]
     point = R @ geo.needle_points(g, base.needle_radius) + t
     tangent = R @ geo.needle_tangents(g)
@@ -334,12 +340,12 @@ def test_jaw_over_the_needle_hides_points_and_tracker_keeps_working():
     for _ in range(3):
         obs, _, term, _, info = env.step(a)
         assert not term, info["failure_reason"]
-        frame = base._frame
+        frame = base.measurement
         assert not frame.visible[:, target].any(), frame.visible
         assert frame.visible.sum() >= 2
         o = ob.decode(obs["observation"])
         assert o["visible"].reshape(2, 5)[:, target].sum() == 0
-        est = info["tracker_estimate"]
+        est = info["estimate"]
         assert np.all(np.isfinite(est.H_c_n)) and np.all(np.isfinite(est.H_e_n))
         assert info["tracking_error"]["pos_m"] < 5e-3
     env.close()
@@ -380,7 +386,7 @@ def test_needle_link_colouring_and_exact_thickness():
     colors[: n // 2, 0] = 1.0  # tip half red, tail half blue
     colors[n // 2:, 2] = 1.0
     sim.set_color("needle", colors, links=range(n))
-    views, proj = env._gl_matrices()
+    views, proj = env.scene.gl_matrices()
     rgb, buf, seg = sim.render(views[0], proj, 256, 256)
     body, link = rd.decode_segmentation(seg)
     needle = body == sim.bodies["needle"]

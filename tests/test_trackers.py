@@ -9,13 +9,9 @@ from scipy.spatial.transform import Rotation
 from regrasp_env import geometry as G
 from regrasp_env.camera import StereoCamera
 from regrasp_env.noise import NoiseModel
-from trackers import (
-    ESTIMATE_VECTOR_FIELDS,
-    ESTIMATE_VECTOR_SIZE,
-    TRACKERS,
-    Measurement,
-    make_tracker,
-)
+from regrasp_env.observation import ESTIMATE_FIELDS, ESTIMATE_SIZE, estimate_block
+from regrasp_env.perception import Measurement
+from trackers import TRACKERS, make_tracker
 from trackers.feasibility import grasp_feasibility
 from trackers.pf import stereo_reconstruction
 from trackers.poses import axes_to_matrices, kabsch, rotate_body, rotation_from_6d
@@ -37,9 +33,9 @@ def _assert_estimate_ok(est):
     for H in (est.H_c_n, est.H_e_n):
         assert H.shape == (4, 4) and np.all(np.isfinite(H))
         np.testing.assert_allclose(H[:3, :3] @ H[:3, :3].T, np.eye(3), atol=1e-9)
-    v = est.as_vector()
-    assert v.shape == (ESTIMATE_VECTOR_SIZE,) and np.all(np.isfinite(v))
-    assert np.isfinite(est.spread["pos_std_m"]) and np.isfinite(est.spread["rot_std_rad"])
+    v = estimate_block(est)
+    assert v.shape == (ESTIMATE_SIZE,) and np.all(np.isfinite(v))
+    assert np.isfinite(est.pos_std) and np.isfinite(est.rot_std)
     assert 1.0 - 1e-9 <= est.ess <= est.n_particles + 1e-6
 
 
@@ -119,14 +115,24 @@ def test_measurement_validation_and_defaults():
     assert m.visible.shape == (2, 5) and not m.visible[0, 3] and m.n_visible == 9
     m = Measurement(np.eye(4), kp, np.ones((2, 5), bool))
     assert not m.visible[0, 3]  # non-finite never counts as visible
-    with pytest.raises(ValueError, match="H_c_e"):
+    with pytest.raises(ValueError, match="ee_poses"):
         Measurement(np.eye(3), kp)
-    with pytest.raises(ValueError, match="H_c_e"):
+    with pytest.raises(ValueError, match="ee_poses"):
         Measurement(np.full((4, 4), np.nan), kp)
     with pytest.raises(ValueError, match="keypoints"):
         Measurement(np.eye(4), np.zeros((5, 2)))
     with pytest.raises(ValueError, match="visible"):
         Measurement(np.eye(4), kp, np.ones((2, 4), bool))
+    # both arms: the holder's pose is the tracker's reference
+    H2 = np.eye(4)
+    H2[:3, 3] = [0.01, 0.0, 0.1]
+    m = Measurement(np.stack([np.eye(4), H2]), kp, holder=1)
+    np.testing.assert_array_equal(m.H_c_e, H2)
+    assert m.ee_poses.shape == (2, 4, 4) and not m.ee_poses.flags.writeable
+    with pytest.raises(ValueError, match="holder"):
+        Measurement(np.stack([np.eye(4), H2]), kp, holder=2)
+    with pytest.raises(ValueError, match="holder"):
+        Measurement(np.eye(4), kp, holder=True)
 
 
 @pytest.mark.parametrize("name", TRACKERS)
@@ -139,15 +145,17 @@ def test_every_tracker_runs_and_reports_a_complete_estimate(name):
         _assert_estimate_ok(est)
         assert est.updated and not est.recovered
         if name != "pf":  # every constrained tracker reports the spread of its grasp states
-            assert est.spread["state_std"].shape == (4,)
-            assert np.all(np.isfinite(est.spread["state_std"]))
-        v = est.as_vector()
+            assert est.state_std.shape == (4,)
+            assert np.all(np.isfinite(est.state_std))
+        v = estimate_block(est)
         np.testing.assert_array_equal(v[0:3], est.H_e_n[:3, 3])
         np.testing.assert_array_equal(v[3:9], np.concatenate([est.H_e_n[:3, 0], est.H_e_n[:3, 1]]))
         np.testing.assert_allclose(rotation_from_6d(v[3:9]), est.H_e_n[:3, :3], atol=1e-12)
         assert np.all((v[9:13] >= 0) & (v[9:13] <= 1))
-        assert v[16] == float(est.feasible and est.state is not None)
-    assert len(ESTIMATE_VECTOR_FIELDS) == ESTIMATE_VECTOR_SIZE == 17
+        assert v[13] == pytest.approx(min(est.pos_std, 0.1))
+        assert v[15] == pytest.approx(est.ess / est.n_particles)
+        assert v[16] == 1.0  # a tracker filled the block
+    assert len(ESTIMATE_FIELDS) == 7 and ESTIMATE_SIZE == 17
 
 
 @pytest.mark.parametrize("name", TRACKERS)
@@ -165,11 +173,11 @@ def test_same_seed_gives_identical_estimates(name):
     runs = [run_tracker(make_tracker(name, n_particles=SMALL), seq, np.random.default_rng(42))
             for _ in range(2)]
     for a, b in zip(*runs, strict=True):
-        np.testing.assert_array_equal(a.as_vector(), b.as_vector())
+        np.testing.assert_array_equal(estimate_block(a), estimate_block(b))
         np.testing.assert_array_equal(a.H_c_n, b.H_c_n)
     other = run_tracker(make_tracker(name, n_particles=SMALL), seq, np.random.default_rng(43))
     if name != "chfrj":  # cHFrj's grid is fixed by its config; its filter is deterministic
-        assert not np.array_equal(other[-1].as_vector(), runs[0][-1].as_vector())
+        assert not np.array_equal(estimate_block(other[-1]), estimate_block(runs[0][-1]))
 
 
 def test_no_global_numpy_rng_is_used():
@@ -195,7 +203,7 @@ def test_reparameterised_outputs_and_particles_always_lie_in_G(name):
         # the output pose is exactly the grasp of the output state (a contact grasp)
         np.testing.assert_allclose(est.H_e_n, G.invert_transform(G.state_to_pose(est.state)),
                                    atol=1e-12)
-        assert est.spread["state_std"].shape == (4,)
+        assert est.state_std.shape == (4,)
 
 
 def test_weighted_mean_of_cpfrp_states_is_feasible():
@@ -218,7 +226,6 @@ def test_pf_output_need_not_be_feasible():
     rng = np.random.default_rng(0)
     ests = [pf.reset(shifted[0], rng)] + [pf.update(m) for m in shifted[1:]]
     assert not ests[-1].feasible
-    assert ests[-1].as_vector()[16] == 0.0
     assert np.linalg.norm(ests[-1].H_c_n[:3, 3] - seq.H_c_n[-1][:3, 3]) < 3e-3
     cp = make_tracker("cpfrp", n_particles=1000)
     est = run_tracker(cp, type(seq)(shifted, seq.state, seq.H_c_e, seq.H_c_n, seq.H_e_n), rng)[-1]
@@ -308,7 +315,7 @@ def test_non_finite_keypoints_are_missing(name):
                     np.random.default_rng(0))
     for ea, eb in zip(a, b, strict=True):
         _assert_estimate_ok(ea)
-        np.testing.assert_array_equal(ea.as_vector(), eb.as_vector())
+        np.testing.assert_array_equal(estimate_block(ea), estimate_block(eb))
 
 
 @pytest.mark.parametrize("name", TRACKERS)

@@ -8,7 +8,7 @@ import pytest
 import yaml
 
 from regrasp_env.camera import StereoCamera
-from trackers import TRACKERS, make_tracker, tracker_class
+from trackers import TRACKERS, config_class, make_tracker, tracker_class
 from trackers import config as cfgmod
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
@@ -21,7 +21,7 @@ def test_yaml_file_loads_and_equals_the_dataclass_defaults(method):
     raw = yaml.safe_load(path.read_text())
     assert raw["method"] == method
     cfg = cfgmod.load_config(path)
-    default = cfgmod.config_class(method)()
+    default = config_class(method)()
     assert cfg == default
     # every field is spelled out in the file (hand-editable, nothing hidden)
     assert set(raw) - {"method"} == {f.name for f in dataclasses.fields(default)}
@@ -29,7 +29,7 @@ def test_yaml_file_loads_and_equals_the_dataclass_defaults(method):
 
 @pytest.mark.parametrize("method", TRACKERS)
 def test_to_dict_round_trip_and_save(method, tmp_path):
-    cfg = cfgmod.config_class(method)(n_particles=123)
+    cfg = config_class(method)(n_particles=123)
     assert cfgmod.config_from_dict(cfg.to_dict()) == cfg
     path = tmp_path / "c.yaml"
     cfgmod.save_yaml(cfg, path)

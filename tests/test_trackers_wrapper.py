@@ -24,7 +24,7 @@ def test_make_with_tracker_passes_check_env(name):
     o = ob.decode(obs["observation"])
     assert o["est_valid"][0] == 1.0
     assert np.all(np.isfinite(obs["observation"]))
-    assert "tracking_error" in info and info["tracker_estimate"].n_particles == 200
+    assert "tracking_error" in info and info["estimate"].n_particles == 200
     env.close()
 
 
@@ -56,7 +56,7 @@ def test_config_path_and_dict_are_accepted(tmp_path):
     env.reset(seed=0)
     env2 = gym.make("NeedleRegrasp-v0", tracker={"method": "pf", "n_particles": 100})
     _, info = env2.reset(seed=0)
-    assert info["tracker_estimate"].n_particles == 100
+    assert info["estimate"].n_particles == 100
     with pytest.raises(ValueError):
         gym.make("NeedleRegrasp-v0", tracker={"method": "cpfrp", "n_particlez": 5})
 

@@ -17,7 +17,7 @@ import time
 import numpy as np
 
 from regrasp_env.noise import NoiseModel
-from trackers.base import TRACKERS, make_tracker
+from trackers import TRACKERS, make_tracker
 from trackers.synthetic import make_sequence
 
 

@@ -26,124 +26,67 @@ Unknown keys and invalid values raise ``ValueError`` naming the key.
 
 from __future__ import annotations
 
-import dataclasses
-import math
 import os
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, ClassVar
 
-import yaml
+from regrasp_env.config import (
+    Config,
+    ConfigError,
+    choice,
+    fraction,
+    integer,
+    negative,
+    nonneg,
+    param,
+    positive,
+    read_yaml,
+    sequence,
+)
+from trackers.resampling import RESAMPLERS
 
-METHODS: tuple[str, ...] = ("pf", "cpfrp", "chfrp", "cpfrj", "chfrj")
-"""Tracker method names, in the order of the paper's comparison."""
+RESAMPLING_SCHEMES: tuple[str, ...] = tuple(RESAMPLERS)
+"""Names of the resampling schemes (the keys of :data:`trackers.resampling.RESAMPLERS`)."""
 
-RESAMPLING_SCHEMES: tuple[str, ...] = ("stratified", "systematic", "multinomial")
-
-# validation kinds, stored in each field's metadata under "check"
-_POS = "positive"  # finite float > 0
-_NONNEG = "nonneg"  # finite float >= 0
-_NEG = "negative"  # finite float < 0
-_FRAC = "fraction"  # finite float in (0, 1]
-_INT1 = "int>=1"
-_INT0 = "int>=0"
-_VEC4 = "vec4>=0"  # four finite floats >= 0
-_SCHEME = "scheme"
-
-
-def _f(default: Any, check: str, doc: str) -> Any:
-    return field(default=default, metadata={"check": check, "doc": doc})
-
-
-def _check_value(cls_name: str, key: str, check: str, value: Any) -> Any:
-    where = f"{cls_name}.{key}"
-    if check in (_INT1, _INT0):
-        if isinstance(value, bool) or not isinstance(value, int):
-            if isinstance(value, float) and value.is_integer():
-                value = int(value)
-            else:
-                raise ValueError(f"{where} ('{key}') must be an integer, got {value!r}")
-        low = 1 if check == _INT1 else 0
-        if value < low:
-            raise ValueError(f"{where} ('{key}') must be >= {low}, got {value}")
-        return int(value)
-    if check == _SCHEME:
-        if not isinstance(value, str) or value.lower() not in RESAMPLING_SCHEMES:
-            raise ValueError(f"{where} ('{key}') must be one of {RESAMPLING_SCHEMES}, "
-                             f"got {value!r}")
-        return value.lower()
-    if check == _VEC4:
-        if isinstance(value, (str, bytes)) or not hasattr(value, "__len__") or len(value) != 4:
-            raise ValueError(f"{where} ('{key}') must be a list of 4 numbers, got {value!r}")
-        return tuple(_check_value(cls_name, key, _NONNEG, x) for x in value)
-    # scalar float kinds
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ValueError(f"{where} ('{key}') must be a number, got {value!r}")
-    value = float(value)
-    if not math.isfinite(value):
-        raise ValueError(f"{where} ('{key}') must be finite, got {value}")
-    if check == _POS and not value > 0.0:
-        raise ValueError(f"{where} ('{key}') must be > 0, got {value}")
-    if check == _NONNEG and not value >= 0.0:
-        raise ValueError(f"{where} ('{key}') must be >= 0, got {value}")
-    if check == _NEG and not value < 0.0:
-        raise ValueError(f"{where} ('{key}') must be < 0, got {value}")
-    if check == _FRAC and not 0.0 < value <= 1.0:
-        raise ValueError(f"{where} ('{key}') must lie in (0, 1], got {value}")
-    return value
+_f = param
 
 
 @dataclass(frozen=True, kw_only=True)
-class TrackerConfig:
+class TrackerConfig(Config):
     """Fields shared by every tracker. Subclasses set ``method``."""
 
     method: ClassVar[str] = ""
 
-    n_particles: int = _f(2000, _INT1, "number of particles / pre-collected states (paper: 2000)")
-    sigma_o: float = _f(3.0, _POS, "observation-model std (px) of tail/tip and body residuals")
-    recovery_loglik: float = _f(-708.0, _NEG,
+    n_particles: int = _f(2000, integer(min=1),
+                          "number of particles / pre-collected states (paper: 2000)")
+    sigma_o: float = _f(3.0, positive, "observation-model std (px) of tail/tip and body residuals")
+    recovery_loglik: float = _f(-708.0, negative,
                                 "re-initialise when max(log w + log L) falls below this")
-    lost_loglik_per_point: float = _f(-18.0, _NEG,
+    lost_loglik_per_point: float = _f(-18.0, negative,
                                       "lost when the best particle's log-likelihood per usable "
                                       "keypoint stays below this (-18: a 6 sigma_o residual)")
-    lost_drop: float = _f(10.0, _POS,
+    lost_drop: float = _f(10.0, positive,
                           "also lost when the best per-keypoint log-likelihood falls this far "
                           "below its median over the frames since the last (re)initialisation")
-    lost_patience: int = _f(3, _INT0, "consecutive lost frames before re-initialising "
-                                      "(0 disables)")
-    feasible_pos_tol: float = _f(0.5e-3, _POS,
+    lost_patience: int = _f(3, integer(min=0), "consecutive lost frames before re-initialising "
+                                               "(0 disables)")
+    feasible_pos_tol: float = _f(0.5e-3, positive,
                                  "contact tolerance (m): EE pivot vs. its grasp projection")
-    feasible_rot_tol: float = _f(0.0873, _POS,
+    feasible_rot_tol: float = _f(0.0873, positive,
                                  "contact tolerance (rad, 5 deg): EE rotation vs. projection")
-
-    def __post_init__(self) -> None:
-        name = type(self).__name__
-        for f in dataclasses.fields(self):
-            check = f.metadata.get("check")
-            if check is not None:
-                object.__setattr__(self, f.name,
-                                   _check_value(name, f.name, check, getattr(self, f.name)))
 
     def to_dict(self) -> dict[str, Any]:
         """Plain dict with the ``method`` key (YAML-serialisable; tuples become lists)."""
-        out: dict[str, Any] = {"method": self.method}
-        for f in dataclasses.fields(self):
-            value = getattr(self, f.name)
-            out[f.name] = list(value) if isinstance(value, tuple) else value
-        return out
-
-    def replace(self, **changes: Any) -> TrackerConfig:
-        """A validated copy with some fields changed."""
-        _reject_unknown(type(self), changes)
-        return dataclasses.replace(self, **changes)
+        return {"method": self.method, **super().to_dict()}
 
 
 @dataclass(frozen=True, kw_only=True)
 class ParticleFilterConfig(TrackerConfig):
     """Fields of the particle filters (PF, cPFrp, cPFrj)."""
 
-    resample_threshold: float = _f(0.5, _FRAC, "resample when N_eff < threshold * N")
-    resampling: str = _f("stratified", _SCHEME, "resampling scheme")
+    resample_threshold: float = _f(0.5, fraction, "resample when N_eff < threshold * N")
+    resampling: str = _f("stratified", choice(*RESAMPLING_SCHEMES), "resampling scheme")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -157,10 +100,10 @@ class PFConfig(ParticleFilterConfig):
     """
 
     method: ClassVar[str] = "pf"
-    motion_pos_std: float = _f(0.5e-3, _NONNEG, "per-step position noise (m)")
-    motion_rot_std: float = _f(0.03, _NONNEG, "per-step rotation noise (rad)")
-    init_pos_std: float = _f(3.0e-3, _NONNEG, "initial position spread (m)")
-    init_rot_std: float = _f(0.3, _NONNEG, "initial rotation spread (rad)")
+    motion_pos_std: float = _f(0.5e-3, nonneg, "per-step position noise (m)")
+    motion_rot_std: float = _f(0.03, nonneg, "per-step rotation noise (rad)")
+    init_pos_std: float = _f(3.0e-3, nonneg, "initial position spread (m)")
+    init_rot_std: float = _f(0.3, nonneg, "initial rotation spread (rad)")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -174,7 +117,8 @@ class CPFrpConfig(ParticleFilterConfig):
 
     method: ClassVar[str] = "cpfrp"
     motion_std: tuple[float, float, float, float] = _f(
-        (0.0314, 7.21e-9, 0.005, 0.00233), _VEC4, "per-step std of (alpha, w, u, v)")
+        (0.0314, 7.21e-9, 0.005, 0.00233), sequence(nonneg, length=4),
+        "per-step std of (alpha, w, u, v)")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -187,8 +131,8 @@ class CHFrpConfig(TrackerConfig):
     """
 
     method: ClassVar[str] = "chfrp"
-    kernel_std: float = _f(0.05, _POS, "transition-kernel std (normalised box units)")
-    kernel_cutoff: float = _f(3.0, _POS, "kernel truncation radius (in kernel stds)")
+    kernel_std: float = _f(0.05, positive, "transition-kernel std (normalised box units)")
+    kernel_cutoff: float = _f(3.0, positive, "kernel truncation radius (in kernel stds)")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -206,10 +150,11 @@ class CPFrjConfig(PFConfig):
     """
 
     method: ClassVar[str] = "cpfrj"
-    max_rounds: int = _f(20, _INT1, "rejection rounds per step")
-    copies_per_round: int = _f(1, _INT1, "minimum proposals per still-infeasible particle in "
-                                         "each round (the first accepted is kept)")
-    init_rounds: int = _f(50, _INT1, "rejection rounds at (re-)initialisation")
+    max_rounds: int = _f(20, integer(min=1), "rejection rounds per step")
+    copies_per_round: int = _f(1, integer(min=1),
+                               "minimum proposals per still-infeasible particle in each round "
+                               "(the first accepted is kept)")
+    init_rounds: int = _f(50, integer(min=1), "rejection rounds at (re-)initialisation")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -225,74 +170,63 @@ class CHFrjConfig(TrackerConfig):
     """
 
     method: ClassVar[str] = "chfrj"
-    proposal_pos_std: float = _f(4.0e-3, _POS, "proposal position spread (m)")
-    proposal_rot_std: float = _f(0.6, _POS, "proposal rotation spread (rad)")
-    max_proposals: int = _f(2_000_000, _INT1, "rejection-sampling budget")
-    collection_seed: int = _f(0, _INT0, "seed of the pre-collection (cached per config)")
-    kernel_pos_std: float = _f(1.0e-3, _POS, "transition-kernel position std (m)")
-    kernel_rot_std: float = _f(0.1, _POS, "transition-kernel rotation std (rad)")
-    kernel_cutoff: float = _f(3.0, _POS, "kernel truncation radius (in kernel stds)")
+    proposal_pos_std: float = _f(4.0e-3, positive, "proposal position spread (m)")
+    proposal_rot_std: float = _f(0.6, positive, "proposal rotation spread (rad)")
+    max_proposals: int = _f(2_000_000, integer(min=1), "rejection-sampling budget")
+    collection_seed: int = _f(0, integer(min=0), "seed of the pre-collection (cached per config)")
+    kernel_pos_std: float = _f(1.0e-3, positive, "transition-kernel position std (m)")
+    kernel_rot_std: float = _f(0.1, positive, "transition-kernel rotation std (rad)")
+    kernel_cutoff: float = _f(3.0, positive, "kernel truncation radius (in kernel stds)")
 
 
-CONFIG_CLASSES: dict[str, type[TrackerConfig]] = {
-    cls.method: cls for cls in (PFConfig, CPFrpConfig, CHFrpConfig, CPFrjConfig, CHFrjConfig)}
+def config_from_dict(data: Mapping[str, Any], source: str | None = None) -> TrackerConfig:
+    """Build a config from a mapping with a ``method`` key and any subset of the fields
+    (``source``, a file name, prefixes every error)."""
+    from trackers.registry import config_class
 
-
-def _reject_unknown(cls: type[TrackerConfig], data: Mapping[str, Any]) -> None:
-    known = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - known)
-    if unknown:
-        raise ValueError(f"unknown key(s) {unknown} for tracker '{cls.method}'; "
-                         f"valid keys: {sorted(known)}")
-
-
-def config_class(method: str) -> type[TrackerConfig]:
-    """The config dataclass of a method name (case-insensitive)."""
-    key = str(method).lower()
-    if key not in CONFIG_CLASSES:
-        raise ValueError(f"unknown tracker method {method!r}; choose from {METHODS}")
-    return CONFIG_CLASSES[key]
-
-
-def config_from_dict(data: Mapping[str, Any]) -> TrackerConfig:
-    """Build a config from a mapping with a ``method`` key and any subset of the fields."""
+    where = f"{source}: " if source else ""
     if not isinstance(data, Mapping):
-        raise ValueError(f"a tracker config must be a mapping, got {type(data).__name__}")
+        raise ConfigError(f"{where}a tracker config must be a mapping, got {type(data).__name__}")
     data = dict(data)
     if "method" not in data:
-        raise ValueError("a tracker config needs a 'method' key, one of " + ", ".join(METHODS))
-    cls = config_class(data.pop("method"))
-    _reject_unknown(cls, data)
-    return cls(**data)
+        from trackers.registry import tracker_names
+
+        raise ConfigError(f"{where}a tracker config needs a 'method' key, one of "
+                          + ", ".join(tracker_names()))
+    try:
+        cls = config_class(data.pop("method"))
+    except ValueError as exc:
+        raise ConfigError(f"{where}{exc}") from None
+    return cls.from_dict(data, source=source)
 
 
 def load_yaml(path: str | os.PathLike) -> TrackerConfig:
-    """Load a tracker config from a YAML file."""
-    with open(path, encoding="utf-8") as fh:
-        data = yaml.safe_load(fh)
+    """Load a tracker config from a YAML file (errors name the file)."""
+    data = read_yaml(path)
     if data is None:
-        raise ValueError(f"{path}: empty tracker config")
-    return config_from_dict(data)
+        raise ConfigError(f"{os.fspath(path)}: empty tracker config")
+    return config_from_dict(data, source=os.fspath(path))
 
 
 def load_config(source: str | os.PathLike | Mapping[str, Any] | TrackerConfig) -> TrackerConfig:
     """A config from a method name, a mapping, a config object or a YAML path."""
+    from trackers.registry import config_class, tracker_names
+
     if isinstance(source, TrackerConfig):
         return source
     if isinstance(source, Mapping):
         return config_from_dict(source)
     if isinstance(source, (str, os.PathLike)):
         text = os.fspath(source)
-        if isinstance(source, str) and text.lower() in CONFIG_CLASSES:
-            return CONFIG_CLASSES[text.lower()]()
+        if isinstance(source, str) and text.lower() in tracker_names():
+            return config_class(text)()
         if text.lower().endswith((".yaml", ".yml")) or os.path.isfile(text):
             return load_yaml(text)
-        raise ValueError(f"unknown tracker {source!r}: not a method name in {METHODS} "
-                         "and not a YAML file")
-    raise ValueError(f"cannot build a tracker config from {type(source).__name__}")
+        raise ConfigError(f"unknown tracker {source!r}: not a method name in {tracker_names()} "
+                          "and not a YAML file")
+    raise ConfigError(f"cannot build a tracker config from {type(source).__name__}")
 
 
 def save_yaml(config: TrackerConfig, path: str | os.PathLike) -> None:
     """Write ``config`` (all fields, with ``method``) to a YAML file."""
-    with open(path, "w", encoding="utf-8") as fh:
-        yaml.safe_dump(config.to_dict(), fh, sort_keys=False)
+    config.save_yaml(path)

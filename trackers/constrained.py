@@ -37,10 +37,11 @@ import numpy as np
 from scipy import sparse
 from scipy.spatial import cKDTree
 
-from trackers.base import Estimate, Measurement, register_tracker
+from regrasp_env.perception import Measurement, NeedleEstimate
 from trackers.config import CHFrpConfig, CPFrpConfig
 from trackers.filtering import FilterTracker, weighted_state_mean
 from trackers.poses import axes_to_matrices, grasp_axes, transform_axes
+from trackers.registry import register_tracker
 
 
 class _ReparameterisedTracker(FilterTracker):
@@ -62,7 +63,7 @@ class _ReparameterisedTracker(FilterTracker):
         self._axes_fresh = False
 
     def _output(self, m: Measurement, w: np.ndarray, ess: float, updated: bool,
-                recovered: bool, info: dict[str, Any]) -> Estimate:
+                recovered: bool, info: dict[str, Any]) -> NeedleEstimate:
         self._refresh_ee_axes()
         state, state_std = weighted_state_mean(self._S, w, self.box)
         H_e_n = axes_to_matrices(grasp_axes(state[None], self.radius))[0]  # state_to_pose^-1

@@ -3,7 +3,7 @@
 :class:`FilterTracker` owns the log-weights ``log_w`` ``(N,)`` and runs, per frame::
 
     predict (motion model; skipped at reset)
-    obs = prepare_observation(keypoints, visible)         # None if < 2 usable points
+    obs = prepare_keypoints(keypoints, visible)         # None if < 2 usable points
     if obs: log_w <- normalise(log_w + log L(poses))      # likelihood, log-sum-exp
             (recover if max(log_w + log L) < recovery_loglik)
     estimate = output(weights)                            # before resampling
@@ -34,10 +34,11 @@ from typing import Any, ClassVar
 import numpy as np
 
 from regrasp_env import geometry as geo
-from trackers.base import Estimate, Measurement, Tracker
+from regrasp_env.perception import Measurement, NeedleEstimate
+from trackers.base import Tracker
 from trackers.config import ParticleFilterConfig
 from trackers.feasibility import grasp_feasibility, project_states
-from trackers.likelihood import StereoObservation, log_likelihood_axes, prepare_observation
+from trackers.likelihood import KeypointTerms, log_likelihood_axes, prepare_keypoints
 from trackers.poses import axes_to_matrices, pose_spread
 from trackers.resampling import get_resampler, normalize_log_weights, weights_from_log
 
@@ -54,7 +55,7 @@ class FilterTracker(Tracker):
         self._rng: np.random.Generator | None = None
         self._log_w = np.zeros(0)
         self._prev_H_c_e = np.eye(4)
-        self._last: Estimate | None = None
+        self._last: NeedleEstimate | None = None
         if self.resamples:
             assert isinstance(self.config, ParticleFilterConfig)
             self._resampler = get_resampler(self.config.resampling)
@@ -66,14 +67,14 @@ class FilterTracker(Tracker):
         return self._log_w.copy()
 
     @property
-    def last_estimate(self) -> Estimate | None:
+    def last_estimate(self) -> NeedleEstimate | None:
         return self._last
 
-    def reset(self, measurement: Measurement, rng: np.random.Generator) -> Estimate:
+    def reset(self, measurement: Measurement, rng: np.random.Generator) -> NeedleEstimate:
         if not isinstance(rng, np.random.Generator):
             raise TypeError("rng must be a numpy.random.Generator")
         if not isinstance(measurement, Measurement):
-            raise TypeError("measurement must be a trackers.Measurement")
+            raise TypeError("measurement must be a regrasp_env.perception.Measurement")
         self._rng = rng
         self._last = None
         self._lost = 0
@@ -84,19 +85,19 @@ class FilterTracker(Tracker):
         self._log_w = np.full(self._size(), -math.log(self._size()))
         return self._step(measurement, predict=False, info=info)
 
-    def update(self, measurement: Measurement) -> Estimate:
+    def update(self, measurement: Measurement) -> NeedleEstimate:
         if self._rng is None:
             raise RuntimeError(f"{type(self).__name__}.update called before reset")
         if not isinstance(measurement, Measurement):
-            raise TypeError("measurement must be a trackers.Measurement")
+            raise TypeError("measurement must be a regrasp_env.perception.Measurement")
         return self._step(measurement, predict=True, info={})
 
     # ------------------------------------------------------------------------ the loop
-    def _step(self, m: Measurement, predict: bool, info: dict[str, Any]) -> Estimate:
+    def _step(self, m: Measurement, predict: bool, info: dict[str, Any]) -> NeedleEstimate:
         if predict:
             self._predict(m, info)
         self._prev_H_c_e = m.H_c_e
-        obs = prepare_observation(m.keypoints, m.visible, self.camera)
+        obs = prepare_keypoints(m.keypoints, m.visible, self.camera)
         updated = recovered = False
         if obs is not None:
             updated, recovered = self._weigh(m, obs, info)
@@ -109,11 +110,11 @@ class FilterTracker(Tracker):
         self._last = est
         return est
 
-    def _loglik(self, m: Measurement, obs: StereoObservation) -> np.ndarray:
+    def _loglik(self, m: Measurement, obs: KeypointTerms) -> np.ndarray:
         return log_likelihood_axes(self._camera_axes(m), obs, self.camera, self.radius,
                                    self.config.sigma_o)
 
-    def _weigh(self, m: Measurement, obs: StereoObservation,
+    def _weigh(self, m: Measurement, obs: KeypointTerms,
                info: dict[str, Any]) -> tuple[bool, bool]:
         ll = self._loglik(m, obs)
         post = self._log_w + ll
@@ -165,7 +166,7 @@ class FilterTracker(Tracker):
         raise NotImplementedError
 
     def _output(self, m: Measurement, w: np.ndarray, ess: float, updated: bool,
-                recovered: bool, info: dict[str, Any]) -> Estimate:
+                recovered: bool, info: dict[str, Any]) -> NeedleEstimate:
         raise NotImplementedError
 
     # ------------------------------------------------------------------ output helpers
@@ -177,19 +178,16 @@ class FilterTracker(Tracker):
     def _estimate_from_relative(self, m: Measurement, H_e_n: np.ndarray, F_rel: np.ndarray,
                                 w: np.ndarray, ess: float, updated: bool, recovered: bool,
                                 info: dict[str, Any], state: np.ndarray | None = None,
-                                state_std: np.ndarray | None = None) -> Estimate:
-        """Estimate from the output pose relative to the EE and the particles' relative poses
+                                state_std: np.ndarray | None = None) -> NeedleEstimate:
+        """NeedleEstimate from the output pose relative to the EE and the particles' relative poses
         ``F_rel`` (any frame rigidly attached to the EE gives the same spread).
 
         With ``state`` given (reparameterised trackers) the pose is a contact grasp by
         construction and ``feasible`` is ``state in G``; otherwise the pose is projected and
         tested with :func:`trackers.feasibility.grasp_feasibility`. ``state_std`` (normalised box
-        units) goes into the spread when given.
+        units) is passed through.
         """
         pos_std, rot_std = pose_spread(F_rel, w, H_e_n[:3, :3], H_e_n[:3, 3])
-        spread: dict[str, Any] = {"pos_std_m": pos_std, "rot_std_rad": rot_std}
-        if state_std is not None:
-            spread["state_std"] = state_std
         if state is not None:
             feasible = bool(self.box.contains(state))
         else:
@@ -199,10 +197,11 @@ class FilterTracker(Tracker):
             feasible = bool(fz.feasible[0])
             info["pos_residual_m"] = float(fz.pos_err[0])
             info["rot_residual_rad"] = float(fz.rot_err[0])
-        return Estimate(H_c_n=m.H_c_e @ H_e_n, H_e_n=H_e_n, state=state,
-                        state_unit=self._state_unit(state), feasible=feasible, spread=spread,
-                        ess=ess, n_particles=int(w.size), updated=updated, recovered=recovered,
-                        info=info)
+        return NeedleEstimate(H_e_n=H_e_n, H_c_n=m.H_c_e @ H_e_n, state=state,
+                              state_unit=self._state_unit(state), feasible=feasible,
+                              pos_std=float(pos_std), rot_std=float(rot_std),
+                              state_std=state_std, ess=ess, n_particles=int(w.size),
+                              updated=updated, recovered=recovered, info=info)
 
 
 def projected_state_std(F_rel: np.ndarray, w: np.ndarray, box: geo.GraspBox) -> np.ndarray:

@@ -25,7 +25,7 @@ Body (points to ellipse)
 
 Stereo: the log-likelihoods of both images add. Points that are not visible (or whose pixel is not
 finite) are skipped; if fewer than :data:`MIN_POINTS` points are visible in the two images
-together, :func:`prepare_observation` returns ``None`` and the trackers skip the update.
+together, :func:`prepare_keypoints` returns ``None`` and the trackers skip the update.
 Constants that do not depend on the pose are dropped, so 0 is a perfect match.
 
 Closed form and cost
@@ -41,7 +41,7 @@ Closed form and cost
 
     ``xn^T C_n xn`` and ``(C_n xn)_{0,1}`` are linear in the six coefficients, so all body
     detections of a camera are evaluated by one BLAS product ``(3P, 6) @ (6, N)`` with the
-    detections' monomials (built once per frame by :func:`prepare_observation`). The adjugate
+    detections' monomials (built once per frame by :func:`prepare_keypoints`). The adjugate
     form stays finite when the camera sees the needle plane edge-on (the conic degenerates to a
     double line and ``e`` to half the distance to that line). About 0.2 ms for 2000 particles and
     10 detections on the project's 2-core machine.
@@ -72,8 +72,10 @@ _TINY = 1e-300
 
 
 @dataclass(frozen=True)
-class StereoObservation:
-    """One frame's detections, preprocessed once for all particles.
+class KeypointTerms:
+    """The terms of one frame's keypoints that the likelihood needs, computed once for all
+    particles from a :class:`~regrasp_env.perception.Measurement`'s keypoints and visibility (a
+    cache of the likelihood, not a measurement type of its own).
 
     :param n_points: number of usable (visible, finite) keypoints in both images.
     :param ends: usable tail/tip detections as ``(camera, sign, u, v)`` with ``sign`` -1 for the
@@ -114,8 +116,8 @@ def _body_rows(uv: np.ndarray, camera: StereoCamera) -> np.ndarray:
     return rows
 
 
-def prepare_observation(keypoints: np.ndarray, visible: np.ndarray,
-                        camera: StereoCamera) -> StereoObservation | None:
+def prepare_keypoints(keypoints: np.ndarray, visible: np.ndarray,
+                        camera: StereoCamera) -> KeypointTerms | None:
     """Split a frame's detections into tail/tip pixels and body-point monomials.
 
     :return: the observation, or ``None`` when fewer than :data:`MIN_POINTS` points are usable.
@@ -134,10 +136,10 @@ def prepare_observation(keypoints: np.ndarray, visible: np.ndarray,
     ends = tuple((c, sign, float(kp[c, k, 0]), float(kp[c, k, 1]))
                  for c in range(2) for k, sign in ((0, -1.0), (last, 1.0)) if ok[c, k])
     body = tuple(_body_rows(kp[c, 1:last][ok[c, 1:last]], camera) for c in range(2))
-    return StereoObservation(n_points=n_points, ends=ends, body_rows=(body[0], body[1]))
+    return KeypointTerms(n_points=n_points, ends=ends, body_rows=(body[0], body[1]))
 
 
-def log_likelihood_axes(F: np.ndarray, obs: StereoObservation, camera: StereoCamera,
+def log_likelihood_axes(F: np.ndarray, obs: KeypointTerms, camera: StereoCamera,
                         radius: float, sigma_o: float) -> np.ndarray:
     """Log-likelihood ``(N,)`` of needle poses ``F`` (``(3, 4, N)`` axes in {c}) for ``obs``.
 
@@ -218,7 +220,7 @@ def log_likelihood(H_c_n: np.ndarray, keypoints: np.ndarray, visible: np.ndarray
 
     Returns ``None`` when fewer than :data:`MIN_POINTS` detections are usable (skip the update).
     """
-    obs = prepare_observation(keypoints, visible, camera)
+    obs = prepare_keypoints(keypoints, visible, camera)
     if obs is None:
         return None
     return log_likelihood_axes(matrices_to_axes(H_c_n), obs, camera, radius, sigma_o)

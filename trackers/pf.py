@@ -40,7 +40,7 @@ import numpy as np
 
 from regrasp_env import geometry as geo
 from regrasp_env.camera import StereoCamera
-from trackers.base import Estimate, Measurement, register_tracker
+from regrasp_env.perception import Measurement, NeedleEstimate
 from trackers.config import PFConfig
 from trackers.filtering import FilterTracker
 from trackers.poses import (
@@ -51,6 +51,7 @@ from trackers.poses import (
     transform_axes,
     weighted_mean_pose,
 )
+from trackers.registry import register_tracker
 
 
 def stereo_reconstruction(m: Measurement, camera: StereoCamera,
@@ -136,7 +137,7 @@ class PF(FilterTracker):
         self._F = take_particles(self._F, idx)
 
     def _output(self, m: Measurement, w: np.ndarray, ess: float, updated: bool,
-                recovered: bool, info: dict[str, Any]) -> Estimate:
+                recovered: bool, info: dict[str, Any]) -> NeedleEstimate:
         R, t = weighted_mean_pose(self._F, w)
         H_c_n = geo.make_transform(R, t)
         H_e_n = geo.invert_transform(m.H_c_e) @ H_c_n

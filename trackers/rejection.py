@@ -45,7 +45,7 @@ import numpy as np
 from scipy import sparse
 
 from regrasp_env import geometry as geo
-from trackers.base import Estimate, Measurement, register_tracker
+from regrasp_env.perception import Measurement, NeedleEstimate
 from trackers.config import CHFrjConfig, CPFrjConfig
 from trackers.constrained import gaussian_kernel_matrix, kernel_predict
 from trackers.feasibility import grasp_feasibility, project_states
@@ -59,6 +59,7 @@ from trackers.poses import (
     transform_axes,
     weighted_mean_pose,
 )
+from trackers.registry import register_tracker
 
 BATCH = 1.0
 """cPFrj proposes about ``BATCH * n_particles`` poses per rejection round: each still-infeasible
@@ -380,7 +381,7 @@ class CHFrj(FilterTracker):
         raise RuntimeError("histogram filters do not resample")
 
     def _output(self, m: Measurement, w: np.ndarray, ess: float, updated: bool,
-                recovered: bool, info: dict[str, Any]) -> Estimate:
+                recovered: bool, info: dict[str, Any]) -> NeedleEstimate:
         R, t = weighted_mean_pose(self.grid.F_e, w)
         H_e_n = geo.make_transform(R, t)
         return self._estimate_from_relative(

@@ -25,7 +25,7 @@ from scipy.spatial.transform import Rotation
 from regrasp_env import geometry as geo
 from regrasp_env.camera import DEFAULT_WORKING_DISTANCE, StereoCamera
 from regrasp_env.noise import NoiseModel
-from trackers.base import Measurement
+from regrasp_env.perception import Measurement
 
 
 @dataclass(frozen=True)
@@ -80,7 +80,7 @@ def make_sequence(rng: np.random.Generator, n_steps: int = 40, state: np.ndarray
     measurements = []
     for i in range(n_steps):
         kp, vis = observe(H_c_n[i], camera, radius, n_keypoints, noise, rng)
-        measurements.append(Measurement(H_c_e=noise.ee_pose(H_c_e[i], rng), keypoints=kp,
+        measurements.append(Measurement(ee_poses=noise.ee_pose(H_c_e[i], rng), keypoints=kp,
                                         visible=vis))
     return SyntheticSequence(measurements=measurements, state=s, H_c_e=H_c_e, H_c_n=H_c_n,
                              H_e_n=geo.invert_transform(H_n_e))

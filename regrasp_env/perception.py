@@ -1,0 +1,215 @@
+"""The perception contract: what a needle tracker receives every frame and what it returns.
+
+Pure numpy (no PyBullet), so trackers, policies and tests use it without a physics server. These
+two types are the only ones that cross the boundary between the environment and a tracker:
+
+:class:`Measurement` (one frame of what the robot perceives)
+    ``ee_poses`` ``(A, 4, 4)``: the *detected* (noisy) camera-frame poses of the end-effectors
+    (``A = 2`` in ``NeedleRegrasp-v0``: PSM1, PSM2; a single ``(4, 4)`` pose is accepted and
+    stored as ``(1, 4, 4)``); ``keypoints`` ``(2, K, 2)``: ``[camera (0 left, 1 right), keypoint
+    (0 tail .. K-1 tip), (u, v)]`` pixels, NaN/inf where missing; ``visible`` ``(2, K)``: flags
+    (non-finite pixels never count as visible); ``holder``: the arm that holds the needle, whose
+    detected pose :attr:`Measurement.H_c_e` is the tracker's reference.
+
+:class:`NeedleEstimate` (a tracker's output for one frame)
+    the needle pose relative to the holding end-effector ``H_e_n`` and in the camera frame
+    ``H_c_n`` (``H_c_n = H_c_e @ H_e_n`` with the measurement's detected ``H_c_e``), the grasp
+    state ``(alpha, w, u, v)`` when defined and its normalisation to G's unit cube, whether it is
+    a feasible contact grasp, the spread of the particle set, the effective sample size, and
+    flags of the filter step. The policy sees a fixed-length summary of it
+    (:func:`regrasp_env.observation.estimate_block`).
+
+:func:`tracking_errors` compares an estimate with the truth; its keys (:data:`ERROR_KEYS`, SI
+units) are the one naming scheme of tracking errors (tables convert units at the edge).
+
+Life cycle of a tracker (anything with these two methods, e.g. :class:`trackers.Tracker`, or the
+environment's built-in oracle)::
+
+    estimate = tracker.reset(first_measurement, rng)   # rng: numpy.random.Generator
+    estimate = tracker.update(measurement)             # every later frame
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from regrasp_env import geometry as geo
+
+ERROR_KEYS: tuple[str, ...] = ("pos_m", "rot_rad", "rel_pos_m", "rel_rot_rad")
+"""Keys of :func:`tracking_errors`: needle position / orientation error in the camera frame
+(paper Eq. (20)), and of the needle pose relative to the holding end-effector."""
+
+
+def _frozen(arr: np.ndarray) -> np.ndarray:
+    arr.setflags(write=False)
+    return arr
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """One frame of perception (see the module docstring for the shapes). Arrays are copied and
+    made read-only; ``visible`` defaults to "every finite keypoint".
+
+    :raises ValueError: shapes that do not fit, non-finite poses, a holder out of range.
+    """
+
+    ee_poses: np.ndarray
+    keypoints: np.ndarray
+    visible: np.ndarray | None = None
+    holder: int = 0
+
+    def __post_init__(self) -> None:
+        H = np.array(self.ee_poses, dtype=float)
+        if H.shape == (4, 4):
+            H = H[None]
+        if H.ndim != 3 or H.shape[1:] != (4, 4) or H.shape[0] < 1:
+            raise ValueError(f"Measurement.ee_poses must have shape (4, 4) or (A, 4, 4), "
+                             f"got {H.shape}")
+        if not np.all(np.isfinite(H)):
+            raise ValueError("Measurement.ee_poses contains NaN or inf")
+        kp = np.array(self.keypoints, dtype=float)
+        if kp.ndim != 3 or kp.shape[0] != 2 or kp.shape[2] != 2 or kp.shape[1] < 2:
+            raise ValueError(f"Measurement.keypoints must have shape (2, K, 2) with K >= 2, "
+                             f"got {kp.shape}")
+        finite = np.isfinite(kp).all(axis=-1)
+        if self.visible is None:
+            vis = finite
+        else:
+            vis = np.array(self.visible, dtype=bool)
+            if vis.shape != kp.shape[:2]:
+                raise ValueError(f"Measurement.visible must have shape {kp.shape[:2]}, "
+                                 f"got {vis.shape}")
+            vis = vis & finite
+        holder = self.holder
+        if isinstance(holder, bool) or not isinstance(holder, (int, np.integer)) or not (
+                0 <= holder < H.shape[0]):
+            raise ValueError(f"Measurement.holder must be an arm index in [0, {H.shape[0]}), "
+                             f"got {holder!r}")
+        object.__setattr__(self, "ee_poses", _frozen(H))
+        object.__setattr__(self, "keypoints", _frozen(kp))
+        object.__setattr__(self, "visible", _frozen(vis))
+        object.__setattr__(self, "holder", int(holder))
+
+    @property
+    def H_c_e(self) -> np.ndarray:
+        """Detected camera-frame pose ``(4, 4)`` of the holding end-effector."""
+        return self.ee_poses[self.holder]
+
+    @property
+    def n_keypoints(self) -> int:
+        return int(self.keypoints.shape[1])
+
+    @property
+    def n_visible(self) -> int:
+        assert self.visible is not None
+        return int(self.visible.sum())
+
+
+@dataclass(frozen=True, eq=False)
+class NeedleEstimate:
+    """A needle estimate for one frame.
+
+    :param H_e_n: needle pose relative to the (detected) holding end-effector, ``(4, 4)``.
+    :param H_c_n: needle pose in the camera frame ``(4, 4)``, or ``None`` when the estimator
+        does not produce one (then ``H_c_e @ H_e_n`` with the measurement's detected pose).
+    :param state: grasp state ``(alpha, w, u, v)`` ``(4,)``. Constrained trackers: their
+        estimate. Pose trackers: the grasp projection of the estimate (may lie outside G);
+        ``None`` if undefined.
+    :param state_unit: ``state`` normalised to ``[0, 1]^4`` over G, or ``None``.
+    :param feasible: ``state`` in G and the pose a contact grasp (within the tracker's tolerance).
+    :param pos_std: spread of the estimate: weighted RMS deviation of the particles' relative
+        positions (m); 0 for the oracle.
+    :param rot_std: the same for orientations (rad).
+    :param state_std: weighted std ``(4,)`` of the particles' grasp states in normalised box
+        units (constrained trackers), or ``None``.
+    :param ess: effective sample size after this frame's update (before resampling).
+    :param n_particles: number of particles or states (1 for the oracle).
+    :param updated: the likelihood update was applied this frame.
+    :param recovered: the tracker re-initialised because every weight underflowed.
+    :param info: method-specific diagnostics (e.g. ``proposals`` of the rejection samplers,
+        ``lost``).
+    """
+
+    H_e_n: np.ndarray
+    H_c_n: np.ndarray | None = None
+    state: np.ndarray | None = None
+    state_unit: np.ndarray | None = None
+    feasible: bool = True
+    pos_std: float = 0.0
+    rot_std: float = 0.0
+    state_std: np.ndarray | None = None
+    ess: float = 1.0
+    n_particles: int = 1
+    updated: bool = True
+    recovered: bool = False
+    info: dict[str, Any] = field(default_factory=dict)
+
+    def __eq__(self, other: object) -> bool:
+        """Field by field; arrays compared by value (NaN equal to NaN)."""
+        if not isinstance(other, NeedleEstimate):
+            return NotImplemented
+        for name in self.__dataclass_fields__:
+            a, b = getattr(self, name), getattr(other, name)
+            if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+                if a is None or b is None or not np.array_equal(a, b, equal_nan=True):
+                    return False
+            elif a != b:
+                return False
+        return True
+
+    __hash__ = None  # type: ignore[assignment]  (mutable ``info``)
+
+    @property
+    def ess_fraction(self) -> float:
+        """``ess / n_particles`` in ``(0, 1]``."""
+        return float(self.ess) / max(int(self.n_particles), 1)
+
+    @property
+    def position(self) -> np.ndarray:
+        """Needle centre in the camera frame (m); needs ``H_c_n``."""
+        if self.H_c_n is None:
+            raise ValueError("this estimate has no camera-frame pose (H_c_n is None)")
+        return self.H_c_n[:3, 3]
+
+    def camera_pose(self, H_c_e: np.ndarray) -> np.ndarray:
+        """``H_c_n`` if the estimator gave one, else ``H_c_e @ H_e_n``."""
+        return self.H_c_n if self.H_c_n is not None else H_c_e @ self.H_e_n
+
+    def as_dict(self) -> dict[str, Any]:
+        """Plain dict of every field (arrays copied; for logs and JSON via ``tolist``)."""
+        out: dict[str, Any] = {}
+        for name in self.__dataclass_fields__:
+            v = getattr(self, name)
+            out[name] = np.array(v, dtype=float) if isinstance(v, np.ndarray) else v
+        out["info"] = dict(self.info)
+        return out
+
+
+class Estimator(Protocol):
+    """Anything that turns measurements into needle estimates (a tracker, the oracle)."""
+
+    def reset(self, measurement: Measurement, rng: np.random.Generator) -> NeedleEstimate: ...
+
+    def update(self, measurement: Measurement) -> NeedleEstimate: ...
+
+
+def tracking_errors(estimate: NeedleEstimate, H_c_n_true: np.ndarray, H_e_n_true: np.ndarray,
+                    H_c_e: np.ndarray | None = None) -> dict[str, float]:
+    """Errors of ``estimate`` against the truth (keys :data:`ERROR_KEYS`, m and rad).
+
+    :param H_c_n_true: true needle pose in the camera frame.
+    :param H_e_n_true: true needle pose relative to the holding end-effector.
+    :param H_c_e: the detected holding pose, used when the estimate has no ``H_c_n``.
+    """
+    if estimate.H_c_n is None and H_c_e is None:
+        raise ValueError("the estimate has no H_c_n: pass the detected holding pose H_c_e")
+    H_c_n = estimate.H_c_n if estimate.H_c_n is not None else H_c_e @ estimate.H_e_n
+    return {
+        "pos_m": float(np.linalg.norm(H_c_n[:3, 3] - H_c_n_true[:3, 3])),
+        "rot_rad": float(geo.rotation_angle(H_c_n[:3, :3], H_c_n_true[:3, :3])),
+        "rel_pos_m": float(np.linalg.norm(estimate.H_e_n[:3, 3] - H_e_n_true[:3, 3])),
+        "rel_rot_rad": float(geo.rotation_angle(estimate.H_e_n[:3, :3], H_e_n_true[:3, :3])),
+    }

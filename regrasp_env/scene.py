@@ -1,0 +1,137 @@
+"""The PyBullet scene as the stereo endoscope sees it: both PSMs and the needle, rendered.
+
+:class:`StereoScene` owns one :class:`regrasp_env.sim.Sim` (a ``BulletClient`` in DIRECT mode),
+created on first use, so environments that never render never start a physics server. The
+environment's state stays in closed form (:mod:`regrasp_env.psm`, :mod:`regrasp_env.task`); the
+scene mirrors it (:meth:`StereoScene.sync`) before every render:
+
+* :meth:`StereoScene.render`: both camera images (and, on request, linear depth and the
+  per-link segmentation) from PyBullet's CPU renderer with the projection of the
+  :class:`~regrasp_env.camera.StereoCamera`;
+* :meth:`StereoScene.rendered_keypoints`: the needle keypoints read off the rendered images
+  (see :func:`regrasp_env.render.extract_keypoints`), with occlusion and image-border flags.
+
+The last rendered images are kept with a caller-given stamp (the sensor's frame count), so that
+the environment's ``render()`` of the same frame reuses them.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from regrasp_env import render as rd
+from regrasp_env.camera import StereoCamera
+
+if TYPE_CHECKING:  # pragma: no cover
+    from regrasp_env.psm import Psm
+    from regrasp_env.sim import Sim
+
+
+class StereoScene:
+    """The rendered scene of one environment.
+
+    :param camera: the stereo endoscope.
+    :param psms: the arms (their names and base poses are loaded once; joints synced on use).
+    :param needle_radius: needle radius (m).
+    :param wire_radius: wire radius (m).
+    """
+
+    def __init__(self, camera: StereoCamera, psms: tuple[Psm, ...], needle_radius: float,
+                 wire_radius: float) -> None:
+        self.camera = camera
+        self.psms = psms
+        self.needle_radius = needle_radius
+        self.wire_radius = wire_radius
+        self._sim: Sim | None = None
+        self._gl: tuple[list[list[float]], list[float]] | None = None
+        self._images: tuple[int, np.ndarray] | None = None
+        self._closed = False
+
+    @property
+    def built(self) -> bool:
+        """Whether the PyBullet scene exists (it is created on first use)."""
+        return self._sim is not None
+
+    @property
+    def sim(self) -> Sim:
+        """The PyBullet scene, created on first access (not synchronised: see :meth:`sync`)."""
+        if self._closed:
+            raise RuntimeError("environment is closed")
+        if self._sim is None:
+            from regrasp_env.sim import Sim
+
+            self._sim = Sim()
+            for psm in self.psms:
+                self._sim.load_psm(psm.name, psm.H_c_base)
+            self._sim.load_needle(self.needle_radius, self.wire_radius)
+        return self._sim
+
+    def sync(self, H_c_n: np.ndarray) -> Sim:
+        """Mirror the arms' joints and jaws and the needle pose into the scene; return it."""
+        sim = self.sim
+        for psm in self.psms:
+            sim.set_psm(psm.name, psm.q, psm.jaw)
+        sim.set_pose("needle", H_c_n)
+        return sim
+
+    def gl_matrices(self) -> tuple[list[list[float]], list[float]]:
+        """(view matrix per camera, projection matrix) in PyBullet's column-major lists."""
+        if self._gl is None:
+            views = [rd.gl_list(rd.gl_view_matrix(self.camera, i)) for i in range(2)]
+            self._gl = (views, rd.gl_list(rd.gl_projection_matrix(self.camera)))
+        return self._gl
+
+    def render(self, H_c_n: np.ndarray, segmentation: bool
+               ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+        """Render both cameras: ``(rgb (2, H, W, 3) uint8, depth (2, H, W) m or None,
+        segmentation (2, H, W) or None)``."""
+        sim = self.sync(H_c_n)
+        views, proj = self.gl_matrices()
+        cam = self.camera
+        rgbs, depths, segs = [], [], []
+        for view in views:
+            rgb, buf, seg = sim.render(view, proj, cam.width, cam.height,
+                                       segmentation=segmentation)
+            rgb[buf >= 1.0] = rd.BACKGROUND_RGB  # nothing rendered there (far plane)
+            rgbs.append(rgb)
+            if segmentation:
+                depths.append(rd.linear_depth(buf, cam.near, rd.DEFAULT_FAR))
+                segs.append(seg)
+        if not segmentation:
+            return np.stack(rgbs), None, None
+        return np.stack(rgbs), np.stack(depths), np.stack(segs)
+
+    def rendered_keypoints(self, H_c_n: np.ndarray, keypoint_angles: np.ndarray,
+                           stamp: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Keypoints ``(2, K, 2)`` (NaN where not detected) and visibility ``(2, K)`` read off the
+        rendered stereo pair; the images are kept under ``stamp`` for :meth:`images`."""
+        rgb, depth, seg = self.render(H_c_n, segmentation=True)
+        assert depth is not None and seg is not None
+        sim = self.sim
+        n_links = sim.n_needle_links
+        bounds = rd.keypoint_boundaries(keypoint_angles, n_links)
+        uv = np.full((2, len(bounds), 2), np.nan)
+        vis = np.zeros((2, len(bounds)), dtype=bool)
+        for i in range(2):
+            uv[i], vis[i] = rd.extract_keypoints(seg[i], depth[i], sim.bodies["needle"],
+                                                 n_links, bounds)
+        if stamp is not None:
+            self._images = (stamp, rgb)
+        return uv, vis
+
+    def images(self, H_c_n: np.ndarray, stamp: int) -> np.ndarray:
+        """The rgb pair ``(2, H, W, 3)`` of frame ``stamp`` (rendered now unless kept), a copy."""
+        if self._images is not None and self._images[0] == stamp:
+            return self._images[1].copy()
+        images = self.render(H_c_n, segmentation=False)[0]
+        self._images = (stamp, images.copy())
+        return images
+
+    def close(self) -> None:
+        if self._sim is not None:
+            self._sim.close()
+            self._sim = None
+        self._images = None
+        self._closed = True

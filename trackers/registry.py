@@ -1,0 +1,82 @@
+"""The tracker registry: one table, filled by a class decorator, from which everything derives.
+
+A tracker module declares its class with :func:`register_tracker`; the class names its method
+(``name``) and its config dataclass (``config_class``). The list of methods
+(:func:`tracker_names`), the config class of a method (:func:`config_class`), the class of a
+method (:func:`tracker_class`) and :func:`make_tracker` all read this table, so adding a tracker
+touches one place: its own module (imported by ``trackers/__init__.py``)::
+
+    @register_tracker
+    class MyTracker(FilterTracker):
+        name = "mine"
+        config_class = MyConfig          # a TrackerConfig subclass with method = "mine"
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:  # pragma: no cover
+    from regrasp_env.camera import StereoCamera
+    from regrasp_env.geometry import GraspBox
+    from trackers.base import Tracker
+    from trackers.config import TrackerConfig
+
+_REGISTRY: dict[str, type[Tracker]] = {}
+
+
+def register_tracker(cls: type[Tracker]) -> type[Tracker]:
+    """Class decorator: register ``cls`` under ``cls.name`` with its ``config_class``."""
+    name = str(getattr(cls, "name", "")).lower()
+    cfg = getattr(cls, "config_class", None)
+    if not name:
+        raise ValueError(f"{cls.__name__} needs a non-empty class attribute 'name'")
+    if cfg is None or getattr(cfg, "method", None) != name:
+        raise ValueError(f"{cls.__name__}.config_class must be a TrackerConfig whose method is "
+                         f"{name!r}, got {cfg!r}")
+    if name in _REGISTRY and _REGISTRY[name] is not cls:
+        raise ValueError(f"tracker {name!r} is registered twice "
+                         f"({_REGISTRY[name].__name__} and {cls.__name__})")
+    _REGISTRY[name] = cls
+    return cls
+
+
+def tracker_names() -> tuple[str, ...]:
+    """Registered method names, in registration order (the paper's comparison order)."""
+    return tuple(_REGISTRY)
+
+
+def tracker_class(name: str) -> type[Tracker]:
+    """The tracker class registered as ``name`` (case-insensitive)."""
+    key = str(name).lower()
+    if key not in _REGISTRY:
+        raise ValueError(f"unknown tracker {name!r}; choose from {tracker_names()}")
+    return _REGISTRY[key]
+
+
+def config_class(method: str) -> type[TrackerConfig]:
+    """The config dataclass of a method name (case-insensitive)."""
+    key = str(method).lower()
+    if key not in _REGISTRY:
+        raise ValueError(f"unknown tracker method {method!r}; choose from {tracker_names()}")
+    return _REGISTRY[key].config_class
+
+
+def make_tracker(name_or_config: str | os.PathLike | Mapping[str, Any] | TrackerConfig,
+                 camera: StereoCamera | None = None, radius: float | None = None,
+                 box: GraspBox | None = None, **overrides: Any) -> Tracker:
+    """Build a tracker from a name (``'pf'``, ``'cPFrp'``, ...), a dict with a ``method`` key, a
+    config object or a YAML path; ``overrides`` replace config fields (e.g. ``n_particles=500``).
+    ``radius`` and ``box`` default to the package defaults.
+    """
+    from regrasp_env.geometry import DEFAULT_BOX, DEFAULT_NEEDLE_RADIUS
+    from trackers.config import load_config
+
+    cfg = load_config(name_or_config)
+    if overrides:
+        cfg = cfg.replace(**overrides)
+    return tracker_class(cfg.method)(cfg, camera=camera,
+                                     radius=DEFAULT_NEEDLE_RADIUS if radius is None else radius,
+                                     box=DEFAULT_BOX if box is None else box)
