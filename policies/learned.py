@@ -12,7 +12,8 @@ identically in training (:class:`LearnedObservation`, a gym wrapper) and in
      Whether PSM2's jaw has stopped on the wire (time to release PSM1) is not visible in one
      observation: a jaw resting at 0.10 rad and a jaw passing 0.10 rad while closing look alike.
    * ``planned, cos theta, sin theta, cos phi, sin phi``: PSM2's grasp *approach*, chosen once
-     per episode exactly as the scripted planner chooses it (``ScriptedPlanner._plan``: the
+     per episode exactly as the scripted planner chooses it
+     (:meth:`policies.planning.GraspPlanner.plan`: the
      reachable grasp at the goal point with a collision-free approach, clear of PSM1, with the
      least rotation; planned once the estimate has settled), given as the spherical angles
      ``(theta, phi)`` of the grasp (paper Sec. II-B; ``d`` is the candidates' 5 mm);
@@ -73,6 +74,8 @@ from gymnasium import spaces
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 
 from policies.base import ArmsRelativeFilter, Policy, check_smoothing
+from policies.planning import GraspPlanner, approach_angles
+from policies.scripted import MAX_SETTLE_STEPS, SETTLE_STD
 from regrasp_env import geometry as geo
 from regrasp_env import observation as ob
 
@@ -110,12 +113,10 @@ class PolicyInputs:
     """
 
     def __init__(self, needle_radius: float = geo.DEFAULT_NEEDLE_RADIUS,
-                 wire_radius: float = 0.2e-3, box: geo.GraspBox | None = None,
+                 wire_radius: float = geo.WIRE_RADIUS, box: geo.GraspBox | None = None,
                  smoothing: str = "kinematic",
                  estimate_smoothing: float = ESTIMATE_SMOOTHING) -> None:
-        from policies.scripted import ScriptedPlanner
-
-        self.planner = ScriptedPlanner(needle_radius, wire_radius, box)
+        self.planning = GraspPlanner(needle_radius, wire_radius, box)
         self.smoothing = check_smoothing(smoothing)
         a = estimate_smoothing
         if isinstance(a, bool) or not isinstance(a, (int, float)) or not 0.0 < a <= 1.0:
@@ -197,7 +198,7 @@ class PolicyInputs:
             vec[L["est_pos"]], vec[L["est_rot"]] = self._est_pos, ob.rot6(R)
             c, s_ = o["goal_cos_sin"]
             alpha = math.atan2(s_, c)
-            goal_e1 = R @ geo.needle_points(alpha, self.planner.needle_radius) + self._est_pos
+            goal_e1 = R @ geo.needle_points(alpha, self.planning.needle_radius) + self._est_pos
             tangent_e1 = R @ geo.needle_tangents(alpha)
             desired[:3] = goal_e1
         if self.smoothing == "kinematic":
@@ -214,15 +215,14 @@ class PolicyInputs:
     def _try_plan(self, o: dict[str, np.ndarray]) -> None:
         """Plan as the scripted planner does: once the estimate has settled (or after its
         settling budget), the feasible grasp with the least rotation."""
-        p = self.planner
-        settled = o["est_valid"][0] > 0.5 and o["est_pos_std"][0] <= p.settle_std
-        if not (settled or self._steps >= p.max_settle_steps) or not p._plan(o):
+        p = self.planning
+        settled = o["est_valid"][0] > 0.5 and o["est_pos_std"][0] <= SETTLE_STD
+        if not (settled or self._steps >= MAX_SETTLE_STEPS):
             return
-        H_n_e = p.grasp_H_n_e
-        alpha = p._alpha_goal(o)
-        v = H_n_e[:3, 3] - geo.needle_points(alpha, p.needle_radius)
-        v /= np.linalg.norm(v)
-        theta, phi = math.atan2(v[1], v[0]), math.acos(float(np.clip(v[2], -1.0, 1.0)))
+        H_n_e = p.plan(o)
+        if H_n_e is None:
+            return
+        theta, phi = approach_angles(H_n_e, p.goal_angle(o), p.needle_radius)
         self._plan = np.array([1.0, math.cos(theta), math.sin(theta), math.cos(phi),
                                math.sin(phi)], dtype=np.float32)
 
@@ -289,8 +289,6 @@ def _rotvec(R: th.Tensor) -> th.Tensor:
 
 
 FEATURES_DIM = 12 + 6 + 3 + 2 + 18 + 5 + 12 + 12 + 6 + 8 + 3 + 2
-GRASP_D = 5.0e-3
-"""Grasp depth ``d`` of the planned approaches (``GraspCandidates.d``)."""
 
 
 class RegraspFeatures(BaseFeaturesExtractor):
@@ -335,7 +333,7 @@ class RegraspFeatures(BaseFeaturesExtractor):
         z_e = th.linalg.cross(x_e, y_e)
         R_ne = th.stack([x_e, y_e, z_e], dim=-1)
         R2t = R2n @ R_ne
-        p2t = g2 + GRASP_D * _apply(R2n, v)
+        p2t = g2 + geo.GRASP_DEPTH * _apply(R2n, v)  # the candidates' d
         R2t = R2t * planned.unsqueeze(-1)                        # zero until planned
         p2t = p2t * planned
         q1, q2 = o[:, L["q1"]].clone(), o[:, L["q2"]].clone()

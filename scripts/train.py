@@ -377,8 +377,9 @@ class Teacher(ScriptedPlanner):
     jitters from frame to frame by about its spread, and a teacher that waits for convergence
     below that jitter never closes.
 
-    The grasp (chosen by the planner's ``_plan``, in the observation), the servo (``_servo``) and
-    the jaw commands are the planner's.
+    The grasp (chosen by :meth:`policies.planning.GraspPlanner.plan`, in the observation), the
+    servo (:meth:`~policies.planning.GraspPlanner.servo`) and the jaw commands are the
+    planner's.
     """
 
     funnel_lo = 0.3
@@ -415,10 +416,11 @@ class Teacher(ScriptedPlanner):
             self.decision = "hold"               # no grasp planned yet: hold still
             return a.astype(np.float32)
         theta, phi = math.atan2(st, ct), math.atan2(sp, cp)
+        P = self.planning
         self.grasp_H_n_e = geo.params_to_pose(
-            np.array([self._alpha_goal(o), self.cands.d, theta, phi]), self.needle_radius)
-        H_e1_e2 = self._arms_relative(o)
-        E = geo.invert_transform(self._estimate(o) @ self.grasp_H_n_e) @ H_e1_e2
+            np.array([P.goal_angle(o), P.candidates.d, theta, phi]), P.needle_radius)
+        H_e1_e2 = P.arms_relative(o)
+        E = geo.invert_transform(P.needle_estimate(o) @ self.grasp_H_n_e) @ H_e1_e2
         lateral = math.hypot(E[0, 3], E[2, 3])
         rot = float(geo.rotation_angle(E[:3, :3], np.eye(3)))
         closing = jaw2 < prev2 - 1e-9
@@ -433,11 +435,11 @@ class Teacher(ScriptedPlanner):
             a[13] = -1.0
             return a.astype(np.float32)
         m = max(lateral / (1.0e-3 + s_pos), rot / (0.1 + s_rot))
-        back = self.cands.far * min(max((m - self.funnel_lo) / (self.funnel_hi - self.funnel_lo),
-                                        0.0), 1.0)
+        back = P.candidates.far * min(max((m - self.funnel_lo)
+                                          / (self.funnel_hi - self.funnel_lo), 0.0), 1.0)
         self.last_back = back
-        u, done = self._servo(o, back, H_e1_e2)
-        done = done or (dist < self.pos_tol + s_pos and rot < self.rot_tol + s_rot)
+        u, done = P.servo(o, self.grasp_H_n_e, back, H_e1_e2)
+        done = done or (dist < P.pos_tol + s_pos and rot < P.rot_tol + s_rot)
         if done and back == 0.0 and jaw2 > JAW_OPEN - 1e-6:
             self.decision = "close"              # converged onto the grasp, jaw open: close
             a[13] = -1.0

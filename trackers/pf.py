@@ -74,11 +74,6 @@ def stereo_reconstruction(m: Measurement, camera: StereoCamera,
     return geo.make_transform(R, t)
 
 
-def box_centre_grasp(box: geo.GraspBox, radius: float) -> np.ndarray:
-    """``H_e_n`` of the grasp at the centre of G (the fallback / prior pose relative to the EE)."""
-    return geo.invert_transform(geo.state_to_pose(0.5 * (box.s_min + box.s_max), radius))
-
-
 def sample_poses_around(H: np.ndarray, n: int, pos_std: float, rot_std: float,
                         rng: np.random.Generator) -> np.ndarray:
     """``n`` poses ``(3, 4, n)`` around ``H``: centre ``+ N(0, pos_std^2 I)``, rotation
@@ -117,7 +112,7 @@ class PF(FilterTracker):
             info["init"] = "stereo"
             return H
         info["init"] = "box_centre"
-        return m.H_c_e @ box_centre_grasp(self.box, self.radius)
+        return m.H_c_e @ self.box.centre_needle_pose(self.radius)
 
     def _initialise(self, m: Measurement, recovery: bool, info: dict[str, Any]) -> None:
         H = self._init_centre(m, recovery, info)

@@ -50,7 +50,7 @@ from trackers.config import CHFrjConfig, CPFrjConfig
 from trackers.constrained import gaussian_kernel_matrix, kernel_predict
 from trackers.feasibility import grasp_feasibility, project_states
 from trackers.filtering import FilterTracker, projected_state_std, weighted_state_mean
-from trackers.pf import PF, box_centre_grasp, sample_poses_around
+from trackers.pf import PF, sample_poses_around
 from trackers.poses import (
     axes_to_matrices,
     grasp_axes,
@@ -203,7 +203,7 @@ class CPFrj(PF):
     def _initialise(self, m: Measurement, recovery: bool, info: dict[str, Any]) -> None:
         cfg, n, rng = self.config, self.n_particles, self._rng
         centre = self._init_centre(m, recovery, info)
-        prior = m.H_c_e @ box_centre_grasp(self.box, self.radius)
+        prior = m.H_c_e @ self.box.centre_needle_pose(self.radius)
 
         def propose(k: int) -> np.ndarray:
             half = k // 2
@@ -310,7 +310,7 @@ def collect_feasible_poses(config: CHFrjConfig, radius: float, box: geo.GraspBox
     Raises ``RuntimeError`` if the proposal budget yields no feasible pose at all.
     """
     rng = np.random.default_rng(config.collection_seed)
-    prior = box_centre_grasp(box, radius)
+    prior = box.centre_needle_pose(radius)
     n = config.n_particles
     chunk = max(4 * n, 20_000)
 

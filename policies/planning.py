@@ -1,0 +1,131 @@
+"""Grasp planning for PSM2 from what a policy may know: the public component that the scripted
+planner, the learned policy's inputs and the training teacher compose.
+
+Everything here reads the policy-facing observation only (decoded with
+:func:`regrasp_env.observation.decode`): exact joints, detected end-effector poses, the tracker's
+needle estimate relative to PSM1 and the goal angle; never the true needle pose.
+
+* :meth:`GraspPlanner.goal_angle`: the goal needle angle ``alpha_goal``;
+* :meth:`GraspPlanner.needle_estimate`: the estimated needle pose relative to PSM1, or the prior
+  (the grasp at the centre of G) when no tracker filled the estimate;
+* :meth:`GraspPlanner.arms_relative`: PSM2's pose in PSM1's end-effector frame, from this
+  frame's detections or (``smoothing="kinematic"``) through the running estimate of the arms'
+  fixed bases (:class:`policies.base.ArmsRelativeFilter`);
+* :meth:`GraspPlanner.plan`: a PSM2 grasp at the goal point
+  (:func:`regrasp_env.task.feasible_psm2_grasps`: reachable, collision-free approach, clear of
+  PSM1's jaws, least rotation from where PSM2 is), as ``H_n_e``;
+* :meth:`GraspPlanner.servo`: PSM2's ego-centric action entries toward the grasp (or a
+  pre-grasp backed off along the jaw axis), saturated at one step, and whether it has converged;
+* :func:`approach_angles`: the spherical angles ``(theta, phi)`` of a planned grasp (paper
+  Sec. II-B).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from policies.base import ArmsRelativeFilter, check_smoothing
+from regrasp_env import actions as act
+from regrasp_env import geometry as geo
+from regrasp_env import kinematics as kin
+from regrasp_env import observation as ob
+from regrasp_env.psm import Psm
+from regrasp_env.task import GraspCandidates, feasible_psm2_grasps
+
+Decoded = dict[str, np.ndarray]
+"""An observation vector split into named entries (:func:`regrasp_env.observation.decode`)."""
+
+
+class GraspPlanner:
+    """PSM2's grasp at the goal and the servo onto it (see the module docstring).
+
+    :param needle_radius: needle radius (m), as the environment's.
+    :param wire_radius: wire radius (m).
+    :param box: the grasp box G (for the prior pose).
+    :param candidates: PSM2's candidate grasps.
+    :param pos_tol: servo convergence tolerance (m).
+    :param rot_tol: servo convergence tolerance (rad).
+    :param smoothing: ``"none"`` (raw detections each step) or ``"kinematic"``.
+    """
+
+    def __init__(self, needle_radius: float = geo.DEFAULT_NEEDLE_RADIUS,
+                 wire_radius: float = geo.WIRE_RADIUS, box: geo.GraspBox | None = None,
+                 candidates: GraspCandidates | None = None, pos_tol: float = 0.15e-3,
+                 rot_tol: float = 0.01, smoothing: str = "none") -> None:
+        self.needle_radius = float(needle_radius)
+        self.wire_radius = float(wire_radius)
+        self.box = box or geo.DEFAULT_BOX
+        self.candidates = candidates or GraspCandidates()
+        self.pos_tol = pos_tol
+        self.rot_tol = rot_tol
+        self.smoothing = check_smoothing(smoothing)
+        self._prior = self.box.centre_needle_pose(self.needle_radius)
+        self._filter = ArmsRelativeFilter()
+
+    def reset(self) -> None:
+        """Start a new episode (forgets the kinematic filter's history)."""
+        self._filter.reset()
+
+    # ------------------------------------------------------------------------ reading
+    @staticmethod
+    def goal_angle(o: Decoded) -> float:
+        """The goal needle angle ``alpha_goal`` (rad, in ``[0, 2 pi)`` around pi)."""
+        c, s = o["goal_cos_sin"]
+        return float(geo.wrap_to_window(math.atan2(s, c), math.pi))
+
+    def needle_estimate(self, o: Decoded) -> np.ndarray:
+        """The estimated needle pose relative to PSM1 ``H_e1_n``, or the prior pose (the grasp at
+        the centre of G) when the estimate block is not valid."""
+        if o["est_valid"][0] > 0.5:
+            return ob.pose_from(o["est_pos"], o["est_rot"])
+        return self._prior
+
+    def arms_relative(self, o: Decoded) -> np.ndarray:
+        """PSM2's pose in PSM1's end-effector frame: from this frame's detections, or (kinematic
+        smoothing) through the running estimate of the arms' bases. Call once per step."""
+        if self.smoothing == "none":
+            return ob.pose_from(o["ee2_in_ee1_pos"], o["ee2_in_ee1_rot"])
+        return self._filter(o)
+
+    # ------------------------------------------------------------------------ planning
+    def plan(self, o: Decoded) -> np.ndarray | None:
+        """A feasible PSM2 grasp ``H_n_e`` at the goal point from the estimate, or ``None``."""
+        H_e1_n = self.needle_estimate(o)
+        H_c_e1 = ob.pose_from(o["ee1_pos"], o["ee1_rot"])
+        H_c_e2 = ob.pose_from(o["ee2_pos"], o["ee2_rot"])
+        q2 = np.asarray(o["q2"], dtype=float)
+        psm2 = Psm("psm2", H_c_e2 @ geo.invert_transform(kin.fk(q2)))  # base as detected
+        psm2.set_state(q2, float(o["jaw2"][0]))
+        found = feasible_psm2_grasps(H_c_e1 @ H_e1_n, self.goal_angle(o), self.needle_radius,
+                                     self.wire_radius, psm2, H_c_e1, self.candidates,
+                                     max_results=1)
+        return found[0].H_n_e if found else None
+
+    def servo(self, o: Decoded, grasp_H_n_e: np.ndarray, back: float,
+              H_e1_e2: np.ndarray) -> tuple[np.ndarray, bool]:
+        """PSM2's 6 motion entries toward the grasp ``grasp_H_n_e`` backed off by ``back`` (m)
+        along its jaw axis, saturated at one step, and whether it has converged (within
+        ``pos_tol`` / ``rot_tol``). The target is ``H_e1_n_est grasp_H_n_e`` in PSM1's detected
+        frame; the error is taken in PSM2's own frame (the action frame)."""
+        target = self.needle_estimate(o) @ grasp_H_n_e
+        if back:
+            target = target.copy()
+            target[:3, 3] -= back * target[:3, 1]
+        err = geo.invert_transform(H_e1_e2) @ target
+        dp = err[:3, 3]
+        dr = Rotation.from_matrix(err[:3, :3]).as_rotvec()
+        done = np.linalg.norm(dp) < self.pos_tol and np.linalg.norm(dr) < self.rot_tol
+        u = act.motion_entries(dp, dr)
+        scale = max(1.0, np.abs(u[:3]).max(), np.abs(u[3:]).max())
+        return u / scale, bool(done)
+
+
+def approach_angles(grasp_H_n_e: np.ndarray, alpha: float, radius: float) -> tuple[float, float]:
+    """Spherical angles ``(theta, phi)`` of a grasp's pivot about its needle point ``p(alpha)``
+    (``b_e - g = d [sin phi cos theta, sin phi sin theta, cos phi]``, paper Sec. II-B)."""
+    v = grasp_H_n_e[:3, 3] - geo.needle_points(alpha, radius)
+    v = v / np.linalg.norm(v)
+    return math.atan2(v[1], v[0]), math.acos(float(np.clip(v[2], -1.0, 1.0)))
