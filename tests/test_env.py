@@ -6,6 +6,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import regrasp_env
+from regrasp_env import actions as act
 from regrasp_env import geometry as geo
 from regrasp_env import observation as ob
 from regrasp_env.env import NeedleRegraspEnv
@@ -33,8 +34,8 @@ def _rollout(env, seed, n=40):
     rng = np.random.default_rng(99)
     out = [obs["observation"].copy()]
     for _ in range(n):
-        a = rng.uniform(-1, 1, 14)
-        a[6] = -1.0  # keep PSM1 closed so the episode lasts
+        a = rng.uniform(-1, 1, act.ACTION_SIZE)
+        a[act.jaw(act.PSM1)] = act.CLOSE  # keep PSM1 closed so the episode lasts
         obs, r, term, trunc, info = env.step(a)
         out.append(np.concatenate([obs["observation"], obs["achieved_goal"], [r]]))
         if term or trunc:
@@ -75,7 +76,7 @@ def test_close_twice_and_closed_step_raises():
     env.close()
     env.close()
     with pytest.raises(RuntimeError):
-        env.step(np.zeros(14))
+        env.step(np.zeros(act.ACTION_SIZE))
 
 
 def test_make_vec_sync():
@@ -107,7 +108,7 @@ def test_constructor_validation_names_field(kw, field):
 def test_nan_action_raises_and_out_of_range_is_clipped():
     env = NeedleRegraspEnv(tracker="oracle")
     env.reset(seed=0)
-    bad = np.zeros(14)
+    bad = np.zeros(act.ACTION_SIZE)
     bad[3] = np.nan
     with pytest.raises(ValueError, match="NaN"):
         env.step(bad)
@@ -116,8 +117,8 @@ def test_nan_action_raises_and_out_of_range_is_clipped():
     # a huge action moves no further than a full-scale one
     env.reset(seed=0)
     p0 = env.psms[1].H_c_e[:3, 3].copy()
-    a = np.zeros(14)
-    a[6], a[7] = -1.0, 100.0
+    a = act.make(jaw1=act.CLOSE)
+    a[act.translation(act.PSM2).start] = 100.0
     env.step(a)
     assert np.linalg.norm(env.psms[1].H_c_e[:3, 3] - p0) == pytest.approx(1e-3, rel=1e-6)
 
@@ -158,8 +159,7 @@ def test_oracle_block_is_true_relative_pose():
 def test_opening_psm1_drops_the_needle():
     env = NeedleRegraspEnv(tracker="oracle")
     env.reset(seed=0)
-    a = np.zeros(14)
-    a[6] = 1.0
+    a = act.make(jaw1=act.OPEN)
     _, r, term, _, info = env.step(a)
     assert term and info["failure_reason"] == "dropped" and not info["is_success"]
     assert r == -1.0
@@ -168,8 +168,7 @@ def test_opening_psm1_drops_the_needle():
 def test_timeout_reason():
     env = NeedleRegraspEnv(tracker="oracle", max_episode_steps=5)
     env.reset(seed=0)
-    a = np.zeros(14)
-    a[6] = -1.0
+    a = act.make(jaw1=act.CLOSE)
     for _ in range(5):
         _, _, term, _, info = env.step(a)
     assert info["failure_reason"] == "timeout"
@@ -204,8 +203,7 @@ def test_sim_owns_separate_clients():
 def test_slip_changes_grasp():
     env = NeedleRegraspEnv(tracker="oracle", slip_step=3)
     _, info0 = env.reset(seed=0)
-    a = np.zeros(14)
-    a[6] = -1.0
+    a = act.make(jaw1=act.CLOSE)
     for _ in range(3):
         _, _, _, _, info = env.step(a)
     assert not np.allclose(info["true_grasp_state"], info0["true_grasp_state"])
@@ -218,8 +216,7 @@ def test_kinematic_ee_filter():
     # zero noise: the filter reproduces the true poses exactly
     env = NeedleRegraspEnv(ee_filter="kinematic")
     env.reset(seed=0)
-    a = np.zeros(14)
-    a[6], a[7], a[10] = -1.0, 0.5, 0.3
+    a = act.make(motion2=[0.5, 0.0, 0.0, 0.3, 0.0, 0.0])
     for _ in range(5):
         env.step(a)
     for k in range(2):
@@ -231,9 +228,8 @@ def test_kinematic_ee_filter():
         env.reset(seed=1)
         e = []
         for t in range(60):
-            a = np.zeros(14)
-            a[6] = -1.0
-            a[7:10] = 0.5 * np.sin(0.1 * t + np.arange(3))
+            a = act.make()
+            a[act.translation(act.PSM2)] = 0.5 * np.sin(0.1 * t + np.arange(3))
             env.step(a)
             e.append(np.linalg.norm(env.measurement.ee_poses[1][:3, 3] - env.psms[1].H_c_e[:3, 3]))
         errs[filt] = np.mean(e[-20:])

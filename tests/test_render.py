@@ -15,6 +15,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import regrasp_env  # noqa: F401  (registers the env)
+from regrasp_env import actions as act
 from regrasp_env import geometry as geo
 from regrasp_env import observation as ob
 from regrasp_env import render as rd
@@ -39,8 +40,8 @@ def _rollout_digest(env, seed=11, n=30, render=False):
     rng = np.random.default_rng(99)
     parts = [obs["observation"], obs["achieved_goal"], obs["desired_goal"]]
     for _ in range(n):
-        a = rng.uniform(-1, 1, 14)
-        a[6] = -1.0
+        a = rng.uniform(-1, 1, act.ACTION_SIZE)
+        a[act.jaw(act.PSM1)] = act.CLOSE
         obs, r, term, trunc, _ = env.step(a)
         if render:
             env.render()
@@ -235,9 +236,7 @@ def test_rendered_mode_same_noise_stream_and_deterministic():
     def run(mode):
         env = NeedleRegraspEnv(keypoints=mode, keypoint_noise_px=1.5, ee_pos_noise_m=1e-3)
         env.reset(seed=4)
-        a = np.zeros(14)
-        a[6] = -1.0
-        a[0] = 0.5
+        a = act.make(motion1=[0.5, 0.0, 0.0, 0.0, 0.0, 0.0])
         frames = [env.measurement]
         for _ in range(3):
             env.step(a)
@@ -335,8 +334,7 @@ def test_jaw_over_the_needle_hides_points_and_tracker_keeps_working():
     q = _occluding_psm2_pose(base, point, tangent)
     assert q is not None, "no reachable occluding pose for PSM2"
     base.psms[1].set_state(q, 0.0)
-    a = np.zeros(14)
-    a[6] = a[13] = -1.0  # both jaws stay closed; nothing moves
+    a = act.make(jaw1=act.CLOSE, jaw2=act.CLOSE)  # both jaws stay closed; nothing moves
     for _ in range(3):
         obs, _, term, _, info = env.step(a)
         assert not term, info["failure_reason"]
@@ -358,7 +356,7 @@ def test_make_with_rendered_keypoints_and_rgb_array():
     assert env.unwrapped.keypoints_mode == "rendered"
     img = env.render()
     assert img.shape == (256, 512, 3)
-    obs, *_ = env.step(np.zeros(14, dtype=np.float32))
+    obs, *_ = env.step(np.zeros(act.ACTION_SIZE, dtype=np.float32))
     assert np.all(np.isfinite(obs["observation"]))
     env.close()
 

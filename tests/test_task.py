@@ -1,0 +1,175 @@
+"""The task's parts on their own: the action layout, the perception contract, the grasp judge
+(against closed-form geometry) and the frozen configs of the layout and the judge."""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from regrasp_env import actions as act
+from regrasp_env import geometry as geo
+from regrasp_env import kinematics as kin
+from regrasp_env.config import ConfigError
+from regrasp_env.perception import ERROR_KEYS, Measurement, NeedleEstimate, tracking_errors
+from regrasp_env.psm import Psm
+from regrasp_env.task import EpisodeState, GraspJudge, JudgeConfig, SceneLayout
+
+R = geo.DEFAULT_NEEDLE_RADIUS
+RHO = geo.WIRE_RADIUS
+
+
+# ------------------------------------------------------------------------ action layout
+def test_action_layout_covers_every_entry_once():
+    idx = []
+    for arm in (act.PSM1, act.PSM2):
+        idx += list(range(act.ACTION_SIZE))[act.translation(arm)]
+        idx += list(range(act.ACTION_SIZE))[act.rotation(arm)]
+        idx.append(act.jaw(arm))
+    assert sorted(idx) == list(range(act.ACTION_SIZE)) == list(range(14))
+    assert act.motion(act.PSM2) == slice(7, 13) and act.jaw(act.PSM1) == 6
+
+
+def test_make_and_closes():
+    a = act.make(motion2=np.arange(6) / 10, jaw1=act.CLOSE, jaw2=act.OPEN)
+    assert a.dtype == np.float32 and a.shape == (14,)
+    np.testing.assert_allclose(a[7:13], np.arange(6) / 10, atol=1e-7)
+    assert np.all(a[:6] == 0.0)
+    assert act.closes(a, act.PSM1) and not act.closes(a, act.PSM2)
+
+
+def test_motion_entries_scale():
+    u = act.motion_entries([1e-3, -0.5e-3, 0.0], [0.08, 0.0, -0.04])
+    np.testing.assert_allclose(u, [1.0, -0.5, 0.0, 1.0, 0.0, -0.5])
+
+
+# ----------------------------------------------------------------- perception contract
+def test_tracking_errors_against_a_known_offset():
+    H_true = geo.make_transform(np.eye(3), [0.0, 0.0, 0.1])
+    R_off = geo.rot_y(math.radians(10.0))
+    H_est = geo.make_transform(R_off, [2e-3, 0.0, 0.1])
+    H_rel_true = np.eye(4)
+    H_rel = geo.make_transform(np.eye(3), [0.0, 1e-3, 0.0])
+    est = NeedleEstimate(H_e_n=H_rel, H_c_n=H_est)
+    err = tracking_errors(est, H_true, H_rel_true)
+    assert tuple(err) == ERROR_KEYS
+    assert err["pos_m"] == pytest.approx(2e-3) and err["rot_rad"] == pytest.approx(
+        math.radians(10.0))
+    assert err["rel_pos_m"] == pytest.approx(1e-3) and err["rel_rot_rad"] == pytest.approx(0.0)
+    # without a camera-frame pose the detected holding pose composes it
+    est2 = NeedleEstimate(H_e_n=H_rel)
+    with pytest.raises(ValueError, match="H_c_e"):
+        tracking_errors(est2, H_true, H_rel_true)
+    err2 = tracking_errors(est2, H_true, H_rel_true, H_c_e=H_true)
+    assert err2["pos_m"] == pytest.approx(1e-3)
+
+
+def test_estimate_equality_and_fractions():
+    a = NeedleEstimate(H_e_n=np.eye(4), state=np.array([np.nan, 1, 2, 3]), ess=500.0,
+                       n_particles=2000)
+    b = NeedleEstimate(H_e_n=np.eye(4), state=np.array([np.nan, 1, 2, 3]), ess=500.0,
+                       n_particles=2000)
+    assert a == b and a.ess_fraction == 0.25
+    assert a != NeedleEstimate(H_e_n=np.eye(4), ess=500.0, n_particles=2000)
+    H = geo.make_transform(t=[0.0, 0.0, 0.1])
+    np.testing.assert_array_equal(a.camera_pose(H), H)
+
+
+def test_measurement_is_read_only():
+    m = Measurement(np.eye(4), np.zeros((2, 5, 2)))
+    with pytest.raises(ValueError):
+        m.keypoints[0, 0, 0] = 1.0
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        m.holder = 1  # type: ignore[misc]
+
+
+# ------------------------------------------------------------------------ the judge
+def _psm_at(name: str, H_c_e: np.ndarray) -> Psm:
+    """A PSM whose end-effector is at ``H_c_e`` with zero joints."""
+    return Psm(name, H_c_e @ geo.invert_transform(kin.fk(np.zeros(6))))
+
+
+def _handover_scene(alpha2: float, d2: float = 5e-3, alpha_goal: float = math.pi):
+    """PSM1 holds the needle at alpha = 0.6 pi; PSM2's open jaw straddles the wire at ``alpha2``
+    from straight above the needle plane (phi = 0: the jaw axis along the plane's normal, the
+    closing direction radial, the wire across the fingers)."""
+    H_c_n = geo.make_transform(np.eye(3), [0.0, 0.0, 0.1])
+    H_n_e1 = geo.params_to_pose(np.array([0.6 * math.pi, 5e-3, math.pi, math.radians(40)]), R)
+    H_n_e2 = geo.params_to_pose(np.array([alpha2, d2, math.pi, 0.0]), R)
+    psms = (_psm_at("psm1", H_c_n @ H_n_e1), _psm_at("psm2", H_c_n @ H_n_e2))
+    psms[1].jaw = act.JAW_OPEN
+    st = EpisodeState(alpha_goal=alpha_goal, holder=0, H_e_n=[geo.invert_transform(H_n_e1), None],
+                      holds=[True, False], grasp_alpha=[0.6 * math.pi, math.nan], H_c_n=H_c_n)
+    return psms, st
+
+
+def test_closing_on_a_centred_wire_clamps_at_the_contact_angle():
+    judge = GraspJudge(JudgeConfig(), R, RHO)
+    psms, st = _handover_scene(alpha2=math.pi)
+    for _ in range(10):
+        judge.jaw_step(st, psms, 1, close=True)
+    assert st.holds[1] and not st.over
+    # the fingers stop where they first touch the wire: at the edges of the finger (half width
+    # w / 2, grown by the wire radius), where the circle has bent R (1 - cos(s / R)) out of the
+    # midplane; the jaw angle is 2 atan((rho + sagitta) / d) with the wire 0.1 mm sampled
+    w2 = psms[1].jaw_geometry.width / 2
+    lo = 2 * math.atan2(RHO + R * (1 - math.cos((w2 - 0.1e-3) / R)), 5e-3)
+    hi = 2 * math.atan2(RHO + R * (1 - math.cos((w2 + RHO) / R)), 5e-3)
+    assert lo <= psms[1].jaw <= hi
+    assert st.grasp_alpha[1] == pytest.approx(math.pi, abs=1e-9)
+    # PSM1 opens: the needle passes to PSM2 at the goal
+    judge.jaw_step(st, psms, 0, close=False)
+    assert st.success and st.holder == 1 and st.done_reason is None
+
+
+def test_handover_away_from_the_goal_is_missed():
+    judge = GraspJudge(JudgeConfig(), R, RHO)
+    psms, st = _handover_scene(alpha2=math.pi, alpha_goal=math.pi + 4e-3 / R)  # 4 mm of arc
+    for _ in range(10):
+        judge.jaw_step(st, psms, 1, close=True)
+    judge.jaw_step(st, psms, 0, close=False)
+    assert not st.success and st.done_reason == "missed"
+    # a looser judge accepts the same grasp
+    judge = GraspJudge(JudgeConfig(goal_tolerance=5e-3), R, RHO)
+    psms, st = _handover_scene(alpha2=math.pi, alpha_goal=math.pi + 4e-3 / R)
+    for _ in range(10):
+        judge.jaw_step(st, psms, 1, close=True)
+    judge.jaw_step(st, psms, 0, close=False)
+    assert st.success
+
+
+def test_opening_psm1_with_nothing_else_holding_drops_the_needle():
+    judge = GraspJudge(JudgeConfig(), R, RHO)
+    psms, st = _handover_scene(alpha2=math.pi)
+    judge.jaw_step(st, psms, 0, close=False)
+    assert st.done_reason == "dropped" and st.holder is None
+
+
+def test_classify_end():
+    judge = GraspJudge(JudgeConfig(), R, RHO)
+    st = EpisodeState(steps=100, ik_failures=21)
+    assert judge.classify_end(st) == "unreachable"
+    st = EpisodeState(steps=100, ik_failures=20, missed_close=True)
+    assert judge.classify_end(st) == "missed"
+    assert judge.classify_end(EpisodeState(steps=100)) == "timeout"
+
+
+# ---------------------------------------------------------------------- frozen configs
+@pytest.mark.parametrize("cls", [JudgeConfig, SceneLayout])
+def test_every_threshold_is_a_documented_field(cls):
+    docs = cls.field_docs()
+    assert docs and all(len(d) > 10 for d in docs.values()), docs
+
+
+def test_layout_and_judge_configs_validate_and_load(tmp_path):
+    with pytest.raises(ConfigError, match="goal_tolerance"):
+        JudgeConfig(goal_tolerance=-1.0)
+    with pytest.raises(ConfigError, match="psm1_direction"):
+        SceneLayout(psm1_direction=(1.0, 2.0))
+    path = tmp_path / "judge.yaml"
+    path.write_text("goal_tolerance: 2e-3\nmax_drift_rot: 0.1\n")
+    cfg = JudgeConfig.from_yaml(path)
+    assert cfg.goal_tolerance == 2e-3 and cfg.max_drift_rot == 0.1
+    path.write_text("goal_tolerance: 2e-3\ngoal_tol: 1\n")
+    with pytest.raises(ConfigError, match=r"judge\.yaml: unknown key\(s\) \['goal_tol'\]"):
+        JudgeConfig.from_yaml(path)
