@@ -1,11 +1,13 @@
 """needle-regrasp environment package: geometry, camera, noise, PSM kinematics, simulation and the
 ``NeedleRegrasp-v0`` Gymnasium environment (registered on import)."""
 
+from typing import Any
+
 from gymnasium.envs.registration import register
 
 ENV_IDS: list[str] = []
 
-_VARIANTS = {
+_VARIANTS: dict[str, dict[str, Any]] = {
     "NeedleRegrasp-v0": {},
 }
 

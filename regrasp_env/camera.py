@@ -30,6 +30,7 @@ the default needle spans about 49 px, the disparity is about 22 px and the field
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -46,8 +47,9 @@ class StereoCamera:
     height: int = 256
     focal_px: float = 450.0
     baseline: float = 5.0e-3
-    cx: float | None = None
-    cy: float | None = None
+    cx: float = math.nan
+    """Principal point (px); NaN (or None): the image centre."""
+    cy: float = math.nan
     near: float = 1.0e-3
 
     def __post_init__(self) -> None:
@@ -59,9 +61,9 @@ class StereoCamera:
             value = getattr(self, name)
             if not np.isfinite(value) or value <= 0:
                 raise ValueError(f"StereoCamera.{name} must be positive and finite, got {value}")
-        if self.cx is None:
+        if self.cx is None or not self.cx == self.cx:  # None or NaN: the image centre
             object.__setattr__(self, "cx", self.width / 2.0)
-        if self.cy is None:
+        if self.cy is None or not self.cy == self.cy:
             object.__setattr__(self, "cy", self.height / 2.0)
         for name in ("cx", "cy"):
             if not np.isfinite(getattr(self, name)):

@@ -489,8 +489,8 @@ def ik(H_base_tip, q_ref=None) -> IKResult:
     # Step 5: valid candidates nearest to q_ref first, each verified by FK.
     valid = [c[2] for c in cands if c[0] == 0.0]
     valid.sort(key=lambda q: sum((q[i] - qr[i]) ** 2 for i in range(6)))
-    for q in valid:
-        q = tuple(min(max(q[i], _LIMITS_LO[i]), _LIMITS_HI[i]) for i in range(6))
+    for q_raw in valid:
+        q = tuple(min(max(q_raw[i], _LIMITS_LO[i]), _LIMITS_HI[i]) for i in range(6))
         pe, re = _pose_errors(_fk6_scalar(*q), p, R)
         if pe <= IK_POS_TOL and re <= IK_ROT_TOL:
             return IKResult(np.array(q), True, "", pe, re, len(valid))

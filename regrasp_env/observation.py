@@ -188,7 +188,6 @@ def assemble(q: np.ndarray, jaws: np.ndarray, measurement: Measurement,
     o[L["ee2_in_ee1_pos"]], o[L["ee2_in_ee1_rot"]] = H12[:3, 3], rot6(H12)
     size = np.array(image_size, dtype=float)
     vis = measurement.visible
-    assert vis is not None
     kp = np.where(vis[..., None], measurement.keypoints / size, 0.0)
     o[L["keypoints"]] = np.clip(kp, -1.0, 2.0).ravel()
     o[L["visible"]] = vis.ravel()

@@ -58,7 +58,7 @@ class Measurement:
 
     ee_poses: np.ndarray
     keypoints: np.ndarray
-    visible: np.ndarray | None = None
+    visible: np.ndarray = None  # type: ignore[assignment]  # None: every finite keypoint
     holder: int = 0
 
     def __post_init__(self) -> None:
@@ -104,7 +104,6 @@ class Measurement:
 
     @property
     def n_visible(self) -> int:
-        assert self.visible is not None
         return int(self.visible.sum())
 
 
@@ -160,7 +159,8 @@ class NeedleEstimate:
                 return False
         return True
 
-    __hash__ = None  # type: ignore[assignment]  (mutable ``info``)
+    # unhashable: ``info`` is mutable
+    __hash__ = None  # type: ignore[assignment]
 
     @property
     def ess_fraction(self) -> float:

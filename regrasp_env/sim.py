@@ -162,10 +162,10 @@ def _exact_visual_urdf(src: str, directory: Path) -> str:
     for visual in tree.getroot().iter("visual"):
         geometry = visual.find("geometry")
         cyl = None if geometry is None else geometry.find("cylinder")
-        if cyl is None:
+        if geometry is None or cyl is None:
             continue
         path = directory / f"cylinder_{count}.obj"
-        path.write_text(cylinder_obj(float(cyl.get("radius")), float(cyl.get("length"))))
+        path.write_text(cylinder_obj(float(cyl.attrib["radius"]), float(cyl.attrib["length"])))
         geometry.remove(cyl)
         ET.SubElement(geometry, "mesh", filename=str(path))
         count += 1

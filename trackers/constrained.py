@@ -47,6 +47,9 @@ from trackers.registry import register_tracker
 class _ReparameterisedTracker(FilterTracker):
     """Shared parts of cPFrp and cHFrp: states ``_S`` and their EE-frame poses ``_F_e``."""
 
+    _S: np.ndarray
+    _axes_fresh: bool = False
+
     def _camera_axes(self, m: Measurement) -> np.ndarray:
         self._refresh_ee_axes()
         return transform_axes(m.H_c_e, self._F_e, out=self._F_c)
@@ -82,16 +85,17 @@ class CPFrp(_ReparameterisedTracker):
 
     name: ClassVar[str] = "cpfrp"
     config_class = CPFrpConfig
+    config: CPFrpConfig
 
     def _initialise(self, m: Measurement, recovery: bool, info: dict[str, Any]) -> None:
-        self._S = self.box.sample(self._rng, self.n_particles)
+        self._S = self.box.sample(self.rng, self.n_particles)
         self._allocate()
         self._std = np.asarray(self.config.motion_std, dtype=float)
         self._noise = np.empty_like(self._S)
 
     def _predict(self, m: Measurement, info: dict[str, Any]) -> None:
         S, noise = self._S, self._noise
-        self._rng.standard_normal(out=noise)
+        self.rng.standard_normal(out=noise)
         noise *= self._std
         S += noise
         np.minimum(np.maximum(S, self.box.s_min, out=S), self.box.s_max, out=S)
@@ -108,12 +112,13 @@ class CHFrp(_ReparameterisedTracker):
 
     name: ClassVar[str] = "chfrp"
     config_class = CHFrpConfig
+    config: CHFrpConfig
     resamples: ClassVar[bool] = False
 
     def _initialise(self, m: Measurement, recovery: bool, info: dict[str, Any]) -> None:
         if recovery:
             return  # the grid stays; the template resets the weights to uniform
-        self._S = self.box.sample(self._rng, self.n_particles)
+        self._S = self.box.sample(self.rng, self.n_particles)
         self._allocate()
         self._refresh_ee_axes()
         self._T = gaussian_kernel_matrix(self.box.normalize(self._S) / self.config.kernel_std,

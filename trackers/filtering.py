@@ -53,14 +53,23 @@ class FilterTracker(Tracker):
                  box: geo.GraspBox = geo.DEFAULT_BOX) -> None:
         super().__init__(config, camera=camera, radius=radius, box=box)
         self._rng: np.random.Generator | None = None
+        self._resample_threshold = 0.0
         self._log_w = np.zeros(0)
         self._prev_H_c_e = np.eye(4)
         self._last: NeedleEstimate | None = None
         if self.resamples:
             assert isinstance(self.config, ParticleFilterConfig)
             self._resampler = get_resampler(self.config.resampling)
+            self._resample_threshold = self.config.resample_threshold
 
     # ------------------------------------------------------------------ public interface
+    @property
+    def rng(self) -> np.random.Generator:
+        """The generator handed to :meth:`reset` (all of the tracker's randomness)."""
+        if self._rng is None:
+            raise RuntimeError(f"{type(self).__name__} has no generator before reset")
+        return self._rng
+
     @property
     def log_weights(self) -> np.ndarray:
         """Current normalised log-weights ``(N,)`` (a copy)."""
@@ -104,8 +113,8 @@ class FilterTracker(Tracker):
         w = weights_from_log(self._log_w)
         ess = float(1.0 / np.dot(w, w))
         est = self._output(m, w, ess, updated, recovered, info)
-        if self.resamples and ess < self.config.resample_threshold * w.size:
-            self._apply_resample(self._resampler(w, self._rng))
+        if self.resamples and ess < self._resample_threshold * w.size:
+            self._apply_resample(self._resampler(w, self.rng, None))
             self._log_w = np.full(w.size, -math.log(w.size))
         self._last = est
         return est

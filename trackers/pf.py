@@ -100,6 +100,7 @@ class PF(FilterTracker):
 
     name: ClassVar[str] = "pf"
     config_class = PFConfig
+    config: PFConfig
 
     # ---------------------------------------------------------------------- hooks
     def _init_centre(self, m: Measurement, recovery: bool, info: dict[str, Any]) -> np.ndarray:
@@ -117,13 +118,13 @@ class PF(FilterTracker):
     def _initialise(self, m: Measurement, recovery: bool, info: dict[str, Any]) -> None:
         H = self._init_centre(m, recovery, info)
         self._F = sample_poses_around(H, self.n_particles, self.config.init_pos_std,
-                                      self.config.init_rot_std, self._rng)
+                                      self.config.init_rot_std, self.rng)
 
     def _predict(self, m: Measurement, info: dict[str, Any]) -> None:
         motion = m.H_c_e @ geo.invert_transform(self._prev_H_c_e)
         transform_axes(motion, self._F, out=self._F)
         perturb_poses(self._F, self.config.motion_pos_std, self.config.motion_rot_std,
-                      self._rng)
+                      self.rng)
 
     def _camera_axes(self, m: Measurement) -> np.ndarray:
         return self._F

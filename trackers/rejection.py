@@ -69,7 +69,8 @@ same for any number of copies; fewer, larger rounds cost less numpy overhead per
 MAX_COPIES = 64
 
 
-def ee_in_needle_frames(F_c: np.ndarray, H_c_e: np.ndarray) -> tuple[np.ndarray, ...]:
+def ee_in_needle_frames(F_c: np.ndarray,
+                        H_c_e: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The EE's position ``b`` and axes ``y``, ``x`` in each needle frame of ``F_c``:
     ``R_c_n^T (p_e - t)``, ``R_c_n^T y_e``, ``R_c_n^T x_e``, each ``(3, N)``."""
     R = F_c[:, :3]                                      # (3, 3, N): R_c_n
@@ -108,7 +109,7 @@ def feasible_in_needle_frame(b, y, x, radius: float, box: geo.GraspBox, pos_tol:
             return ok
         gx, gy, rho = gx.take(idx), gy.take(idx), rho.take(idx)
         y0, y1, y2 = y[0].take(idx), y[1].take(idx), y[2].take(idx)
-        xs = np.take(x, idx, axis=1)
+        xs: np.ndarray | tuple[np.ndarray, ...] = np.take(x, idx, axis=1)
         if E is not None:
             xs = _apply_transposed(tuple(e.take(idx) for e in E), xs)
         tx, ty = -gy / rho, gx / rho                    # tangent at alpha (unit)
@@ -195,13 +196,14 @@ class CPFrj(PF):
 
     name: ClassVar[str] = "cpfrj"
     config_class = CPFrjConfig
+    config: CPFrjConfig  # type: ignore[assignment]
 
     def _feasible(self, F_c: np.ndarray, H_c_e: np.ndarray) -> np.ndarray:
         return feasible_mask(F_c, H_c_e, self.radius, self.box, self.config.feasible_pos_tol,
                              self.config.feasible_rot_tol)
 
     def _initialise(self, m: Measurement, recovery: bool, info: dict[str, Any]) -> None:
-        cfg, n, rng = self.config, self.n_particles, self._rng
+        cfg, n, rng = self.config, self.n_particles, self.rng
         centre = self._init_centre(m, recovery, info)
         prior = m.H_c_e @ self.box.centre_needle_pose(self.radius)
 
@@ -238,7 +240,7 @@ class CPFrj(PF):
         composed into poses.
         """
         cfg = self.config
-        rng = self._rng
+        rng = self.rng
         motion = m.H_c_e @ geo.invert_transform(self._prev_H_c_e)
         F = transform_axes(motion, self._F, out=self._F)  # noise-free: stays feasible
         b0, y0, x0 = (np.ascontiguousarray(v) for v in ee_in_needle_frames(F, m.H_c_e))
@@ -345,6 +347,7 @@ class CHFrj(FilterTracker):
 
     name: ClassVar[str] = "chfrj"
     config_class = CHFrjConfig
+    config: CHFrjConfig
     resamples: ClassVar[bool] = False
 
     def __init__(self, config: Any = None, camera: Any = None,

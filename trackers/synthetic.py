@@ -63,7 +63,7 @@ def make_sequence(rng: np.random.Generator, n_steps: int = 40, state: np.ndarray
     s = box.sample(rng) if state is None else np.asarray(state, dtype=float)
     H_n_e = geo.state_to_pose(s, radius)
     tilt_vec = np.append(rng.normal(0.0, 1.0, 2), 0.0)
-    tilt_vec *= rng.uniform(0.0, tilt) / max(np.linalg.norm(tilt_vec), 1e-12)
+    tilt_vec *= rng.uniform(0.0, tilt) / max(float(np.linalg.norm(tilt_vec)), 1e-12)
     R0 = (Rotation.from_rotvec([np.pi, 0.0, 0.0]) * Rotation.from_rotvec(tilt_vec)
           * Rotation.from_rotvec([0.0, 0.0, rng.uniform(0.0, 2 * np.pi)])).as_matrix()
     c0 = np.array([rng.uniform(-0.005, 0.005), rng.uniform(-0.005, 0.005), distance])

@@ -21,6 +21,7 @@ from typing import Any
 
 import gymnasium as gym
 
+from regrasp_env.env import NeedleRegraspEnv
 from regrasp_env.perception import tracking_errors
 from trackers.base import Tracker
 from trackers.registry import make_tracker
@@ -33,6 +34,8 @@ class TrackerWrapper(gym.Wrapper):
     def __init__(self, env: gym.Env, tracker: Any, **overrides: Any) -> None:
         super().__init__(env)
         base = env.unwrapped
+        if not isinstance(base, NeedleRegraspEnv):
+            raise TypeError(f"TrackerWrapper wraps NeedleRegrasp-v0, got {type(base).__name__}")
         if isinstance(tracker, Tracker):
             if overrides:
                 raise ValueError("tracker overrides need a tracker spec, not a built Tracker")
