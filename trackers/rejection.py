@@ -196,7 +196,7 @@ class CPFrj(PF):
 
     name: ClassVar[str] = "cpfrj"
     config_class = CPFrjConfig
-    config: CPFrjConfig  # type: ignore[assignment]
+    config: CPFrjConfig
 
     def _feasible(self, F_c: np.ndarray, H_c_e: np.ndarray) -> np.ndarray:
         return feasible_mask(F_c, H_c_e, self.radius, self.box, self.config.feasible_pos_tol,
