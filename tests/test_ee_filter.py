@@ -55,6 +55,7 @@ def test_rotation_noise_does_not_leak_into_positions():
             assert np.all(pos_err <= rot_err * lever + 1e-12)
 
 
+@pytest.mark.slow
 def test_error_shrinks_like_one_over_sqrt_n():
     """Position noise 1 mm per axis: after n detections of a moving arm the filtered position
     error has the standard deviation of an n-sample mean."""

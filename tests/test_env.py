@@ -21,6 +21,7 @@ def test_gymnasium_check_env(env_id, tracker):
     env.close()
 
 
+@pytest.mark.slow
 def test_sb3_check_env():
     from stable_baselines3.common.env_checker import check_env as sb3_check
 

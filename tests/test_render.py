@@ -189,6 +189,7 @@ RENDERED_TOL_MEDIAN_PX = 0.3
 RENDERED_TOL_MAX_PX = 1.0
 
 
+@pytest.mark.slow
 def test_rendered_keypoints_match_analytic_without_occluders():
     env = NeedleRegraspEnv(keypoints="rendered")
     errs = []

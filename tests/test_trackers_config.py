@@ -104,3 +104,32 @@ def test_registry_by_name_dict_config_and_path(tmp_path):
         make_tracker("kalman")
     with pytest.raises(ValueError, match="cpfrp"):
         tracker_class("cpfrp")(cfgmod.PFConfig())  # wrong config for the class
+
+
+@pytest.mark.parametrize("text, match", [
+    ("method: cpfrp\nsigma_o: [1, 2\n", r"bad\.yaml:\d+:\d+: not valid YAML"),
+    ("method: cpfrp\nsigma_o: 2.0\nsigma_o: 3.0\n", r"bad\.yaml: line 3: duplicate key 'sigma_o'"),
+    ("method: cpfrp\nsigma_oo: 2.0\n", r"bad\.yaml: unknown key\(s\) \['sigma_oo'\]"),
+    ("method: cpfrp\nn_particles: -3\n", r"bad\.yaml: .*n_particles.* must be >= 1"),
+    ("method: kalman\n", r"bad\.yaml: unknown tracker method 'kalman'"),
+    ("", r"bad\.yaml: empty tracker config"),
+])
+def test_bad_tracker_yaml_gives_one_line_naming_the_file(tmp_path, text, match):
+    import gymnasium as gym
+
+    import regrasp_env  # noqa: F401
+
+    path = tmp_path / "bad.yaml"
+    path.write_text(text)
+    for build in (lambda: cfgmod.load_config(path),
+                  lambda: gym.make("NeedleRegrasp-v0", tracker=str(path))):
+        with pytest.raises(ValueError, match=match) as info:
+            build()
+        assert "\n" not in str(info.value)
+
+
+def test_exponent_floats_in_tracker_yaml(tmp_path):
+    path = tmp_path / "mine.yaml"
+    path.write_text("method: cpfrp\nfeasible_pos_tol: 1e-4\nmotion_std: [0.03, 7e-9, 5e-3, 2e-3]\n")
+    cfg = cfgmod.load_config(path)
+    assert cfg.feasible_pos_tol == 1e-4 and cfg.motion_std[1] == 7e-9

@@ -4,12 +4,14 @@ import pathlib
 import sys
 
 import numpy as np
+import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "scripts"))
 import track  # noqa: E402
 
 
+@pytest.mark.slow
 def test_cpfrp_reinitialises_after_a_slip_and_not_without():
     slip = 20
     reinit_after_slip, reacquired, spurious = 0, 0, 0
