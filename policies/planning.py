@@ -2,10 +2,11 @@
 planner, the learned policy's inputs and the training teacher compose.
 
 Everything here reads the policy-facing observation only (decoded with
-:func:`regrasp_env.observation.decode`): exact joints, detected end-effector poses, the tracker's
-needle estimate relative to PSM1 and the goal angle; never the true needle pose.
+:func:`regrasp_env.observation.decode_dict`): exact joints, detected end-effector poses, the
+tracker's needle estimate relative to PSM1 and the desired goal; never the true needle pose.
 
-* :meth:`GraspPlanner.goal_angle`: the goal needle angle ``alpha_goal``;
+* :meth:`GraspPlanner.goal_angle`: the goal needle angle ``alpha_goal``, from the desired goal
+  point and the estimate (so that a relabelled goal is planned for consistently);
 * :meth:`GraspPlanner.needle_estimate`: the estimated needle pose relative to PSM1, or the prior
   (the grasp at the centre of G) when no tracker filled the estimate;
 * :meth:`GraspPlanner.arms_relative`: PSM2's pose in PSM1's end-effector frame, from this
@@ -25,7 +26,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from policies.base import ArmsRelativeFilter, check_smoothing
 from regrasp_env import actions as act
@@ -33,10 +33,11 @@ from regrasp_env import geometry as geo
 from regrasp_env import kinematics as kin
 from regrasp_env import observation as ob
 from regrasp_env.psm import Psm
-from regrasp_env.task import GraspCandidates, feasible_psm2_grasps
+from regrasp_env.scene import ToolModel
+from regrasp_env.task import GraspCandidates, converged, feasible_psm2_grasps
 
 Decoded = dict[str, np.ndarray]
-"""An observation vector split into named entries (:func:`regrasp_env.observation.decode`)."""
+"""An observation dict split into named entries (:func:`regrasp_env.observation.decode_dict`)."""
 
 
 class GraspPlanner:
@@ -49,12 +50,14 @@ class GraspPlanner:
     :param pos_tol: servo convergence tolerance (m).
     :param rot_tol: servo convergence tolerance (rad).
     :param smoothing: ``"none"`` (raw detections each step) or ``"kinematic"``.
+    :param tool_clearance: check PSM2's approach against PSM1's tool (its collision shapes).
     """
 
     def __init__(self, needle_radius: float = geo.DEFAULT_NEEDLE_RADIUS,
                  wire_radius: float = geo.WIRE_RADIUS, box: geo.GraspBox | None = None,
                  candidates: GraspCandidates | None = None, pos_tol: float = 0.15e-3,
-                 rot_tol: float = 0.01, smoothing: str = "none") -> None:
+                 rot_tol: float = 0.01, smoothing: str = "none",
+                 tool_clearance: bool = True) -> None:
         self.needle_radius = float(needle_radius)
         self.wire_radius = float(wire_radius)
         self.box = box or geo.DEFAULT_BOX
@@ -64,17 +67,18 @@ class GraspPlanner:
         self.smoothing = check_smoothing(smoothing)
         self._prior = self.box.centre_needle_pose(self.needle_radius)
         self._filter = ArmsRelativeFilter()
+        self.tool_clearance = bool(tool_clearance)
+        self._tools: ToolModel | None = None
 
     def reset(self) -> None:
         """Start a new episode (forgets the kinematic filter's history)."""
         self._filter.reset()
 
     # ------------------------------------------------------------------------ reading
-    @staticmethod
-    def goal_angle(o: Decoded) -> float:
-        """The goal needle angle ``alpha_goal`` (rad, in ``[0, 2 pi)`` around pi)."""
-        c, s = o["goal_cos_sin"]
-        return float(geo.wrap_to_window(math.atan2(s, c), math.pi))
+    def goal_angle(self, o: Decoded) -> float:
+        """The goal needle angle ``alpha_goal`` (rad, in the window around pi): where the
+        desired goal point lies on the needle as estimated."""
+        return ob.goal_angle(o["desired_goal"], self.needle_estimate(o))
 
     def needle_estimate(self, o: Decoded) -> np.ndarray:
         """The estimated needle pose relative to PSM1 ``H_e1_n``, or the prior pose (the grasp at
@@ -92,16 +96,27 @@ class GraspPlanner:
 
     # ------------------------------------------------------------------------ planning
     def plan(self, o: Decoded) -> np.ndarray | None:
-        """A feasible PSM2 grasp ``H_n_e`` at the goal point from the estimate, or ``None``."""
+        """A feasible PSM2 grasp ``H_n_e`` at the goal point from the estimate, or ``None``:
+        reachable, its approach clear of the wire and (with ``tool_clearance``) of PSM1's tool,
+        checked on the robot's own collision model at the arms' bases as detected."""
         H_e1_n = self.needle_estimate(o)
         H_c_e1 = ob.pose_from(o["ee1_pos"], o["ee1_rot"])
         H_c_e2 = ob.pose_from(o["ee2_pos"], o["ee2_rot"])
+        q1 = np.asarray(o["q1"], dtype=float)
         q2 = np.asarray(o["q2"], dtype=float)
-        psm2 = Psm("psm2", H_c_e2 @ geo.invert_transform(kin.fk(q2)))  # base as detected
+        H_c_b2 = H_c_e2 @ geo.invert_transform(kin.fk(q2))  # bases as detected
+        psm2 = Psm("psm2", H_c_b2)
         psm2.set_state(q2, float(o["jaw2"][0]))
+        tools = None
+        if self.tool_clearance:
+            if self._tools is None:
+                self._tools = ToolModel((np.eye(4), np.eye(4)))
+            self._tools.set_bases(H_c_e1 @ geo.invert_transform(kin.fk(q1)), H_c_b2)
+            tools = self._tools
         found = feasible_psm2_grasps(H_c_e1 @ H_e1_n, self.goal_angle(o), self.needle_radius,
                                      self.wire_radius, psm2, H_c_e1, self.candidates,
-                                     max_results=1)
+                                     max_results=1, tools=tools, q1=q1,
+                                     jaw1=float(o["jaw1"][0]))
         return found[0].H_n_e if found else None
 
     def servo(self, o: Decoded, grasp_H_n_e: np.ndarray, back: float,
@@ -115,12 +130,7 @@ class GraspPlanner:
             target = target.copy()
             target[:3, 3] -= back * target[:3, 1]
         err = geo.invert_transform(H_e1_e2) @ target
-        dp = err[:3, 3]
-        dr = Rotation.from_matrix(err[:3, :3]).as_rotvec()
-        done = np.linalg.norm(dp) < self.pos_tol and np.linalg.norm(dr) < self.rot_tol
-        u = act.motion_entries(dp, dr)
-        scale = max(1.0, np.abs(u[:3]).max(), np.abs(u[3:]).max())
-        return u / scale, bool(done)
+        return act.step_toward(err), converged(err, self.pos_tol, self.rot_tol)
 
 
 def approach_angles(grasp_H_n_e: np.ndarray, alpha: float, radius: float) -> tuple[float, float]:

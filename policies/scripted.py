@@ -107,7 +107,7 @@ class ScriptedPlanner(Policy):
 
     # ------------------------------------------------------------------------------- act
     def act(self, observation: dict[str, np.ndarray]) -> np.ndarray:
-        o = ob.decode(np.asarray(observation["observation"], dtype=float))
+        o = ob.decode_dict(observation)
         P = self.planning
         H_e1_e2 = P.arms_relative(o)
         a = act.make(jaw1=act.CLOSE, jaw2=act.OPEN)  # PSM1 keeps its jaw closed, PSM2 open

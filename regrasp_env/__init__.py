@@ -3,7 +3,7 @@
 
 from typing import Any
 
-from gymnasium.envs.registration import register
+from gymnasium.envs.registration import WrapperSpec, register
 
 ENV_IDS: list[str] = []
 
@@ -13,7 +13,9 @@ _VARIANTS: dict[str, dict[str, Any]] = {
 
 for _env_id, _kwargs in _VARIANTS.items():
     register(id=_env_id, entry_point="regrasp_env.registration:make_env",
-             max_episode_steps=150, kwargs=dict(_kwargs))
+             max_episode_steps=150, kwargs=dict(_kwargs),
+             additional_wrappers=(WrapperSpec("EpisodeLength",
+                                              "regrasp_env.registration:EpisodeLength", {}),))
     ENV_IDS.append(_env_id)
 
 __all__ = ["ENV_IDS"]

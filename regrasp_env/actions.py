@@ -10,12 +10,20 @@ translation(arm)          3  tool-tip translation in the arm's own end-effector 
                              :data:`MAX_STEP_M` (1 mm full scale)
 rotation(arm)             3  rotation about the arm's own end-effector axes, an axis-angle
                              vector times :data:`MAX_STEP_RAD` (0.08 rad full scale)
-jaw(arm)                  1  jaw command: ``< 0`` closes (:data:`CLOSE`), ``>= 0`` opens
-                             (:data:`OPEN`); the jaw moves by :data:`JAW_SPEED` per step toward
-                             0 or :data:`JAW_OPEN`
+jaw(arm)                  1  jaw command: moves the jaw's set point (:func:`jaw_rate`); inside
+                             the dead band ``|u| <= JAW_DEAD_BAND`` (e.g. the zero action) the
+                             set point stays, so a held needle stays held; :data:`CLOSE` and
+                             :data:`OPEN` move it at the full :data:`JAW_SPEED`
 =====================  ====  ==================================================================
 
 Ego-centric motion is exact (joint encoders); a pose the arm cannot reach leaves it where it is.
+
+The jaw is position-controlled, as on the dVRK: the command moves the controller's set point,
+between ``-20 deg`` (the dVRK's lower jaw limit: a set point below the angle at which the fingers
+rest on the wire squeezes it) and :data:`JAW_OPEN`; the fingers follow it unless the wire stops
+them (:class:`regrasp_env.task.GraspJudge`). Releasing a needle therefore takes a deliberate,
+sustained opening command: the set point must travel from the squeeze back past the wire (about
+0.4 rad, three full-scale steps), which the zero action and random actions rarely do.
 """
 
 from __future__ import annotations
@@ -39,10 +47,16 @@ JAW_SPEED = 0.2
 JAW_OPEN = math.radians(40.0)
 """The angle the jaws open to (rad); the tool itself opens to 80 deg."""
 
+JAW_DEAD_BAND = 0.5
+"""Jaw commands with ``|u| <= JAW_DEAD_BAND`` keep the set point; beyond it the set point moves
+proportionally, at :data:`JAW_SPEED` for ``|u| = 1``."""
+
 CLOSE = -1.0
-"""Jaw command that closes a jaw."""
+"""Jaw command that closes a jaw (and squeezes what it holds) at full speed."""
 OPEN = 1.0
-"""Jaw command that opens a jaw."""
+"""Jaw command that opens a jaw at full speed."""
+HOLD = 0.0
+"""Jaw command that keeps the jaw's set point (the zero action's)."""
 
 
 def translation(arm: int) -> slice:
@@ -65,9 +79,14 @@ def jaw(arm: int) -> int:
     return PER_ARM * arm + 6
 
 
-def closes(action: np.ndarray, arm: int) -> bool:
-    """Whether ``action`` commands ``arm``'s jaw to close."""
-    return bool(action[jaw(arm)] < 0.0)
+def jaw_rate(action: np.ndarray, arm: int) -> float:
+    """Change of ``arm``'s jaw set point (rad) that ``action`` commands this step: zero inside
+    the dead band, ``JAW_SPEED * (|u| - b) / (1 - b)`` with the command's sign beyond it."""
+    u = float(action[jaw(arm)])
+    excess = (abs(u) - JAW_DEAD_BAND) / (1.0 - JAW_DEAD_BAND)
+    if excess <= 0.0:
+        return 0.0
+    return math.copysign(JAW_SPEED * min(excess, 1.0), u)
 
 
 def make(motion1: np.ndarray | None = None, motion2: np.ndarray | None = None,
@@ -89,3 +108,25 @@ def motion_entries(delta_pos: np.ndarray, delta_rotvec: np.ndarray) -> np.ndarra
     arm's own frame, unsaturated (``|entry| > 1`` where the step would exceed the full scale)."""
     return np.concatenate([np.asarray(delta_pos, dtype=float) / MAX_STEP_M,
                            np.asarray(delta_rotvec, dtype=float) / MAX_STEP_RAD])
+
+
+def step_toward(error: np.ndarray) -> np.ndarray:
+    """The 6 motion entries of one step toward a pose ``error`` ``(4, 4)`` given in the arm's
+    own frame (the target relative to the arm): the displacement and rotation vector, scaled
+    down together so that no entry exceeds full scale (a straight-line servo)."""
+    from scipy.spatial.transform import Rotation
+
+    u = motion_entries(error[:3, 3], Rotation.from_matrix(error[:3, :3]).as_rotvec())
+    return u / max(1.0, float(np.abs(u[:3]).max()), float(np.abs(u[3:]).max()))
+
+
+def displacement(u: np.ndarray) -> np.ndarray:
+    """The motion ``(4, 4)`` in the arm's own frame that 6 motion entries command: the arm goes
+    from ``H`` to ``H @ displacement(u)``."""
+    from scipy.spatial.transform import Rotation
+
+    u = np.asarray(u, dtype=float)
+    delta = np.eye(4)
+    delta[:3, :3] = Rotation.from_rotvec(u[3:6] * MAX_STEP_RAD).as_matrix()
+    delta[:3, 3] = u[:3] * MAX_STEP_M
+    return delta

@@ -42,7 +42,6 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
-from scipy.spatial.transform import Rotation
 
 from regrasp_env import actions as act
 from regrasp_env import geometry as geo
@@ -50,11 +49,12 @@ from regrasp_env import observation as ob
 from regrasp_env import render as rd
 from regrasp_env.camera import StereoCamera
 from regrasp_env.noise import NoiseModel
-from regrasp_env.perception import Estimator, Measurement, NeedleEstimate
+from regrasp_env.perception import Estimator, Measurement, NeedleEstimate, tracking_errors
 from regrasp_env.psm import Psm
-from regrasp_env.scene import StereoScene
+from regrasp_env.scene import StereoScene, ToolModel
 from regrasp_env.sensor import EE_FILTERS, KEYPOINT_MODES, Sensor
 from regrasp_env.task import (
+    JAW_SETPOINT_MIN,
     EpisodeState,
     GraspCandidates,
     GraspJudge,
@@ -67,15 +67,41 @@ from regrasp_env.task import (
 __all__ = ["NeedleRegraspEnv", "Oracle", "EE_FILTERS", "KEYPOINT_MODES"]
 
 
+NEEDLE_RADIUS_RANGE = (3.0e-3, 30.0e-3)
+"""Needle radii (m) for which reset finds scenes: below 3 mm the two tools cannot both reach
+the short arc without touching; above 30 mm the needle no longer fits the camera's view."""
+REWARD_TYPES = ("sparse", "dense")
+INFO_LEVELS = ("lean", "full")
+
+
+def _real(name: str, value: Any) -> float:
+    """A real number (ints and floats, numpy's included; not bools, strings or complex)."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(
+            value, (int, float, np.integer, np.floating)):
+        raise ValueError(f"{name} must be a real number, got {value!r} "
+                         f"({type(value).__name__})")
+    return float(value)
+
+
 def _check_nonneg(name: str, value: Any, positive: bool = False) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"{name} must be a number, got {value!r}") from exc
+    v = _real(name, value)
     if not math.isfinite(v) or v < 0 or (positive and v == 0):
         raise ValueError(f"{name} must be a finite number {'> 0' if positive else '>= 0'}, "
                          f"got {value!r}")
     return v
+
+
+def _check_int(name: str, value: Any, low: int = 1) -> int:
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) \
+            or value < low:
+        raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+    return int(value)
+
+
+def _check_flag(name: str, value: Any) -> bool:
+    if not isinstance(value, (bool, np.bool_)):
+        raise ValueError(f"{name} must be True or False, got {value!r}")
+    return bool(value)
 
 
 class NeedleRegraspEnv(gym.Env):
@@ -110,6 +136,19 @@ class NeedleRegraspEnv(gym.Env):
         pose; the reported detection is the running estimate of the base composed with
         ``fk(q)`` (:class:`regrasp_env.ee_filter.KinematicEEFilter`). Its error shrinks with the
         episode's length; trackers and policies see it instead of the raw detection.
+    :param reward_type: ``"sparse"`` (default: 0 when the achieved goal meets the desired one,
+        else -1) or ``"dense"`` (minus the distance between the goal points, minus the reward
+        tolerance while the handover flag is missing).
+    :param end_on_failure: ``False`` (default): a failure leaves the episode in an absorbing
+        failed state (nothing moves, reward -1) until its length; ``True``: the failure ends it
+        (``terminated``), for evaluation runs.
+    :param info_level: ``"lean"`` (default: ``is_success``, ``failure_reason``, ``steps``,
+        ``holder``, ``holds``, ``tracker``) or ``"full"`` (also the true poses, the estimate and
+        its tracking errors, for evaluation).
+    :param goal_in_observation: append the goal copies to the observation vector
+        (:data:`regrasp_env.observation.LAYOUT_WITH_GOAL`); off by default (HER relabels goals).
+    :param tool_collisions: judge contacts between the two tools (PyBullet closest points on
+        the URDF's collision shapes) as collisions (default ``True``).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
@@ -123,19 +162,31 @@ class NeedleRegraspEnv(gym.Env):
                  camera: StereoCamera | None = None, layout: SceneLayout | None = None,
                  judge: JudgeConfig | None = None,
                  render_mode: str | None = None, keypoints: str = "projected",
-                 render_overlay: Any = False, ee_filter: str = "none") -> None:
+                 render_overlay: Any = False, ee_filter: str = "none",
+                 reward_type: str = "sparse", end_on_failure: bool = False,
+                 info_level: str = "lean", goal_in_observation: bool = False,
+                 tool_collisions: bool = True) -> None:
         super().__init__()
         # ------------------------------------------------------------ validated settings
         self.needle_radius = _check_nonneg("needle_radius", needle_radius, positive=True)
-        if not 1e-3 <= self.needle_radius <= 0.05:
-            raise ValueError(f"needle_radius must be between 1 mm and 50 mm, got {needle_radius}")
+        lo_r, hi_r = NEEDLE_RADIUS_RANGE
+        if not lo_r <= self.needle_radius <= hi_r:
+            raise ValueError(f"needle_radius must be between {lo_r * 1e3:g} mm and "
+                             f"{hi_r * 1e3:g} mm (the range in which reset finds scenes), "
+                             f"got {self.needle_radius * 1e3:g} mm")
         noise = NoiseModel(_check_nonneg("keypoint_noise_px", keypoint_noise_px),
                            _check_nonneg("ee_pos_noise_m", ee_pos_noise_m),
                            _check_nonneg("ee_rot_noise_rad", ee_rot_noise_rad))
-        if not isinstance(max_episode_steps, (int, np.integer)) or max_episode_steps < 1:
-            raise ValueError(f"max_episode_steps must be a positive integer, "
-                             f"got {max_episode_steps!r}")
-        self.max_episode_steps = int(max_episode_steps)
+        self.max_episode_steps = _check_int("max_episode_steps", max_episode_steps)
+        if reward_type not in REWARD_TYPES:
+            raise ValueError(f"reward_type must be one of {REWARD_TYPES}, got {reward_type!r}")
+        self.reward_type = reward_type
+        if info_level not in INFO_LEVELS:
+            raise ValueError(f"info_level must be one of {INFO_LEVELS}, got {info_level!r}")
+        self.info_level = info_level
+        self.end_on_failure = _check_flag("end_on_failure", end_on_failure)
+        self.goal_in_observation = _check_flag("goal_in_observation", goal_in_observation)
+        self.tool_collisions = _check_flag("tool_collisions", tool_collisions)
         judge_cfg = judge or JudgeConfig()
         if not isinstance(judge_cfg, JudgeConfig):
             raise ValueError(f"judge must be a regrasp_env.task.JudgeConfig, got {judge!r}")
@@ -144,10 +195,7 @@ class NeedleRegraspEnv(gym.Env):
                 goal_tolerance=_check_nonneg("goal_tolerance", goal_tolerance, positive=True))
         self.reward_tolerance = _check_nonneg("reward_tolerance", reward_tolerance, positive=True)
         self.wire_radius = _check_nonneg("wire_radius", wire_radius, positive=True)
-        if slip_step is not None and (not isinstance(slip_step, (int, np.integer))
-                                      or slip_step < 1):
-            raise ValueError(f"slip_step must be None or a positive integer, got {slip_step!r}")
-        self.slip_step = slip_step
+        self.slip_step = None if slip_step is None else _check_int("slip_step", slip_step)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be None or one of "
                              f"{self.metadata['render_modes']}, got {render_mode!r}")
@@ -162,10 +210,12 @@ class NeedleRegraspEnv(gym.Env):
         H1, H2 = self.layout.bases(self.camera)
         self.psms = (Psm("psm1", H1), Psm("psm2", H2))
         self.scene = StereoScene(self.camera, self.psms, self.needle_radius, self.wire_radius)
+        self.tools = ToolModel((H1, H2))
         self.sensor = Sensor(self.camera, noise, self.needle_radius, keypoints, ee_filter,
                              scene=self.scene)
         self.sampler = SceneSampler(self.layout, self.box, self.camera, self.needle_radius,
-                                    self.wire_radius, self.candidates)
+                                    self.wire_radius, self.candidates,
+                                    tools=self.tools if self.tool_collisions else None)
         self.judge = GraspJudge(judge_cfg, self.needle_radius, self.wire_radius)
         self._home_q2 = home_configuration(self.layout, self.camera, self.psms[1])
         self._prior = self.box.centre_needle_pose(self.needle_radius)
@@ -173,7 +223,7 @@ class NeedleRegraspEnv(gym.Env):
         self.tracker_name = "none"
         self.set_tracker(tracker)
 
-        lo, hi = ob.bounds()
+        lo, hi = ob.bounds(self.goal_in_observation)
         glo, ghi = ob.goal_bounds()
         self.observation_space = spaces.Dict({
             "observation": spaces.Box(lo, hi, dtype=np.float32),
@@ -184,7 +234,13 @@ class NeedleRegraspEnv(gym.Env):
         self.state = EpisodeState()
         self._measurement: Measurement | None = None
         self._estimate: NeedleEstimate | None = None
+        self._last_obs: dict[str, np.ndarray] | None = None
         self._closed = False
+
+    def set_max_episode_steps(self, steps: int) -> None:
+        """Set the episode length (the env truncates there; ``gym.make(..., max_episode_steps=
+        N)`` calls this with ``N``, see :mod:`regrasp_env.registration`)."""
+        self.max_episode_steps = _check_int("max_episode_steps", steps)
 
     # ---------------------------------------------------------------------------- config
     @property
@@ -256,13 +312,16 @@ class NeedleRegraspEnv(gym.Env):
 
     # ----------------------------------------------------------------------------- reset
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        if self._closed:
+            raise RuntimeError("environment is closed; make a new one")
         super().reset(seed=seed)
         psm1, psm2 = self.psms
         scene = self.sampler.sample(self.np_random, psm1, psm2, self._home_q2)
-        psm1.set_state(scene.q1, self.judge.contact_angle(geo.state_to_params(
-            scene.grasp_state)[1]))
+        clamp = self.judge.rest_angle(psm1, scene.H_e1_n)
+        psm1.set_state(scene.q1, clamp, jaw_setpoint=JAW_SETPOINT_MIN)  # squeezing the wire
         self.state = EpisodeState(alpha_goal=scene.alpha_goal, holder=0,
-                                  H_e_n=[scene.H_e1_n, None], holds=[True, False],
+                                  H_e_n=[scene.H_e1_n, None], clamp_ref=[scene.H_e1_n, None],
+                                  clamp_angle=[clamp, math.nan], holds=[True, False],
                                   grasp_alpha=[float(scene.grasp_state[0]), math.nan],
                                   H_c_n=scene.H_c_n, grasp_state=scene.grasp_state)
         self.sensor.reset()
@@ -272,37 +331,57 @@ class NeedleRegraspEnv(gym.Env):
             self._estimate = self.estimator.reset(self._measurement, est_rng)
         else:
             self._estimate = None
-        return self._get_obs(), self._info(ik_failed=(False, False))
+        obs = self._get_obs()
+        self._last_obs = obs
+        return obs, self._info(ik_failed=(False, False))
 
     # ------------------------------------------------------------------------------ step
     def step(self, action):
+        """One step (Gymnasium-Robotics' template): check the action -> set it -> simulate ->
+        judge -> sense and track -> observe -> outcome -> reward.
+
+        A failure (collision, drop, handover at the wrong point) leaves the episode in an
+        absorbing failed state: nothing moves any more, the observation stays the last one and
+        the reward is -1, until the episode's length (``truncated``), unless ``end_on_failure``
+        ends it at once. Only a success terminates."""
         if self._closed:
-            raise RuntimeError("environment is closed")
-        a = np.asarray(action, dtype=float).reshape(-1)
-        if a.shape != (act.ACTION_SIZE,):
-            raise ValueError(f"action must have {act.ACTION_SIZE} entries, got shape "
-                             f"{np.shape(action)}")
-        if not np.all(np.isfinite(a)):
-            raise ValueError("action contains NaN or inf")
-        a = np.clip(a, -1.0, 1.0)
+            raise RuntimeError("environment is closed; make a new one")
+        a = self._check_action(action)
         st = self.state
         st.steps += 1
-        ik_failed = self._set_action(a)
-        self._simulate()
-        self._judge(a)
-        self._measurement = self._sense()
-        if self.estimator is not None:
-            self._estimate = self.estimator.update(self._measurement)
-        obs = self._get_obs()
-        terminated = st.over
-        if not terminated and st.steps >= self.max_episode_steps:
-            st.done_reason = self.judge.classify_end(st)
-            terminated_now = False
+        ik_failed = (False, False)
+        if st.over:                                  # absorbing: the failed state stays
+            assert self._last_obs is not None
+            obs = {k: v.copy() for k, v in self._last_obs.items()}
         else:
-            terminated_now = terminated
+            ik_failed = self._set_action(a)
+            self._simulate()
+            self._judge(a)
+            self._measurement = self._sense()
+            if self.estimator is not None:
+                self._estimate = self.estimator.update(self._measurement)
+            obs = self._get_obs()
+            self._last_obs = obs
+        if st.steps >= self.max_episode_steps and not st.over:
+            st.fail(self.judge.classify_end(st))     # the episode's length is reached
         info = self._info(ik_failed=ik_failed)
+        terminated = self.compute_terminated(obs["achieved_goal"], obs["desired_goal"], info)
+        truncated = self.compute_truncated(obs["achieved_goal"], obs["desired_goal"], info)
         reward = float(self.compute_reward(obs["achieved_goal"], obs["desired_goal"], info))
-        return obs, reward, bool(terminated_now), False, info
+        return obs, reward, terminated, truncated, info
+
+    @staticmethod
+    def _check_action(action: Any) -> np.ndarray:
+        arr = np.asarray(action)
+        if arr.shape != (act.ACTION_SIZE,):
+            raise ValueError(f"action must have shape ({act.ACTION_SIZE},), got shape "
+                             f"{arr.shape}")
+        if arr.dtype.kind not in "fiu":
+            raise ValueError(f"action must be real numbers, got dtype {arr.dtype}")
+        a = arr.astype(float)
+        if not np.all(np.isfinite(a)):
+            raise ValueError("action contains NaN or inf")
+        return np.clip(a, -1.0, 1.0)
 
     # ------------------------------------------------------------------- step callbacks
     def _set_action(self, a: np.ndarray) -> tuple[bool, bool]:
@@ -311,10 +390,7 @@ class NeedleRegraspEnv(gym.Env):
         for k, psm in enumerate(self.psms):
             u = a[act.motion(k)]
             if np.any(u != 0.0):
-                delta = np.eye(4)
-                delta[:3, :3] = Rotation.from_rotvec(u[3:6] * act.MAX_STEP_RAD).as_matrix()
-                delta[:3, 3] = u[:3] * act.MAX_STEP_M
-                ik_failed[k] = not psm.move_to(psm.H_c_e @ delta).success
+                ik_failed[k] = not psm.move_to(psm.H_c_e @ act.displacement(u)).success
         if ik_failed[1]:
             self.state.ik_failures += 1
         return ik_failed[0], ik_failed[1]
@@ -325,19 +401,26 @@ class NeedleRegraspEnv(gym.Env):
         if self.slip_step is not None and st.steps == self.slip_step and st.holds[0]:
             s = self.box.sample(self.np_random)
             st.H_e_n[0] = geo.invert_transform(geo.state_to_pose(s, self.needle_radius))
+            st.clamp_ref[0] = st.H_e_n[0]
             st.grasp_alpha[0] = float(s[0])
             st.grasp_state = s
-            self.psms[0].jaw = self.judge.contact_angle(geo.state_to_params(s)[1])
+            st.clamp_angle[0] = self.judge.rest_angle(self.psms[0], st.H_e_n[0])
+            self.psms[0].jaw = st.clamp_angle[0]
         st.carry_needle(self.psms)
 
     def _judge(self, a: np.ndarray) -> None:
-        """Jaws, clamps, handover, clamp drift and collisions on the true state."""
+        """Jaws, clamps, handover, clamp drift, wire and tool collisions on the true state."""
         st = self.state
         for k in range(act.N_ARMS):
-            self.judge.jaw_step(st, self.psms, k, act.closes(a, k))
+            self.judge.jaw_step(st, self.psms, k, act.jaw_rate(a, k))
         self.judge.check_second_grasp_drift(st, self.psms)
         st.carry_needle(self.psms)
         self.judge.check_collision(st, self.psms)
+        if self.tool_collisions and not st.over:
+            p1, p2 = self.psms
+            if (self.tools.distance(p1.q, p1.jaw, p2.q, p2.jaw)
+                    < self.judge.config.tool_contact_tol):
+                st.fail("collision")
 
     def _sense(self) -> Measurement:
         holder = 0 if self.state.holder is None else self.state.holder
@@ -347,30 +430,40 @@ class NeedleRegraspEnv(gym.Env):
         st = self.state
         m = self._measurement
         assert m is not None
+        handover = bool(st.holds[1] and not st.holds[0]) and st.done_reason is None
         return ob.assemble(np.stack([p.q for p in self.psms]),
-                           np.array([p.jaw for p in self.psms]), m, self._estimate,
+                           np.array([p.jaw for p in self.psms]),
+                           np.array([p.jaw_setpoint for p in self.psms]), m, self._estimate,
                            self._prior, st.alpha_goal, self.needle_radius,
-                           (self.camera.width, self.camera.height),
-                           handover=bool(st.holds[1] and not st.holds[0]))
+                           (self.camera.width, self.camera.height), handover=handover,
+                           goal_in_observation=self.goal_in_observation)
 
     def _info(self, ik_failed: tuple[bool, bool]) -> dict[str, Any]:
         st = self.state
-        info = {
+        info: dict[str, Any] = {
             "is_success": bool(st.success),
             "failure_reason": st.done_reason,
+            "steps": st.steps,
+            "holder": -1 if st.holder is None else int(st.holder),
+            "holds": tuple(st.holds),
+            "tracker": self.tracker_name,
+        }
+        if self.info_level == "lean":
+            return info
+        info.update({
+            "failed_at": st.failed_at,
             "needle_pose_c": st.H_c_n.copy(),
             "needle_pose_in_ee1": self.relative_needle(0),
             "true_grasp_state": np.array(st.grasp_state, dtype=float),
             "alpha_goal": st.alpha_goal,
-            "holder": -1 if st.holder is None else int(st.holder),
-            "holds": tuple(st.holds),
             "grasp_alpha_psm2": -1.0 if math.isnan(st.grasp_alpha[1]) else st.grasp_alpha[1],
             "ik_failed": ik_failed,
-            "steps": st.steps,
-            "tracker": self.tracker_name,
-        }
-        if self._estimate is not None:
+        })
+        if self._estimate is not None and self._measurement is not None:
             info["estimate"] = self._estimate
+            info["tracking_error"] = tracking_errors(
+                self._estimate, info["needle_pose_c"], info["needle_pose_in_ee1"],
+                H_c_e=self._measurement.H_c_e)
         return info
 
     # ------------------------------------------------------------------------- rendering
@@ -394,18 +487,36 @@ class NeedleRegraspEnv(gym.Env):
 
     # --------------------------------------------------------------------------- reward
     def compute_reward(self, achieved_goal, desired_goal, info) -> np.ndarray | float:
-        """Sparse reward, batched and pure: 0 when PSM2's grasp point is within
-        ``reward_tolerance`` of the goal and the handover flag meets the desired one, else -1.
-        The invariant: ``reward == compute_reward(achieved_goal, desired_goal, info)``."""
+        """Reward, batched and pure (``info`` is not used): ``sparse``: 0 when PSM2's grasp
+        point is within ``reward_tolerance`` of the goal and the handover flag meets the desired
+        one, else -1; ``dense``: minus the distance between the points (m), minus
+        ``reward_tolerance`` while the flag falls short. The invariant (Gymnasium-Robotics'
+        ``GoalEnv``): ``reward == compute_reward(achieved_goal, desired_goal, info)``."""
         a = np.asarray(achieved_goal, dtype=float)
         d = np.asarray(desired_goal, dtype=float)
         dist = np.linalg.norm(a[..., :3] - d[..., :3], axis=-1)
-        ok = (dist < self.reward_tolerance) & (a[..., 3] >= d[..., 3] - 0.5)
+        flag_ok = a[..., 3] >= d[..., 3] - 0.5
+        if self.reward_type == "dense":
+            return -(dist + self.reward_tolerance * (~flag_ok)).astype(np.float32)
+        ok = (dist < self.reward_tolerance) & flag_ok
         return -(~ok).astype(np.float32)
+
+    def compute_terminated(self, achieved_goal, desired_goal, info) -> bool:
+        """Only a success terminates (or, with ``end_on_failure``, a failure before the
+        episode's length). Success is judged on the true state (``info["is_success"]``)."""
+        if info["is_success"]:
+            return True
+        return bool(self.end_on_failure and info["failure_reason"] is not None
+                    and info["steps"] < self.max_episode_steps)
+
+    def compute_truncated(self, achieved_goal, desired_goal, info) -> bool:
+        """Truncated when the episode reaches its length without a success."""
+        return bool(not info["is_success"] and info["steps"] >= self.max_episode_steps)
 
     # ---------------------------------------------------------------------------- close
     def close(self) -> None:
         self.scene.close()
+        self.tools.close()
         self._closed = True
 
 

@@ -7,9 +7,9 @@ rotation (the first two columns of the rotation matrix, row-major per column: ``
 =====================  ====  ==================================================================
 name                   size  content
 =====================  ====  ==================================================================
-q1, jaw1                6, 1  PSM1 joint positions (rad, m for insertion) and jaw angle (rad),
-                              exact (encoders)
-q2, jaw2                6, 1  the same for PSM2
+q1, jaw1, jaw1_set     6,1,1 PSM1 joint positions (rad, m for insertion), jaw angle (rad) and
+                              the jaw controller's set point (rad), exact (encoders, commands)
+q2, jaw2, jaw2_set     6,1,1 the same for PSM2
 ee1_pos, ee1_rot        3, 6  PSM1 end-effector pose in the camera frame, *detected* (noisy)
 ee2_pos, ee2_rot        3, 6  PSM2 end-effector pose in the camera frame, detected (noisy)
 ee2_in_ee1_pos/_rot     3, 6  PSM2's detected pose relative to PSM1's detected pose
@@ -22,14 +22,23 @@ est_pos_std             1     spread of the estimate: position std (m)
 est_rot_std             1     orientation std (rad)
 est_ess                 1     effective sample size / number of particles (1 for the oracle)
 est_valid               1     1 when a tracker (or the oracle) filled the block, else 0
+=====================  ====  ==================================================================
+
+Nothing in it depends on ``desired_goal``, so goals that HER relabels stay consistent with the
+observation; a policy computes goal features from ``desired_goal`` (e.g. the goal's needle
+angle: :func:`goal_angle`). With ``goal_in_observation=True`` the environment appends the goal
+copies of :data:`LAYOUT_WITH_GOAL` (which relabelling does not update):
+
+=====================  ====  ==================================================================
 goal_cos_sin            2     cos and sin of the goal needle angle alpha_goal
 goal_in_ee2             3     estimated goal point in PSM2's detected end-effector frame (m)
 tangent_in_ee2          3     estimated needle tangent at the goal, in PSM2's frame
 =====================  ====  ==================================================================
 
 ``achieved_goal`` (4) = [PSM2's jaw grasp point (pivot + ``GRASP_DEPTH`` along its jaw) in PSM1's
-detected EE frame (3), handover flag (1: PSM2's jaw stopped on the wire while PSM1's jaw is open)];
-``desired_goal`` (4) = [estimated goal needle point in PSM1's EE frame (3), 1].
+detected EE frame (3), handover flag (1: PSM2 holds the needle and PSM1 has let go, and the
+episode has not failed)]; ``desired_goal`` (4) = [estimated goal needle point in PSM1's EE frame
+(3), 1].
 """
 
 from __future__ import annotations
@@ -44,53 +53,64 @@ from regrasp_env.geometry import (
     invert_transform,
     needle_points,
     needle_tangents,
+    wrap_to_window,
 )
 from regrasp_env.perception import Measurement, NeedleEstimate
 
 _FIELDS = (
-    ("q1", 6), ("jaw1", 1), ("q2", 6), ("jaw2", 1),
+    ("q1", 6), ("jaw1", 1), ("jaw1_set", 1), ("q2", 6), ("jaw2", 1), ("jaw2_set", 1),
     ("ee1_pos", 3), ("ee1_rot", 6), ("ee2_pos", 3), ("ee2_rot", 6),
     ("ee2_in_ee1_pos", 3), ("ee2_in_ee1_rot", 6),
     ("keypoints", 20), ("visible", 10),
     ("est_pos", 3), ("est_rot", 6), ("est_state", 4), ("est_pos_std", 1), ("est_rot_std", 1),
     ("est_ess", 1), ("est_valid", 1),
-    ("goal_cos_sin", 2), ("goal_in_ee2", 3), ("tangent_in_ee2", 3),
 )
+_GOAL_FIELDS = (("goal_cos_sin", 2), ("goal_in_ee2", 3), ("tangent_in_ee2", 3))
 
 
-def _build_layout():
+def _build_layout(fields) -> tuple[dict[str, slice], int]:
     out, i = {}, 0
-    for name, n in _FIELDS:
+    for name, n in fields:
         out[name] = slice(i, i + n)
         i += n
     return out, i
 
 
-LAYOUT, OBS_SIZE = _build_layout()
+LAYOUT, OBS_SIZE = _build_layout(_FIELDS)
+"""The default layout (no goal copies) and its size."""
+LAYOUT_WITH_GOAL, OBS_SIZE_WITH_GOAL = _build_layout(_FIELDS + _GOAL_FIELDS)
+"""The layout with ``goal_in_observation=True``."""
 ESTIMATE_FIELDS = ("est_pos", "est_rot", "est_state", "est_pos_std", "est_rot_std", "est_ess",
                    "est_valid")
 ESTIMATE_SIZE = sum(LAYOUT[name].stop - LAYOUT[name].start for name in ESTIMATE_FIELDS)
 GOAL_SIZE = 4
 
 
-def bounds() -> tuple[np.ndarray, np.ndarray]:
+def layout(goal_in_observation: bool = False) -> dict[str, slice]:
+    """The layout of either observation vector."""
+    return LAYOUT_WITH_GOAL if goal_in_observation else LAYOUT
+
+
+def bounds(goal_in_observation: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Real bounds of every observation entry (float32 arrays)."""
-    lo = np.full(OBS_SIZE, -1.0)
-    hi = np.full(OBS_SIZE, 1.0)
+    L = layout(goal_in_observation)
+    n = OBS_SIZE_WITH_GOAL if goal_in_observation else OBS_SIZE
+    lo = np.full(n, -1.0)
+    hi = np.full(n, 1.0)
     jl, ju = kin.JOINT_LIMITS
     jaw_lo, jaw_hi = kin.JAW_LIMITS
     for arm in ("1", "2"):
-        lo[LAYOUT["q" + arm]], hi[LAYOUT["q" + arm]] = jl, ju
-        lo[LAYOUT["jaw" + arm]], hi[LAYOUT["jaw" + arm]] = jaw_lo, jaw_hi
-    for name in ("ee1_pos", "ee2_pos"):
-        lo[LAYOUT[name]], hi[LAYOUT[name]] = -0.5, 0.5
-    for name in ("ee2_in_ee1_pos", "est_pos", "goal_in_ee2"):
-        lo[LAYOUT[name]], hi[LAYOUT[name]] = -0.5, 0.5
-    lo[LAYOUT["keypoints"]], hi[LAYOUT["keypoints"]] = -1.0, 2.0
+        lo[L["q" + arm]], hi[L["q" + arm]] = jl, ju
+        for name in ("jaw" + arm, f"jaw{arm}_set"):
+            lo[L[name]], hi[L[name]] = jaw_lo, jaw_hi
+    for name in ("ee1_pos", "ee2_pos", "ee2_in_ee1_pos", "est_pos") + (
+            ("goal_in_ee2",) if goal_in_observation else ()):
+        lo[L[name]], hi[L[name]] = -0.5, 0.5
+    lo[L["keypoints"]], hi[L["keypoints"]] = -1.0, 2.0
     for name in ("visible", "est_state", "est_ess", "est_valid"):
-        lo[LAYOUT[name]], hi[LAYOUT[name]] = 0.0, 1.0
-    lo[LAYOUT["est_pos_std"]], hi[LAYOUT["est_pos_std"]] = 0.0, 0.1
-    lo[LAYOUT["est_rot_std"]], hi[LAYOUT["est_rot_std"]] = 0.0, math.pi
+        lo[L[name]], hi[L[name]] = 0.0, 1.0
+    lo[L["est_pos_std"]], hi[L["est_pos_std"]] = 0.0, 0.1
+    lo[L["est_rot_std"]], hi[L["est_rot_std"]] = 0.0, math.pi
     return lo.astype(np.float32), hi.astype(np.float32)
 
 
@@ -134,11 +154,34 @@ def goal_entries(goal_e1: np.ndarray, tangent_e1: np.ndarray,
 
 
 def decode(obs: np.ndarray) -> dict[str, np.ndarray]:
-    """Split an observation vector (or a batch, last axis) into named arrays."""
+    """Split an observation vector (or a batch, last axis) into named arrays (either layout,
+    told apart by the length)."""
     obs = np.asarray(obs)
-    if obs.shape[-1] != OBS_SIZE:
-        raise ValueError(f"observation vector must have {OBS_SIZE} entries, got {obs.shape[-1]}")
-    return {name: obs[..., s] for name, s in LAYOUT.items()}
+    n = obs.shape[-1]
+    if n == OBS_SIZE:
+        L = LAYOUT
+    elif n == OBS_SIZE_WITH_GOAL:
+        L = LAYOUT_WITH_GOAL
+    else:
+        raise ValueError(f"observation vector must have {OBS_SIZE} entries (or "
+                         f"{OBS_SIZE_WITH_GOAL} with goal_in_observation), got {n}")
+    return {name: obs[..., s] for name, s in L.items()}
+
+
+def decode_dict(observation: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """:func:`decode` of ``observation["observation"]`` (as float64) plus the goals
+    (``"achieved_goal"``, ``"desired_goal"``) of the observation dict."""
+    out = decode(np.asarray(observation["observation"], dtype=float))
+    out["achieved_goal"] = np.asarray(observation["achieved_goal"], dtype=float)
+    out["desired_goal"] = np.asarray(observation["desired_goal"], dtype=float)
+    return out
+
+
+def goal_angle(desired_goal: np.ndarray, H_e1_n: np.ndarray) -> float:
+    """The goal's needle angle alpha (rad, in the window around pi) from the desired goal point
+    (in PSM1's frame) and the needle pose relative to PSM1 it was computed with."""
+    p = H_e1_n[:3, :3].T @ (np.asarray(desired_goal[:3], dtype=float) - H_e1_n[:3, 3])
+    return float(wrap_to_window(math.atan2(p[1], p[0]), math.pi))
 
 
 def estimate_block(estimate: NeedleEstimate | None) -> np.ndarray:
@@ -158,29 +201,34 @@ def estimate_block(estimate: NeedleEstimate | None) -> np.ndarray:
 
 
 _LO, _HI = bounds()
+_LO_G, _HI_G = bounds(goal_in_observation=True)
 _GLO, _GHI = goal_bounds()
 
 
-def assemble(q: np.ndarray, jaws: np.ndarray, measurement: Measurement,
-             estimate: NeedleEstimate | None, prior_H_e1_n: np.ndarray, alpha_goal: float,
-             needle_radius: float, image_size: tuple[int, int], handover: bool
+def assemble(q: np.ndarray, jaws: np.ndarray, jaw_setpoints: np.ndarray,
+             measurement: Measurement, estimate: NeedleEstimate | None,
+             prior_H_e1_n: np.ndarray, alpha_goal: float, needle_radius: float,
+             image_size: tuple[int, int], handover: bool, goal_in_observation: bool = False
              ) -> dict[str, np.ndarray]:
     """The goal-conditioned observation dict of one step (the layout of this module).
 
     :param q: exact joints ``(2, 6)`` of PSM1 and PSM2.
     :param jaws: exact jaw angles ``(2,)``.
+    :param jaw_setpoints: the jaw controllers' set points ``(2,)``.
     :param measurement: this step's perception (detected EE poses of both arms, keypoints).
     :param estimate: the tracker's needle estimate relative to PSM1, or ``None``.
     :param prior_H_e1_n: the needle pose relative to PSM1 assumed when there is no estimate.
     :param alpha_goal: the goal needle angle (rad).
     :param needle_radius: needle radius (m).
     :param image_size: ``(width, height)`` of the images (px), to scale the keypoints.
-    :param handover: PSM2 holds the needle and PSM1 has let go (the achieved flag).
+    :param handover: the achieved handover flag.
+    :param goal_in_observation: append the goal copies (:data:`LAYOUT_WITH_GOAL`).
     """
-    o = np.zeros(OBS_SIZE)
-    L = LAYOUT
-    o[L["q1"]], o[L["jaw1"]] = q[0], jaws[0]
-    o[L["q2"]], o[L["jaw2"]] = q[1], jaws[1]
+    L = layout(goal_in_observation)
+    lo, hi = (_LO_G, _HI_G) if goal_in_observation else (_LO, _HI)
+    o = np.zeros(lo.shape[0])
+    o[L["q1"]], o[L["jaw1"]], o[L["jaw1_set"]] = q[0], jaws[0], jaw_setpoints[0]
+    o[L["q2"]], o[L["jaw2"]], o[L["jaw2_set"]] = q[1], jaws[1], jaw_setpoints[1]
     H1, H2 = measurement.ee_poses[0], measurement.ee_poses[1]
     o[L["ee1_pos"]], o[L["ee1_rot"]] = H1[:3, 3], rot6(H1)
     o[L["ee2_pos"]], o[L["ee2_rot"]] = H2[:3, 3], rot6(H2)
@@ -196,16 +244,17 @@ def assemble(q: np.ndarray, jaws: np.ndarray, measurement: Measurement,
         H_e1_n = estimate.H_e_n
     else:
         H_e1_n = prior_H_e1_n
-    o[L["goal_cos_sin"]] = math.cos(alpha_goal), math.sin(alpha_goal)
     goal_n = needle_points(alpha_goal, needle_radius)
-    tangent_n = needle_tangents(alpha_goal)
     goal_e1 = H_e1_n[:3, :3] @ goal_n + H_e1_n[:3, 3]
-    o[L["goal_in_ee2"]], o[L["tangent_in_ee2"]], grasp_pt = goal_entries(
-        goal_e1, H_e1_n[:3, :3] @ tangent_n, H12)
+    tangent_e1 = H_e1_n[:3, :3] @ needle_tangents(alpha_goal)
+    goal_e2, tangent_e2, grasp_pt = goal_entries(goal_e1, tangent_e1, H12)
+    if goal_in_observation:
+        o[L["goal_cos_sin"]] = math.cos(alpha_goal), math.sin(alpha_goal)
+        o[L["goal_in_ee2"]], o[L["tangent_in_ee2"]] = goal_e2, tangent_e2
     achieved = np.concatenate([grasp_pt, [float(handover)]])
     desired = np.concatenate([goal_e1, [1.0]])
     return {
-        "observation": np.clip(o, _LO, _HI).astype(np.float32),
+        "observation": np.clip(o, lo, hi).astype(np.float32),
         "achieved_goal": np.clip(achieved, _GLO, _GHI).astype(np.float32),
         "desired_goal": np.clip(desired, _GLO, _GHI).astype(np.float32),
     }

@@ -8,6 +8,9 @@ forward-kinematics check; all geometry the task needs is computed here in closed
 
 Jaw model
 ---------
+``jaw`` is the angle between the fingers (the encoder); ``jaw_setpoint`` the position
+controller's target, which may lie below the angle of a clamped wire (the squeeze).
+
 In the end-effector frame {e} each jaw is a finger of length ``JAW_LENGTH`` along ``y_e`` from the
 pivot, width ``jaw_width`` along ``z_e`` and thickness ``jaw_thickness`` outward from its inner
 face.
@@ -43,12 +46,15 @@ class Psm:
         self.jaw_geometry = jaw or JawGeometry()
         self.q = np.zeros(6)
         self.jaw = 0.0
+        self.jaw_setpoint = 0.0
         self._H_c_e = self.H_c_base @ kin.fk(self.q)
 
     # ------------------------------------------------------------------------------ state
-    def set_state(self, q: np.ndarray, jaw: float) -> None:
+    def set_state(self, q: np.ndarray, jaw: float, jaw_setpoint: float | None = None) -> None:
+        """Joints, the jaw's angle and its controller's set point (default: the angle)."""
         self.q = np.asarray(q, dtype=float).copy()
         self.jaw = float(jaw)
+        self.jaw_setpoint = self.jaw if jaw_setpoint is None else float(jaw_setpoint)
         self._H_c_e = self.H_c_base @ kin.fk(self.q)
 
     @property
@@ -65,7 +71,7 @@ class Psm:
         """Move to ``H_c_e`` if reachable; otherwise stay and return the failed result."""
         res = self.solve(H_c_e)
         if res.success:
-            self.set_state(res.q, self.jaw)
+            self.set_state(res.q, self.jaw, self.jaw_setpoint)
         return res
 
     # ------------------------------------------------------------------------------- jaws

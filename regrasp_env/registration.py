@@ -2,8 +2,15 @@
 
 ``gymnasium.make("NeedleRegrasp-v0", tracker=...)`` resolves the tracker here: ``None`` and
 ``"oracle"`` are built into the environment; any other name (``"pf"``, ``"cpfrp"``, ...), a config
-dict or a path to a tracker config file is handed to :class:`trackers.TrackerWrapper`, imported only
-then so that ``regrasp_env`` never depends on ``trackers`` at import time.
+dict, a path to a tracker config file or a :class:`trackers.Tracker` is built by
+:func:`trackers.make_tracker` (imported only then, so that ``regrasp_env`` never depends on
+``trackers`` at import time) and installed as the environment's estimator.
+
+The episode length: ``gymnasium.make(..., max_episode_steps=N)`` puts gymnasium's ``TimeLimit``
+around the environment, which the environment itself cannot see. :class:`EpisodeLength`, which
+the registration adds outside the ``TimeLimit``, reads ``N`` from the spec and gives it to the
+environment, so that the environment's own truncation (with its failure reason) happens at the
+same step (and ``max_episode_steps=-1`` leaves the environment's own length, 150).
 """
 
 from __future__ import annotations
@@ -26,6 +33,20 @@ def make_env(tracker: Any = None, tracker_config: Any = None,
             raise ValueError("tracker_overrides need a tracker (not None or 'oracle')")
         return NeedleRegraspEnv(tracker=spec, **kwargs)
     env = NeedleRegraspEnv(tracker=None, **kwargs)
-    from trackers.wrapper import TrackerWrapper
+    from trackers.wrapper import install_tracker
 
-    return TrackerWrapper(env, spec, **(tracker_overrides or {}))
+    install_tracker(env, spec, **(tracker_overrides or {}))
+    return env
+
+
+class EpisodeLength(gym.Wrapper, gym.utils.RecordConstructorArgs):
+    """Hands the episode length of the spec (``gym.make(..., max_episode_steps=N)``) to the
+    environment; otherwise transparent."""
+
+    def __init__(self, env: gym.Env) -> None:
+        gym.utils.RecordConstructorArgs.__init__(self)
+        gym.Wrapper.__init__(self, env)
+        steps = env.spec.max_episode_steps if env.spec is not None else None
+        base = env.unwrapped
+        if steps is not None and isinstance(base, NeedleRegraspEnv):
+            base.set_max_episode_steps(int(steps))

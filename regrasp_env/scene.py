@@ -9,7 +9,12 @@ scene mirrors it (:meth:`StereoScene.sync`) before every render:
   per-link segmentation) from PyBullet's CPU renderer with the projection of the
   :class:`~regrasp_env.camera.StereoCamera`;
 * :meth:`StereoScene.rendered_keypoints`: the needle keypoints read off the rendered images
-  (see :func:`regrasp_env.render.extract_keypoints`), with occlusion and image-border flags.
+  (see :func:`regrasp_env.render.extract_keypoints`), with occlusion and image-border flags;
+
+:class:`ToolModel` holds the two arms' collision shapes (the URDF's) in a PyBullet client of its
+own, at given base poses and joints: :meth:`ToolModel.distance` is the distance between the two
+tools, for the judge's tool-tool collisions (true bases) and for a planner's clearance checks (the
+bases as it knows them).
 
 The last rendered images are kept with a caller-given stamp (the sensor's frame count), so that
 the environment's ``render()`` of the same frame reuses them.
@@ -17,6 +22,7 @@ the environment's ``render()`` of the same frame reuses them.
 
 from __future__ import annotations
 
+import math
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -24,9 +30,98 @@ import numpy as np
 from regrasp_env import render as rd
 from regrasp_env.camera import StereoCamera
 
+BROAD_PHASE = 30.0e-3
+"""Shaft-to-shaft distance (m) beyond which the tools cannot touch: twice the 4 mm shaft radius
+plus the wrist and the 10.2 mm jaws, with margin."""
+
+
+def segment_distance(p0: np.ndarray, p1: np.ndarray, q0: np.ndarray, q1: np.ndarray) -> float:
+    """Exact distance between the segments ``[p0, p1]`` and ``[q0, q1]`` (closed form: clamp the
+    closest-point parameters of the lines to the segments)."""
+    d1, d2, r = p1 - p0, q1 - q0, p0 - q0
+    a, e, f = float(d1 @ d1), float(d2 @ d2), float(d2 @ r)
+    if a <= 1e-18 and e <= 1e-18:
+        return float(np.linalg.norm(r))
+    if a <= 1e-18:
+        s, t = 0.0, min(max(f / e, 0.0), 1.0)
+    else:
+        c = float(d1 @ r)
+        if e <= 1e-18:
+            s, t = min(max(-c / a, 0.0), 1.0), 0.0
+        else:
+            b = float(d1 @ d2)
+            den = a * e - b * b
+            s = min(max((b * f - c * e) / den, 0.0), 1.0) if den > 1e-18 else 0.0
+            t = (b * s + f) / e
+            if t < 0.0:
+                s, t = min(max(-c / a, 0.0), 1.0), 0.0
+            elif t > 1.0:
+                s, t = min(max((b - c) / a, 0.0), 1.0), 1.0
+    return float(np.linalg.norm(p0 + s * d1 - (q0 + t * d2)))
+
 if TYPE_CHECKING:  # pragma: no cover
     from regrasp_env.psm import Psm
     from regrasp_env.sim import Sim
+
+
+class ToolModel:
+    """Both arms' collision shapes (a PyBullet client of their own, created on first use).
+
+    :param H_c_bases: the base (remote centre of motion) poses of PSM1 and PSM2 in the camera
+        frame.
+    """
+
+    NAMES = ("psm1", "psm2")
+
+    def __init__(self, H_c_bases: tuple[np.ndarray, np.ndarray]) -> None:
+        self._bases = tuple(np.array(H, dtype=float) for H in H_c_bases)
+        self._sim: Sim | None = None
+        self.queries = 0
+        """PyBullet queries made (the broad phase skips the rest)."""
+
+    @property
+    def sim(self) -> Sim:
+        if self._sim is None:
+            from regrasp_env.sim import Sim
+
+            self._sim = Sim()
+            for name, H in zip(self.NAMES, self._bases, strict=True):
+                self._sim.load_psm(name, H)
+        return self._sim
+
+    def set_bases(self, H_c_b1: np.ndarray, H_c_b2: np.ndarray) -> None:
+        """Move the arms' bases (e.g. to the poses a planner knows from detections)."""
+        self._bases = (np.array(H_c_b1, dtype=float), np.array(H_c_b2, dtype=float))
+        if self._sim is not None:
+            for name, H in zip(self.NAMES, self._bases, strict=True):
+                self._sim.set_pose(name, H)
+
+    def distance(self, q1: np.ndarray, jaw1: float, q2: np.ndarray, jaw2: float,
+                 margin: float = 1.0e-3) -> float:
+        """Smallest distance (m) between the two tools' collision shapes at these joints and jaw
+        angles (negative: they overlap), or ``inf`` when it exceeds ``margin``. A cheap test
+        first: the shafts (remote centre of motion to tool tip) as segments; only when they pass
+        within :data:`BROAD_PHASE` of each other is PyBullet asked (closest points between all
+        link pairs of the two bodies)."""
+        from regrasp_env import kinematics as kin
+
+        H1, H2 = self._bases
+        tip1 = H1 @ kin.fk(np.asarray(q1, dtype=float))
+        tip2 = H2 @ kin.fk(np.asarray(q2, dtype=float))
+        if segment_distance(H1[:3, 3], tip1[:3, 3], H2[:3, 3], tip2[:3, 3]) > BROAD_PHASE:
+            return math.inf
+        sim = self.sim
+        sim.set_psm("psm1", q1, jaw1)
+        sim.set_psm("psm2", q2, jaw2)
+        self.queries += 1
+        pts = sim.client.getClosestPoints(sim.bodies["psm1"], sim.bodies["psm2"],
+                                          distance=float(margin))
+        return min((float(pt[8]) for pt in pts), default=math.inf)
+
+    def close(self) -> None:
+        if self._sim is not None:
+            self._sim.close()
+            self._sim = None
 
 
 class StereoScene:

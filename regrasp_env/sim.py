@@ -15,16 +15,26 @@ a 4 mm radius shaft as 5 mm), so every visual here is an exact triangle mesh ins
   ``g in [pi/2 + k pi/24, pi/2 + (k + 1) pi/24]`` (tip at link 0) and the boundaries between links
   are cross-sections of the wire; the collision capsules are unchanged;
 * the PSM's URDF is loaded from a copy whose visual ``<cylinder>`` elements are replaced by exact
-  OBJ meshes (written to a temporary directory that is deleted once loaded); collision shapes,
-  links and joints are untouched.
+  OBJ meshes; collision shapes, links and joints are untouched. Collision cylinders are exact
+  (``URDF_USE_IMPLICIT_CYLINDER``; PyBullet's default convex hull of a URDF cylinder would make
+  an 8 mm shaft collide as a 10 mm one).
+
+Every mesh is a file in one temporary directory per process (:func:`mesh_directory`, removed at
+exit), named by its content: PyBullet caches meshes by file name for the life of the process, so
+the thousandth environment loads the same files as the first and memory stays flat (meshes passed
+as vertex lists, or written under new names per environment, are cached anew each time and never
+freed: about 0.8 MB per environment).
 """
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import ctypes
+import hashlib
 import math
 import os
+import shutil
 import sys
 import tempfile
 import xml.etree.ElementTree as ET
@@ -155,23 +165,51 @@ def cylinder_obj(radius: float, length: float, n_sides: int = 24) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _exact_visual_urdf(src: str, directory: Path) -> str:
-    """Copy of the URDF ``src`` in ``directory`` whose visual cylinders are exact OBJ meshes."""
+_MESH_DIR: Path | None = None
+
+
+def mesh_directory() -> Path:
+    """The process's directory of mesh files (created on first use, removed at exit)."""
+    global _MESH_DIR
+    if _MESH_DIR is None or not _MESH_DIR.is_dir():
+        _MESH_DIR = Path(tempfile.mkdtemp(prefix=f"regrasp_meshes_{os.getpid()}_"))
+        atexit.register(shutil.rmtree, _MESH_DIR, True)
+    return _MESH_DIR
+
+
+def _content_file(text: str, suffix: str) -> str:
+    """A file in :func:`mesh_directory` holding ``text``, named by its content (written once)."""
+    path = mesh_directory() / (hashlib.sha1(text.encode()).hexdigest()[:20] + suffix)
+    if not path.is_file():
+        tmp = path.with_suffix(f".{os.getpid()}.tmp")
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    return str(path)
+
+
+def obj_text(vertices: np.ndarray, normals: np.ndarray, triangles: np.ndarray) -> str:
+    """Wavefront OBJ of a triangle mesh with one normal per vertex (exact float repr)."""
+    lines = [f"v {x!r} {y!r} {z!r}" for x, y, z in np.asarray(vertices, dtype=float).tolist()]
+    lines += [f"vn {x!r} {y!r} {z!r}" for x, y, z in np.asarray(normals, dtype=float).tolist()]
+    lines += [f"f {a + 1}//{a + 1} {b + 1}//{b + 1} {c + 1}//{c + 1}"
+              for a, b, c in np.asarray(triangles, dtype=int).tolist()]
+    return "\n".join(lines) + "\n"
+
+
+def _exact_visual_urdf(src: str) -> str:
+    """Copy of the URDF ``src`` (in :func:`mesh_directory`) whose visual cylinders are exact OBJ
+    meshes."""
     tree = ET.parse(src)
-    count = 0
     for visual in tree.getroot().iter("visual"):
         geometry = visual.find("geometry")
         cyl = None if geometry is None else geometry.find("cylinder")
         if geometry is None or cyl is None:
             continue
-        path = directory / f"cylinder_{count}.obj"
-        path.write_text(cylinder_obj(float(cyl.attrib["radius"]), float(cyl.attrib["length"])))
+        path = _content_file(cylinder_obj(float(cyl.attrib["radius"]),
+                                          float(cyl.attrib["length"])), ".obj")
         geometry.remove(cyl)
-        ET.SubElement(geometry, "mesh", filename=str(path))
-        count += 1
-    out = directory / Path(src).name
-    tree.write(out)
-    return str(out)
+        ET.SubElement(geometry, "mesh", filename=path)
+    return _content_file(ET.tostring(tree.getroot(), encoding="unicode"), ".urdf")
 
 
 class Sim:
@@ -187,13 +225,13 @@ class Sim:
 
     # ------------------------------------------------------------------------- loading
     def load_psm(self, name: str, H_c_base: np.ndarray) -> int:
-        # the URDF's visual cylinders as exact meshes (see the module docstring); PyBullet reads
-        # the mesh files while loading, so the temporary directory can go right after
-        with tempfile.TemporaryDirectory(prefix="regrasp_psm_") as tmp:
-            urdf = _exact_visual_urdf(psm_urdf_path(), Path(tmp))
-            body = self.client.loadURDF(urdf, basePosition=H_c_base[:3, 3].tolist(),
-                                        baseOrientation=_quat(H_c_base[:3, :3]),
-                                        useFixedBase=True, flags=p.URDF_USE_INERTIA_FROM_FILE)
+        # the URDF's visual cylinders as exact meshes (see the module docstring)
+        urdf = _exact_visual_urdf(psm_urdf_path())
+        body = self.client.loadURDF(urdf, basePosition=H_c_base[:3, 3].tolist(),
+                                    baseOrientation=_quat(H_c_base[:3, :3]),
+                                    useFixedBase=True,
+                                    flags=(p.URDF_USE_INERTIA_FROM_FILE
+                                           | p.URDF_USE_IMPLICIT_CYLINDER))
         index = {}
         for j in range(self.client.getNumJoints(body)):
             info = self.client.getJointInfo(body, j)
@@ -233,9 +271,9 @@ class Sim:
         for k in range(n):
             v, nrm, tri = tube_mesh(radius, wire_radius, g[k], g[k + 1])
             R, t = rotations[k], np.asarray(positions[k])
-            visuals.append(self.client.createVisualShape(
-                p.GEOM_MESH, vertices=((v - t) @ R).tolist(), normals=(nrm @ R).tolist(),
-                indices=tri.ravel().tolist(), rgbaColor=list(NEEDLE_RGBA)))
+            path = _content_file(obj_text((v - t) @ R, nrm @ R, tri), ".obj")
+            visuals.append(self.client.createVisualShape(p.GEOM_MESH, fileName=path,
+                                                         rgbaColor=list(NEEDLE_RGBA)))
         body = self.client.createMultiBody(
             baseMass=0.0, baseCollisionShapeIndex=-1, baseVisualShapeIndex=-1,
             linkMasses=[0.0] * n, linkCollisionShapeIndices=[col] * n,

@@ -46,13 +46,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from regrasp_env import geometry as geo
 from regrasp_env import kinematics as kin
-from regrasp_env.actions import JAW_OPEN, JAW_SPEED
+from regrasp_env.actions import JAW_OPEN, displacement, step_toward
 from regrasp_env.camera import DEFAULT_WORKING_DISTANCE, StereoCamera
 from regrasp_env.config import Config, integer, nonneg, number, param, positive, sequence
 from regrasp_env.psm import Psm
@@ -131,6 +132,12 @@ class GraspCandidates(Config):
     open_jaw: float = param(JAW_OPEN, positive, "jaw opening during the approach (rad)")
     min_clearance: float = param(3.0e-3, nonneg, "least distance (m) of PSM2's jaw axis from "
                                                  "PSM1's at the grasp")
+    min_tool_clearance: float = param(
+        1.0e-3, nonneg, "least distance (m) between the two tools' collision shapes along "
+                        "PSM2's approach (checked when a tool model is given)")
+    servo_pos_tol: float = param(0.15e-3, positive, "the servo has reached a waypoint within "
+                                                    "this distance (m)")
+    servo_rot_tol: float = param(0.01, positive, "... and this rotation (rad)")
 
     def params(self, alpha: float) -> np.ndarray:
         th, ph = np.meshgrid(self.thetas, self.phis, indexing="ij")
@@ -150,11 +157,12 @@ class JawContact:
     """Wire between the fingers: the clamp point, the jaw angle of first contact, and which wire
     samples lie between the fingers (they are clamped when the jaws close, not penetrated)."""
 
-    g: float
-    point: np.ndarray
-    stop_angle: float
-    g_first: float
-    between: np.ndarray
+    g: float                # needle angle of the clamped point
+    point: np.ndarray       # the clamped point in the end-effector frame (3,)
+    stop_angle: float       # jaw angle at the first contact
+    g_first: float          # needle angle of the first contact
+    between: np.ndarray     # (M,) samples between the fingers
+    index: int = -1         # index of the clamped sample
 
 
 def wire_in_jaws(wire_g: np.ndarray, wire_e: np.ndarray, jaw_angle: float, jaw_length: float,
@@ -165,9 +173,11 @@ def wire_in_jaws(wire_g: np.ndarray, wire_e: np.ndarray, jaw_angle: float, jaw_l
     A sample is between the jaws when it lies inside the jaw rectangle (``0 < y_e <= length``,
     ``|z_e| <= width / 2``, grown by the wire radius) and inside the opening
     (``|x_e| <= y_e tan(jaw / 2) + wire_radius``). Closing fingers stop at the first contact,
-    ``max 2 atan((|x_e| + rho) / y_e)`` over those samples, and squeeze the wire onto the midplane:
-    the clamp point is the sample nearest it. (Where the jaw clamps a contact grasp, the wire is
-    tangent to the midplane, see :mod:`regrasp_env.geometry`.)
+    ``max 2 atan((|x_e| + rho) / y_e)`` over those samples. The clamped point is the sample
+    nearest the jaw's axis (``min x_e^2 + z_e^2``): the middle of the segment the fingers close
+    on, wherever the wire lies between them (off the midplane, oblique). (Where the jaw clamps a
+    contact grasp, that is the grasped point and the wire is tangent to the midplane, see
+    :mod:`regrasp_env.geometry`.)
     """
     x, y, z = wire_e[:, 0], wire_e[:, 1], wire_e[:, 2]
     half_open = math.tan(0.5 * max(jaw_angle, 0.0))
@@ -178,11 +188,11 @@ def wire_in_jaws(wire_g: np.ndarray, wire_e: np.ndarray, jaw_angle: float, jaw_l
         return None
     idx = np.flatnonzero(between)
     ax = np.abs(x[idx])
-    k = idx[np.argmin(ax)]
+    k = idx[np.argmin(x[idx] ** 2 + z[idx] ** 2)]
     angles = 2.0 * np.arctan2(ax + wire_radius, np.maximum(y[idx], 1e-6))
     first = int(np.argmax(angles))
     return JawContact(float(wire_g[k]), wire_e[k], float(angles[first]),
-                      float(wire_g[idx[first]]), between)
+                      float(wire_g[idx[first]]), between, int(k))
 
 
 def segment_distances(p0, p1, q0, q1) -> np.ndarray:
@@ -206,15 +216,55 @@ class CandidateResult:
 _WIRE_CACHE: dict[float, tuple[np.ndarray, np.ndarray]] = {}
 
 
+def converged(error: np.ndarray, pos_tol: float, rot_tol: float) -> bool:
+    """Whether a pose ``error`` ``(4, 4)`` is within ``pos_tol`` (m) and ``rot_tol`` (rad)."""
+    return bool(np.linalg.norm(error[:3, 3]) < pos_tol
+                and np.linalg.norm(Rotation.from_matrix(error[:3, :3]).as_rotvec()) < rot_tol)
+
+
+def approach_waypoints(H_b_grasp: np.ndarray, cands: GraspCandidates) -> list[np.ndarray]:
+    """The far pre-grasp, the near pre-grasp and the grasp (base frame), backed off along the
+    jaw axis by ``far``, ``approach`` and 0."""
+    out = []
+    for back in (cands.far, cands.approach, 0.0):
+        H = H_b_grasp.copy()
+        H[:3, 3] -= back * H[:3, 1]
+        out.append(H)
+    return out
+
+
+def approach_path(H_b_now: np.ndarray, H_b_grasp: np.ndarray, cands: GraspCandidates,
+                  max_steps: int = 60) -> list[np.ndarray]:
+    """The poses (base frame) that the straight-line servo (:func:`regrasp_env.actions.
+    step_toward`) visits from ``H_b_now`` through the waypoints of :func:`approach_waypoints`,
+    each until converged (``servo_pos_tol``, ``servo_rot_tol``) or ``max_steps``."""
+    out = []
+    H = H_b_now.copy()
+    for target in approach_waypoints(H_b_grasp, cands):
+        for _ in range(max_steps):
+            err = geo.invert_transform(H) @ target
+            if converged(err, cands.servo_pos_tol, cands.servo_rot_tol):
+                break
+            H = H @ displacement(step_toward(err))
+            out.append(H)
+    return out
+
+
 def feasible_psm2_grasps(H_c_n: np.ndarray, alpha: float, radius: float, wire_radius: float,
                          psm2: Psm, H_c_e1: np.ndarray, cands: GraspCandidates,
                          H_b2_c: np.ndarray | None = None,
-                         max_results: int | None = None) -> list[CandidateResult]:
+                         max_results: int | None = None, tools: Any = None,
+                         q1: np.ndarray | None = None, jaw1: float = 0.0
+                         ) -> list[CandidateResult]:
     """PSM2 grasps at needle angle ``alpha`` that are reachable (IK, joint limits) for the
     pre-grasp and the grasp, whose open jaws do not penetrate the wire along the approach, and
     that keep ``min_clearance`` from PSM1's jaws. Sorted by the rotation from PSM2's current
     orientation (cheapest checks first, stopping after ``max_results``). ``H_b2_c`` is PSM2's
     base pose as known to the caller (default: the true one).
+
+    With ``tools`` (a :class:`regrasp_env.scene.ToolModel` at the bases the caller knows) and
+    PSM1's joints ``q1`` / jaw angle ``jaw1``, the whole approach (:func:`approach_path`, jaws
+    open) must also keep ``min_tool_clearance`` between the two tools.
     """
     H_b2_c = psm2.H_base_c if H_b2_c is None else H_b2_c
     params = cands.params(alpha)
@@ -254,10 +304,33 @@ def feasible_psm2_grasps(H_c_n: np.ndarray, alpha: float, radius: float, wire_ra
         res = kin.ik(H_b_e[k], q_ref=res_pre.q)
         if not res.success:
             continue
+        if tools is not None and q1 is not None and not _approach_clear(
+                tools, q1, jaw1, psm2.q, H_b_e[k], cands):
+            continue
         out.append(CandidateResult(params[k], H_n_e[k], res.q, float(cost[k])))
         if max_results is not None and len(out) >= max_results:
             break
     return out
+
+
+def _approach_clear(tools: Any, q1: np.ndarray, jaw1: float, q2_now: np.ndarray,
+                    H_b_grasp: np.ndarray, cands: GraspCandidates) -> bool:
+    """Whether every pose the servo visits on PSM2's approach is reachable and keeps
+    ``min_tool_clearance`` from PSM1 with the jaws open, and the closing jaws at the grasp keep
+    it too."""
+    q = np.asarray(q2_now, dtype=float)
+    tol = cands.min_tool_clearance
+    for H in approach_path(kin.fk(q), H_b_grasp, cands):
+        res = kin.ik(H, q_ref=q)
+        if not res.success:
+            return False
+        q = res.q
+        if tools.distance(q1, jaw1, q, cands.open_jaw, margin=tol) < tol:
+            return False
+    for jaw in (0.5 * cands.open_jaw, 0.0):       # the fingers' sweep when closing
+        if tools.distance(q1, jaw1, q, jaw, margin=tol) < tol:
+            return False
+    return True
 
 
 @dataclass
@@ -266,8 +339,11 @@ class EpisodeState:
 
     alpha_goal: float = math.pi
     holder: int | None = 0                      # arm that carries the needle (0 PSM1, 1 PSM2)
-    H_e_n: list = field(default_factory=lambda: [None, None])  # grasp pose per holding arm
+    H_e_n: list = field(default_factory=lambda: [None, None])  # seated grasp pose per arm
+    clamp_ref: list = field(default_factory=lambda: [None, None])  # needle in EE at the clamp
+    clamp_angle: list = field(default_factory=lambda: [math.nan, math.nan])  # jaw angle on wire
     holds: list = field(default_factory=lambda: [False, False])
+    slipped: list = field(default_factory=lambda: [False, False])  # wire slipped out, jaw shut
     grasp_alpha: list = field(default_factory=lambda: [math.nan, math.nan])
     H_c_n: np.ndarray = field(default_factory=lambda: np.eye(4))  # true needle pose
     grasp_state: np.ndarray = field(default_factory=lambda: np.full(4, np.nan))  # PSM1's grasp
@@ -275,12 +351,19 @@ class EpisodeState:
     ik_failures: int = 0
     steps: int = 0
     done_reason: str | None = None
+    failed_at: int | None = None                # step of the failure
     success: bool = False
 
     @property
     def over(self) -> bool:
         """The episode has ended (success or a failure)."""
         return self.success or self.done_reason is not None
+
+    def fail(self, reason: str) -> None:
+        """Record the episode's failure (the first one counts)."""
+        if self.done_reason is None and not self.success:
+            self.done_reason = reason
+            self.failed_at = self.steps
 
     def carry_needle(self, psms: tuple[Psm, ...]) -> None:
         """The needle follows the arm that holds it."""
@@ -318,7 +401,9 @@ class SceneSampler:
     _NEUTRAL_Q = np.zeros(6)
 
     def __init__(self, layout: SceneLayout, box: geo.GraspBox, camera: StereoCamera,
-                 needle_radius: float, wire_radius: float, candidates: GraspCandidates) -> None:
+                 needle_radius: float, wire_radius: float, candidates: GraspCandidates,
+                 tools: Any = None) -> None:
+        self.tools = tools
         self.layout = layout
         self.box = box
         self.camera = camera
@@ -375,9 +460,12 @@ class SceneSampler:
                 wire_e1 = self.wire_n[far] @ H_e1_n[:3, :3].T + H_e1_n[:3, 3]
                 if psm1.finger_penetration(wire_e1, self.wire_radius, jaw_angle=0.0).max() > 0:
                     continue
+                jaw1 = rest_angle(psm1, self.wire_g, self.wire_n @ H_e1_n[:3, :3].T
+                                  + H_e1_n[:3, 3], self.wire_radius)
                 if not feasible_psm2_grasps(H_c_n, alpha_goal, self.needle_radius,
                                             self.wire_radius, psm2, H_c_e1, self.candidates,
-                                            max_results=1):
+                                            max_results=1, tools=self.tools, q1=res1.q,
+                                            jaw1=jaw1):
                     continue
                 return ResetScene(s1, H_c_n, H_e1_n, float(alpha_goal), res1.q)
         raise RuntimeError("could not sample a feasible regrasp scene; check the layout")
@@ -400,6 +488,30 @@ def home_configuration(layout: SceneLayout, camera: StereoCamera, psm2: Psm) -> 
 
 
 # ------------------------------------------------------------------------------ the judge
+def contact_angle(wire_radius: float, y_contact: float, min_y: float = 1e-4) -> float:
+    """Jaw angle at which both fingers touch a wire on the midplane at distance ``y_contact``
+    (m, at least ``min_y``) from the pivot: ``2 atan(rho / y)``."""
+    return 2.0 * math.atan2(wire_radius, max(y_contact, min_y))
+
+
+def rest_angle(psm: Psm, wire_g: np.ndarray, wire_e: np.ndarray, wire_radius: float,
+               opening: float = JAW_OPEN, min_y: float = 1e-4) -> float:
+    """The jaw angle at which the fingers rest on a seated wire (samples ``wire_e`` in the
+    end-effector frame): where they first touch the part of the rigid, curved wire between them
+    (``max 2 atan((|x_e| + rho) / y_e)``, :func:`wire_in_jaws` at ``opening``), at least the
+    contact angle of the clamped point."""
+    hit = wire_in_jaws(wire_g, wire_e, opening, psm.jaw_geometry.length,
+                       psm.jaw_geometry.width, wire_radius)
+    if hit is None:
+        return contact_angle(wire_radius, float(np.min(np.abs(wire_e[:, 1]))), min_y)
+    return max(hit.stop_angle, contact_angle(wire_radius, float(hit.point[1]), min_y))
+
+
+JAW_SETPOINT_MIN = -math.radians(20.0)
+"""Lowest jaw set point (rad): the dVRK's jaw limit. A set point below the angle at which the
+fingers rest on the wire is what squeezes it; the zero action keeps the set point."""
+
+
 @dataclass(frozen=True, kw_only=True)
 class JudgeConfig(Config):
     """Every threshold of the grasp judge, with the physical reason for it."""
@@ -407,18 +519,27 @@ class JudgeConfig(Config):
     goal_tolerance: float = param(
         2.5e-3, positive, "arc (m) between PSM2's clamp and the goal that still counts as a "
                           "success: half a jaw length, where a surgeon would accept the grasp")
-    max_pinch_offset: float = param(
-        1.5e-3, positive, "arc (m) between the clamped wire point and where the jaw axis meets "
-                          "the wire beyond which the fingers cannot seat the wire: about the "
-                          "finger width")
+    tip_margin: float = param(
+        0.5e-3, nonneg, "a wire clamped this close (m) to the finger tips slips out: the "
+                        "rounded tips have no grip surface")
+    min_clamp_depth: float = param(
+        0.5e-3, nonneg, "a wire clamped this close (m) to the jaw pivot slips out: the hinge "
+                        "has no grip surface")
+    max_seat_rotation: float = param(
+        math.radians(30.0), positive,
+        "largest turn (rad) of the wire that squeezing it onto the jaw's midplane may need: a "
+        "wire more oblique to the fingers than this is pushed out rather than seated")
     max_drift_pos: float = param(
-        1.5e-3, positive, "relative motion (m) of PSM2 against the needle that PSM2's clamp "
-                          "survives while PSM1 still holds it")
+        1.5e-3, positive, "relative motion (m) of an arm against the needle that its clamp "
+                          "survives while the other arm still holds the needle")
     max_drift_rot: float = param(
-        0.2, positive, "relative rotation (rad) of PSM2 against the needle that PSM2's clamp "
-                       "survives while PSM1 still holds it")
+        0.2, positive, "relative rotation (rad) of an arm against the needle that its clamp "
+                       "survives while the other arm still holds the needle")
     penetration_tol: float = param(
         0.05e-3, nonneg, "depth (m) a finger may graze the wire without it being a collision")
+    tool_contact_tol: float = param(
+        0.0, nonneg, "distance (m) between the two tools' collision shapes below which they "
+                     "touch (a tool-tool collision)")
     unreachable_fraction: float = param(
         0.2, nonneg, "an episode whose PSM2 motion failed IK in more than this fraction of its "
                      "steps ends as 'unreachable'")
@@ -426,8 +547,29 @@ class JudgeConfig(Config):
         1e-4, positive, "smallest pivot distance (m) used for the contact angle of a clamp")
 
 
+@dataclass
+class Clamp:
+    """What a closing jaw does to the wire it reaches: the clamped needle angle, the seated
+    needle pose relative to the end-effector, the jaw angle on the wire, whether it holds, and
+    why not."""
+
+    g: float
+    H_e_n: np.ndarray
+    jaw_angle: float
+    seat_rotation: float
+    holds: bool
+    reason: str = ""
+
+
 class GraspJudge:
     """Jaws, clamps, collisions and the episode's outcome on the true state.
+
+    Jaw model: each arm has a jaw *set point* (the controller's target angle, in
+    ``[JAW_SETPOINT_MIN, JAW_OPEN]``), which the jaw command moves (see
+    :func:`regrasp_env.actions.jaw_rate`). The fingers go to the set point (at most closed, 0)
+    unless the wire stops them: a closing jaw reaches the wire at the first-contact angle and
+    clamps it (:meth:`clamp`); a clamping jaw holds while its set point stays below the angle at
+    which the fingers rest on the wire, and lets go when the set point opens past it.
 
     :param config: the thresholds.
     :param needle_radius: needle radius (m).
@@ -441,9 +583,15 @@ class GraspJudge:
         self.wire_g, self.wire_n = wire_points(needle_radius)
 
     def contact_angle(self, y_contact: float) -> float:
-        """Jaw angle at which both fingers touch a wire at distance ``y_contact`` from the
-        pivot."""
-        return 2.0 * math.atan2(self.wire_radius, max(y_contact, self.config.min_contact_y))
+        """Jaw angle at which both fingers touch a wire on the midplane at distance
+        ``y_contact`` from the pivot: ``2 atan(rho / y)``."""
+        return contact_angle(self.wire_radius, y_contact, self.config.min_contact_y)
+
+    def rest_angle(self, psm: Psm, H_e_n: np.ndarray, opening: float = JAW_OPEN) -> float:
+        """The jaw angle at which ``psm``'s fingers rest on the seated wire of a needle at
+        ``H_e_n`` (see :func:`rest_angle`)."""
+        return rest_angle(psm, self.wire_g, self.wire_in_ee(H_e_n), self.wire_radius, opening,
+                          self.config.min_contact_y)
 
     def wire_in_ee(self, H_e_n: np.ndarray) -> np.ndarray:
         """The wire centreline samples in an end-effector frame ``(M, 3)``."""
@@ -453,91 +601,149 @@ class GraspJudge:
         return wire_in_jaws(self.wire_g, self.wire_in_ee(H_e_n), psm.jaw,
                             psm.jaw_geometry.length, psm.jaw_geometry.width, self.wire_radius)
 
-    def jaw_step(self, st: EpisodeState, psms: tuple[Psm, ...], k: int, close: bool) -> None:
-        """Move arm ``k``'s jaw one step (closing or opening) and judge what it does to the
-        needle: clamps, releases, handovers, drops."""
+    # ------------------------------------------------------------------------ clamping
+    def clamp(self, psm: Psm, H_e_n: np.ndarray, hit: JawContact) -> Clamp:
+        """The fingers squeeze the clamped segment onto their midplane: the needle moves along
+        the closing direction ``x_e`` until the clamped point lies on the midplane, and turns
+        about that point until its tangent lies in the midplane; the point keeps its place along
+        (``y_e``) and across (``z_e``) the finger. The clamp cannot hold (the wire slips out)
+        when that point is within ``tip_margin`` of the finger tips or ``min_clamp_depth`` of the
+        pivot, or when seating needs a turn larger than ``max_seat_rotation``."""
+        cfg = self.config
+        c = np.asarray(hit.point, dtype=float)
+        t = H_e_n[:3, :3] @ geo.needle_tangents(hit.g)
+        t = t / np.linalg.norm(t)
+        tx = float(np.clip(t[0], -1.0, 1.0))
+        seat = math.asin(abs(tx))                    # angle between the tangent and the midplane
+        target = c.copy()
+        target[0] = 0.0
+        R = np.eye(3)
+        if abs(tx) > 1e-12:
+            t_new = t.copy()
+            t_new[0] = 0.0
+            t_new /= np.linalg.norm(t_new)
+            axis = np.cross(t, t_new)
+            R = Rotation.from_rotvec(axis / np.linalg.norm(axis) * seat).as_matrix()
+        seated = np.eye(4)
+        seated[:3, :3] = R @ H_e_n[:3, :3]
+        seated[:3, 3] = R @ (H_e_n[:3, 3] - c) + target
+        y_c = float(c[1])
+        jaw = self.rest_angle(psm, seated, opening=psm.jaw)
+        reason = ""
+        if y_c > psm.jaw_geometry.length - cfg.tip_margin:
+            reason = "tip"
+        elif y_c < cfg.min_clamp_depth:
+            reason = "pivot"
+        elif seat > cfg.max_seat_rotation:
+            reason = "oblique"
+        return Clamp(float(hit.g), seated, jaw, seat, not reason, reason)
+
+    def jaw_step(self, st: EpisodeState, psms: tuple[Psm, ...], k: int, rate: float) -> None:
+        """Move arm ``k``'s jaw set point by ``rate`` (rad) and the fingers after it; judge what
+        that does to the needle: clamps, slips, releases, handovers, drops."""
         if st.over:
             return
         psm = psms[k]
-        if close:
-            if st.holds[k]:
-                return  # already clamped on the wire
-            new = max(0.0, psm.jaw - JAW_SPEED)
-            hit = None
-            if st.holder is not None:
-                H_e_n = st.needle_in(psm)
-                hit = self._contact(psm, H_e_n)
-            if hit is None or new > hit.stop_angle:
-                if new == 0.0 and psm.jaw > 0.0 and k == 1:
-                    st.missed_close = True
-                psm.jaw = new
-                return
-            params = geo.pose_to_params(geo.invert_transform(H_e_n))
-            if (not 0.0 < params[1] <= psm.jaw_geometry.length
-                    or abs(params[0] - hit.g) * self.needle_radius
-                    > self.config.max_pinch_offset):
-                # the fingers pinch the wire too far from their axis to seat it: not a stable
-                # grasp; they stay on the wire
-                if k == 1:
-                    st.missed_close = True
-                psm.jaw = hit.stop_angle
-                return
-            st.holds[k] = True
-            st.grasp_alpha[k] = float(params[0])
-            st.H_e_n[k] = geo.invert_transform(geo.params_to_pose(params, self.needle_radius))
-            psm.jaw = hit.stop_angle
-            if st.holder is None:
-                st.holder = k
+        psm.jaw_setpoint = min(max(psm.jaw_setpoint + rate, JAW_SETPOINT_MIN), JAW_OPEN)
+        target = max(psm.jaw_setpoint, 0.0)
+        if st.holds[k]:
+            if psm.jaw_setpoint < st.clamp_angle[k]:
+                return  # the fingers rest on the wire and squeeze it
+            self._release(st, psms, k)
+            psm.jaw = target
+            return
+        if target >= psm.jaw:                        # opening (or holding still)
+            if st.slipped[k] and target > 0.0:
+                st.slipped[k] = False                # the jaw opened again: it may retry
+            psm.jaw = target
+            return
+        hit = None
+        if st.holder is not None and not st.slipped[k]:
+            H_e_n = st.needle_in(psm)
+            hit = self._contact(psm, H_e_n)
+        if hit is None or target > hit.stop_angle:
+            if target == 0.0 and psm.jaw > 0.0 and k == 1:
+                st.missed_close = True               # shut on nothing
+            psm.jaw = target
+            return
+        clamp = self.clamp(psm, H_e_n, hit)
+        if not clamp.holds:
+            st.slipped[k] = True                     # the wire slips out; the jaw closes through
+            if k == 1:
+                st.missed_close = True
+            psm.jaw = target
+            return
+        st.holds[k] = True
+        st.slipped[k] = False
+        st.grasp_alpha[k] = clamp.g
+        st.H_e_n[k] = clamp.H_e_n
+        st.clamp_ref[k] = H_e_n.copy()
+        st.clamp_angle[k] = clamp.jaw_angle
+        psm.jaw = clamp.jaw_angle
+        if st.holder is None:
+            st.holder = k
+
+    def _release(self, st: EpisodeState, psms: tuple[Psm, ...], k: int) -> None:
+        st.holds[k] = False
+        if st.holder != k:
+            return
+        other = 1 - k
+        if st.holds[other]:
+            st.holder = other
+            st.carry_needle(psms)                    # the needle settles in the other's seat
+            if k == 0:
+                arc = abs(st.grasp_alpha[1] - st.alpha_goal) * self.needle_radius
+                if arc <= self.config.goal_tolerance:
+                    st.success = True
+                else:
+                    st.fail("missed")
         else:
-            new = min(JAW_OPEN, psm.jaw + JAW_SPEED)
-            if st.holds[k]:
-                st.holds[k] = False
-                if st.holder == k:
-                    other = 1 - k
-                    if st.holds[other]:
-                        st.holder = other
-                        st.carry_needle(psms)
-                        if k == 0:
-                            arc = abs(st.grasp_alpha[1] - st.alpha_goal) * self.needle_radius
-                            if arc <= self.config.goal_tolerance:
-                                st.success = True
-                            else:
-                                st.done_reason = "missed"
-                    else:
-                        st.holder = None
-                        st.done_reason = "dropped"
-            psm.jaw = new
+            st.holder = None
+            st.fail("dropped")
 
     def check_second_grasp_drift(self, st: EpisodeState, psms: tuple[Psm, ...]) -> None:
-        """While both arms hold, PSM2's clamp slips off if PSM2 moves relative to the needle."""
-        if st.holds[0] and st.holds[1] and st.holder == 0:
-            H_c_n2 = psms[1].H_c_e @ st.H_e_n[1]
-            H_c_n1 = psms[0].H_c_e @ st.H_e_n[0]
-            dp = np.linalg.norm(H_c_n2[:3, 3] - H_c_n1[:3, 3])
-            dr = geo.rotation_angle(H_c_n2[:3, :3], H_c_n1[:3, :3])
-            if dp > self.config.max_drift_pos or dr > self.config.max_drift_rot:
-                st.holds[1] = False
+        """While both arms hold, the second clamp slips off if its arm moves relative to the
+        needle (held by the first) after clamping."""
+        if not (st.holds[0] and st.holds[1]) or st.holder is None:
+            return
+        k = 1 - st.holder
+        now = st.needle_in(psms[k])
+        ref = st.clamp_ref[k]
+        dp = np.linalg.norm(now[:3, 3] - ref[:3, 3])
+        dr = geo.rotation_angle(now[:3, :3], ref[:3, :3])
+        if dp > self.config.max_drift_pos or dr > self.config.max_drift_rot:
+            st.holds[k] = False
+            if k == 1:
                 st.missed_close = True
 
     def check_collision(self, st: EpisodeState, psms: tuple[Psm, ...]) -> None:
-        """PSM2's fingers penetrating the wire while not clamping it end the episode."""
+        """Fingers of an arm that does not hold the needle penetrating the wire end the
+        episode (wire between closing fingers is clamped, not penetrated; wire that slipped out
+        of shut fingers is pushed aside)."""
         if st.over or st.holder is None:
             return
-        for k in (1,):
-            if st.holds[k]:
+        for k in range(len(psms)):
+            if st.holds[k] or k == st.holder:
                 continue
             psm = psms[k]
             H_e_n = st.needle_in(psm)
-            depth = psm.finger_penetration(self.wire_in_ee(H_e_n), self.wire_radius,
+            wire_e = self.wire_in_ee(H_e_n)
+            depth = psm.finger_penetration(wire_e, self.wire_radius,
                                            tol=self.config.penetration_tol)
             if depth.max() <= 0.0:
                 continue
-            # wire between the fingers is clamped by closing jaws, not penetrated
             hit = self._contact(psm, H_e_n)
             if hit is not None:
                 depth = depth[~hit.between]
+            elif st.slipped[k]:
+                depth = depth[~self._in_jaw_rectangle(psm, wire_e)]
             if depth.size and depth.max() > 0.0:
-                st.done_reason = "collision"
+                st.fail("collision")
+
+    def _in_jaw_rectangle(self, psm: Psm, wire_e: np.ndarray) -> np.ndarray:
+        g, rho = psm.jaw_geometry, self.wire_radius
+        return ((wire_e[:, 1] > 0.0) & (wire_e[:, 1] <= g.length + rho)
+                & (np.abs(wire_e[:, 2]) <= 0.5 * g.width + rho))
 
     def classify_end(self, st: EpisodeState) -> str:
         """The failure reason of an episode that reached its length without ending."""

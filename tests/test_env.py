@@ -125,7 +125,7 @@ def test_nan_action_raises_and_out_of_range_is_clipped():
 
 
 def test_reset_scene_facts():
-    env = NeedleRegraspEnv(tracker="oracle")
+    env = NeedleRegraspEnv(tracker="oracle", info_level="full")
     for seed in range(10):
         obs, info = env.reset(seed=seed)
         s = info["true_grasp_state"]
@@ -150,7 +150,7 @@ def test_none_tracker_block_is_zero_and_invalid():
 
 
 def test_oracle_block_is_true_relative_pose():
-    env = NeedleRegraspEnv(tracker="oracle")
+    env = NeedleRegraspEnv(tracker="oracle", info_level="full")
     obs, info = env.reset(seed=2)
     o = ob.decode(obs["observation"].astype(float))
     np.testing.assert_allclose(o["est_pos"], info["needle_pose_in_ee1"][:3, 3], atol=1e-7)
@@ -158,10 +158,13 @@ def test_oracle_block_is_true_relative_pose():
 
 
 def test_opening_psm1_drops_the_needle():
-    env = NeedleRegraspEnv(tracker="oracle")
+    env = NeedleRegraspEnv(tracker="oracle", end_on_failure=True)
     env.reset(seed=0)
     a = act.make(jaw1=act.OPEN)
-    _, r, term, _, info = env.step(a)
+    # the set point leaves the squeeze (-20 deg) and passes the wire after three full steps
+    for k in range(3):
+        _, r, term, _, info = env.step(a)
+        assert (info["failure_reason"] is None) == (k < 2), (k, info)
     assert term and info["failure_reason"] == "dropped" and not info["is_success"]
     assert r == -1.0
 
@@ -202,7 +205,7 @@ def test_sim_owns_separate_clients():
 
 
 def test_slip_changes_grasp():
-    env = NeedleRegraspEnv(tracker="oracle", slip_step=3)
+    env = NeedleRegraspEnv(tracker="oracle", slip_step=3, info_level="full")
     _, info0 = env.reset(seed=0)
     a = act.make(jaw1=act.CLOSE)
     for _ in range(3):

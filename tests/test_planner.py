@@ -19,7 +19,7 @@ def _run(env, policy, seed):
 
 
 def test_scripted_planner_succeeds_with_oracle():
-    env = gym.make("NeedleRegrasp-v0", tracker="oracle")
+    env = gym.make("NeedleRegrasp-v0", tracker="oracle", info_level="full")
     policy = load_policy("scripted", env)
     results = [_run(env, policy, seed) for seed in range(20)]
     successes = [info["is_success"] for info, _ in results]

@@ -267,7 +267,8 @@ def test_needle_out_of_view_gives_all_invisible():
         frame = env.sensor.sense(env.psms, H, 0, env.np_random)
         assert not frame.visible.any()
         assert np.all(np.isnan(frame.keypoints))
-        obs = ob.assemble(np.stack([p.q for p in env.psms]), np.array([p.jaw for p in env.psms]),
+        jaws = np.array([p.jaw for p in env.psms])
+        obs = ob.assemble(np.stack([p.q for p in env.psms]), jaws, jaws,
                           frame, None, env.box.centre_needle_pose(env.needle_radius),
                           math.pi, env.needle_radius, (env.camera.width, env.camera.height),
                           handover=False)
@@ -318,7 +319,7 @@ def _occluding_psm2_pose(env, point_c, tangent_c, gap=4.0e-3):
 
 
 def test_jaw_over_the_needle_hides_points_and_tracker_keeps_working():
-    env = gym.make("NeedleRegrasp-v0", tracker="cpfrp", keypoints="rendered",
+    env = gym.make("NeedleRegrasp-v0", tracker="cpfrp", keypoints="rendered", info_level="full",
                    tracker_overrides={"n_particles": 500})
     base = env.unwrapped
     target = 2  # the middle keypoint (g = pi)

@@ -13,7 +13,13 @@ from regrasp_env import kinematics as kin
 from regrasp_env.config import ConfigError
 from regrasp_env.perception import ERROR_KEYS, Measurement, NeedleEstimate, tracking_errors
 from regrasp_env.psm import Psm
-from regrasp_env.task import EpisodeState, GraspJudge, JudgeConfig, SceneLayout
+from regrasp_env.task import (
+    JAW_SETPOINT_MIN,
+    EpisodeState,
+    GraspJudge,
+    JudgeConfig,
+    SceneLayout,
+)
 
 R = geo.DEFAULT_NEEDLE_RADIUS
 RHO = geo.WIRE_RADIUS
@@ -30,12 +36,19 @@ def test_action_layout_covers_every_entry_once():
     assert act.motion(act.PSM2) == slice(7, 13) and act.jaw(act.PSM1) == 6
 
 
-def test_make_and_closes():
+def test_make_and_jaw_rates():
     a = act.make(motion2=np.arange(6) / 10, jaw1=act.CLOSE, jaw2=act.OPEN)
     assert a.dtype == np.float32 and a.shape == (14,)
     np.testing.assert_allclose(a[7:13], np.arange(6) / 10, atol=1e-7)
     assert np.all(a[:6] == 0.0)
-    assert act.closes(a, act.PSM1) and not act.closes(a, act.PSM2)
+    assert act.jaw_rate(a, act.PSM1) == -act.JAW_SPEED
+    assert act.jaw_rate(a, act.PSM2) == act.JAW_SPEED
+    # inside the dead band the set point stays; beyond it the rate grows linearly
+    for u, rate in ((0.0, 0.0), (0.5, 0.0), (-0.5, 0.0), (0.75, 0.5 * act.JAW_SPEED),
+                    (-0.75, -0.5 * act.JAW_SPEED), (1.0, act.JAW_SPEED)):
+        b = np.zeros(14)
+        b[act.jaw(act.PSM2)] = u
+        assert act.jaw_rate(b, act.PSM2) == pytest.approx(rate)
 
 
 def test_motion_entries_scale():
@@ -98,16 +111,23 @@ def _handover_scene(alpha2: float, d2: float = 5e-3, alpha_goal: float = math.pi
     H_n_e2 = geo.params_to_pose(np.array([alpha2, d2, math.pi, 0.0]), R)
     psms = (_psm_at("psm1", H_c_n @ H_n_e1), _psm_at("psm2", H_c_n @ H_n_e2))
     psms[1].jaw = act.JAW_OPEN
-    st = EpisodeState(alpha_goal=alpha_goal, holder=0, H_e_n=[geo.invert_transform(H_n_e1), None],
+    H_e1_n = geo.invert_transform(H_n_e1)
+    psms[0].jaw = 2 * math.atan2(RHO, 5e-3)
+    psms[0].jaw_setpoint = JAW_SETPOINT_MIN
+    st = EpisodeState(alpha_goal=alpha_goal, holder=0, H_e_n=[H_e1_n, None],
+                      clamp_ref=[H_e1_n, None], clamp_angle=[psms[0].jaw, math.nan],
                       holds=[True, False], grasp_alpha=[0.6 * math.pi, math.nan], H_c_n=H_c_n)
     return psms, st
+
+
+CLOSE, OPEN = -act.JAW_SPEED, act.JAW_SPEED
 
 
 def test_closing_on_a_centred_wire_clamps_at_the_contact_angle():
     judge = GraspJudge(JudgeConfig(), R, RHO)
     psms, st = _handover_scene(alpha2=math.pi)
     for _ in range(10):
-        judge.jaw_step(st, psms, 1, close=True)
+        judge.jaw_step(st, psms, 1, CLOSE)
     assert st.holds[1] and not st.over
     # the fingers stop where they first touch the wire: at the edges of the finger (half width
     # w / 2, grown by the wire radius), where the circle has bent R (1 - cos(s / R)) out of the
@@ -117,8 +137,10 @@ def test_closing_on_a_centred_wire_clamps_at_the_contact_angle():
     hi = 2 * math.atan2(RHO + R * (1 - math.cos((w2 + RHO) / R)), 5e-3)
     assert lo <= psms[1].jaw <= hi
     assert st.grasp_alpha[1] == pytest.approx(math.pi, abs=1e-9)
-    # PSM1 opens: the needle passes to PSM2 at the goal
-    judge.jaw_step(st, psms, 0, close=False)
+    # PSM1 opens: its set point leaves the squeeze and passes the wire; the needle passes to
+    # PSM2 at the goal
+    for _ in range(3):
+        judge.jaw_step(st, psms, 0, OPEN)
     assert st.success and st.holder == 1 and st.done_reason is None
 
 
@@ -126,22 +148,27 @@ def test_handover_away_from_the_goal_is_missed():
     judge = GraspJudge(JudgeConfig(), R, RHO)
     psms, st = _handover_scene(alpha2=math.pi, alpha_goal=math.pi + 4e-3 / R)  # 4 mm of arc
     for _ in range(10):
-        judge.jaw_step(st, psms, 1, close=True)
-    judge.jaw_step(st, psms, 0, close=False)
+        judge.jaw_step(st, psms, 1, CLOSE)
+    for _ in range(3):
+        judge.jaw_step(st, psms, 0, OPEN)
     assert not st.success and st.done_reason == "missed"
     # a looser judge accepts the same grasp
     judge = GraspJudge(JudgeConfig(goal_tolerance=5e-3), R, RHO)
     psms, st = _handover_scene(alpha2=math.pi, alpha_goal=math.pi + 4e-3 / R)
     for _ in range(10):
-        judge.jaw_step(st, psms, 1, close=True)
-    judge.jaw_step(st, psms, 0, close=False)
+        judge.jaw_step(st, psms, 1, CLOSE)
+    for _ in range(3):
+        judge.jaw_step(st, psms, 0, OPEN)
     assert st.success
 
 
 def test_opening_psm1_with_nothing_else_holding_drops_the_needle():
     judge = GraspJudge(JudgeConfig(), R, RHO)
     psms, st = _handover_scene(alpha2=math.pi)
-    judge.jaw_step(st, psms, 0, close=False)
+    judge.jaw_step(st, psms, 0, OPEN)
+    judge.jaw_step(st, psms, 0, OPEN)
+    assert st.holder == 0 and not st.over      # still squeezing: the set point is inside
+    judge.jaw_step(st, psms, 0, OPEN)
     assert st.done_reason == "dropped" and st.holder is None
 
 

@@ -17,8 +17,8 @@ FAST = {"n_particles": 200}
 @pytest.mark.parametrize("name", TRACKERS)
 def test_make_with_tracker_passes_check_env(name):
     env = gym.make("NeedleRegrasp-v0", tracker=name, tracker_overrides=FAST,
-                   keypoint_noise_px=1.0)
-    assert isinstance(env.env.env.env, TrackerWrapper) or "TrackerWrapper" in str(env)
+                   keypoint_noise_px=1.0, info_level="full")
+    assert env.unwrapped.tracker_name == name
     check_env(env.unwrapped, skip_render_check=True)
     obs, info = env.reset(seed=0)
     o = ob.decode(obs["observation"])
@@ -54,7 +54,8 @@ def test_config_path_and_dict_are_accepted(tmp_path):
     cfg = pathlib.Path(__file__).resolve().parent.parent / "configs" / "trackers" / "cpfrp.yaml"
     env = gym.make("NeedleRegrasp-v0", tracker=str(cfg), tracker_overrides=FAST)
     env.reset(seed=0)
-    env2 = gym.make("NeedleRegrasp-v0", tracker={"method": "pf", "n_particles": 100})
+    env2 = gym.make("NeedleRegrasp-v0", tracker={"method": "pf", "n_particles": 100},
+                    info_level="full")
     _, info = env2.reset(seed=0)
     assert info["estimate"].n_particles == 100
     with pytest.raises(ValueError):
@@ -64,7 +65,7 @@ def test_config_path_and_dict_are_accepted(tmp_path):
 @pytest.mark.parametrize("name", ["pf", "cpfrp"])
 def test_scripted_planner_runs_unchanged_on_trackers(name):
     env = gym.make("NeedleRegrasp-v0", tracker=name, tracker_overrides={"n_particles": 500},
-                   keypoint_noise_px=1.0)
+                   keypoint_noise_px=1.0, info_level="full")
     policy = load_policy("scripted", env)
     successes = 0
     for seed in range(4):
@@ -80,3 +81,14 @@ def test_scripted_planner_runs_unchanged_on_trackers(name):
         assert info["is_success"] or info["failure_reason"] in (
             "missed", "collision", "dropped", "timeout", "unreachable")
     assert successes >= 1  # 1 px keypoint noise, no EE noise: the trackers are usable
+
+
+def test_wrapper_installs_a_tracker_on_a_bare_env():
+    from regrasp_env.env import NeedleRegraspEnv
+
+    env = TrackerWrapper(NeedleRegraspEnv(info_level="full"), "cpfrp", **FAST)
+    _, info = env.reset(seed=0)
+    assert env.unwrapped.estimator is env.tracker and info["estimate"].n_particles == 200
+    assert info["tracking_error"]["pos_m"] < 0.02
+    with pytest.raises(TypeError, match="NeedleRegrasp"):
+        TrackerWrapper(gym.make("CartPole-v1"), "cpfrp")
