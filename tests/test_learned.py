@@ -1,10 +1,7 @@
 """The learned policy: checkpoint loading and its errors, its inputs and features, the committed
-checkpoint, and a tiny end-to-end training run of scripts/train.py."""
+checkpoints. (Training: tests/test_training_*.py.)"""
 
 import json
-import pathlib
-import shutil
-import sys
 import zipfile
 
 import gymnasium as gym
@@ -24,10 +21,6 @@ from policies.learned import (
     RegraspFeatures,
 )
 from regrasp_env import observation as ob
-
-ROOT = pathlib.Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT / "scripts"))
-import train  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -291,138 +284,3 @@ def test_estimate_smoothing_is_an_exponential_moving_average():
     for bad in (0.0, 1.5, True):
         with pytest.raises(ValueError, match="estimate_smoothing"):
             PolicyInputs(estimate_smoothing=bad)
-
-
-def test_teacher_is_a_function_of_the_policy_inputs_and_succeeds(env):
-    teacher = train.Teacher.for_env(env)
-    data, outcomes = train.rollout(env, range(300, 303), teacher, None, 0.0, 0.0,
-                                   np.random.default_rng(0))
-    assert outcomes.get("success", 0) == 3
-    # relabelling the recorded inputs with a fresh teacher gives the same actions
-    fresh = train.Teacher.for_env(env)
-    ep = data.episodes[0]
-    for t in range(len(ep["label"])):
-        obs_t = {k: ep["obs"][k][t] for k in train.Episodes.KEYS}
-        np.testing.assert_array_equal(fresh.act(obs_t), ep["label"][t])
-
-
-# -------------------------------------------------------------------------------- config
-def test_config_defaults_overrides_and_errors(tmp_path):
-    cfg = train.load_config(train.DEFAULT_CONFIG, "NeedleRegrasp-v0")
-    assert cfg["tracker"] == "oracle" and cfg["net_arch"] == [256, 256]
-    cfg2 = train.apply_overrides(cfg, ["bc_epochs=3", "net_arch=[8, 8]",
-                                       "env_kwargs.keypoint_noise_px=3"])
-    assert cfg2["bc_epochs"] == 3 and cfg2["net_arch"] == [8, 8]
-    assert cfg2["env_kwargs"] == {"keypoint_noise_px": 3}
-    assert cfg["bc_epochs"] != 3, "overrides must not change the input"
-    with pytest.raises(ValueError, match="unknown training option 'nonsense'"):
-        train.apply_overrides(cfg, ["nonsense=1"])
-    with pytest.raises(ValueError, match="gamma"):
-        train.validate_config(train.apply_overrides(cfg, ["gamma=2"]))
-    with pytest.raises(ValueError, match="net_arch"):
-        train.validate_config(train.apply_overrides(cfg, ["net_arch=[]"]))
-    bad = tmp_path / "bad.yaml"
-    bad.write_text("default: {learning_rate: [1, 2}")
-    with pytest.raises(ValueError, match="bad.yaml"):
-        train.load_config(bad, "NeedleRegrasp-v0")
-    assert train.main(["--set", "batch_size=0", "--out", str(tmp_path / "x")]) == 2
-
-
-def test_variants_config_is_validated():
-    cfg = train.load_config(ROOT / "configs" / "train" / "td3_her_noisy.yaml", "NeedleRegrasp-v0")
-    train.validate_config(cfg)
-    assert len(cfg["variants"]) == 21
-    assert {v["tracker"] for v in cfg["variants"]} == {"oracle", "cpfrp", "pf"}
-    with pytest.raises(ValueError, match="variants"):
-        train.validate_config(train.apply_overrides(cfg, ["variants=3"]))
-    with pytest.raises(ValueError, match=r"variants\[0\]"):
-        train.validate_config(train.apply_overrides(cfg, ["variants=[{noise: 1}]"]))
-
-
-def test_env_variants_pick_the_variant_from_the_seed():
-    """Each seeded episode runs in the variant its seed selects, exactly as that variant made
-    on its own would run it; every variant gets episodes; unseeded resets stay reproducible."""
-    kwargs = [{}, {"ee_pos_noise_m": 2e-3, "ee_rot_noise_rad": 0.17}]
-    cfg = {**train.DEFAULTS, "tracker": "oracle", "max_episode_steps": 20,
-           "variants": [{"env_kwargs": k} for k in kwargs]}
-    mix = train.make_raw_env(cfg, "NeedleRegrasp-v0")
-    alone = [gym.make("NeedleRegrasp-v0", tracker="oracle", max_episode_steps=20, **k)
-             for k in kwargs]
-    picks = [mix.variant_of(s) for s in range(200)]
-    assert 60 < sum(picks) < 140, "both variants are drawn"
-    for seed in (0, 1, 2, 3, 4, 5):
-        obs, info = mix.reset(seed=seed)
-        ref, _ = alone[info["variant"]].reset(seed=seed)
-        assert info["variant"] == mix.variant_of(seed)
-        np.testing.assert_array_equal(obs["observation"], ref["observation"])
-        a = np.zeros(14, dtype=np.float32)
-        a[6] = -1.0
-        np.testing.assert_array_equal(mix.step(a)[0]["observation"],
-                                      alone[info["variant"]].step(a)[0]["observation"])
-    mix2 = train.make_raw_env(cfg, "NeedleRegrasp-v0")
-    for m in (mix, mix2):
-        m.reset(seed=9)
-    for _ in range(3):
-        np.testing.assert_array_equal(mix.reset()[0]["observation"],
-                                      mix2.reset()[0]["observation"])
-    assert mix.needle_radius == alone[0].unwrapped.needle_radius
-    for e in (mix, mix2, *alone):
-        e.close()
-
-
-# --------------------------------------------------------------------- tiny training run
-TINY = ["demo_episodes=3", "bc_epochs=2", "dagger_rounds=1", "dagger_episodes=1",
-        "dagger_epochs=1", "net_arch=[16, 16]", "buffer_size=4000", "batch_size=32",
-        "eval_freq=100", "eval_episodes=1", "critic_pretrain_steps=20",
-        "critic_warmup_steps=20", "max_episode_steps=60"]
-
-
-def test_tiny_training_run_saves_reloads_and_acts(tmp_path, env, capsys):
-    out = tmp_path / "run"
-    argv = ["--total-timesteps", "200", "--seed", "3", "--out", str(out), "--no-progress"]
-    for item in TINY:
-        argv += ["--set", item]
-    assert train.main(argv) == 0
-    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert summary["rl_timesteps"] == 200 and not summary["interrupted"]
-    for name in ("model.zip", "last_model.zip", "config.yaml", "meta.json", "log.csv",
-                 "curve.png"):
-        assert (out / name).is_file(), name
-    meta = json.loads((out / "meta.json").read_text())
-    assert meta["seed"] == 3 and "--total-timesteps 200" in meta["command"]
-    assert meta["config"]["net_arch"] == [16, 16]
-    assert meta["stages"]["rl_setup"]["prefilled_transitions"] > 0
-    rows = (out / "log.csv").read_text().splitlines()
-    stages = [r.split(",")[0] for r in rows[1:]]
-    assert stages[:2] == ["bc", "dagger"] and stages.count("rl") == 2
-    policy = load_policy(str(out / "model.zip"), env)
-    acts = _episode_actions(env, policy, seed=11, steps=10)
-    assert np.all(np.isfinite(acts)) and np.all(np.abs(acts) <= 1.0)
-    # the saved policy is the trained one: a copy acts identically, another run differs
-    shutil.copy(out / "last_model.zip", tmp_path / "copy.zip")
-    a1 = _episode_actions(env, LearnedPolicy(out / "last_model.zip", env), seed=11, steps=5)
-    a2 = _episode_actions(env, LearnedPolicy(tmp_path / "copy.zip", env), seed=11, steps=5)
-    np.testing.assert_array_equal(a1, a2)
-    assert (out / "model.zip").stat().st_size < 1e6
-
-
-def test_interrupt_saves_what_exists(tmp_path, monkeypatch, capsys):
-    calls = {"n": 0}
-    real = train.behaviour_clone
-
-    def interrupt_in_dagger(*args, **kwargs):
-        calls["n"] += 1
-        if calls["n"] == 2:
-            raise KeyboardInterrupt
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(train, "behaviour_clone", interrupt_in_dagger)
-    out = tmp_path / "run"
-    argv = ["--total-timesteps", "100", "--out", str(out), "--no-progress"]
-    for item in TINY:
-        argv += ["--set", item]
-    assert train.main(argv) == 130
-    meta = json.loads((out / "meta.json").read_text())
-    assert meta["interrupted"] and meta["interrupted_in"] == "dagger"
-    assert (out / "model.zip").is_file() and (out / "log.csv").is_file()
-    LearnedPolicy(out / "model.zip")

@@ -2,12 +2,14 @@
 # environment id as in rl-zoo3. "default" applies to every environment; an environment's section
 # overrides it; `--set key=value` (dotted keys for env_kwargs, e.g. env_kwargs.keypoint_noise_px=3)
 # and the explicit flags of scripts/train.py override both. Every key is documented in
-# scripts/train.py (DEFAULTS).
+# policies/training/config.py (TrainConfig); this file spells out its defaults.
 default:
   tracker: oracle
   seed: 0
   max_episode_steps: 150
+  needle_radius_mm: 5.4      # the environment's needle_radius (in m); 7 and 11.5 are real needles
   env_kwargs: {}
+  variants: []               # per-episode conditions [{tracker, env_kwargs}, ...] (td3_her_noisy.yaml)
   # demonstrations of the scripted planner (seeds demo_seed, demo_seed + 1, ...)
   demo_episodes: 2000
   demo_seed: 100000

@@ -1,0 +1,375 @@
+"""The training pipeline of the learned regrasp policy, one function per stage.
+
+:func:`train` runs, on one :class:`Run` (the environments, the TD3+BC model, the teacher, the
+data so far and the records):
+
+1. :func:`demonstrations`: the :class:`~policies.training.teacher.Teacher` on the seeds
+   ``demo_seed + i``, with DART noise in a fraction of the episodes
+   (:func:`policies.training.data.rollout`);
+2. :func:`behaviour_cloning`: the TD3 actor regressed on the teacher's actions;
+3. :func:`dagger`: rounds of rollouts of the cloned policy on the seeds ``dagger_seed + i``,
+   labelled by the teacher, aggregated with all data so far and cloned again (at a third of the
+   learning rate);
+4. :func:`reinforcement`: TD3 + HER (:class:`~policies.training.td3bc.TD3BC`, a
+   ``HerReplayBuffer`` pre-filled with every transition so far), the critic pre-trained on that
+   buffer, the TD3+BC actor loss over the teacher's pairs.
+
+Without demonstrations (``demo_episodes = 0``) stages 1-3 give way to one evaluation of the
+untrained policy (:func:`initial_evaluation`). Every stage ends with an evaluation on the fixed
+seeds ``eval_seed + i`` (:meth:`Run.record`: a row of ``log.csv``; the best evaluation so far,
+ties to the later, is saved as ``model.zip``); RL evaluates every ``eval_freq`` steps.
+
+Random streams (so that a run is reproducible from ``seed``): SB3's ``set_random_seed(seed)``
+(Python, numpy and torch global state: network initialisation, replay sampling, target noise),
+a ``numpy`` generator ``default_rng(seed)`` for the DART noise and the cloning minibatches, and
+fixed episode seeds for every stage but RL (one seeded reset, then the environment's stream).
+
+Outputs in ``out``: ``model.zip`` (an SB3 zip without replay buffer and optimiser moments),
+``last_model.zip``, ``config.yaml`` (the resolved config keyed by env id, loadable as a training
+config), ``meta.json`` (command, seed, library versions, seeds used, stage timings and outcomes,
+every evaluation), ``log.csv`` and ``curve.png`` (:mod:`policies.training.records`). Nothing is
+written before the environments and the model exist, so a configuration the environment refuses
+leaves ``out`` untouched. A ``KeyboardInterrupt`` stops the current stage and saves what exists
+(``meta["interrupted"]``).
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+import sys
+import time
+from collections import Counter
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+import yaml
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.utils import set_random_seed
+from stable_baselines3.common.vec_env import DummyVecEnv
+from tqdm import tqdm
+
+from policies.learned import LearnedPolicy
+from policies.training.config import DEFAULT_ENV_ID, TrainConfig
+from policies.training.data import Episodes, behaviour_clone, prefill, rollout
+from policies.training.records import CsvLog, json_default, library_versions, plot_curve
+from policies.training.td3bc import TD3BC, build_model, save_model
+from policies.training.teacher import Teacher
+from policies.training.wrappers import make_raw_env, make_train_env
+from regrasp_env.task import FAILURE_REASONS
+
+ALGORITHM = ("TD3 + HerReplayBuffer (TD3+BC actor loss), warm-started by behaviour cloning and "
+             "DAgger on the scripted planner")
+
+
+def evaluate(policy: BasePolicy, env: gym.Env, seeds: Iterable[int]) -> dict[str, Any]:
+    """Deterministic episodes of an SB3 policy (acting through :class:`LearnedPolicy`).
+
+    :param policy: the SB3 policy (set to eval mode).
+    :param env: the raw environment.
+    :param seeds: one reset seed per episode.
+    :return: ``success_rate``, ``successes``, ``episodes``, ``mean_steps`` and the count of each
+        failure reason.
+    """
+    pol = LearnedPolicy(env=env, sb3_policy=policy)
+    policy.set_training_mode(False)
+    succ, steps, reasons = 0, [], Counter[str]()
+    for seed in seeds:
+        obs, info = env.reset(seed=int(seed))
+        pol.reset()
+        n = 0
+        while True:
+            obs, _, terminated, truncated, info = env.step(pol.act(obs))
+            n += 1
+            if terminated or truncated:
+                break
+        steps.append(n)
+        if info["is_success"]:
+            succ += 1
+        else:
+            reasons[info["failure_reason"] or "timeout"] += 1
+    k = len(steps)
+    return {"success_rate": succ / k, "successes": succ, "episodes": k,
+            "mean_steps": float(np.mean(steps)), **{r: reasons.get(r, 0) for r in FAILURE_REASONS}}
+
+
+@dataclass
+class Run:
+    """What the stages share: the config, the environments (``raw_env`` for rollouts,
+    ``eval_env`` for evaluations, ``venv`` for TD3), the model, the teacher, the data so far,
+    the numpy generator, the counters and the records. Made by :func:`setup`."""
+
+    cfg: TrainConfig
+    env_id: str
+    out: pathlib.Path
+    raw_env: gym.Env
+    eval_env: gym.Env
+    venv: DummyVecEnv
+    model: TD3BC
+    expert: Teacher
+    rng: np.random.Generator
+    meta: dict[str, Any]
+    log: CsvLog
+    t_start: float
+    progress: bool = True
+    echo: Callable[[str], None] | None = None
+    data: Episodes = field(default_factory=Episodes)
+    env_steps: int = 0
+    best: float = -1.0
+
+    @property
+    def eval_seeds(self) -> range:
+        return range(self.cfg.eval_seed, self.cfg.eval_seed + self.cfg.eval_episodes)
+
+    def bar(self, total: int, desc: str, unit: str) -> tqdm:
+        """A progress bar on stderr (disabled without ``progress``)."""
+        return tqdm(total=total, desc=desc, unit=unit, file=sys.stderr, disable=not self.progress,
+                    dynamic_ncols=True, leave=True)
+
+    def say(self, message: str) -> None:
+        if self.echo is not None:
+            self.echo(message)
+
+    def record(self, stage: str, **extra: Any) -> dict[str, Any]:
+        """Evaluate the current policy; add the row to ``log.csv`` and ``meta``; save it as
+        ``model.zip`` if it is the best so far (ties to the later).
+
+        :param stage: the stage label of the row.
+        :param extra: further columns (``rl_steps``, losses).
+        :return: the evaluation (:func:`evaluate`).
+        """
+        res = evaluate(self.model.policy, self.eval_env, self.eval_seeds)
+        row = {"stage": stage, "env_steps": self.env_steps,
+               "gradient_steps": self.model.n_updates,
+               "wall_s": time.perf_counter() - self.t_start, **res, **extra}
+        self.log.add(row)
+        self.meta["evaluations"].append({k: v for k, v in row.items() if v != ""})
+        if res["success_rate"] >= self.best:
+            self.best = res["success_rate"]
+            save_model(self.model, self.out / "model.zip")
+            self.meta["best"] = {"stage": stage, "env_steps": self.env_steps,
+                                 "rl_steps": extra.get("rl_steps", 0), **res}
+        self.say(f"[{stage}] env steps {self.env_steps}: eval success "
+                 f"{res['successes']}/{res['episodes']}")
+        return res
+
+    def close(self) -> None:
+        self.venv.close()
+        self.raw_env.close()
+        self.eval_env.close()
+
+
+def setup(cfg: TrainConfig, env_id: str, out: pathlib.Path, command: str, progress: bool = True,
+          echo: Callable[[str], None] | None = None) -> Run:
+    """Seed, make the environments, the model and the teacher, then create ``out`` with
+    ``config.yaml`` and the header of ``log.csv``.
+
+    :raises ConfigError: the environment refuses the configuration (``out`` untouched).
+    """
+    th.set_num_threads(1)
+    set_random_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    t_start = time.perf_counter()
+    envs: list[Any] = []
+    try:
+        envs.append(make_raw_env(cfg, env_id))
+        envs.append(make_raw_env(cfg, env_id))
+        envs.append(DummyVecEnv([lambda: make_train_env(cfg, env_id)]))
+        model = build_model(cfg, envs[2])
+    except BaseException:
+        for env in envs:
+            env.close()
+        raise
+    raw_env, eval_env, venv = envs
+    expert = Teacher.for_env(raw_env)
+    assert isinstance(expert, Teacher)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.yaml").write_text(yaml.safe_dump({env_id: cfg.to_dict()}, sort_keys=False))
+    c = cfg
+    meta: dict[str, Any] = {
+        "env_id": env_id, "command": command, "seed": c.seed, "config": cfg.to_dict(),
+        "versions": library_versions(), "algorithm": ALGORITHM,
+        "interrupted": False, "stages": {}, "evaluations": [],
+        "eval_seeds": [c.eval_seed, c.eval_seed + c.eval_episodes - 1],
+        "seeds_used": {"demos": [c.demo_seed, c.demo_seed + c.demo_episodes - 1],
+                       "dagger": [c.dagger_seed,
+                                  c.dagger_seed + c.dagger_rounds * c.dagger_episodes - 1],
+                       "rl": f"one seeded reset (seed {c.seed}), then the env's stream"},
+    }
+    return Run(cfg=cfg, env_id=env_id, out=out, raw_env=raw_env, eval_env=eval_env, venv=venv,
+               model=model, expert=expert, rng=rng, meta=meta, log=CsvLog(out / "log.csv"),
+               t_start=t_start, progress=progress, echo=echo)
+
+
+# ---------------------------------------------------------------------------- stages
+def demonstrations(run: Run) -> None:
+    """Stage 1: ``demo_episodes`` episodes of the teacher (DART noise in
+    ``demo_noise_fraction`` of them), added to ``run.data``."""
+    c, t0 = run.cfg, time.perf_counter()
+    seeds = range(c.demo_seed, c.demo_seed + c.demo_episodes)
+    with run.bar(len(seeds), "demos", "ep") as b:
+        demos, outcomes = rollout(run.raw_env, seeds, run.expert, None, c.demo_noise,
+                                  c.demo_noise_fraction, run.rng, b)
+    run.data.extend(demos)
+    run.env_steps += len(demos)
+    run.meta["stages"]["demos"] = {"episodes": len(demos.episodes), "transitions": len(demos),
+                                   "outcomes": outcomes, "seconds": time.perf_counter() - t0}
+
+
+def _clone(run: Run, epochs: int, lr: float, desc: str) -> float:
+    """Behaviour cloning of the actor on ``run.data``; the target actor follows."""
+    with run.bar(epochs, desc, "epoch") as b:
+        loss = behaviour_clone(run.model.actor, run.data, epochs, run.cfg.bc_batch_size, lr,
+                               run.rng, b)
+    run.model.actor_target.load_state_dict(run.model.actor.state_dict())
+    return loss
+
+
+def behaviour_cloning(run: Run) -> None:
+    """Stage 2: ``bc_epochs`` of behaviour cloning on the demonstrations; then evaluate."""
+    t0 = time.perf_counter()
+    loss = _clone(run, run.cfg.bc_epochs, run.cfg.bc_learning_rate, "behaviour cloning")
+    run.meta["stages"]["bc"] = {"epochs": run.cfg.bc_epochs, "loss": loss,
+                                "seconds": time.perf_counter() - t0}
+    run.record("bc", bc_loss=loss)
+
+
+def dagger(run: Run) -> None:
+    """Stage 3: ``dagger_rounds`` rounds of ``dagger_episodes`` learner episodes labelled by the
+    teacher, each followed by ``dagger_epochs`` of cloning on all data so far (at a third of
+    ``bc_learning_rate``) and an evaluation."""
+    c, t0 = run.cfg, time.perf_counter()
+    for r in range(c.dagger_rounds):
+        s0 = c.dagger_seed + r * c.dagger_episodes
+        learner = LearnedPolicy(env=run.raw_env, sb3_policy=run.model.policy)
+        with run.bar(c.dagger_episodes, f"DAgger {r + 1}/{c.dagger_rounds}", "ep") as b:
+            new, outcomes = rollout(run.raw_env, range(s0, s0 + c.dagger_episodes), run.expert,
+                                    learner, 0.0, 0.0, run.rng, b)
+        run.data.extend(new)
+        run.env_steps += len(new)
+        loss = _clone(run, c.dagger_epochs, c.bc_learning_rate / 3, f"DAgger {r + 1} cloning")
+        run.meta["stages"].setdefault("dagger", []).append(
+            {"round": r + 1, "rollout_outcomes": outcomes, "transitions": len(new),
+             "loss": loss})
+        run.record("dagger", bc_loss=loss)
+    if c.dagger_rounds:
+        run.meta["stages"]["dagger_seconds"] = time.perf_counter() - t0
+
+
+def initial_evaluation(run: Run) -> None:
+    """Instead of stages 1-3 (no demonstrations): evaluate the untrained policy."""
+    run.record("init")
+
+
+class _EvaluateEvery(BaseCallback):
+    """Counts environment steps and evaluates every ``eval_freq`` RL steps."""
+
+    def __init__(self, run: Run, bar: tqdm) -> None:
+        super().__init__()
+        self.run, self.rl_bar = run, bar
+
+    def _on_step(self) -> bool:
+        self.run.env_steps += 1
+        self.rl_bar.update(1)
+        if self.num_timesteps % self.run.cfg.eval_freq == 0:
+            res = self.run.record("rl", rl_steps=self.num_timesteps,
+                                  **self.run.model.dump_losses())
+            self.rl_bar.set_postfix(eval=f"{res['success_rate']:.2f}", refresh=False)
+        return True
+
+
+def reinforcement(run: Run) -> None:
+    """Stage 4: TD3 + HER for ``total_timesteps`` steps (nothing if 0): pre-fill the replay
+    buffer with every transition so far, give the BC term the teacher's pairs, pre-train the
+    critic ``critic_pretrain_steps`` updates, learn (evaluating every ``eval_freq`` steps, and
+    once more at the end unless the last step was an evaluation)."""
+    c, model = run.cfg, run.model
+    if c.total_timesteps <= 0:
+        return
+    t0 = time.perf_counter()
+    n_pre = prefill(model.replay_buffer, run.data) if run.data.episodes else 0
+    if run.data.episodes:
+        model.set_demonstrations(*run.data.bc_tensors())
+    pre = c.critic_pretrain_steps if n_pre > 0 else 0
+    if pre:
+        with run.bar(pre, "critic pre-training", "update") as b:
+            done = 0
+            while done < pre:
+                k = min(500, pre - done)
+                closs = model.train_critic(k, c.batch_size)
+                done += k
+                b.update(k)
+                b.set_postfix(critic_loss=f"{closs:.4f}", refresh=False)
+    run.meta["stages"]["rl_setup"] = {"prefilled_transitions": n_pre,
+                                      "critic_pretrain_steps": pre}
+    rl_bar = run.bar(c.total_timesteps, "TD3+HER", "step")
+    try:
+        # log_interval=None: SB3 must not dump (and so clear) the logger's loss means itself
+        model.learn(total_timesteps=c.total_timesteps, callback=_EvaluateEvery(run, rl_bar),
+                    log_interval=None, progress_bar=False)  # type: ignore[arg-type]
+    finally:
+        rl_bar.close()
+    run.meta["stages"]["rl"] = {"timesteps": int(model.num_timesteps),
+                                "gradient_steps": int(model.n_updates),
+                                "seconds": time.perf_counter() - t0}
+    if model.num_timesteps % c.eval_freq:
+        run.record("rl", rl_steps=model.num_timesteps, **model.dump_losses())
+
+
+def finish(run: Run) -> None:
+    """Save ``last_model.zip`` (and ``model.zip`` if no evaluation saved one), ``meta.json``
+    and ``curve.png``; close the environments."""
+    meta = run.meta
+    meta["wall_seconds"] = time.perf_counter() - run.t_start
+    meta["total_env_steps"] = run.env_steps
+    meta["rl_timesteps"] = int(run.model.num_timesteps)
+    meta["gradient_steps"] = int(run.model.n_updates)
+    save_model(run.model, run.out / "last_model.zip")
+    if not (run.out / "model.zip").exists():
+        save_model(run.model, run.out / "model.zip")
+    (run.out / "meta.json").write_text(json.dumps(meta, indent=1, default=json_default))
+    plot_curve(run.out / "log.csv", run.out / "curve.png",
+               f"{run.env_id}, tracker {run.cfg.tracker}, seed {run.cfg.seed}")
+    run.close()
+
+
+def train(cfg: TrainConfig, out: str | pathlib.Path, env_id: str = DEFAULT_ENV_ID,
+          command: str = "", progress: bool = True,
+          echo: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """Run every stage; write the artefacts into ``out``.
+
+    :param cfg: the training config.
+    :param out: the output directory (created).
+    :param env_id: the registered environment id.
+    :param command: the command line, recorded in ``meta.json``.
+    :param progress: show progress bars on stderr.
+    :param echo: receives one line per evaluation (and the interruption notice).
+    :return: ``meta`` (as written to ``meta.json``).
+    :raises ConfigError: the environment refuses the configuration (nothing written).
+    """
+    run = setup(cfg, env_id, pathlib.Path(out), command, progress, echo)
+    stages: list[tuple[str, Callable[[Run], None]]] = (
+        [("demos", demonstrations), ("bc", behaviour_cloning), ("dagger", dagger)]
+        if cfg.demo_episodes else [("setup", initial_evaluation)])
+    stages.append(("rl", reinforcement))
+    stage = "setup"
+    try:
+        for name, run_stage in stages:
+            stage = name
+            run_stage(run)
+    except KeyboardInterrupt:
+        run.meta["interrupted"] = True
+        run.meta["interrupted_in"] = stage
+        run.say(f"\ninterrupted during {stage}: saving what exists")
+    finally:
+        finish(run)
+    return run.meta
+
+
+__all__ = ["ALGORITHM", "Run", "behaviour_cloning", "dagger", "demonstrations", "evaluate",
+           "finish", "initial_evaluation", "reinforcement", "setup", "train"]

@@ -1,0 +1,169 @@
+"""The pipeline end to end through scripts/train.py: bad input is one line and exit code 2 with
+nothing written; a tiny training run saves, reloads and acts; Ctrl-C saves what exists."""
+
+import csv
+import json
+import pathlib
+import runpy
+import shutil
+import subprocess
+import sys
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import regrasp_env  # noqa: F401
+from policies import load_policy
+from policies.learned import LearnedPolicy
+from policies.training import load_train_config, pipeline
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+SCRIPT = ROOT / "scripts" / "train.py"
+
+
+def train_main(argv):
+    """``main`` of scripts/train.py, run in this process (the script is not a module)."""
+    return runpy.run_path(str(SCRIPT), run_name="train_cli")["main"](argv)
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = gym.make("NeedleRegrasp-v0", tracker="oracle")
+    yield e
+    e.close()
+
+
+def _episode_actions(env, policy, seed, steps):
+    obs, _ = env.reset(seed=seed)
+    policy.reset()
+    actions = []
+    for _ in range(steps):
+        a = policy.act(obs)
+        actions.append(a)
+        obs, _, term, trunc, _ = env.step(a)
+        if term or trunc:
+            break
+    return np.array(actions)
+
+
+# ------------------------------------------------------------------------------ bad input
+def _bad_inputs(tmp_path):
+    malformed = tmp_path / "malformed.yaml"
+    malformed.write_text("default:\n  bc_epochs: [1, 2\n")
+    unknown = tmp_path / "unknown.yaml"
+    unknown.write_text("default:\n  bc_epoch: 3\n")
+    return {
+        "malformed": (["--config", str(malformed)], [str(malformed), "not valid YAML"]),
+        "unknown_key": (["--config", str(unknown)], [str(unknown), "'bc_epoch'"]),
+        "missing_file": (["--config", str(tmp_path / "nope.yaml")], ["nope.yaml: no such file"]),
+        "bad_set": (["--set", "batch_size=0"], ["--set batch_size", "'batch_size'"]),
+        "unknown_set": (["--set", "bogus=1"], ["--set bogus", "'bogus'"]),
+        "bad_flag": (["--seed", "-1"], ["--seed", "'seed'"]),
+        "env_refuses": (["--set", "env_kwargs.bogus=1"], ["training environment", "bogus"]),
+        "nothing": (["--set", "demo_episodes=0", "--total-timesteps", "0"], ["nothing to train"]),
+    }
+
+
+@pytest.mark.parametrize("case", ["malformed", "unknown_key", "missing_file", "bad_set",
+                                  "unknown_set", "bad_flag", "env_refuses", "nothing"])
+def test_bad_input_is_one_line_exit_2_nothing_written(tmp_path, capsys, case):
+    argv, needles = _bad_inputs(tmp_path)[case]
+    out = tmp_path / "out"
+    assert train_main([*argv, "--out", str(out), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: ")
+    for needle in needles:
+        assert needle in err[0]
+    assert not out.exists()
+
+
+def test_bad_input_from_the_shell_has_no_traceback(tmp_path):
+    argv, _ = _bad_inputs(tmp_path)["unknown_key"]
+    res = subprocess.run([sys.executable, str(SCRIPT), *argv, "--out", str(tmp_path / "o")],
+                         capture_output=True, text=True, cwd=tmp_path, timeout=300)
+    assert res.returncode == 2 and res.stdout == ""
+    assert len(res.stderr.strip().splitlines()) == 1 and "Traceback" not in res.stderr
+
+
+def test_default_config_is_found_from_any_directory(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    args = runpy.run_path(str(SCRIPT), run_name="train_cli")
+    cfg = args["resolve"](args["parse_args"](["--seed", "5"]))
+    assert cfg.seed == 5 and cfg.bc_epochs == 40
+
+
+# --------------------------------------------------------------------- tiny training run
+TINY = ["demo_episodes=3", "bc_epochs=2", "dagger_rounds=1", "dagger_episodes=1",
+        "dagger_epochs=1", "net_arch=[16, 16]", "buffer_size=4000", "batch_size=32",
+        "eval_freq=100", "eval_episodes=1", "critic_pretrain_steps=20",
+        "critic_warmup_steps=20", "max_episode_steps=60"]
+
+
+def _tiny_argv(out, timesteps, seed=None):
+    argv = ["--total-timesteps", str(timesteps), "--out", str(out), "--no-progress"]
+    if seed is not None:
+        argv += ["--seed", str(seed)]
+    for item in TINY:
+        argv += ["--set", item]
+    return argv
+
+
+@pytest.mark.slow
+def test_tiny_training_run_saves_reloads_and_acts(tmp_path, env, capsys):
+    out = tmp_path / "run"
+    assert train_main(_tiny_argv(out, 200, seed=3)) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["rl_timesteps"] == 200 and not summary["interrupted"]
+    for name in ("model.zip", "last_model.zip", "config.yaml", "meta.json", "log.csv",
+                 "curve.png"):
+        assert (out / name).is_file(), name
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["seed"] == 3 and "--total-timesteps 200" in meta["command"]
+    assert meta["config"]["net_arch"] == [16, 16]
+    assert meta["stages"]["rl_setup"]["prefilled_transitions"] > 0
+    # the record reproduces the run's config
+    cfg = load_train_config(out / "config.yaml")
+    assert cfg.seed == 3 and cfg.total_timesteps == 200 and cfg.net_arch == (16, 16)
+    assert cfg.to_dict() == meta["config"]
+    with open(out / "log.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [r["stage"] for r in rows] == ["bc", "dagger", "rl", "rl"]
+    # one critic update after each RL step (train_freq 1, learning_starts 0: the evaluation at
+    # step t comes before that step's update), none before RL; losses where there were updates
+    assert [int(r["gradient_steps"]) for r in rows] == [0, 0, 99, 199]
+    assert [r["rl_steps"] for r in rows] == ["", "", "100", "200"]
+    assert meta["gradient_steps"] == 200 and meta["stages"]["rl"]["gradient_steps"] == 200
+    assert all(r["critic_loss"] == "" and r["bc_loss"] != "" for r in rows[:2])
+    assert all(float(r["critic_loss"]) > 0 and r["actor_loss"] != "" for r in rows[2:])
+    steps = [int(r["env_steps"]) for r in rows]
+    assert steps[3] - steps[2] == 100 and steps[2] - steps[1] == 100
+    policy = load_policy(str(out / "model.zip"), env)
+    acts = _episode_actions(env, policy, seed=11, steps=10)
+    assert np.all(np.isfinite(acts)) and np.all(np.abs(acts) <= 1.0)
+    # the saved policy is the trained one: a copy acts identically
+    shutil.copy(out / "last_model.zip", tmp_path / "copy.zip")
+    a1 = _episode_actions(env, LearnedPolicy(out / "last_model.zip", env), seed=11, steps=5)
+    a2 = _episode_actions(env, LearnedPolicy(tmp_path / "copy.zip", env), seed=11, steps=5)
+    np.testing.assert_array_equal(a1, a2)
+    assert (out / "model.zip").stat().st_size < 1e6
+
+
+@pytest.mark.slow
+def test_interrupt_saves_what_exists(tmp_path, monkeypatch):
+    calls = {"n": 0}
+    real = pipeline.behaviour_clone
+
+    def interrupt_in_dagger(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(pipeline, "behaviour_clone", interrupt_in_dagger)
+    out = tmp_path / "run"
+    assert train_main(_tiny_argv(out, 100)) == 130
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["interrupted"] and meta["interrupted_in"] == "dagger"
+    assert (out / "model.zip").is_file() and (out / "log.csv").is_file()
+    LearnedPolicy(out / "model.zip")
