@@ -400,11 +400,18 @@ class LearnedPolicy(Policy):
         return self.act_augmented(self.inputs(observation))
 
     def act_augmented(self, observation: dict[str, np.ndarray]) -> np.ndarray:
-        """The action for an observation already passed through :class:`PolicyInputs`."""
-        batch = {k: th.as_tensor(np.asarray(v, dtype=np.float32)[None])
-                 for k, v in observation.items()}
+        """The action for an observation already passed through :class:`PolicyInputs`.
+
+        The SB3 policy's deterministic forward pass (``policy(obs, deterministic=True)``, on
+        the tensors of its public ``obs_to_tensor``), clipped to [-1, 1]. Not
+        ``policy.predict``: it maps the tanh output ``a`` through ``unscale_action``,
+        ``-1 + 0.5 (a + 1) 2``, which for the [-1, 1] action box is the identity only up to
+        float32 rounding (about 6e-8) and would change the actions' last bits.
+        """
+        batch, _ = self.policy.obs_to_tensor(
+            {k: np.asarray(v, dtype=np.float32) for k, v in observation.items()})
         with th.no_grad():
-            a = self.policy._predict(batch, deterministic=True)
+            a = self.policy(batch, deterministic=True)
         a = a[0].cpu().numpy().astype(np.float32)
         if not np.all(np.isfinite(a)):
             raise RuntimeError("learned policy produced a non-finite action")

@@ -284,3 +284,23 @@ def test_estimate_smoothing_is_an_exponential_moving_average():
     for bad in (0.0, 1.5, True):
         with pytest.raises(ValueError, match="estimate_smoothing"):
             PolicyInputs(estimate_smoothing=bad)
+
+
+# --------------------------------------------------------------------- SB3's public API
+def test_actions_are_the_actor_network_output_through_the_public_api(env):
+    """act_augmented returns the deterministic actor's tanh output as is (the committed Table I
+    depends on these exact bits); SB3's predict() agrees up to float32 rounding at 1 (its
+    unscale_action for the [-1, 1] box)."""
+    policy = LearnedPolicy(DEFAULT_CHECKPOINT, env)
+    obs, _ = env.reset(seed=3)
+    policy.reset()
+    for _ in range(5):
+        aug = policy.inputs(obs)
+        a = policy.act_augmented(aug)
+        batch = {k: th.as_tensor(np.asarray(v, dtype=np.float32)[None]) for k, v in aug.items()}
+        with th.no_grad():
+            raw = policy.policy.actor(batch)[0].numpy()
+        np.testing.assert_array_equal(a, raw)
+        predicted, _ = policy.policy.predict(aug, deterministic=True)
+        np.testing.assert_allclose(predicted, a, rtol=0, atol=2.0 ** -23)
+        obs, *_ = env.step(a)
