@@ -54,16 +54,21 @@ identically in training (:class:`LearnedObservation`, a gym wrapper) and in
    (:data:`ESTIMATE_SMOOTHING` = 0.3 on the newest), with the goal entries that depend on them.
    Both are identities for exact inputs (no noise, the oracle).
 
-:class:`LearnedPolicy` loads a checkpoint (the SB3 ``.zip`` written by ``scripts/train.py``, or
-its run directory) and acts deterministically; ``policies.load_policy("learned", env)`` loads the
-committed one, :data:`DEFAULT_CHECKPOINT`.
+:class:`LearnedPolicy` loads a checkpoint (the SB3 ``.zip`` written by ``scripts/train.py``, i.e.
+:mod:`policies.training`, or its run directory) and acts deterministically;
+``policies.load_policy("learned", env)`` loads the committed one, :data:`DEFAULT_CHECKPOINT`.
+A file that is not such a checkpoint is a ``ValueError`` naming the file and what is wrong with
+it.
 """
 
 from __future__ import annotations
 
+import json
 import math
 import pathlib
+import warnings
 import zipfile
+import zlib
 from typing import Any
 
 import gymnasium as gym
@@ -419,40 +424,115 @@ class LearnedPolicy(Policy):
 
 
 def resolve_checkpoint(path: str | pathlib.Path | None) -> pathlib.Path:
-    """The checkpoint file for ``path`` (a ``.zip``, or a directory holding ``model.zip``)."""
+    """The checkpoint file for ``path`` (a ``.zip``, or a directory holding ``model.zip``).
+
+    :raises FileNotFoundError: ``path`` does not exist.
+    :raises ValueError: ``path`` is a directory without ``model.zip``.
+    """
     if path is None:
         raise ValueError("no checkpoint path given")
     p = pathlib.Path(path)
     if p.is_dir():
+        if not (p / "model.zip").is_file():
+            runs = sorted(d.name for d in p.iterdir() if (d / "model.zip").is_file())
+            hint = (f"; its run directories: {', '.join(runs)}" if runs else
+                    "; a run directory of scripts/train.py holds one")
+            raise ValueError(f"learned-policy checkpoint directory {p} holds no model.zip{hint}")
         p = p / "model.zip"
     if not p.is_file():
         raise FileNotFoundError(f"learned-policy checkpoint not found: {p}")
     return p
 
 
-def load_sb3_policy(path: str | pathlib.Path):
+def _one_line(exc: BaseException, limit: int = 240) -> str:
+    """``Type: message`` of an exception on one line, at most about ``limit`` characters."""
+    text = " ".join(str(exc).split())
+    if len(text) > limit:
+        text = text[:limit].rstrip() + " ..."
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+
+
+def _check_archive(path: pathlib.Path) -> None:
+    """Raise ``ValueError`` naming ``path`` unless it is an intact zip archive with the entries
+    of an SB3 checkpoint: ``data`` (a JSON object naming the policy class and the spaces) and
+    ``policy.pth``."""
+    what = f"learned-policy checkpoint {path}"
+    if not zipfile.is_zipfile(path):
+        raise ValueError(f"{what} is not a zip archive (truncated, corrupt or another kind of "
+                         "file); a checkpoint is the model.zip that scripts/train.py writes")
+    try:
+        with zipfile.ZipFile(path) as archive:
+            names = set(archive.namelist())
+            if "data" not in names:
+                shown = ", ".join(sorted(names)[:5]) or "nothing"
+                raise ValueError(f"{what} is not a stable-baselines3 checkpoint: the archive has "
+                                 f"no 'data' entry (it holds {shown})")
+            text = archive.read("data")
+            damaged = archive.testzip()  # reads every entry, checking its CRC
+            if damaged is not None:
+                raise zipfile.BadZipFile(f"entry {damaged!r} fails its CRC check")
+    except (zipfile.BadZipFile, OSError, EOFError, zlib.error) as exc:
+        raise ValueError(f"{what} is a damaged zip archive ({_one_line(exc)})") from exc
+    try:
+        data = json.loads(text.decode("utf-8"))
+    except ValueError as exc:  # UnicodeDecodeError, JSONDecodeError
+        raise ValueError(f"{what} is not a stable-baselines3 checkpoint: its 'data' entry is "
+                         f"not JSON ({_one_line(exc)})") from exc
+    if not isinstance(data, dict):
+        raise ValueError(f"{what} is not a stable-baselines3 checkpoint: its 'data' entry is "
+                         "not a JSON object")
+    missing = [k for k in ("policy_class", "observation_space", "action_space") if k not in data]
+    if missing:
+        raise ValueError(f"{what} is not a stable-baselines3 checkpoint: its 'data' entry "
+                         f"lacks {missing}")
+    if "policy.pth" not in names:
+        raise ValueError(f"{what} has no policy weights (no 'policy.pth' entry)")
+
+
+def load_sb3_policy(path: str | pathlib.Path) -> Any:
     """The SB3 policy network stored in a checkpoint zip (any off-policy algorithm), in eval mode
-    on the CPU. Only the policy is rebuilt: no replay buffer, no environment."""
+    on the CPU. Only the policy is rebuilt: no replay buffer, no environment.
+
+    Loading unpickles the policy class and spaces stored in the zip (as SB3 does): load only
+    checkpoints from a source you trust.
+
+    :raises FileNotFoundError: the file does not exist.
+    :raises ValueError: naming the file and the problem: not a zip archive, damaged, not an SB3
+        checkpoint, unreadable with these library versions, weights that do not fit, or a
+        checkpoint of another observation/action layout.
+    """
     from stable_baselines3.common.save_util import load_from_zip_file
 
     path = resolve_checkpoint(path)
-    if not zipfile.is_zipfile(path):
-        raise ValueError(f"learned-policy checkpoint {path} is not an SB3 zip archive "
-                         "(corrupt or wrong file)")
+    what = f"learned-policy checkpoint {path}"
+    _check_archive(path)
     try:
-        data, params, _ = load_from_zip_file(path, device="cpu")
-        policy_class = data["policy_class"]
-        policy = policy_class(data["observation_space"], data["action_space"],
-                              lambda _: 0.0, **dict(data.get("policy_kwargs") or {}))
-        policy.load_state_dict(params["policy"])
-    except Exception as exc:  # corrupt archive, missing entries, shape mismatch
-        raise ValueError(f"could not load learned-policy checkpoint {path}: "
-                         f"{type(exc).__name__}: {exc}") from exc
-    space = data["observation_space"]
-    got = space["observation"].shape[0] if isinstance(space, spaces.Dict) else None
-    if got != AUGMENTED_SIZE or data["action_space"].shape != (14,):
-        raise ValueError(f"checkpoint {path} was trained for another observation/action layout "
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # entries SB3 cannot unpickle are checked below
+            loaded, params, _ = load_from_zip_file(path, device="cpu")
+    except Exception as exc:  # weights or pickles that do not load
+        raise ValueError(f"{what} cannot be read ({_one_line(exc)})") from exc
+    data: dict[str, Any] = loaded or {}
+    unread = [k for k in ("policy_class", "observation_space", "action_space") if k not in data]
+    if unread:
+        raise ValueError(f"{what} cannot be read with the installed libraries: its {unread} "
+                         "could not be unpickled (saved by another version?)")
+    space, action_space = data["observation_space"], data["action_space"]
+    vector = (space["observation"] if isinstance(space, spaces.Dict)
+              and "observation" in space.spaces else None)
+    got = vector.shape[0] if vector is not None and vector.shape else None
+    if got != AUGMENTED_SIZE or getattr(action_space, "shape", None) != (14,):
+        raise ValueError(f"{what} was trained for another observation/action layout "
                          f"(observation {got} entries, expected {AUGMENTED_SIZE}; action "
-                         f"{data['action_space'].shape}, expected (14,))")
+                         f"{getattr(action_space, 'shape', None)}, expected (14,))")
+    if "policy" not in params:
+        raise ValueError(f"{what} has no policy weights (no 'policy.pth' entry)")
+    try:
+        policy = data["policy_class"](space, action_space, lambda _: 0.0,
+                                      **dict(data.get("policy_kwargs") or {}))
+        policy.load_state_dict(params["policy"])
+    except Exception as exc:  # weights of another network, a class that does not build
+        raise ValueError(f"{what}: its weights do not fit the policy it describes "
+                         f"({_one_line(exc)})") from exc
     policy.set_training_mode(False)
     return policy

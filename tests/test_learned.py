@@ -1,7 +1,11 @@
 """The learned policy: checkpoint loading and its errors, its inputs and features, the committed
 checkpoints. (Training: tests/test_training_*.py.)"""
 
+import io
 import json
+import pathlib
+import subprocess
+import sys
 import zipfile
 
 import gymnasium as gym
@@ -21,6 +25,8 @@ from policies.learned import (
     RegraspFeatures,
 )
 from regrasp_env import observation as ob
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
 
 
 @pytest.fixture(scope="module")
@@ -100,19 +106,92 @@ def test_missing_checkpoint_is_a_clear_error(tmp_path, env):
         load_policy(str(missing), env)
 
 
-@pytest.mark.parametrize("kind", ["garbage", "foreign_zip", "truncated"])
-def test_corrupt_checkpoint_is_a_clear_error(tmp_path, kind):
+def _bad_checkpoint(tmp_path, kind):
+    """A file (or directory) that a new user might pass as a checkpoint by mistake."""
     bad = tmp_path / f"{kind}.zip"
+    good = DEFAULT_CHECKPOINT.read_bytes()
     if kind == "garbage":
         bad.write_bytes(b"this is not a model\x00\x01" * 50)
-    elif kind == "foreign_zip":
+    elif kind == "empty_zip":
+        zipfile.ZipFile(bad, "w").close()
+    elif kind == "random_files_zip":
         with zipfile.ZipFile(bad, "w") as z:
             z.writestr("readme.txt", "hello")
-    else:
-        data = DEFAULT_CHECKPOINT.read_bytes()
-        bad.write_bytes(data[: len(data) // 2])
-    with pytest.raises(ValueError, match=kind):
+            z.writestr("weights.bin", bytes(range(256)))
+    elif kind == "data_not_json":
+        with zipfile.ZipFile(bad, "w") as z:
+            z.writestr("data", b"\x80\x04 not json at all")
+            z.writestr("policy.pth", b"")
+    elif kind == "data_json_list":
+        with zipfile.ZipFile(bad, "w") as z:
+            z.writestr("data", "[1, 2, 3]")
+    elif kind == "no_weights":
+        with zipfile.ZipFile(DEFAULT_CHECKPOINT) as src, zipfile.ZipFile(bad, "w") as z:
+            z.writestr("data", src.read("data"))
+    elif kind == "truncated":
+        bad.write_bytes(good[: len(good) // 2])
+    elif kind == "damaged_member":  # intact directory, corrupted compressed weights
+        with zipfile.ZipFile(DEFAULT_CHECKPOINT) as src, \
+                zipfile.ZipFile(bad, "w", zipfile.ZIP_DEFLATED) as z:
+            for name in src.namelist():
+                z.writestr(name, src.read(name))
+        raw = bytearray(bad.read_bytes())
+        with zipfile.ZipFile(bad) as z:
+            info = z.getinfo("policy.pth")
+        mid = info.header_offset + 100 + info.compress_size // 2
+        raw[mid:mid + 64] = bytes(64)
+        bad.write_bytes(bytes(raw))
+    elif kind == "other_weights":  # a valid zip whose weights belong to another network
+        buf = io.BytesIO()
+        th.save({"w": th.zeros(3)}, buf)
+        with zipfile.ZipFile(DEFAULT_CHECKPOINT) as src, zipfile.ZipFile(bad, "w") as z:
+            for name in src.namelist():
+                z.writestr(name, buf.getvalue() if name == "policy.pth" else src.read(name))
+    elif kind == "dir_without_model":
+        bad = tmp_path / kind
+        bad.mkdir()
+        (bad / "notes.txt").write_text("no model here")
+    return bad
+
+
+BAD_CHECKPOINTS = {
+    "garbage": "not a zip archive",
+    "empty_zip": "no 'data' entry",
+    "random_files_zip": "no 'data' entry",
+    "data_not_json": "'data' entry is not JSON",
+    "data_json_list": "'data' entry is not a JSON object",
+    "no_weights": "no policy weights",
+    "truncated": "not a zip archive",
+    "damaged_member": "damaged zip archive",
+    "other_weights": "weights do not fit",
+    "dir_without_model": "holds no model.zip",
+}
+
+
+@pytest.mark.parametrize("kind", BAD_CHECKPOINTS)
+def test_bad_checkpoint_is_one_clear_line_naming_the_file(tmp_path, kind):
+    bad = _bad_checkpoint(tmp_path, kind)
+    with pytest.raises(ValueError) as info:
         LearnedPolicy(bad)
+    msg = str(info.value)
+    assert str(bad) in msg and BAD_CHECKPOINTS[kind] in msg
+    assert "\n" not in msg and "NoneType" not in msg
+
+
+def test_directory_of_run_directories_names_them():
+    with pytest.raises(ValueError, match="td3_her_noisy, td3_her_oracle"):
+        LearnedPolicy(DEFAULT_CHECKPOINT.parent.parent)
+
+
+def test_bad_checkpoint_on_the_command_line_is_one_line_exit_2(tmp_path):
+    """What a user of scripts/evaluate.py sees: one line naming the file, no traceback."""
+    bad = _bad_checkpoint(tmp_path, "empty_zip")
+    out = subprocess.run([sys.executable, "scripts/evaluate.py", "--policy", str(bad),
+                          "--episodes", "1", "--no-progress"], capture_output=True, text=True,
+                         cwd=ROOT, timeout=300)
+    assert out.returncode == 2
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and str(bad) in lines[0] and "no 'data' entry" in lines[0]
 
 
 def test_unknown_policy_name_lists_the_choices(env):
