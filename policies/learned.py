@@ -58,7 +58,9 @@ identically in training (:class:`LearnedObservation`, a gym wrapper) and in
 :mod:`policies.training`, or its run directory) and acts deterministically;
 ``policies.load_policy("learned", env)`` loads the committed one, :data:`DEFAULT_CHECKPOINT`.
 A file that is not such a checkpoint is a ``ValueError`` naming the file and what is wrong with
-it.
+it. The run record beside the checkpoint (``config.yaml`` or ``meta.json``) gives the needle
+radius it was trained with (:func:`trained_needle_radii`); in an environment with another radius
+the policy warns once.
 """
 
 from __future__ import annotations
@@ -69,6 +71,7 @@ import pathlib
 import warnings
 import zipfile
 import zlib
+from collections.abc import Mapping
 from typing import Any
 
 import gymnasium as gym
@@ -80,6 +83,7 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from policies.base import ArmsRelativeFilter, Policy, check_smoothing
 from regrasp_env import geometry as geo
 from regrasp_env import observation as ob
+from regrasp_env.config import ConfigError, read_yaml
 
 CHECKPOINT_DIR = pathlib.Path(__file__).resolve().parent / "checkpoints"
 DEFAULT_CHECKPOINT = CHECKPOINT_DIR / "td3_her_noisy" / "model.zip"
@@ -377,11 +381,15 @@ class LearnedPolicy(Policy):
 
     def __init__(self, path: str | pathlib.Path | None = DEFAULT_CHECKPOINT,
                  env: gym.Env | None = None, sb3_policy: Any = None) -> None:
+        self.trained_radii: tuple[float, ...] | None = None
+        self.radius_record: pathlib.Path | None = None
+        self._radius_warned = False
         if sb3_policy is not None:
             self.path, self.policy = None, sb3_policy
         else:
             self.path = resolve_checkpoint(path)
             self.policy = load_sb3_policy(self.path)
+            self.trained_radii, self.radius_record = trained_needle_radii(self.path)
         self.inputs = PolicyInputs.for_env(env)
         if env is not None:
             self.check_env(env)
@@ -390,7 +398,8 @@ class LearnedPolicy(Policy):
         self.inputs.reset()
 
     def check_env(self, env: gym.Env) -> None:
-        """Raise ``ValueError`` unless ``env``'s spaces are the ones this policy was trained on."""
+        """Raise ``ValueError`` unless ``env``'s spaces are the ones this policy was trained on;
+        warn (once per policy) if its needle radius is not one the policy was trained with."""
         space = env.observation_space
         where = self.path if self.path is not None else "the learned policy"
         if (not isinstance(space, spaces.Dict) or "observation" not in space.spaces
@@ -400,6 +409,17 @@ class LearnedPolicy(Policy):
         if env.action_space.shape != self.policy.action_space.shape:
             raise ValueError(f"{where}: action space {env.action_space} does not match the "
                              f"policy's {self.policy.action_space}")
+        radius = getattr(env.unwrapped, "needle_radius", None)
+        trained = self.trained_radii
+        if (trained and isinstance(radius, (int, float)) and not self._radius_warned
+                and not any(math.isclose(radius, r, rel_tol=1e-6) for r in trained)):
+            self._radius_warned = True
+            source = (f"as its record {self.radius_record} says" if self.radius_record
+                      else "the default: no record beside it says otherwise")
+            warnings.warn(f"learned policy {self.path} was trained with needle radius "
+                          f"{_mm(trained)} mm ({source}), but the environment's needle radius "
+                          f"is {_mm((radius,))} mm: it may fail there", UserWarning,
+                          stacklevel=2)
 
     def act(self, observation: dict[str, np.ndarray]) -> np.ndarray:
         return self.act_augmented(self.inputs(observation))
@@ -421,6 +441,10 @@ class LearnedPolicy(Policy):
         if not np.all(np.isfinite(a)):
             raise RuntimeError("learned policy produced a non-finite action")
         return np.clip(a, -1.0, 1.0)
+
+
+def _mm(radii: tuple[float, ...]) -> str:
+    return " or ".join(f"{r * 1e3:g}" for r in radii)
 
 
 def resolve_checkpoint(path: str | pathlib.Path | None) -> pathlib.Path:
@@ -536,3 +560,66 @@ def load_sb3_policy(path: str | pathlib.Path) -> Any:
                          f"({_one_line(exc)})") from exc
     policy.set_training_mode(False)
     return policy
+
+
+# ---------------------------------------------------------------------- training record
+def trained_needle_radii(checkpoint: str | pathlib.Path
+                         ) -> tuple[tuple[float, ...], pathlib.Path | None]:
+    """The needle radii (m) a checkpoint was trained with, from the run record beside it.
+
+    The record is ``config.yaml`` (the resolved training config keyed by env id), else
+    ``meta.json`` (its ``config``). The radius is the key ``needle_radius_mm``, or, in records of
+    older configs, ``env_kwargs.needle_radius`` (m); each of ``variants`` may set its own in its
+    ``env_kwargs``. Without a record, or a record that says nothing, it is the environment's
+    default (:data:`regrasp_env.geometry.DEFAULT_NEEDLE_RADIUS`, 5.4 mm). An unreadable record is
+    a warning naming it, and the default.
+
+    :return: the distinct radii (sorted), and the record they were read from (or ``None``).
+    """
+    run = pathlib.Path(checkpoint).parent
+    for name in ("config.yaml", "meta.json"):
+        record = run / name
+        if not record.is_file():
+            continue
+        try:
+            return _radii(_record_config(record)), record
+        except (ConfigError, ValueError, TypeError, OSError) as exc:
+            warnings.warn(f"cannot read the needle radius from the training record {record} "
+                          f"({_one_line(exc)}); assuming {geo.DEFAULT_NEEDLE_RADIUS * 1e3:g} mm",
+                          UserWarning, stacklevel=2)
+            return (geo.DEFAULT_NEEDLE_RADIUS,), None
+    return (geo.DEFAULT_NEEDLE_RADIUS,), None
+
+
+def _record_config(record: pathlib.Path) -> Mapping[str, Any]:
+    """The training config in a run record (``config.yaml`` keyed by env id, or ``meta.json``)."""
+    if record.suffix == ".json":
+        raw = json.loads(record.read_text(encoding="utf-8"))
+        cfg = raw.get("config") if isinstance(raw, dict) else None
+    else:
+        raw = read_yaml(record)
+        cfg = {}
+        if isinstance(raw, Mapping):
+            for section in raw.values():  # the default section, then the env's (one in a record)
+                if isinstance(section, Mapping):
+                    cfg = {**cfg, **section}
+    if not isinstance(cfg, Mapping):
+        raise ValueError("it holds no training config")
+    return cfg
+
+
+def _radii(cfg: Mapping[str, Any]) -> tuple[float, ...]:
+    """The distinct needle radii (m) of a training config (see :func:`trained_needle_radii`)."""
+    def metres(kwargs: Any, fallback: float) -> float:
+        value = kwargs.get("needle_radius") if isinstance(kwargs, Mapping) else None
+        return fallback if value is None else float(value)
+
+    base = (float(cfg["needle_radius_mm"]) / 1000.0 if cfg.get("needle_radius_mm") is not None
+            else metres(cfg.get("env_kwargs"), geo.DEFAULT_NEEDLE_RADIUS))
+    variants = cfg.get("variants") or []
+    radii = {metres(v.get("env_kwargs") if isinstance(v, Mapping) else None, base)
+             for v in variants} or {base}
+    for r in radii:
+        if not (math.isfinite(r) and r > 0):
+            raise ValueError(f"needle radius {r!r} is not a positive number")
+    return tuple(sorted(radii))

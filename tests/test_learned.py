@@ -1,11 +1,14 @@
-"""The learned policy: checkpoint loading and its errors, its inputs and features, the committed
-checkpoints. (Training: tests/test_training_*.py.)"""
+"""The learned policy: checkpoint loading and its errors, the needle-radius warning, acting through
+SB3's public API, its inputs and features, the committed checkpoints. (Training:
+tests/test_training_*.py.)"""
 
 import io
 import json
 import pathlib
+import shutil
 import subprocess
 import sys
+import warnings
 import zipfile
 
 import gymnasium as gym
@@ -23,6 +26,7 @@ from policies.learned import (
     LearnedPolicy,
     PolicyInputs,
     RegraspFeatures,
+    trained_needle_radii,
 )
 from regrasp_env import observation as ob
 
@@ -383,3 +387,64 @@ def test_actions_are_the_actor_network_output_through_the_public_api(env):
         predicted, _ = policy.policy.predict(aug, deterministic=True)
         np.testing.assert_allclose(predicted, a, rtol=0, atol=2.0 ** -23)
         obs, *_ = env.step(a)
+
+
+# ------------------------------------------------------------------------- needle radius
+def _run_dir(tmp_path, record=None, name="config.yaml"):
+    run = tmp_path / "run"
+    run.mkdir()
+    shutil.copy(DEFAULT_CHECKPOINT, run / "model.zip")
+    if record is not None:
+        (run / name).write_text(record)
+    return run
+
+
+def _radius_warnings(run, radius):
+    e = gym.make("NeedleRegrasp-v0", tracker="oracle", needle_radius=radius)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        policy = LearnedPolicy(run, e)
+        policy.check_env(e)                     # a second check does not warn again
+    e.close()
+    return [str(w.message) for w in caught if "needle radius" in str(w.message)]
+
+
+def test_committed_checkpoints_were_trained_at_the_default_radius():
+    for ckpt in (DEFAULT_CHECKPOINT, ORACLE_CHECKPOINT):
+        radii, record = trained_needle_radii(ckpt)
+        assert radii == (5.4e-3,) and record == ckpt.parent / "config.yaml"
+
+
+def test_radius_mismatch_warns_once_naming_both_radii(tmp_path):
+    run = _run_dir(tmp_path)                    # no record: trained at the default 5.4 mm
+    assert _radius_warnings(run, 5.4e-3) == []
+    found = _radius_warnings(run, 7e-3)
+    assert len(found) == 1 and "5.4 mm" in found[0] and "7 mm" in found[0]
+
+
+@pytest.mark.parametrize("record, name", [
+    ("NeedleRegrasp-v0:\n  needle_radius_mm: 7.0\n", "config.yaml"),
+    ("NeedleRegrasp-v0:\n  env_kwargs: {needle_radius: 0.007}\n", "config.yaml"),
+    ('{"config": {"needle_radius_mm": 7.0}}', "meta.json"),
+])
+def test_radius_is_read_from_the_run_record(tmp_path, record, name):
+    run = _run_dir(tmp_path, record, name)
+    assert trained_needle_radii(run / "model.zip") == ((7e-3,), run / name)
+    assert _radius_warnings(run, 7e-3) == []
+    found = _radius_warnings(run, 5.4e-3)
+    assert len(found) == 1 and "7 mm" in found[0] and "5.4 mm" in found[0]
+    assert str(run / name) in found[0]
+
+
+def test_variants_with_their_own_radii_are_all_trained_radii(tmp_path):
+    run = _run_dir(tmp_path, "NeedleRegrasp-v0:\n  needle_radius_mm: 7.0\n  variants:\n"
+                   "  - {tracker: oracle}\n  - {env_kwargs: {needle_radius: 0.0115}}\n")
+    assert trained_needle_radii(run / "model.zip")[0] == (7e-3, 11.5e-3)
+    assert _radius_warnings(run, 11.5e-3) == []
+    assert "7 or 11.5 mm" in _radius_warnings(run, 5.4e-3)[0]
+
+
+def test_unreadable_record_is_a_warning_and_the_default(tmp_path):
+    run = _run_dir(tmp_path, "NeedleRegrasp-v0: {needle_radius_mm: [7\n")
+    with pytest.warns(UserWarning, match="config.yaml"):
+        assert trained_needle_radii(run / "model.zip") == ((5.4e-3,), None)
