@@ -81,6 +81,7 @@ def test_committed_checkpoint_acts_finite_in_range(env):
     np.testing.assert_array_equal(acts, again)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("checkpoint", [DEFAULT_CHECKPOINT, ORACLE_CHECKPOINT])
 def test_committed_checkpoint_succeeds_on_a_few_episodes(env, checkpoint):
     policy = load_policy(str(checkpoint), env)
@@ -187,6 +188,7 @@ def test_directory_of_run_directories_names_them():
         LearnedPolicy(DEFAULT_CHECKPOINT.parent.parent)
 
 
+@pytest.mark.slow
 def test_bad_checkpoint_on_the_command_line_is_one_line_exit_2(tmp_path):
     """What a user of scripts/evaluate.py sees: one line naming the file, no traceback."""
     bad = _bad_checkpoint(tmp_path, "empty_zip")

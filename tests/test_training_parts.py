@@ -7,7 +7,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
-from stable_baselines3.common.logger import configure
+from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 import regrasp_env  # noqa: F401
@@ -184,7 +184,7 @@ def test_td3bc_update_schedule_and_bookkeeping(demos, tmp_path):
                       critic_warmup_steps=4, max_episode_steps=60)
     venv = DummyVecEnv([lambda: make_train_env(cfg)])
     model = build_model(cfg, venv)
-    model.set_logger(configure(None, []))
+    assert isinstance(model.logger, Logger) and model.logger.output_formats == []
     assert prefill(model.replay_buffer, data) == len(data) == model.replay_buffer.size()
     model.set_demonstrations(*data.bc_tensors())
 

@@ -78,6 +78,7 @@ def test_bad_input_is_one_line_exit_2_nothing_written(tmp_path, capsys, case):
     assert not out.exists()
 
 
+@pytest.mark.slow
 def test_bad_input_from_the_shell_has_no_traceback(tmp_path):
     argv, _ = _bad_inputs(tmp_path)["unknown_key"]
     res = subprocess.run([sys.executable, str(SCRIPT), *argv, "--out", str(tmp_path / "o")],

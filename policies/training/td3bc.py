@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 import torch as th
 from stable_baselines3 import TD3, HerReplayBuffer
+from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.noise import NormalActionNoise
 from stable_baselines3.common.type_aliases import DictReplayBufferSamples
 from stable_baselines3.common.utils import polyak_update
@@ -165,7 +166,9 @@ class TD3BC(TD3):
 def build_model(cfg: TrainConfig, venv: VecEnv) -> TD3BC:
     """The TD3+BC learner of ``cfg`` on ``venv`` (one environment): an SB3
     ``MultiInputPolicy`` with :class:`policies.learned.RegraspFeatures`, a ``HerReplayBuffer``,
-    Gaussian exploration noise, on the CPU, seeded with ``cfg.seed``.
+    Gaussian exploration noise, on the CPU, seeded with ``cfg.seed``. Its logger has no outputs
+    (``set_logger``; SB3's default for ``verbose=0`` is the same, but makes an empty directory in
+    the temporary directory at every ``learn``); set another logger to see the losses.
 
     :param cfg: the training config (its TD3 + HER keys).
     :param venv: the vectorised training environment.
@@ -174,7 +177,7 @@ def build_model(cfg: TrainConfig, venv: VecEnv) -> TD3BC:
     n_act = venv.action_space.shape[0]
     noise = (NormalActionNoise(np.zeros(n_act), cfg.action_noise_std * np.ones(n_act))
              if cfg.action_noise_std > 0 else None)
-    return TD3BC(
+    model = TD3BC(
         "MultiInputPolicy", venv, learning_rate=cfg.learning_rate,
         buffer_size=cfg.buffer_size, learning_starts=0, batch_size=cfg.batch_size,
         tau=cfg.tau, gamma=cfg.gamma, train_freq=cfg.train_freq,
@@ -189,6 +192,8 @@ def build_model(cfg: TrainConfig, venv: VecEnv) -> TD3BC:
         seed=cfg.seed, device="cpu", verbose=0,
         bc_weight=cfg.bc_weight, rl_weight=cfg.rl_weight, q_filter=cfg.q_filter,
         critic_warmup=cfg.critic_warmup_steps, clip_return=cfg.clip_return)
+    model.set_logger(Logger(folder=None, output_formats=[]))
+    return model
 
 
 def save_model(model: TD3BC, path: str | pathlib.Path) -> None:
