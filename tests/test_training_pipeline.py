@@ -16,7 +16,7 @@ import pytest
 import regrasp_env  # noqa: F401
 from policies import load_policy
 from policies.learned import LearnedPolicy
-from policies.training import load_train_config, pipeline
+from policies.training import Teacher, load_train_config, pipeline, rollout
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 SCRIPT = ROOT / "scripts" / "train.py"
@@ -29,22 +29,16 @@ def train_main(argv):
 
 @pytest.fixture(scope="module")
 def env():
-    e = gym.make("NeedleRegrasp-v0", tracker="oracle")
+    e = gym.make("NeedleRegrasp-v0", tracker="oracle", max_episode_steps=10)
     yield e
     e.close()
 
 
-def _episode_actions(env, policy, seed, steps):
-    obs, _ = env.reset(seed=seed)
-    policy.reset()
-    actions = []
-    for _ in range(steps):
-        a = policy.act(obs)
-        actions.append(a)
-        obs, _, term, trunc, _ = env.step(a)
-        if term or trunc:
-            break
-    return np.array(actions)
+def _actions(env, checkpoint, seed=11):
+    """The actions of a checkpoint's policy in one (short) episode, recorded by rollout."""
+    data, _ = rollout(env, [seed], Teacher.for_env(env), LearnedPolicy(checkpoint, env), 0.0, 0.0,
+                      np.random.default_rng(0))
+    return data.episodes[0]["action"]
 
 
 # ------------------------------------------------------------------------------ bad input
@@ -139,14 +133,13 @@ def test_tiny_training_run_saves_reloads_and_acts(tmp_path, env, capsys):
     assert all(float(r["critic_loss"]) > 0 and r["actor_loss"] != "" for r in rows[2:])
     steps = [int(r["env_steps"]) for r in rows]
     assert steps[3] - steps[2] == 100 and steps[2] - steps[1] == 100
-    policy = load_policy(str(out / "model.zip"), env)
-    acts = _episode_actions(env, policy, seed=11, steps=10)
-    assert np.all(np.isfinite(acts)) and np.all(np.abs(acts) <= 1.0)
+    assert isinstance(load_policy(str(out / "model.zip"), env), LearnedPolicy)
+    acts = _actions(env, out / "model.zip")
+    assert len(acts) and np.all(np.isfinite(acts)) and np.all(np.abs(acts) <= 1.0)
     # the saved policy is the trained one: a copy acts identically
     shutil.copy(out / "last_model.zip", tmp_path / "copy.zip")
-    a1 = _episode_actions(env, LearnedPolicy(out / "last_model.zip", env), seed=11, steps=5)
-    a2 = _episode_actions(env, LearnedPolicy(tmp_path / "copy.zip", env), seed=11, steps=5)
-    np.testing.assert_array_equal(a1, a2)
+    np.testing.assert_array_equal(_actions(env, out / "last_model.zip"),
+                                  _actions(env, tmp_path / "copy.zip"))
     assert (out / "model.zip").stat().st_size < 1e6
 
 
