@@ -106,8 +106,10 @@ def test_written_record_round_trips(tmp_path):
     cfg = TrainConfig(tracker={"method": "cpfrp", "n_particles": 50}, seed=3,
                       variants=[{"env_kwargs": {"keypoint_noise_px": 2.0}}])
     path = tmp_path / "config.yaml"
-    path.write_text(yaml.safe_dump({ENV: cfg.to_dict()}, sort_keys=False))
-    assert load_train_config(path, ENV) == cfg
+    cfg.save_yaml(path)
+    assert yaml.safe_load(path.read_text())[ENV]["tracker"] == {"method": "cpfrp",
+                                                               "n_particles": 50}
+    assert load_train_config(path, ENV) == cfg == TrainConfig.from_yaml(path)
 
 
 # ------------------------------------------------------------------------------ errors

@@ -37,6 +37,8 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+import yaml
+
 from regrasp_env import geometry as geo
 from regrasp_env.config import (
     Config,
@@ -202,6 +204,19 @@ class TrainConfig(Config):
                  {**self.env_kwargs, **v.get("env_kwargs", {}),
                   "needle_radius": self.needle_radius}) for v in parts]
 
+    # ----------------------------------------------------------------------- files
+    @classmethod
+    def from_yaml(cls, path: str | os.PathLike, env_id: str = DEFAULT_ENV_ID) -> TrainConfig:
+        """Load a config file keyed by environment id (its ``default`` section, then its
+        ``env_id`` section; see the module docstring), or a run record ``config.yaml``."""
+        return cls.from_layers(file_layers(path, env_id))
+
+    def save_yaml(self, path: str | os.PathLike, env_id: str = DEFAULT_ENV_ID) -> None:
+        """Write every field under ``env_id`` (the file format :meth:`from_yaml` reads; the
+        ``config.yaml`` record of a run)."""
+        with open(path, "w", encoding="utf-8") as fh:
+            yaml.safe_dump({env_id: self.to_dict()}, fh, sort_keys=False)
+
     # ----------------------------------------------------------------------- layers
     @classmethod
     def check_layer(cls, part: Any, source: str) -> None:
@@ -312,12 +327,13 @@ def resolve_config(path: str | os.PathLike | None, env_id: str = DEFAULT_ENV_ID,
 
 
 def load_train_config(path: str | os.PathLike, env_id: str = DEFAULT_ENV_ID) -> TrainConfig:
-    """The configuration in a file (defaults, its ``default`` section, its ``env_id`` section).
+    """The configuration in a file (defaults, its ``default`` section, its ``env_id`` section);
+    the same as :meth:`TrainConfig.from_yaml`.
 
     Also reads the ``config.yaml`` records beside trained checkpoints (keyed by env id); a
     record without ``needle_radius_mm`` (written before the key existed) gets the default.
     """
-    return resolve_config(path, env_id)
+    return TrainConfig.from_yaml(path, env_id)
 
 
 __all__ = ["DEFAULT_ENV_ID", "DEFAULT_NEEDLE_RADIUS_MM", "ConfigError", "FrozenDict",

@@ -47,7 +47,6 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch as th
-import yaml
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.utils import set_random_seed
@@ -189,7 +188,7 @@ def setup(cfg: TrainConfig, env_id: str, out: pathlib.Path, command: str, progre
     expert = Teacher.for_env(raw_env)
     assert isinstance(expert, Teacher)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "config.yaml").write_text(yaml.safe_dump({env_id: cfg.to_dict()}, sort_keys=False))
+    cfg.save_yaml(out / "config.yaml", env_id)
     c = cfg
     meta: dict[str, Any] = {
         "env_id": env_id, "command": command, "seed": c.seed, "config": cfg.to_dict(),
