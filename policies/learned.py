@@ -55,16 +55,24 @@ identically in training (:class:`LearnedObservation`, a gym wrapper) and in
    (:data:`ESTIMATE_SMOOTHING` = 0.3 on the newest), with the goal entries that depend on them.
    Both are identities for exact inputs (no noise, the oracle).
 
-:class:`LearnedPolicy` loads a checkpoint (the SB3 ``.zip`` written by ``scripts/train.py``, or
-its run directory) and acts deterministically; ``policies.load_policy("learned", env)`` loads the
-committed one, :data:`DEFAULT_CHECKPOINT`.
+:class:`LearnedPolicy` loads a checkpoint (the SB3 ``.zip`` written by ``scripts/train.py``, i.e.
+:mod:`policies.training`, or its run directory) and acts deterministically;
+``policies.load_policy("learned", env)`` loads the committed one, :data:`DEFAULT_CHECKPOINT`.
+A file that is not such a checkpoint is a ``ValueError`` naming the file and what is wrong with
+it. The run record beside the checkpoint (``config.yaml`` or ``meta.json``) gives the needle
+radius it was trained with (:func:`trained_needle_radii`); in an environment with another radius
+the policy warns once.
 """
 
 from __future__ import annotations
 
+import json
 import math
 import pathlib
+import warnings
 import zipfile
+import zlib
+from collections.abc import Mapping
 from typing import Any
 
 import gymnasium as gym
@@ -78,6 +86,7 @@ from policies.planning import GraspPlanner, approach_angles
 from policies.scripted import MAX_SETTLE_STEPS, SETTLE_STD
 from regrasp_env import geometry as geo
 from regrasp_env import observation as ob
+from regrasp_env.config import ConfigError, read_yaml
 
 CHECKPOINT_DIR = pathlib.Path(__file__).resolve().parent / "checkpoints"
 DEFAULT_CHECKPOINT = CHECKPOINT_DIR / "td3_her_noisy" / "model.zip"
@@ -370,11 +379,15 @@ class LearnedPolicy(Policy):
 
     def __init__(self, path: str | pathlib.Path | None = DEFAULT_CHECKPOINT,
                  env: gym.Env | None = None, sb3_policy: Any = None) -> None:
+        self.trained_radii: tuple[float, ...] | None = None
+        self.radius_record: pathlib.Path | None = None
+        self._radius_warned = False
         if sb3_policy is not None:
             self.path, self.policy = None, sb3_policy
         else:
             self.path = resolve_checkpoint(path)
             self.policy = load_sb3_policy(self.path)
+            self.trained_radii, self.radius_record = trained_needle_radii(self.path)
         self.inputs = PolicyInputs.for_env(env)
         if env is not None:
             self.check_env(env)
@@ -383,7 +396,8 @@ class LearnedPolicy(Policy):
         self.inputs.reset()
 
     def check_env(self, env: gym.Env) -> None:
-        """Raise ``ValueError`` unless ``env``'s spaces are the ones this policy was trained on."""
+        """Raise ``ValueError`` unless ``env``'s spaces are the ones this policy was trained on;
+        warn (once per policy) if its needle radius is not one the policy was trained with."""
         space = env.observation_space
         where = self.path if self.path is not None else "the learned policy"
         if (not isinstance(space, spaces.Dict) or "observation" not in space.spaces
@@ -393,57 +407,217 @@ class LearnedPolicy(Policy):
         if env.action_space.shape != self.policy.action_space.shape:
             raise ValueError(f"{where}: action space {env.action_space} does not match the "
                              f"policy's {self.policy.action_space}")
+        radius = getattr(env.unwrapped, "needle_radius", None)
+        trained = self.trained_radii
+        if (trained and isinstance(radius, (int, float)) and not self._radius_warned
+                and not any(math.isclose(radius, r, rel_tol=1e-6) for r in trained)):
+            self._radius_warned = True
+            source = (f"as its record {self.radius_record} says" if self.radius_record
+                      else "the default: no record beside it says otherwise")
+            warnings.warn(f"learned policy {self.path} was trained with needle radius "
+                          f"{_mm(trained)} mm ({source}), but the environment's needle radius "
+                          f"is {_mm((radius,))} mm: it may fail there", UserWarning,
+                          stacklevel=2)
 
     def act(self, observation: dict[str, np.ndarray]) -> np.ndarray:
         return self.act_augmented(self.inputs(observation))
 
     def act_augmented(self, observation: dict[str, np.ndarray]) -> np.ndarray:
-        """The action for an observation already passed through :class:`PolicyInputs`."""
-        batch = {k: th.as_tensor(np.asarray(v, dtype=np.float32)[None])
-                 for k, v in observation.items()}
+        """The action for an observation already passed through :class:`PolicyInputs`.
+
+        The SB3 policy's deterministic forward pass (``policy(obs, deterministic=True)``, on
+        the tensors of its public ``obs_to_tensor``), clipped to [-1, 1]. Not
+        ``policy.predict``: it maps the tanh output ``a`` through ``unscale_action``,
+        ``-1 + 0.5 (a + 1) 2``, which for the [-1, 1] action box is the identity only up to
+        float32 rounding (about 6e-8) and would change the actions' last bits.
+        """
+        batch, _ = self.policy.obs_to_tensor(
+            {k: np.asarray(v, dtype=np.float32) for k, v in observation.items()})
         with th.no_grad():
-            a = self.policy._predict(batch, deterministic=True)
+            a = self.policy(batch, deterministic=True)
         a = a[0].cpu().numpy().astype(np.float32)
         if not np.all(np.isfinite(a)):
             raise RuntimeError("learned policy produced a non-finite action")
         return np.clip(a, -1.0, 1.0)
 
 
+def _mm(radii: tuple[float, ...]) -> str:
+    return " or ".join(f"{r * 1e3:g}" for r in radii)
+
+
 def resolve_checkpoint(path: str | pathlib.Path | None) -> pathlib.Path:
-    """The checkpoint file for ``path`` (a ``.zip``, or a directory holding ``model.zip``)."""
+    """The checkpoint file for ``path`` (a ``.zip``, or a directory holding ``model.zip``).
+
+    :raises FileNotFoundError: ``path`` does not exist.
+    :raises ValueError: ``path`` is a directory without ``model.zip``.
+    """
     if path is None:
         raise ValueError("no checkpoint path given")
     p = pathlib.Path(path)
     if p.is_dir():
+        if not (p / "model.zip").is_file():
+            runs = sorted(d.name for d in p.iterdir() if (d / "model.zip").is_file())
+            hint = (f"; its run directories: {', '.join(runs)}" if runs else
+                    "; a run directory of scripts/train.py holds one")
+            raise ValueError(f"learned-policy checkpoint directory {p} holds no model.zip{hint}")
         p = p / "model.zip"
     if not p.is_file():
         raise FileNotFoundError(f"learned-policy checkpoint not found: {p}")
     return p
 
 
-def load_sb3_policy(path: str | pathlib.Path):
+def _one_line(exc: BaseException, limit: int = 240) -> str:
+    """``Type: message`` of an exception on one line, at most about ``limit`` characters."""
+    text = " ".join(str(exc).split())
+    if len(text) > limit:
+        text = text[:limit].rstrip() + " ..."
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+
+
+def _check_archive(path: pathlib.Path) -> None:
+    """Raise ``ValueError`` naming ``path`` unless it is an intact zip archive with the entries
+    of an SB3 checkpoint: ``data`` (a JSON object naming the policy class and the spaces) and
+    ``policy.pth``."""
+    what = f"learned-policy checkpoint {path}"
+    if not zipfile.is_zipfile(path):
+        raise ValueError(f"{what} is not a zip archive (truncated, corrupt or another kind of "
+                         "file); a checkpoint is the model.zip that scripts/train.py writes")
+    try:
+        with zipfile.ZipFile(path) as archive:
+            names = set(archive.namelist())
+            if "data" not in names:
+                shown = ", ".join(sorted(names)[:5]) or "nothing"
+                raise ValueError(f"{what} is not a stable-baselines3 checkpoint: the archive has "
+                                 f"no 'data' entry (it holds {shown})")
+            text = archive.read("data")
+            damaged = archive.testzip()  # reads every entry, checking its CRC
+            if damaged is not None:
+                raise zipfile.BadZipFile(f"entry {damaged!r} fails its CRC check")
+    except (zipfile.BadZipFile, OSError, EOFError, zlib.error) as exc:
+        raise ValueError(f"{what} is a damaged zip archive ({_one_line(exc)})") from exc
+    try:
+        data = json.loads(text.decode("utf-8"))
+    except ValueError as exc:  # UnicodeDecodeError, JSONDecodeError
+        raise ValueError(f"{what} is not a stable-baselines3 checkpoint: its 'data' entry is "
+                         f"not JSON ({_one_line(exc)})") from exc
+    if not isinstance(data, dict):
+        raise ValueError(f"{what} is not a stable-baselines3 checkpoint: its 'data' entry is "
+                         "not a JSON object")
+    missing = [k for k in ("policy_class", "observation_space", "action_space") if k not in data]
+    if missing:
+        raise ValueError(f"{what} is not a stable-baselines3 checkpoint: its 'data' entry "
+                         f"lacks {missing}")
+    if "policy.pth" not in names:
+        raise ValueError(f"{what} has no policy weights (no 'policy.pth' entry)")
+
+
+def load_sb3_policy(path: str | pathlib.Path) -> Any:
     """The SB3 policy network stored in a checkpoint zip (any off-policy algorithm), in eval mode
-    on the CPU. Only the policy is rebuilt: no replay buffer, no environment."""
+    on the CPU. Only the policy is rebuilt: no replay buffer, no environment.
+
+    Loading unpickles the policy class and spaces stored in the zip (as SB3 does): load only
+    checkpoints from a source you trust.
+
+    :raises FileNotFoundError: the file does not exist.
+    :raises ValueError: naming the file and the problem: not a zip archive, damaged, not an SB3
+        checkpoint, unreadable with these library versions, weights that do not fit, or a
+        checkpoint of another observation/action layout.
+    """
     from stable_baselines3.common.save_util import load_from_zip_file
 
     path = resolve_checkpoint(path)
-    if not zipfile.is_zipfile(path):
-        raise ValueError(f"learned-policy checkpoint {path} is not an SB3 zip archive "
-                         "(corrupt or wrong file)")
+    what = f"learned-policy checkpoint {path}"
+    _check_archive(path)
     try:
-        data, params, _ = load_from_zip_file(path, device="cpu")
-        policy_class = data["policy_class"]
-        policy = policy_class(data["observation_space"], data["action_space"],
-                              lambda _: 0.0, **dict(data.get("policy_kwargs") or {}))
-        policy.load_state_dict(params["policy"])
-    except Exception as exc:  # corrupt archive, missing entries, shape mismatch
-        raise ValueError(f"could not load learned-policy checkpoint {path}: "
-                         f"{type(exc).__name__}: {exc}") from exc
-    space = data["observation_space"]
-    got = space["observation"].shape[0] if isinstance(space, spaces.Dict) else None
-    if got != AUGMENTED_SIZE or data["action_space"].shape != (14,):
-        raise ValueError(f"checkpoint {path} was trained for another observation/action layout "
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # entries SB3 cannot unpickle are checked below
+            loaded, params, _ = load_from_zip_file(path, device="cpu")
+    except Exception as exc:  # weights or pickles that do not load
+        raise ValueError(f"{what} cannot be read ({_one_line(exc)})") from exc
+    data: dict[str, Any] = loaded or {}
+    unread = [k for k in ("policy_class", "observation_space", "action_space") if k not in data]
+    if unread:
+        raise ValueError(f"{what} cannot be read with the installed libraries: its {unread} "
+                         "could not be unpickled (saved by another version?)")
+    space, action_space = data["observation_space"], data["action_space"]
+    vector = (space["observation"] if isinstance(space, spaces.Dict)
+              and "observation" in space.spaces else None)
+    got = vector.shape[0] if vector is not None and vector.shape else None
+    if got != AUGMENTED_SIZE or getattr(action_space, "shape", None) != (14,):
+        raise ValueError(f"{what} was trained for another observation/action layout "
                          f"(observation {got} entries, expected {AUGMENTED_SIZE}; action "
-                         f"{data['action_space'].shape}, expected (14,))")
+                         f"{getattr(action_space, 'shape', None)}, expected (14,))")
+    if "policy" not in params:
+        raise ValueError(f"{what} has no policy weights (no 'policy.pth' entry)")
+    try:
+        policy = data["policy_class"](space, action_space, lambda _: 0.0,
+                                      **dict(data.get("policy_kwargs") or {}))
+        policy.load_state_dict(params["policy"])
+    except Exception as exc:  # weights of another network, a class that does not build
+        raise ValueError(f"{what}: its weights do not fit the policy it describes "
+                         f"({_one_line(exc)})") from exc
     policy.set_training_mode(False)
     return policy
+
+
+# ---------------------------------------------------------------------- training record
+def trained_needle_radii(checkpoint: str | pathlib.Path
+                         ) -> tuple[tuple[float, ...], pathlib.Path | None]:
+    """The needle radii (m) a checkpoint was trained with, from the run record beside it.
+
+    The record is ``config.yaml`` (the resolved training config keyed by env id), else
+    ``meta.json`` (its ``config``). The radius is the key ``needle_radius_mm``, or, in records of
+    older configs, ``env_kwargs.needle_radius`` (m); each of ``variants`` may set its own in its
+    ``env_kwargs``. Without a record, or a record that says nothing, it is the environment's
+    default (:data:`regrasp_env.geometry.DEFAULT_NEEDLE_RADIUS`, 5.4 mm). An unreadable record is
+    a warning naming it, and the default.
+
+    :return: the distinct radii (sorted), and the record they were read from (or ``None``).
+    """
+    run = pathlib.Path(checkpoint).parent
+    for name in ("config.yaml", "meta.json"):
+        record = run / name
+        if not record.is_file():
+            continue
+        try:
+            return _radii(_record_config(record)), record
+        except (ConfigError, ValueError, TypeError, OSError) as exc:
+            warnings.warn(f"cannot read the needle radius from the training record {record} "
+                          f"({_one_line(exc)}); assuming {geo.DEFAULT_NEEDLE_RADIUS * 1e3:g} mm",
+                          UserWarning, stacklevel=2)
+            return (geo.DEFAULT_NEEDLE_RADIUS,), None
+    return (geo.DEFAULT_NEEDLE_RADIUS,), None
+
+
+def _record_config(record: pathlib.Path) -> Mapping[str, Any]:
+    """The training config in a run record (``config.yaml`` keyed by env id, or ``meta.json``)."""
+    if record.suffix == ".json":
+        raw = json.loads(record.read_text(encoding="utf-8"))
+        cfg = raw.get("config") if isinstance(raw, dict) else None
+    else:
+        raw = read_yaml(record)
+        cfg = {}
+        if isinstance(raw, Mapping):
+            for section in raw.values():  # the default section, then the env's (one in a record)
+                if isinstance(section, Mapping):
+                    cfg = {**cfg, **section}
+    if not isinstance(cfg, Mapping):
+        raise ValueError("it holds no training config")
+    return cfg
+
+
+def _radii(cfg: Mapping[str, Any]) -> tuple[float, ...]:
+    """The distinct needle radii (m) of a training config (see :func:`trained_needle_radii`)."""
+    def metres(kwargs: Any, fallback: float) -> float:
+        value = kwargs.get("needle_radius") if isinstance(kwargs, Mapping) else None
+        return fallback if value is None else float(value)
+
+    base = (float(cfg["needle_radius_mm"]) / 1000.0 if cfg.get("needle_radius_mm") is not None
+            else metres(cfg.get("env_kwargs"), geo.DEFAULT_NEEDLE_RADIUS))
+    variants = cfg.get("variants") or []
+    radii = {metres(v.get("env_kwargs") if isinstance(v, Mapping) else None, base)
+             for v in variants} or {base}
+    for r in radii:
+        if not (math.isfinite(r) and r > 0):
+            raise ValueError(f"needle radius {r!r} is not a positive number")
+    return tuple(sorted(radii))
