@@ -1,10 +1,14 @@
-"""The learned policy: checkpoint loading and its errors, its inputs and features, the committed
-checkpoint, and a tiny end-to-end training run of scripts/train.py."""
+"""The learned policy: checkpoint loading and its errors, the needle-radius warning, acting through
+SB3's public API, its inputs and features, the committed checkpoints. (Training:
+tests/test_training_*.py.)"""
 
+import io
 import json
 import pathlib
 import shutil
+import subprocess
 import sys
+import warnings
 import zipfile
 
 import gymnasium as gym
@@ -22,12 +26,11 @@ from policies.learned import (
     LearnedPolicy,
     PolicyInputs,
     RegraspFeatures,
+    trained_needle_radii,
 )
 from regrasp_env import observation as ob
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT / "scripts"))
-import train  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -78,6 +81,7 @@ def test_committed_checkpoint_acts_finite_in_range(env):
     np.testing.assert_array_equal(acts, again)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("checkpoint", [DEFAULT_CHECKPOINT, ORACLE_CHECKPOINT])
 def test_committed_checkpoint_succeeds_on_a_few_episodes(env, checkpoint):
     policy = load_policy(str(checkpoint), env)
@@ -107,19 +111,93 @@ def test_missing_checkpoint_is_a_clear_error(tmp_path, env):
         load_policy(str(missing), env)
 
 
-@pytest.mark.parametrize("kind", ["garbage", "foreign_zip", "truncated"])
-def test_corrupt_checkpoint_is_a_clear_error(tmp_path, kind):
+def _bad_checkpoint(tmp_path, kind):
+    """A file (or directory) that a new user might pass as a checkpoint by mistake."""
     bad = tmp_path / f"{kind}.zip"
+    good = DEFAULT_CHECKPOINT.read_bytes()
     if kind == "garbage":
         bad.write_bytes(b"this is not a model\x00\x01" * 50)
-    elif kind == "foreign_zip":
+    elif kind == "empty_zip":
+        zipfile.ZipFile(bad, "w").close()
+    elif kind == "random_files_zip":
         with zipfile.ZipFile(bad, "w") as z:
             z.writestr("readme.txt", "hello")
-    else:
-        data = DEFAULT_CHECKPOINT.read_bytes()
-        bad.write_bytes(data[: len(data) // 2])
-    with pytest.raises(ValueError, match=kind):
+            z.writestr("weights.bin", bytes(range(256)))
+    elif kind == "data_not_json":
+        with zipfile.ZipFile(bad, "w") as z:
+            z.writestr("data", b"\x80\x04 not json at all")
+            z.writestr("policy.pth", b"")
+    elif kind == "data_json_list":
+        with zipfile.ZipFile(bad, "w") as z:
+            z.writestr("data", "[1, 2, 3]")
+    elif kind == "no_weights":
+        with zipfile.ZipFile(DEFAULT_CHECKPOINT) as src, zipfile.ZipFile(bad, "w") as z:
+            z.writestr("data", src.read("data"))
+    elif kind == "truncated":
+        bad.write_bytes(good[: len(good) // 2])
+    elif kind == "damaged_member":  # intact directory, corrupted compressed weights
+        with zipfile.ZipFile(DEFAULT_CHECKPOINT) as src, \
+                zipfile.ZipFile(bad, "w", zipfile.ZIP_DEFLATED) as z:
+            for name in src.namelist():
+                z.writestr(name, src.read(name))
+        raw = bytearray(bad.read_bytes())
+        with zipfile.ZipFile(bad) as z:
+            info = z.getinfo("policy.pth")
+        mid = info.header_offset + 100 + info.compress_size // 2
+        raw[mid:mid + 64] = bytes(64)
+        bad.write_bytes(bytes(raw))
+    elif kind == "other_weights":  # a valid zip whose weights belong to another network
+        buf = io.BytesIO()
+        th.save({"w": th.zeros(3)}, buf)
+        with zipfile.ZipFile(DEFAULT_CHECKPOINT) as src, zipfile.ZipFile(bad, "w") as z:
+            for name in src.namelist():
+                z.writestr(name, buf.getvalue() if name == "policy.pth" else src.read(name))
+    elif kind == "dir_without_model":
+        bad = tmp_path / kind
+        bad.mkdir()
+        (bad / "notes.txt").write_text("no model here")
+    return bad
+
+
+BAD_CHECKPOINTS = {
+    "garbage": "not a zip archive",
+    "empty_zip": "no 'data' entry",
+    "random_files_zip": "no 'data' entry",
+    "data_not_json": "'data' entry is not JSON",
+    "data_json_list": "'data' entry is not a JSON object",
+    "no_weights": "no policy weights",
+    "truncated": "not a zip archive",
+    "damaged_member": "damaged zip archive",
+    "other_weights": "weights do not fit",
+    "dir_without_model": "holds no model.zip",
+}
+
+
+@pytest.mark.parametrize("kind", BAD_CHECKPOINTS)
+def test_bad_checkpoint_is_one_clear_line_naming_the_file(tmp_path, kind):
+    bad = _bad_checkpoint(tmp_path, kind)
+    with pytest.raises(ValueError) as info:
         LearnedPolicy(bad)
+    msg = str(info.value)
+    assert str(bad) in msg and BAD_CHECKPOINTS[kind] in msg
+    assert "\n" not in msg and "NoneType" not in msg
+
+
+def test_directory_of_run_directories_names_them():
+    with pytest.raises(ValueError, match="td3_her_noisy, td3_her_oracle"):
+        LearnedPolicy(DEFAULT_CHECKPOINT.parent.parent)
+
+
+@pytest.mark.slow
+def test_bad_checkpoint_on_the_command_line_is_one_line_exit_2(tmp_path):
+    """What a user of scripts/evaluate.py sees: one line naming the file, no traceback."""
+    bad = _bad_checkpoint(tmp_path, "empty_zip")
+    out = subprocess.run([sys.executable, "scripts/evaluate.py", "--policy", str(bad),
+                          "--episodes", "1", "--no-progress"], capture_output=True, text=True,
+                         cwd=ROOT, timeout=300)
+    assert out.returncode == 2
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and str(bad) in lines[0] and "no 'data' entry" in lines[0]
 
 
 def test_unknown_policy_name_lists_the_choices(env):
@@ -293,136 +371,82 @@ def test_estimate_smoothing_is_an_exponential_moving_average():
             PolicyInputs(estimate_smoothing=bad)
 
 
-def test_teacher_is_a_function_of_the_policy_inputs_and_succeeds(env):
-    teacher = train.Teacher.for_env(env)
-    data, outcomes = train.rollout(env, range(300, 303), teacher, None, 0.0, 0.0,
-                                   np.random.default_rng(0))
-    assert outcomes.get("success", 0) == 3
-    # relabelling the recorded inputs with a fresh teacher gives the same actions
-    fresh = train.Teacher.for_env(env)
-    ep = data.episodes[0]
-    for t in range(len(ep["label"])):
-        obs_t = {k: ep["obs"][k][t] for k in train.Episodes.KEYS}
-        np.testing.assert_array_equal(fresh.act(obs_t), ep["label"][t])
+# --------------------------------------------------------------------- SB3's public API
+def test_actions_are_the_actor_network_output_through_the_public_api(env):
+    """act_augmented returns the deterministic actor's tanh output as is (the committed Table I
+    depends on these exact bits); SB3's predict() agrees up to float32 rounding at 1 (its
+    unscale_action for the [-1, 1] box)."""
+    policy = LearnedPolicy(DEFAULT_CHECKPOINT, env)
+    obs, _ = env.reset(seed=3)
+    policy.reset()
+    for _ in range(5):
+        aug = policy.inputs(obs)
+        a = policy.act_augmented(aug)
+        batch = {k: th.as_tensor(np.asarray(v, dtype=np.float32)[None]) for k, v in aug.items()}
+        with th.no_grad():
+            raw = policy.policy.actor(batch)[0].numpy()
+        np.testing.assert_array_equal(a, raw)
+        predicted, _ = policy.policy.predict(aug, deterministic=True)
+        np.testing.assert_allclose(predicted, a, rtol=0, atol=2.0 ** -23)
+        obs, *_ = env.step(a)
 
 
-# -------------------------------------------------------------------------------- config
-def test_config_defaults_overrides_and_errors(tmp_path):
-    cfg = train.load_config(train.DEFAULT_CONFIG, "NeedleRegrasp-v0")
-    assert cfg["tracker"] == "oracle" and cfg["net_arch"] == [256, 256]
-    cfg2 = train.apply_overrides(cfg, ["bc_epochs=3", "net_arch=[8, 8]",
-                                       "env_kwargs.keypoint_noise_px=3"])
-    assert cfg2["bc_epochs"] == 3 and cfg2["net_arch"] == [8, 8]
-    assert cfg2["env_kwargs"] == {"keypoint_noise_px": 3}
-    assert cfg["bc_epochs"] != 3, "overrides must not change the input"
-    with pytest.raises(ValueError, match="unknown training option 'nonsense'"):
-        train.apply_overrides(cfg, ["nonsense=1"])
-    with pytest.raises(ValueError, match="gamma"):
-        train.validate_config(train.apply_overrides(cfg, ["gamma=2"]))
-    with pytest.raises(ValueError, match="net_arch"):
-        train.validate_config(train.apply_overrides(cfg, ["net_arch=[]"]))
-    bad = tmp_path / "bad.yaml"
-    bad.write_text("default: {learning_rate: [1, 2}")
-    with pytest.raises(ValueError, match="bad.yaml"):
-        train.load_config(bad, "NeedleRegrasp-v0")
-    assert train.main(["--set", "batch_size=0", "--out", str(tmp_path / "x")]) == 2
+# ------------------------------------------------------------------------- needle radius
+def _run_dir(tmp_path, record=None, name="config.yaml"):
+    run = tmp_path / "run"
+    run.mkdir()
+    shutil.copy(DEFAULT_CHECKPOINT, run / "model.zip")
+    if record is not None:
+        (run / name).write_text(record)
+    return run
 
 
-def test_variants_config_is_validated():
-    cfg = train.load_config(ROOT / "configs" / "train" / "td3_her_noisy.yaml", "NeedleRegrasp-v0")
-    train.validate_config(cfg)
-    assert len(cfg["variants"]) == 21
-    assert {v["tracker"] for v in cfg["variants"]} == {"oracle", "cpfrp", "pf"}
-    with pytest.raises(ValueError, match="variants"):
-        train.validate_config(train.apply_overrides(cfg, ["variants=3"]))
-    with pytest.raises(ValueError, match=r"variants\[0\]"):
-        train.validate_config(train.apply_overrides(cfg, ["variants=[{noise: 1}]"]))
+def _radius_warnings(run, radius):
+    e = gym.make("NeedleRegrasp-v0", tracker="oracle", needle_radius=radius)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        policy = LearnedPolicy(run, e)
+        policy.check_env(e)                     # a second check does not warn again
+    e.close()
+    return [str(w.message) for w in caught if "needle radius" in str(w.message)]
 
 
-def test_env_variants_pick_the_variant_from_the_seed():
-    """Each seeded episode runs in the variant its seed selects, exactly as that variant made
-    on its own would run it; every variant gets episodes; unseeded resets stay reproducible."""
-    kwargs = [{}, {"ee_pos_noise_m": 2e-3, "ee_rot_noise_rad": 0.17}]
-    cfg = {**train.DEFAULTS, "tracker": "oracle", "max_episode_steps": 20,
-           "variants": [{"env_kwargs": k} for k in kwargs]}
-    mix = train.make_raw_env(cfg, "NeedleRegrasp-v0")
-    alone = [gym.make("NeedleRegrasp-v0", tracker="oracle", max_episode_steps=20, **k)
-             for k in kwargs]
-    picks = [mix.variant_of(s) for s in range(200)]
-    assert 60 < sum(picks) < 140, "both variants are drawn"
-    for seed in (0, 1, 2, 3, 4, 5):
-        obs, info = mix.reset(seed=seed)
-        ref, _ = alone[info["variant"]].reset(seed=seed)
-        assert info["variant"] == mix.variant_of(seed)
-        np.testing.assert_array_equal(obs["observation"], ref["observation"])
-        a = np.zeros(14, dtype=np.float32)
-        a[6] = -1.0
-        np.testing.assert_array_equal(mix.step(a)[0]["observation"],
-                                      alone[info["variant"]].step(a)[0]["observation"])
-    mix2 = train.make_raw_env(cfg, "NeedleRegrasp-v0")
-    for m in (mix, mix2):
-        m.reset(seed=9)
-    for _ in range(3):
-        np.testing.assert_array_equal(mix.reset()[0]["observation"],
-                                      mix2.reset()[0]["observation"])
-    assert mix.needle_radius == alone[0].unwrapped.needle_radius
-    for e in (mix, mix2, *alone):
-        e.close()
+def test_committed_checkpoints_were_trained_at_the_default_radius():
+    for ckpt in (DEFAULT_CHECKPOINT, ORACLE_CHECKPOINT):
+        radii, record = trained_needle_radii(ckpt)
+        assert radii == (5.4e-3,) and record == ckpt.parent / "config.yaml"
 
 
-# --------------------------------------------------------------------- tiny training run
-TINY = ["demo_episodes=3", "bc_epochs=2", "dagger_rounds=1", "dagger_episodes=1",
-        "dagger_epochs=1", "net_arch=[16, 16]", "buffer_size=4000", "batch_size=32",
-        "eval_freq=100", "eval_episodes=1", "critic_pretrain_steps=20",
-        "critic_warmup_steps=20", "max_episode_steps=60"]
+def test_radius_mismatch_warns_once_naming_both_radii(tmp_path):
+    run = _run_dir(tmp_path)                    # no record: trained at the default 5.4 mm
+    assert _radius_warnings(run, 5.4e-3) == []
+    found = _radius_warnings(run, 7e-3)
+    assert len(found) == 1 and "5.4 mm" in found[0] and "7 mm" in found[0]
 
 
-def test_tiny_training_run_saves_reloads_and_acts(tmp_path, env, capsys):
-    out = tmp_path / "run"
-    argv = ["--total-timesteps", "200", "--seed", "3", "--out", str(out), "--no-progress"]
-    for item in TINY:
-        argv += ["--set", item]
-    assert train.main(argv) == 0
-    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert summary["rl_timesteps"] == 200 and not summary["interrupted"]
-    for name in ("model.zip", "last_model.zip", "config.yaml", "meta.json", "log.csv",
-                 "curve.png"):
-        assert (out / name).is_file(), name
-    meta = json.loads((out / "meta.json").read_text())
-    assert meta["seed"] == 3 and "--total-timesteps 200" in meta["command"]
-    assert meta["config"]["net_arch"] == [16, 16]
-    assert meta["stages"]["rl_setup"]["prefilled_transitions"] > 0
-    rows = (out / "log.csv").read_text().splitlines()
-    stages = [r.split(",")[0] for r in rows[1:]]
-    assert stages[:2] == ["bc", "dagger"] and stages.count("rl") == 2
-    policy = load_policy(str(out / "model.zip"), env)
-    acts = _episode_actions(env, policy, seed=11, steps=10)
-    assert np.all(np.isfinite(acts)) and np.all(np.abs(acts) <= 1.0)
-    # the saved policy is the trained one: a copy acts identically, another run differs
-    shutil.copy(out / "last_model.zip", tmp_path / "copy.zip")
-    a1 = _episode_actions(env, LearnedPolicy(out / "last_model.zip", env), seed=11, steps=5)
-    a2 = _episode_actions(env, LearnedPolicy(tmp_path / "copy.zip", env), seed=11, steps=5)
-    np.testing.assert_array_equal(a1, a2)
-    assert (out / "model.zip").stat().st_size < 1e6
+@pytest.mark.parametrize("record, name", [
+    ("NeedleRegrasp-v0:\n  needle_radius_mm: 7.0\n", "config.yaml"),
+    ("NeedleRegrasp-v0:\n  env_kwargs: {needle_radius: 0.007}\n", "config.yaml"),
+    ('{"config": {"needle_radius_mm": 7.0}}', "meta.json"),
+])
+def test_radius_is_read_from_the_run_record(tmp_path, record, name):
+    run = _run_dir(tmp_path, record, name)
+    assert trained_needle_radii(run / "model.zip") == ((7e-3,), run / name)
+    assert _radius_warnings(run, 7e-3) == []
+    found = _radius_warnings(run, 5.4e-3)
+    assert len(found) == 1 and "7 mm" in found[0] and "5.4 mm" in found[0]
+    assert str(run / name) in found[0]
 
 
-def test_interrupt_saves_what_exists(tmp_path, monkeypatch, capsys):
-    calls = {"n": 0}
-    real = train.behaviour_clone
+def test_variants_with_their_own_radii_are_all_trained_radii(tmp_path):
+    run = _run_dir(tmp_path, "NeedleRegrasp-v0:\n  needle_radius_mm: 7.0\n  variants:\n"
+                   "  - {tracker: oracle}\n  - {env_kwargs: {needle_radius: 0.0115}}\n")
+    assert trained_needle_radii(run / "model.zip")[0] == (7e-3, 11.5e-3)
+    assert _radius_warnings(run, 11.5e-3) == []
+    assert "7 or 11.5 mm" in _radius_warnings(run, 5.4e-3)[0]
 
-    def interrupt_in_dagger(*args, **kwargs):
-        calls["n"] += 1
-        if calls["n"] == 2:
-            raise KeyboardInterrupt
-        return real(*args, **kwargs)
 
-    monkeypatch.setattr(train, "behaviour_clone", interrupt_in_dagger)
-    out = tmp_path / "run"
-    argv = ["--total-timesteps", "100", "--out", str(out), "--no-progress"]
-    for item in TINY:
-        argv += ["--set", item]
-    assert train.main(argv) == 130
-    meta = json.loads((out / "meta.json").read_text())
-    assert meta["interrupted"] and meta["interrupted_in"] == "dagger"
-    assert (out / "model.zip").is_file() and (out / "log.csv").is_file()
-    LearnedPolicy(out / "model.zip")
+def test_unreadable_record_is_a_warning_and_the_default(tmp_path):
+    run = _run_dir(tmp_path, "NeedleRegrasp-v0: {needle_radius_mm: [7\n")
+    with pytest.warns(UserWarning, match="config.yaml"):
+        assert trained_needle_radii(run / "model.zip") == ((5.4e-3,), None)
