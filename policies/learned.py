@@ -42,7 +42,8 @@ identically in training (:class:`LearnedObservation`, a gym wrapper) and in
    plan                          5  ``planned``, cos/sin theta, cos/sin phi
    ee1 in ee2                 3, 9  PSM1's detected pose in PSM2's frame
    joints                     6, 6  q1, q2 (insertion in dm)
-   jaws                          6  jaw1, jaw2, their previous values, their changes (x5)
+   jaws                          8  jaw1, jaw2, their previous values, their changes (x5), the
+                                    jaw set points
    estimate                      8  est_state (4), est_valid, est_ess, pos_std (cm), rot_std
    goal error                    3  achieved minus desired goal point (PSM1's frame)
    flags                         2  achieved and desired handover flags
@@ -156,12 +157,13 @@ class PolicyInputs:
     def __call__(self, observation: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         raw = np.asarray(observation["observation"], dtype=np.float32)
         if raw.shape != (ob.OBS_SIZE,):
-            raise ValueError(f"observation vector must have {ob.OBS_SIZE} entries, "
+            raise ValueError(f"observation vector must have {ob.OBS_SIZE} entries (the "
+                             f"environment's default layout, goal_in_observation=False), "
                              f"got shape {raw.shape}")
         out = dict(observation)
         if self.estimate_smoothing < 1.0 or self.smoothing == "kinematic":
             raw, out["achieved_goal"], out["desired_goal"] = self._smoothed(observation, raw)
-        o = ob.decode(raw.astype(float))
+        o = ob.decode_dict({**out, "observation": raw})
         jaws = np.array([o["jaw1"][0], o["jaw2"][0]], dtype=np.float32)
         prev = jaws if self._prev is None else self._prev
         self._prev = jaws
@@ -182,21 +184,19 @@ class PolicyInputs:
         * the arms' relative pose by the kinematic filter (``smoothing="kinematic"``,
           :class:`policies.base.ArmsRelativeFilter`);
 
-        and the entries that depend on them (goal point and tangent in PSM2's frame, the goal
-        point in PSM1's frame, PSM2's grasp point in PSM1's frame), recomputed as the
-        environment computes them (:func:`regrasp_env.observation.goal_entries`).
+        and the goals that depend on them (the desired goal point, at the same needle angle on
+        the smoothed needle; PSM2's grasp point in PSM1's frame), recomputed as the environment
+        computes them (:func:`regrasp_env.observation.goal_entries`).
         """
-        o = ob.decode(raw.astype(float))
+        o = ob.decode_dict({**observation, "observation": raw})
         L = ob.LAYOUT
         vec = raw.astype(float)
         achieved = np.array(observation["achieved_goal"], dtype=float)
         desired = np.array(observation["desired_goal"], dtype=float)
         H12 = ob.pose_from(o["ee2_in_ee1_pos"], o["ee2_in_ee1_rot"])
-        # the goal point and tangent in PSM1's frame, as the environment computed them
-        goal_e1 = H12[:3, :3] @ o["goal_in_ee2"] + H12[:3, 3]
-        tangent_e1 = H12[:3, :3] @ o["tangent_in_ee2"]
         if self.estimate_smoothing < 1.0 and o["est_valid"][0] > 0.5:
             H = ob.pose_from(o["est_pos"], o["est_rot"])
+            alpha = ob.goal_angle(desired, H)       # the goal's angle on the raw estimate
             a = self.estimate_smoothing
             if self._est_pos is None:
                 self._est_pos, self._est_rot = H[:3, 3].copy(), H[:3, :3].copy()
@@ -205,16 +205,11 @@ class PolicyInputs:
                 self._est_rot += a * (H[:3, :3] - self._est_rot)
             R = geo.project_to_so3(self._est_rot)
             vec[L["est_pos"]], vec[L["est_rot"]] = self._est_pos, ob.rot6(R)
-            c, s_ = o["goal_cos_sin"]
-            alpha = math.atan2(s_, c)
-            goal_e1 = R @ geo.needle_points(alpha, self.planning.needle_radius) + self._est_pos
-            tangent_e1 = R @ geo.needle_tangents(alpha)
-            desired[:3] = goal_e1
+            desired[:3] = R @ geo.needle_points(alpha, self.planning.needle_radius) + self._est_pos
         if self.smoothing == "kinematic":
             H12 = self._filter(o)
             vec[L["ee2_in_ee1_pos"]], vec[L["ee2_in_ee1_rot"]] = H12[:3, 3], ob.rot6(H12)
-        vec[L["goal_in_ee2"]], vec[L["tangent_in_ee2"]], achieved[:3] = ob.goal_entries(
-            goal_e1, tangent_e1, H12)
+        achieved[:3] = ob.goal_entries(desired[:3], np.zeros(3), H12)[2]
         lo, hi = ob.bounds()
         glo, ghi = ob.goal_bounds()
         return (np.clip(vec, lo, hi).astype(np.float32),
@@ -297,7 +292,7 @@ def _rotvec(R: th.Tensor) -> th.Tensor:
     return w * th.where(s > 1e-6, angle / s.clamp_min(1e-6), th.ones_like(s))
 
 
-FEATURES_DIM = 12 + 6 + 3 + 2 + 18 + 5 + 12 + 12 + 6 + 8 + 3 + 2
+FEATURES_DIM = 12 + 6 + 3 + 2 + 18 + 5 + 12 + 12 + 8 + 8 + 3 + 2
 
 
 class RegraspFeatures(BaseFeaturesExtractor):
@@ -358,7 +353,8 @@ class RegraspFeatures(BaseFeaturesExtractor):
             p2n * S, R2n.flatten(1), g2 * S, th.tanh(g2 * F), t2, cs,
             p2t * S, th.tanh(p2t * F), R2t.flatten(1), rv, plan,
             p21 * S, R21.flatten(1), q1, q2,
-            jaw1, jaw2, prev1, prev2, (jaw2 - prev2) * 5.0, (jaw1 - prev1) * 5.0, est,
+            jaw1, jaw2, prev1, prev2, (jaw2 - prev2) * 5.0, (jaw1 - prev1) * 5.0,
+            o[:, L["jaw1_set"]], o[:, L["jaw2_set"]], est,
             (ag[:, :3] - g1) * S, ag[:, 3:4], dg[:, 3:4],
         ], dim=-1)
 

@@ -89,7 +89,8 @@ def test_no_failure_returns_more_than_a_success():
     failure = [s[1] for s in _episode(env, action=act.make(jaw1=act.OPEN))]
     assert len(failure) == 150 and env.unwrapped.state.done_reason == "dropped"
     for gamma in (0.5, 0.9, 0.98, 0.999):
-        ret = lambda rs: sum(r * gamma**t for t, r in enumerate(rs))  # noqa: E731
+        def ret(rs, g=gamma):
+            return sum(r * g**t for t, r in enumerate(rs))
         assert ret(success) > ret(failure)
 
 

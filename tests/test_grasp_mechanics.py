@@ -116,12 +116,11 @@ def test_too_oblique_a_wire_slips_out_and_the_jaw_shuts():
 
 def test_wire_at_the_finger_tip_slips_out():
     judge = GraspJudge(JudgeConfig(), R, RHO)
-    tip = psms_len = kin.JAW_LENGTH
-    psms, st = _scene(d2=tip - 0.2e-3)           # 0.2 mm from the tips
+    psms, st = _scene(d2=kin.JAW_LENGTH - 0.2e-3)    # 0.2 mm from the tips
     _close(judge, psms, st)
     assert not st.holds[1] and st.slipped[1] and psms[1].jaw == 0.0
     # 1 mm further in, the same jaw holds it
-    psms, st = _scene(d2=psms_len - 1.2e-3)
+    psms, st = _scene(d2=kin.JAW_LENGTH - 1.2e-3)
     _close(judge, psms, st)
     assert st.holds[1] and psms[1].jaw > 0.0
 

@@ -77,7 +77,7 @@ class Teacher(ScriptedPlanner):
         vec = np.asarray(observation["observation"], dtype=float)
         if vec.shape != (AUGMENTED_SIZE,):
             raise ValueError("Teacher.act expects the PolicyInputs-augmented observation")
-        o = ob.decode(vec[:ob.OBS_SIZE])
+        o = ob.decode_dict({**observation, "observation": vec[:ob.OBS_SIZE]})
         extra = vec[ob.OBS_SIZE:]
         jaw2, prev2 = float(o["jaw2"][0]), float(extra[1])
         planned, ct, st, cp, sp = extra[2:7]
