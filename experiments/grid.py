@@ -1,0 +1,192 @@
+"""Evaluation grids: which episodes an evaluation runs (by default the paper's Table I).
+
+A :class:`Grid` is the product ``trackers x ee_noise x keypoint_noise_px x trials``. Each element
+is one *task* (one episode, a plain dict, see :meth:`Grid.tasks`); trial ``i`` uses the seed
+``seed + i`` in every cell, so every tracker and noise level meets the same initial scenes and
+noise streams and comparisons between them are paired.
+
+Units are those of the paper's table, converted to SI where the environment is built
+(:mod:`experiments.runner`): ``ee_noise`` pairs ``(sigma_ep [mm], sigma_eo [deg])``,
+``keypoint_noise_px`` ``sigma_n`` in pixels, ``needle_radius_mm`` in millimetres. The defaults are
+the paper's grid; its noise levels come from :mod:`regrasp_env.noise`, the one place they are
+written.
+
+A grid is a :class:`regrasp_env.config.Config`: validated on construction, unknown keys refused by
+name, loaded from strict YAML (``configs/experiments/<name>.yaml``; see :func:`load_grid`)::
+
+    grid = load_grid("quick")                    # or a path; Grid.from_yaml(path); Grid(trials=5)
+    grid = grid.replace(seed=100)                # a validated copy
+    for task in grid.tasks(): ...
+
+A task's identity within a grid is its :func:`task_key`
+``(tracker label, sigma_ep, sigma_eo, sigma_n, trial)``.
+"""
+
+from __future__ import annotations
+
+import pathlib
+from dataclasses import dataclass
+from typing import Any
+
+from regrasp_env import config as C
+from regrasp_env.geometry import DEFAULT_NEEDLE_RADIUS
+from regrasp_env.noise import PAPER_EE_NOISE_MM_DEG, PAPER_KEYPOINT_NOISE_PX
+
+REPO_ROOT = pathlib.Path(__file__).resolve().parent.parent
+"""The checkout holding this package (named grids and default output directories live here)."""
+GRID_DIR = REPO_ROOT / "configs" / "experiments"
+"""Where :func:`load_grid` looks up grids given by name."""
+
+DEFAULT_NEEDLE_RADIUS_MM = round(DEFAULT_NEEDLE_RADIUS * 1e3, 9)
+"""The environment's default needle radius (mm), 5.4 (the paper's simulation)."""
+
+Task = dict[str, Any]
+"""One episode of a grid: the keys of :data:`TASK_FIELDS` (and nothing else)."""
+TaskKey = tuple[str, float, float, float, int]
+"""``(tracker label, sigma_ep [mm], sigma_eo [deg], sigma_n [px], trial)``."""
+
+TASK_FIELDS: tuple[str, ...] = (
+    "tracker", "tracker_spec", "ee_pos_noise_mm", "ee_rot_noise_deg", "keypoint_noise_px",
+    "trial", "seed", "policy", "n_particles", "max_steps", "keypoints", "ee_filter",
+    "needle_radius_mm")
+"""The keys of a task; every episode record repeats them."""
+
+
+def _noise_pair(where: str, value: Any) -> tuple[float, ...]:
+    return C.sequence(C.nonneg, length=2)(where, value)
+
+
+# ------------------------------------------------- settings every experiment's config shares
+def ee_noise_field(default: tuple[tuple[float, float], ...]) -> Any:
+    """Config field: end-effector noise levels ``(sigma_ep [mm], sigma_eo [deg])``."""
+    return C.param(default, C.sequence(_noise_pair, min_length=1),
+                   "end-effector noise levels, pairs (sigma_ep [mm], sigma_eo [deg])")
+
+
+def keypoint_noise_field(default: tuple[float, ...]) -> Any:
+    """Config field: keypoint noise levels ``sigma_n`` (px)."""
+    return C.param(default, C.sequence(C.nonneg, min_length=1),
+                   "keypoint noise levels sigma_n (px)")
+
+
+def n_particles_field(default: int | None) -> Any:
+    """Config field: particles per tracker (``None``: each tracker config's own)."""
+    return C.param(default, C.optional(C.integer(min=1)),
+                   "particles per tracker (null: each config's own)")
+
+
+def seed_field() -> Any:
+    """Config field: the seed of trial (episode) 0; trial ``i`` uses ``seed + i``."""
+    return C.param(0, C.integer(min=0), "seed of trial 0; trial i uses seed + i")
+
+
+def keypoints_field(default: str = "projected") -> Any:
+    """Config field: keypoints from the analytic projection or the rendered images."""
+    return C.param(default, C.choice("projected", "rendered"),
+                   "keypoints from the analytic projection or the rendered images")
+
+
+def ee_filter_field() -> Any:
+    """Config field: end-effector detections raw each step (the paper's) or filtered."""
+    return C.param("none", C.choice("none", "kinematic"),
+                   "EE detections raw each step (the paper's) or kinematically filtered")
+
+
+def needle_radius_field() -> Any:
+    """Config field: needle radius (mm); the environment owns (and checks) its valid range."""
+    return C.param(DEFAULT_NEEDLE_RADIUS_MM, C.positive,
+                   "needle radius (mm); the environment checks its range")
+
+
+@dataclass(frozen=True, kw_only=True)
+class Grid(C.Config):
+    """An evaluation grid (see the module docstring). Trackers are names or config paths."""
+
+    name: str = C.param("paper", C.string,
+                        "name of the grid (table titles, default output dir)")
+    policy: str = C.param("learned", C.string,
+                          "policy: learned, scripted, or the path of a learned checkpoint")
+    trackers: tuple[str, ...] = C.param(("pf", "cpfrp"), C.sequence(C.string, min_length=1),
+                                        "tracker names or tracker config paths")
+    ee_noise: tuple[tuple[float, float], ...] = ee_noise_field(PAPER_EE_NOISE_MM_DEG)
+    keypoint_noise_px: tuple[float, ...] = keypoint_noise_field(PAPER_KEYPOINT_NOISE_PX)
+    trials: int = C.param(30, C.integer(min=1), "trials (episodes) per cell")
+    seed: int = seed_field()
+    n_particles: int | None = n_particles_field(2000)
+    max_steps: int = C.param(150, C.integer(min=1), "episode length (steps)")
+    keypoints: str = keypoints_field()
+    ee_filter: str = ee_filter_field()
+    needle_radius_mm: float = needle_radius_field()
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        labels = [tracker_label(t) for t in self.trackers]
+        if len(set(labels)) != len(labels):
+            raise C.ConfigError(f"Grid.trackers ('trackers') must have unique labels (a config "
+                              f"path is labelled by its file stem), got {labels}")
+
+    def tasks(self) -> list[Task]:
+        """Every episode of the grid, in a fixed order (tracker, EE noise, keypoint noise,
+        trial)."""
+        out = []
+        for tracker in self.trackers:
+            for ep, eo in self.ee_noise:
+                for kp in self.keypoint_noise_px:
+                    for trial in range(self.trials):
+                        out.append({"tracker": tracker_label(tracker), "tracker_spec": tracker,
+                                    "ee_pos_noise_mm": ep, "ee_rot_noise_deg": eo,
+                                    "keypoint_noise_px": kp, "trial": trial,
+                                    "seed": self.seed + trial, "policy": self.policy,
+                                    "n_particles": self.n_particles,
+                                    "max_steps": self.max_steps,
+                                    "keypoints": self.keypoints,
+                                    "ee_filter": self.ee_filter,
+                                    "needle_radius_mm": self.needle_radius_mm})
+        return out
+
+
+def tracker_label(spec: str) -> str:
+    """Short label of a tracker spec: a name in lower case, a config path by its file stem.
+
+    :param spec: a tracker name (``"cPFrp"``) or a config path (``"configs/trackers/a.yaml"``).
+    """
+    s = str(spec)
+    if s.endswith((".yaml", ".yml", ".toml", ".json")):
+        return pathlib.Path(s).stem
+    return s.lower()
+
+
+def task_key(task: dict[str, Any]) -> TaskKey:
+    """The identity of a task or episode record within its grid.
+
+    :param task: a task or a record (any mapping with the task's keys).
+    :raises KeyError, TypeError, ValueError: ``task`` lacks the keys or holds wrong types.
+    """
+    return (str(task["tracker"]), float(task["ee_pos_noise_mm"]),
+            float(task["ee_rot_noise_deg"]), float(task["keypoint_noise_px"]),
+            int(task["trial"]))
+
+
+def grid_path(name_or_path: str) -> pathlib.Path:
+    """The YAML file of a grid: a name (no suffix) in :data:`GRID_DIR`, else the path itself.
+
+    :raises ConfigError: no such file (the message lists the built-in grids).
+    """
+    path = pathlib.Path(name_or_path)
+    if not path.suffix:
+        path = GRID_DIR / f"{name_or_path}.yaml"
+    if not path.is_file():
+        avail = sorted(p.stem for p in GRID_DIR.glob("*.yaml"))
+        raise C.ConfigError(f"experiment config {name_or_path!r} not found (looked at {path}); "
+                          f"built-in grids: {avail}")
+    return path
+
+
+def load_grid(name_or_path: str) -> Grid:
+    """Load a grid by name (``"paper"``, ``"quick"``, ...) or YAML path.
+
+    The YAML is read strictly (:func:`regrasp_env.config.read_yaml`): malformed files, duplicate
+    keys, unknown keys and invalid values are :class:`~regrasp_env.config.ConfigError` naming the
+    file; keys left out take the defaults of :class:`Grid`.
+    """
+    return Grid.from_yaml(grid_path(name_or_path))

@@ -1,0 +1,94 @@
+"""experiments.grid: the grid config, its YAML files and its tasks."""
+
+import math
+import pathlib
+
+import pytest
+
+from experiments.grid import GRID_DIR, Grid, load_grid, task_key, tracker_label
+from regrasp_env.config import ConfigError
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+GRID_FILES = sorted((ROOT / "configs" / "experiments").glob("*.yaml"))
+
+
+def test_grid_dir_is_the_repos():
+    assert GRID_DIR == ROOT / "configs" / "experiments"
+    assert {p.stem for p in GRID_FILES} >= {"paper", "quick"}
+
+
+@pytest.mark.parametrize("path", GRID_FILES, ids=[p.stem for p in GRID_FILES])
+def test_every_committed_grid_loads(path):
+    grid = load_grid(str(path))
+    assert grid.tasks()
+    assert load_grid(path.stem) == grid  # by name too
+
+
+def test_paper_grid_is_the_default_and_the_papers_table():
+    paper = load_grid("paper")
+    assert paper == Grid()
+    # the paper's Table I (Sec. III): sigma_n 1..5 px; (0 mm, 0 deg), (1, 5), (2, 10)
+    assert paper.keypoint_noise_px == (1.0, 2.0, 3.0, 4.0, 5.0)
+    assert paper.ee_noise == ((0.0, 0.0), (1.0, 5.0), (2.0, 10.0))
+    assert paper.trackers == ("pf", "cpfrp") and paper.n_particles == 2000
+    assert paper.needle_radius_mm == 5.4
+    assert len(paper.tasks()) == 2 * 3 * 5 * 30
+
+
+def test_tasks_are_paired_and_keyed():
+    grid = Grid(trackers=("pf", "configs/trackers/cpfrp.yaml"), ee_noise=[[0, 0], [2, 10]],
+                keypoint_noise_px=[1], trials=3, seed=7)
+    tasks = grid.tasks()
+    assert len(tasks) == 2 * 2 * 1 * 3
+    assert {t["tracker"] for t in tasks} == {"pf", "cpfrp"}
+    assert sorted({t["seed"] for t in tasks}) == [7, 8, 9]
+    keys = [task_key(t) for t in tasks]
+    assert len(set(keys)) == len(keys)
+    assert keys[0] == ("pf", 0.0, 0.0, 1.0, 0)
+    assert all(t["needle_radius_mm"] == 5.4 for t in tasks)
+
+
+def test_tracker_labels():
+    assert tracker_label("cPFrp") == "cpfrp"
+    assert tracker_label("configs/trackers/my_Abl.yaml") == "my_Abl"
+
+
+@pytest.mark.parametrize("data, word", [
+    ({"trackers": ["pf"], "particles": 3}, "particles"),
+    ({"trials": 0}, "trials"),
+    ({"seed": -1}, "seed"),
+    ({"keypoint_noise_px": [-1]}, "keypoint_noise_px"),
+    ({"keypoint_noise_px": []}, "keypoint_noise_px"),
+    ({"ee_noise": [[1, 2, 3]]}, "ee_noise"),
+    ({"ee_noise": [[math.inf, 0]]}, "ee_noise"),
+    ({"trackers": []}, "trackers"),
+    ({"trackers": ["pf", "PF"]}, "unique"),
+    ({"n_particles": 0}, "n_particles"),
+    ({"keypoints": "drawn"}, "keypoints"),
+    ({"needle_radius_mm": 0}, "needle_radius_mm"),
+])
+def test_invalid_grids_are_refused_by_key(data, word):
+    with pytest.raises(ConfigError, match=word):
+        Grid.from_dict(data, source="g.yaml")
+
+
+def _write(tmp_path, text):
+    path = tmp_path / "g.yaml"
+    path.write_text(text)
+    return path
+
+
+def test_grid_yaml_is_strict(tmp_path):
+    with pytest.raises(ConfigError, match=r"g\.yaml:\d+:\d+: not valid YAML"):
+        load_grid(str(_write(tmp_path, "trials: 3\ntrackers: [pf\n")))
+    with pytest.raises(ConfigError, match=r"g\.yaml.*duplicate key 'trials'"):
+        load_grid(str(_write(tmp_path, "trials: 3\ntrials: 4\n")))
+    with pytest.raises(ConfigError, match=r"g\.yaml.*colour"):
+        load_grid(str(_write(tmp_path, "colour: red\n")))
+    # 1e-1 without a dot is a number (PyYAML alone reads it as a string)
+    assert load_grid(str(_write(tmp_path, "keypoint_noise_px: [1e-1]\n"))).keypoint_noise_px \
+        == (0.1,)
+    # an empty file is the default grid
+    assert load_grid(str(_write(tmp_path, ""))) == Grid()
+    with pytest.raises(ConfigError, match="not found.*built-in grids"):
+        load_grid("no_such_grid")
