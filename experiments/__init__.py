@@ -1,12 +1,17 @@
 """Experiments: the evaluation grid (the paper's Table I), the tracking experiment (its Fig. 4),
 the reconstruction figure (its Figs. 1 and 5) and the speed benchmarks, as importable library code.
 
-Everything the command lines in ``scripts/`` run is to live here, documented and tested (the move
-out of ``scripts/`` is under way):
+The command lines in ``scripts/`` are to be thin front ends over :mod:`experiments.cli`, with
+everything they run here, documented and tested (done for ``scripts/evaluate.py``):
 
 * :mod:`experiments.grid`: :class:`~experiments.grid.Grid`, the evaluation grid config (trackers x
   end-effector noise x keypoint noise x trials), loaded from ``configs/experiments/*.yaml``.
+* :mod:`experiments.runner`: one episode (:func:`~experiments.runner.run_task`), the per-process
+  environment/policy cache, and the serial, process-pool and Ray backends.
+* :mod:`experiments.store`: :class:`~experiments.store.EpisodeStore`, the resumable, append-only
+  ``episodes.jsonl`` of a grid run.
 * :mod:`experiments.stats`: Wilson score interval, McNemar's exact test.
+* :mod:`experiments.report`: per-cell summaries, the Table I markdown, CSV and plot.
 * :mod:`experiments.metrics`: tracking errors in display units (mm, deg), the one key scheme
   shared by the grid's records and the tracking experiment's tables.
 

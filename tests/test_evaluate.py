@@ -1,5 +1,5 @@
-"""scripts/evaluate.py grid mode: pairing, resumption after a kill, corrupt lines, grid changes,
-config validation, parallel and Ray backends."""
+"""The evaluation command line (experiments.cli.evaluate, behind scripts/evaluate.py) on small
+grids: pairing, resumption after a kill, bad input, parallel and Ray backends."""
 
 import json
 import os
@@ -10,18 +10,15 @@ import sys
 import time
 
 import pytest
+import yaml
+
+from experiments.cli.evaluate import main
+from experiments.runner import make_env_and_policy
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT / "scripts"))
-import evaluate as ev  # noqa: E402
 
 SMALL = ["--tracker", "oracle", "--policy", "scripted", "--keypoint-noise-px", "1",
          "--ee-pos-noise-mm", "0", "--no-progress"]
-
-
-def _run(*args, check=True, timeout=300):
-    return subprocess.run([sys.executable, "scripts/evaluate.py", *args], capture_output=True,
-                          text=True, cwd=ROOT, check=check, timeout=timeout)
 
 
 def _lines(out):
@@ -29,8 +26,6 @@ def _lines(out):
 
 
 def _grid_yaml(tmp_path, **kw):
-    import yaml
-
     data = {"name": "t", "policy": "scripted", "trackers": ["oracle", "none"],
             "ee_noise": [[0, 0]], "keypoint_noise_px": [1], "trials": 3, "seed": 5,
             "n_particles": None, "max_steps": 150}
@@ -40,10 +35,9 @@ def _grid_yaml(tmp_path, **kw):
     return path
 
 
-def test_trials_are_paired_across_trackers(tmp_path):
-    grid = _grid_yaml(tmp_path)
+def test_trials_are_paired_across_trackers(tmp_path, capsys):
     out = tmp_path / "out"
-    _run("--grid", str(grid), "--out", str(out), "--no-progress")
+    assert main(["--grid", str(_grid_yaml(tmp_path)), "--out", str(out), "--no-progress"]) == 0
     recs = _lines(out)
     assert len(recs) == 6
     by = {(r["tracker"], r["trial"]): r for r in recs}
@@ -51,13 +45,30 @@ def test_trials_are_paired_across_trackers(tmp_path):
         a, b = by[("oracle", trial)], by[("none", trial)]
         assert a["seed"] == b["seed"] == 5 + trial
         assert a["scene"] == b["scene"]  # the same initial scene
+        assert a["needle_radius_mm"] == 5.4
+        assert "error_at_grasp" not in b  # no tracker, no errors
     assert by[("oracle", 0)]["scene"] != by[("oracle", 1)]["scene"]
     table = (out / "table.md").read_text()
     assert "McNemar" in table and "oracle" in table
     assert (out / "success.png").stat().st_size > 1000
     assert (out / "results.csv").read_text().count("\n") == 3
+    assert "McNemar" in capsys.readouterr().out
 
 
+def test_records_carry_tracking_errors_in_display_units(tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(["--out", str(out), "--tracker", "pf", "--n-particles", "100", "--episodes",
+                 "1", "--max-steps", "10", "--policy", "scripted", "--no-progress"]) == 0
+    rec = _lines(out)[0]
+    assert set(rec["error_at_grasp"]) == {"pos_mm", "rot_deg", "rel_pos_mm", "rel_rot_deg",
+                                          "grasped"}
+    assert set(rec["mean_error"]) == {"pos_mm", "rel_pos_mm"}
+    # a 2-D needle estimate off by less than a needle, in mm (not m): 0.05 < error < 20
+    assert 0.05 < rec["mean_error"]["pos_mm"] < 20.0
+    assert 0.0 <= rec["error_at_grasp"]["rot_deg"] <= 180.0
+
+
+@pytest.mark.slow
 def test_resume_after_kill_loses_nothing_and_duplicates_nothing(tmp_path):
     out = tmp_path / "out"
     args = [sys.executable, "scripts/evaluate.py", "--out", str(out), "--episodes", "25",
@@ -73,7 +84,7 @@ def test_resume_after_kill_loses_nothing_and_duplicates_nothing(tmp_path):
     proc.wait()
     done_before = path.read_text().count("\n")
     assert 3 <= done_before < 25
-    res = _run("--out", str(out), "--episodes", "25", *SMALL)
+    res = subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=300, check=True)
     recs = _lines(out)
     keys = [(r["tracker"], r["trial"]) for r in recs]
     assert len(keys) == 25 and len(set(keys)) == 25
@@ -81,72 +92,170 @@ def test_resume_after_kill_loses_nothing_and_duplicates_nothing(tmp_path):
     assert "McNemar" not in res.stdout  # a single tracker: no paired test
 
 
-def test_truncated_last_line_is_reported_and_rerun(tmp_path):
+@pytest.mark.parametrize("newline", [False, True], ids=["cut", "cut_with_newline"])
+def test_interrupted_last_line_is_reported_and_rerun(tmp_path, capsys, newline):
     out = tmp_path / "out"
-    _run("--out", str(out), "--episodes", "3", *SMALL)
+    assert main(["--out", str(out), "--episodes", "3", *SMALL]) == 0
     path = out / "episodes.jsonl"
     text = path.read_text()
     last = text.splitlines()[-1]
-    path.write_text(text[: len(text) - len(last) // 2 - 1])  # cut the last line mid-record
-    res = _run("--out", str(out), "--episodes", "3", *SMALL)
-    assert "incomplete or corrupt" in res.stderr
+    path.write_text(text[: len(text) - len(last) // 2 - 1] + ("\n" if newline else ""))
+    capsys.readouterr()
+    assert main(["--out", str(out), "--episodes", "3", *SMALL]) == 0
+    assert "incomplete or corrupt" in capsys.readouterr().err
     assert (out / "episodes.jsonl.corrupt").exists()
-    recs = _lines(out)
-    assert sorted(r["trial"] for r in recs) == [0, 1, 2]
+    assert sorted(r["trial"] for r in _lines(out)) == [0, 1, 2]
 
 
-def test_corrupt_middle_line_is_refused(tmp_path):
+def test_blank_line_is_harmless(tmp_path, capsys):
     out = tmp_path / "out"
-    _run("--out", str(out), "--episodes", "3", *SMALL)
+    assert main(["--out", str(out), "--episodes", "2", *SMALL]) == 0
+    path = out / "episodes.jsonl"
+    path.write_text(path.read_text().replace("\n", "\n\n", 1))
+    assert main(["--out", str(out), "--episodes", "2", *SMALL]) == 0
+    assert "2 episodes in" in capsys.readouterr().out
+
+
+def test_corrupt_middle_line_is_refused(tmp_path, capsys, cli_fails):
+    out = tmp_path / "out"
+    main(["--out", str(out), "--episodes", "3", *SMALL])
     path = out / "episodes.jsonl"
     lines = path.read_text().splitlines()
     lines[1] = lines[1][:20]
     path.write_text("\n".join(lines) + "\n")
-    res = _run("--out", str(out), "--episodes", "3", *SMALL, check=False)
-    assert res.returncode != 0 and "line 2" in res.stderr
+    capsys.readouterr()
+    cli_fails(main, ["--out", str(out), "--episodes", "3", *SMALL], "line 2", str(path))
 
 
-def test_grid_change_is_refused(tmp_path):
+def test_episode_outside_the_grid_is_refused_not_counted(tmp_path, capsys, cli_fails):
     out = tmp_path / "out"
-    _run("--out", str(out), "--episodes", "2", *SMALL)
-    res = _run("--out", str(out), "--episodes", "3", *SMALL, check=False)
-    assert res.returncode != 0
-    assert "another grid" in res.stderr and "trials" in res.stderr
+    main(["--out", str(out), "--episodes", "2", *SMALL])
+    path = out / "episodes.jsonl"
+    rec = json.loads(path.read_text().splitlines()[0])
+    rec.update(trial=99, seed=99)
+    path.write_text(path.read_text() + json.dumps(rec) + "\n")
+    text = path.read_text()
+    capsys.readouterr()
+    cli_fails(main, ["--out", str(out), "--episodes", "2", *SMALL], "99", "not part of the grid")
+    assert path.read_text() == text
+
+
+def test_grid_change_is_refused(tmp_path, capsys, cli_fails):
+    out = tmp_path / "out"
+    main(["--out", str(out), "--episodes", "2", *SMALL])
+    capsys.readouterr()
+    cli_fails(main, ["--out", str(out), "--episodes", "3", *SMALL], "another grid", "trials")
     assert len(_lines(out)) == 2  # nothing lost
 
 
-def test_grid_config_validation(tmp_path):
-    with pytest.raises(ValueError, match="unknown key"):
-        ev.Grid.from_mapping({"trackers": ["pf"], "particles": 3})
-    with pytest.raises(ValueError, match="trials"):
-        ev.Grid.from_mapping({"trials": 0})
-    with pytest.raises(ValueError, match="keypoint_noise_px"):
-        ev.Grid.from_mapping({"keypoint_noise_px": [-1]})
-    bad = _grid_yaml(tmp_path, colour="red")
-    res = _run("--grid", str(bad), "--out", str(tmp_path / "o"), check=False)
-    assert res.returncode != 0 and "colour" in res.stderr
-    res = _run("--grid", "no_such_grid", "--out", str(tmp_path / "o2"), check=False)
-    assert res.returncode != 0 and "not found" in res.stderr
+def test_corrupt_grid_json_is_a_clear_error(tmp_path, cli_fails):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "grid.json").write_text("{not json")
+    cli_fails(main, ["--out", str(out), "--episodes", "2", *SMALL], str(out / "grid.json"))
+    assert sorted(p.name for p in out.iterdir()) == ["grid.json"]
 
 
-def test_builtin_grids_load():
-    paper = ev.load_grid("paper")
-    assert len(paper.tasks()) == 2 * 3 * 5 * 30
-    assert paper.n_particles == 2000 and paper.trackers == ("pf", "cpfrp")
-    quick = ev.load_grid("quick")
-    assert len(quick.tasks()) < 50
+@pytest.mark.parametrize("target", ["file", "under_file"])
+def test_unwritable_out_is_found_before_any_episode(tmp_path, cli_fails, target):
+    blocker = tmp_path / "blocker"
+    blocker.write_text("")
+    out = blocker if target == "file" else blocker / "out"
+    cli_fails(main, ["--out", str(out), "--episodes", "2", *SMALL], str(out), "not a directory")
 
 
-def test_mcnemar_exact_known_value():
-    # 6 discordant pairs all one way: p = 2 * 0.5**6
-    a = [True] * 6 + [False] * 4
-    b = [False] * 6 + [False] * 4
-    r = ev.mcnemar_exact(a, b)
-    assert r["only_first"] == 6 and r["only_second"] == 0
-    assert r["p_value"] == pytest.approx(2 * 0.5**6)
-    assert ev.mcnemar_exact(a, a)["p_value"] == 1.0
+def test_negative_seed_is_refused_before_anything_is_written(tmp_path, cli_fails):
+    out = tmp_path / "out"
+    cli_fails(main, ["--out", str(out), "--seed", "-1", *SMALL], "--seed", ">= 0")
+    assert not out.exists()
+    cli_fails(main, ["--grid", str(_grid_yaml(tmp_path, seed=-1)), "--out", str(out)],
+              "grid.yaml", "seed")
+    assert not out.exists()
+    # the corrected command then runs
+    assert main(["--out", str(out), "--seed", "0", "--episodes", "1", *SMALL]) == 0
 
 
+@pytest.mark.parametrize("text, words", [
+    ("trials: 3\ntrackers: [pf\n", ["not valid YAML"]),
+    ("trials: 3\ntrials: 4\n", ["duplicate key 'trials'"]),
+    ("colour: red\n", ["colour"]),
+    ("needle_radius_mm: 100\n", ["needle_radius_mm", "100 mm"]),
+])
+def test_bad_grid_file_is_one_line(tmp_path, cli_fails, text, words):
+    path = tmp_path / "g.yaml"
+    path.write_text(text)
+    out = tmp_path / "out"
+    argv = ["--grid", str(path), "--out", str(out), "--policy", "scripted", "--tracker", "oracle"]
+    cli_fails(main, argv, str(path), *words)
+    assert not out.exists()
+
+
+def test_grid_file_numbers_like_1e_minus_1_are_numbers(tmp_path, capsys):
+    path = _grid_yaml(tmp_path, trials=1, trackers=["oracle"])
+    path.write_text(path.read_text().replace("- 1\n", "- 1e-1\n", 1))
+    out = tmp_path / "out"
+    assert main(["--grid", str(path), "--out", str(out), "--no-progress"]) == 0
+    assert _lines(out)[0]["keypoint_noise_px"] == 0.1
+
+
+def test_unknown_grid_name(tmp_path, cli_fails):
+    cli_fails(main, ["--grid", "no_such_grid", "--out", str(tmp_path / "o")], "not found",
+              "paper")
+
+
+@pytest.mark.parametrize("text, words", [
+    ("method: cpfrp\nn_particles: [500\n", ["not valid YAML"]),
+    ("method: cpfrp\nn_particles: 500\nn_particles: 600\n", ["duplicate key"]),
+    ("method: cpfrp\nparticles: 500\n", ["particles"]),
+])
+def test_bad_tracker_config_is_one_line(tmp_path, cli_fails, text, words):
+    path = tmp_path / "my_cpfrp.yaml"
+    path.write_text(text)
+    out = tmp_path / "out"
+    argv = ["--tracker-config", str(path), "--out", str(out), "--policy", "scripted",
+            "--episodes", "1", "--no-progress"]
+    cli_fails(main, argv, *words)
+    assert not out.exists()
+
+
+def test_tracker_config_exponent_floats_are_numbers(tmp_path, capsys):
+    path = tmp_path / "my_cpfrp.yaml"
+    path.write_text("method: cpfrp\nn_particles: 50\nfeasible_pos_tol: 5e-4\n")
+    out = tmp_path / "out"
+    assert main(["--tracker-config", str(path), "--out", str(out), "--policy", "scripted",
+                 "--episodes", "1", "--keypoint-noise-px", "1", "--ee-pos-noise-mm", "0",
+                 "--max-steps", "5", "--no-progress"]) == 0
+    assert [r["tracker"] for r in _lines(out)] == ["my_cpfrp"]
+
+
+@pytest.mark.parametrize("flag", [["--episodes", "0"], ["--ee-pos-noise-mm", "-1"],
+                                  ["--n-particles", "0"], ["--max-steps", "0"],
+                                  ["--jobs", "0"], ["--needle-radius", "-2"],
+                                  ["--needle-radius", "nan"], ["--seed", "x"]])
+def test_bad_flags_are_named(cli_fails, flag):
+    cli_fails(main, [*flag, "--no-progress"], flag[0])
+
+
+@pytest.mark.parametrize("flag, words", [
+    (["--tracker", "nonsense"], ["nonsense"]), (["--policy", "nonsense"], ["nonsense"]),
+    (["--needle-radius", "100"], ["--needle-radius", "100 mm"]),
+    (["--needle-radius", "0.5"], ["--needle-radius", "0.5 mm"]),
+])
+def test_bad_values_are_one_line(cli_fails, flag, words):
+    cli_fails(main, [*flag, "--episodes", "1", "--no-progress"], *words)
+
+
+def test_needle_radius_reaches_the_environment(tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(["--out", str(out), "--episodes", "2", "--needle-radius", "7", *SMALL]) == 0
+    recs = _lines(out)
+    assert [r["needle_radius_mm"] for r in recs] == [7.0, 7.0]
+    env, _ = make_env_and_policy(recs[0])
+    assert env.unwrapped.needle_radius == pytest.approx(7e-3)
+    assert json.loads((out / "grid.json").read_text())["needle_radius_mm"] == 7.0
+
+
+@pytest.mark.slow
 def test_parallel_and_ray_match_serial(tmp_path):
     pytest.importorskip("ray")
     grid = _grid_yaml(tmp_path, trials=2)
@@ -154,13 +263,9 @@ def test_parallel_and_ray_match_serial(tmp_path):
     for name, extra in (("serial", []), ("jobs", ["--jobs", "2"]),
                         ("ray", ["--backend", "ray", "--jobs", "1"])):
         out = tmp_path / name
-        _run("--grid", str(grid), "--out", str(out), "--no-progress", *extra)
+        subprocess.run([sys.executable, "scripts/evaluate.py", "--grid", str(grid), "--out",
+                        str(out), "--no-progress", *extra], capture_output=True, text=True,
+                       cwd=ROOT, check=True, timeout=300)
         outs[name] = sorted((r["tracker"], r["trial"], r["success"], r["steps"],
                              r["scene"]["alpha_goal"]) for r in _lines(out))
     assert outs["serial"] == outs["jobs"] == outs["ray"]
-
-
-def test_every_experiment_config_loads():
-    for path in sorted((ROOT / "configs" / "experiments").glob("*.yaml")):
-        grid = ev.load_grid(str(path))
-        assert grid.tasks(), path

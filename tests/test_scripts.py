@@ -42,15 +42,6 @@ def test_evaluate_bad_input_is_a_clear_error(flag):
     assert "error" in out.stderr.lower()
 
 
-def test_wilson_interval_known_values():
-    sys.path.insert(0, str(ROOT / "scripts"))
-    from evaluate import wilson_interval
-
-    lo, hi = wilson_interval(8, 10)
-    assert lo == pytest.approx(0.4902, abs=1e-4) and hi == pytest.approx(0.9433, abs=1e-4)
-    assert wilson_interval(0, 5)[0] == 0.0
-
-
 def test_bench_json():
     out = _run("scripts/bench.py", "--json", "--steps", "50", "--resets", "5",
                "--tracker-frames", "2")

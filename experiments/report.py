@@ -1,0 +1,212 @@
+"""Reports of a grid run: per-cell summary, the Table I markdown, a CSV and a plot.
+
+:func:`summarize` turns the episode records (keyed by :func:`experiments.grid.task_key`) into
+
+``labels``
+    tracker labels in grid order;
+``cells``
+    ``{(label, sigma_ep, sigma_eo, sigma_n): cell}`` for every cell of the grid, each with ``n``
+    episodes, ``successes``, success ``rate`` (NaN without episodes), its ``wilson95`` interval,
+    the count of each failure reason (:data:`regrasp_env.task.FAILURE_REASONS`), the medians of the
+    relative tracking errors at the grasp (``rel_pos_mm``, ``rel_rot_deg``) and of ``ms_per_step``;
+``tests``
+    per end-effector noise level, McNemar's exact test of the first two trackers over the row's
+    paired episodes (only with two or more trackers).
+
+:func:`markdown_table` (``table.md``), :func:`write_csv` (``results.csv``) and :func:`plot`
+(``success.png``) render it; :func:`single_cell` is the one-cell result of the command line's
+``--json``. :data:`REPORT_FILES` names the files a grid run writes besides the store's.
+"""
+
+from __future__ import annotations
+
+import collections
+import csv
+import pathlib
+from typing import Any
+
+import numpy as np
+
+from experiments.grid import Grid, TaskKey, tracker_label
+from experiments.stats import mcnemar_exact, wilson_interval
+from regrasp_env.task import FAILURE_REASONS
+
+Records = dict[TaskKey, dict[str, Any]]
+Summary = dict[str, Any]
+
+REPORT_FILES: tuple[str, ...] = ("table.md", "results.csv", "success.png")
+"""The report files of a grid run in its output directory."""
+
+
+def _median(values: list[float]) -> float:
+    return float(np.median(values)) if values else float("nan")
+
+
+def summarize(grid: Grid, records: Records) -> Summary:
+    """Per-cell statistics and paired tests of a grid's records (see the module docstring).
+
+    :param grid: the grid the records belong to.
+    :param records: finished episodes keyed by :func:`experiments.grid.task_key`.
+    """
+    labels = [tracker_label(t) for t in grid.trackers]
+    cells = {}
+    for label in labels:
+        for ep, eo in grid.ee_noise:
+            for kp in grid.keypoint_noise_px:
+                recs = [records[k] for k in records
+                        if k[:4] == (label, float(ep), float(eo), float(kp))]
+                k_succ = sum(r["success"] for r in recs)
+                n = len(recs)
+                reasons = collections.Counter(r["failure_reason"] for r in recs
+                                              if not r["success"])
+                errs = [r["error_at_grasp"] for r in recs if "error_at_grasp" in r]
+                cells[(label, ep, eo, kp)] = {
+                    "n": n, "successes": k_succ, "rate": k_succ / n if n else float("nan"),
+                    "wilson95": wilson_interval(k_succ, n),
+                    "reasons": {r: reasons.get(r, 0) for r in FAILURE_REASONS},
+                    "rel_pos_mm": _median([e["rel_pos_mm"] for e in errs]),
+                    "rel_rot_deg": _median([e["rel_rot_deg"] for e in errs]),
+                    "ms_per_step": _median([r["ms_per_step"] for r in recs]),
+                }
+    tests = {}
+    if len(labels) >= 2:
+        a_lab, b_lab = labels[0], labels[1]
+        for ep, eo in grid.ee_noise:
+            pa, pb = [], []
+            for kp in grid.keypoint_noise_px:
+                for trial in range(grid.trials):
+                    ka = (a_lab, float(ep), float(eo), float(kp), trial)
+                    kb = (b_lab, float(ep), float(eo), float(kp), trial)
+                    if ka in records and kb in records:
+                        pa.append(records[ka]["success"])
+                        pb.append(records[kb]["success"])
+            tests[(ep, eo)] = {**mcnemar_exact(pa, pb), "pairs": len(pa)}
+    return {"labels": labels, "cells": cells, "tests": tests}
+
+
+def markdown_table(grid: Grid, summary: Summary) -> str:
+    """Table I: one table per end-effector noise level, a row per tracker, a column per keypoint
+    noise level, cells ``rate [Wilson 95 %]``, and the row's McNemar test.
+
+    :param grid: the grid.
+    :param summary: :func:`summarize` of its records.
+    """
+    labels = summary["labels"]
+    kps = grid.keypoint_noise_px
+    lines = [f"# Regrasp success rate: {grid.name} (policy {grid.policy}, {grid.trials} trials "
+             f"per cell, paired seeds {grid.seed}..{grid.seed + grid.trials - 1})", ""]
+    for ep, eo in grid.ee_noise:
+        lines.append(f"**sigma_ep = {ep:g} mm, sigma_eo = {eo:g} deg**")
+        lines.append("")
+        lines.append("| sigma_n (px) | " + " | ".join(f"{k:g}" for k in kps) + " |")
+        lines.append("|---|" + "---|" * len(kps))
+        for label in labels:
+            row = []
+            for kp in kps:
+                c = summary["cells"][(label, ep, eo, kp)]
+                if c["n"] == 0:
+                    row.append("-")
+                else:
+                    lo, hi = c["wilson95"]
+                    row.append(f"{c['rate']:.2f} [{lo:.2f}, {hi:.2f}]")
+            lines.append(f"| {label} | " + " | ".join(row) + " |")
+        t = summary["tests"].get((ep, eo))
+        if t is not None:
+            lines.append("")
+            lines.append(f"McNemar exact test, {labels[0]} vs {labels[1]} over the "
+                         f"{t['pairs']} paired episodes of this row: only {labels[0]} "
+                         f"succeeded {t['only_first']}, only {labels[1]} {t['only_second']}, "
+                         f"p = {t['p_value']:.3g}")
+        lines.append("")
+    lines.append("Cells: success rate [95 % Wilson interval].")
+    return "\n".join(lines) + "\n"
+
+
+def write_csv(path: pathlib.Path, summary: Summary) -> None:
+    """``results.csv``: one row per cell (counts, rate, interval, failure reasons, medians).
+
+    :param path: the file to write.
+    :param summary: :func:`summarize` of the records.
+    """
+    with open(path, "w", newline="", encoding="utf-8") as fh:
+        w = csv.writer(fh)
+        w.writerow(["tracker", "ee_pos_noise_mm", "ee_rot_noise_deg", "keypoint_noise_px",
+                    "episodes", "successes", "success_rate", "wilson_lo", "wilson_hi",
+                    *FAILURE_REASONS, "median_rel_pos_err_mm_at_grasp",
+                    "median_rel_rot_err_deg_at_grasp", "median_ms_per_step"])
+        for (label, ep, eo, kp), c in summary["cells"].items():
+            w.writerow([label, ep, eo, kp, c["n"], c["successes"], c["rate"], *c["wilson95"],
+                        *(c["reasons"][r] for r in FAILURE_REASONS), c["rel_pos_mm"],
+                        c["rel_rot_deg"], c["ms_per_step"]])
+
+
+def plot(path: pathlib.Path, grid: Grid, summary: Summary) -> None:
+    """``success.png``: success rate against keypoint noise with Wilson error bars, one panel per
+    end-effector noise level.
+
+    :param path: the image to write.
+    :param grid: the grid.
+    :param summary: :func:`summarize` of its records.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = len(grid.ee_noise)
+    fig, axes = plt.subplots(1, n, figsize=(4.2 * n, 3.4), sharey=True, squeeze=False)
+    for ax, (ep, eo) in zip(axes[0], grid.ee_noise, strict=True):
+        for label in summary["labels"]:
+            x, y, lo, hi = [], [], [], []
+            for kp in grid.keypoint_noise_px:
+                c = summary["cells"][(label, ep, eo, kp)]
+                if c["n"]:
+                    x.append(kp)
+                    y.append(c["rate"])
+                    lo.append(c["rate"] - c["wilson95"][0])
+                    hi.append(c["wilson95"][1] - c["rate"])
+            ax.errorbar(x, y, yerr=[lo, hi], marker="o", capsize=3, label=label)
+        ax.set_title(f"EE noise {ep:g} mm, {eo:g} deg")
+        ax.set_xlabel("keypoint noise sigma_n (px)")
+        ax.set_ylim(-0.03, 1.03)
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("success rate (95 % Wilson)")
+    axes[0][-1].legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def write_reports(out: pathlib.Path, grid: Grid, summary: Summary) -> str:
+    """Write :data:`REPORT_FILES` into ``out``; return the markdown table.
+
+    :param out: the output directory.
+    :param grid: the grid.
+    :param summary: :func:`summarize` of its records.
+    """
+    table = markdown_table(grid, summary)
+    (out / "table.md").write_text(table, encoding="utf-8")
+    write_csv(out / "results.csv", summary)
+    plot(out / "success.png", grid, summary)
+    return table
+
+
+def single_cell(grid: Grid, records: Records, seconds: float) -> dict[str, Any]:
+    """The result of a one-cell grid (one tracker, one noise level) as one flat mapping.
+
+    :param grid: a grid with one tracker, one EE-noise and one keypoint-noise level.
+    :param records: its finished episodes.
+    :param seconds: wall time of the run (s).
+    """
+    c = next(iter(summarize(grid, records)["cells"].values()))
+    recs = list(records.values())
+    return {
+        "policy": grid.policy, "tracker": grid.trackers[0], "episodes": c["n"],
+        "seed": grid.seed, "keypoint_noise_px": grid.keypoint_noise_px[0],
+        "ee_pos_noise_mm": grid.ee_noise[0][0], "ee_rot_noise_deg": grid.ee_noise[0][1],
+        "needle_radius_mm": grid.needle_radius_mm, "success_rate": c["rate"],
+        "successes": c["successes"],
+        "wilson95": list(c["wilson95"]), "failure_reasons": c["reasons"],
+        "failed_seeds": sorted(r["seed"] for r in recs if not r["success"]),
+        "mean_steps": float(np.mean([r["steps"] for r in recs])), "seconds": seconds,
+    }

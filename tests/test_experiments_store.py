@@ -1,0 +1,144 @@
+"""experiments.store: resumption, damaged and foreign files, grid changes, unusable directories.
+
+Records here are made by hand from the grid's tasks (no environment runs)."""
+
+import json
+
+import pytest
+
+from experiments.grid import Grid
+from experiments.store import EpisodeStore, StoreError, check_writable
+
+GRID = Grid(name="t", policy="scripted", trackers=("oracle",), ee_noise=((0.0, 0.0),),
+            keypoint_noise_px=(1.0,), trials=3, seed=5, n_particles=None)
+
+
+def _record(task):
+    return {**task, "success": task["trial"] != 1, "failure_reason": None, "steps": 10,
+            "seconds": 0.1, "ms_per_step": 10.0, "scene": {}}
+
+
+def _store(out, grid=GRID, n=3):
+    logs = []
+    store = EpisodeStore(out, grid, log=logs.append)
+    for task in grid.tasks()[:n]:
+        store.append(_record(task))
+    return store, logs
+
+
+def _reopen(out, grid=GRID):
+    logs = []
+    return EpisodeStore(out, grid, log=logs.append), logs
+
+
+def test_resume_reads_every_episode_back(tmp_path):
+    _store(tmp_path)
+    store, logs = _reopen(tmp_path)
+    assert sorted(k[-1] for k in store.records) == [0, 1, 2] and logs == []
+    store.append(_record(GRID.tasks()[0]))  # already stored: ignored
+    assert (tmp_path / "episodes.jsonl").read_text().count("\n") == 3
+
+
+def test_blank_lines_are_skipped(tmp_path):
+    _store(tmp_path)
+    path = tmp_path / "episodes.jsonl"
+    lines = path.read_text().splitlines()
+    path.write_text(lines[0] + "\n\n" + lines[1] + "\n  \n" + lines[2] + "\n\n")
+    store, logs = _reopen(tmp_path)
+    assert len(store.records) == 3 and logs == []
+
+
+@pytest.mark.parametrize("newline", [False, True], ids=["cut", "cut_with_newline"])
+def test_interrupted_last_line_is_set_aside(tmp_path, newline):
+    _store(tmp_path)
+    path = tmp_path / "episodes.jsonl"
+    text = path.read_text()
+    last = text.splitlines()[-1]
+    cut = text[: len(text) - len(last) // 2 - 1] + ("\n" if newline else "")
+    path.write_text(cut)
+    store, logs = _reopen(tmp_path)
+    assert sorted(k[-1] for k in store.records) == [0, 1]
+    assert len(logs) == 1 and "incomplete or corrupt" in logs[0]
+    assert (tmp_path / "episodes.jsonl.corrupt").read_text().startswith(last[: len(last) // 2])
+    assert path.read_text() == "\n".join(text.splitlines()[:2]) + "\n"
+    store.append(_record(GRID.tasks()[2]))
+    assert len(_reopen(tmp_path)[0].records) == 3
+
+
+def test_corrupt_middle_line_is_refused_and_kept(tmp_path):
+    _store(tmp_path)
+    path = tmp_path / "episodes.jsonl"
+    lines = path.read_text().splitlines()
+    lines[1] = lines[1][:20]
+    text = "\n".join(lines) + "\n"
+    path.write_text(text)
+    with pytest.raises(StoreError, match="line 2 .* corrupt"):
+        _reopen(tmp_path)
+    assert path.read_text() == text
+
+
+def test_an_episode_outside_the_grid_is_refused(tmp_path):
+    _store(tmp_path, n=2)
+    path = tmp_path / "episodes.jsonl"
+    stray = _record({**GRID.tasks()[0], "trial": 99, "seed": 104})
+    with open(path, "a") as fh:
+        fh.write(json.dumps(stray) + "\n")
+    text = path.read_text()
+    with pytest.raises(StoreError, match=r"line 3 .*\('oracle', 0.0, 0.0, 1.0, 99\).*not part"):
+        _reopen(tmp_path)
+    assert path.read_text() == text  # nothing lost, nothing counted
+
+
+def test_an_episode_that_disagrees_with_the_grid_is_refused(tmp_path):
+    _store(tmp_path, n=2)
+    with open(tmp_path / "episodes.jsonl", "a") as fh:
+        fh.write(json.dumps(_record({**GRID.tasks()[2], "seed": 0})) + "\n")
+    with pytest.raises(StoreError, match=r"line 3 .*disagrees.*\['seed'\]"):
+        _reopen(tmp_path)
+
+
+def test_duplicate_episode_is_refused(tmp_path):
+    _store(tmp_path)
+    path = tmp_path / "episodes.jsonl"
+    first = path.read_text().splitlines()[0]
+    path.write_text(path.read_text() + first + "\n")
+    with pytest.raises(StoreError, match="line 4 .* duplicates"):
+        _reopen(tmp_path)
+
+
+def test_another_grid_is_refused(tmp_path):
+    _store(tmp_path)
+    with pytest.raises(StoreError, match=r"another grid.*'trials': \(3, 4\)"):
+        _reopen(tmp_path, GRID.replace(trials=4))
+    assert len(_reopen(tmp_path)[0].records) == 3
+
+
+def test_unreadable_grid_json_is_a_clear_error(tmp_path):
+    (tmp_path / "grid.json").write_text('{"trials": 3,')
+    with pytest.raises(StoreError, match="grid.json is not a readable grid"):
+        _reopen(tmp_path)
+    (tmp_path / "grid.json").write_text('{"trials": 3, "colour": "red"}')
+    with pytest.raises(StoreError, match="grid.json.*colour"):
+        _reopen(tmp_path)
+
+
+def test_grid_json_of_an_older_version_resumes(tmp_path):
+    # written before needle_radius_mm existed: that run used the default radius
+    spec = GRID.to_dict()
+    del spec["needle_radius_mm"]
+    (tmp_path / "grid.json").write_text(json.dumps(spec))
+    _reopen(tmp_path)
+    with pytest.raises(StoreError, match="needle_radius_mm"):
+        _reopen(tmp_path, GRID.replace(needle_radius_mm=7.0))
+
+
+def test_check_writable(tmp_path):
+    check_writable(tmp_path / "a" / "b")
+    assert not (tmp_path / "a").exists() and list(tmp_path.iterdir()) == []
+    (tmp_path / "f").write_text("x")
+    with pytest.raises(StoreError, match="not a directory"):
+        check_writable(tmp_path / "f")
+    with pytest.raises(StoreError, match="not a directory"):
+        check_writable(tmp_path / "f" / "sub")
+    with pytest.raises(StoreError, match="cannot create"):
+        EpisodeStore(tmp_path / "f" / "sub", GRID)
