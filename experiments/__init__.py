@@ -2,7 +2,7 @@
 the reconstruction figure (its Figs. 1 and 5) and the speed benchmarks, as importable library code.
 
 The command lines in ``scripts/`` are to be thin front ends over :mod:`experiments.cli`, with
-everything they run here, documented and tested (done for ``scripts/evaluate.py``):
+everything they run here, documented and tested (done for ``evaluate.py`` and ``track.py``):
 
 * :mod:`experiments.grid`: :class:`~experiments.grid.Grid`, the evaluation grid config (trackers x
   end-effector noise x keypoint noise x trials), loaded from ``configs/experiments/*.yaml``.
@@ -14,6 +14,8 @@ everything they run here, documented and tested (done for ``scripts/evaluate.py`
 * :mod:`experiments.report`: per-cell summaries, the Table I markdown, CSV and plot.
 * :mod:`experiments.metrics`: tracking errors in display units (mm, deg), the one key scheme
   shared by the grid's records and the tracking experiment's tables.
+* :mod:`experiments.tracking`: the tracking experiment (recorded perception replayed to every
+  tracker, error summaries, slip re-acquisition).
 
 Units follow the paper's tables at this edge: noise in px, mm and deg, the needle radius in mm;
 everything handed to the environment is converted to SI (m, rad) in one place per module.

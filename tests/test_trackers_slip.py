@@ -1,14 +1,9 @@
 """A needle that slips in the gripper is re-acquired: the lost detector re-initialises cPFrp."""
 
-import pathlib
-import sys
-
 import numpy as np
 import pytest
 
-ROOT = pathlib.Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT / "scripts"))
-import track  # noqa: E402
+from experiments.tracking import record_sequence, run_tracker
 
 
 @pytest.mark.slow
@@ -16,16 +11,16 @@ def test_cpfrp_reinitialises_after_a_slip_and_not_without():
     slip = 20
     reinit_after_slip, reacquired, spurious = 0, 0, 0
     for seed in range(6):
-        frames, truth = track.record_sequence(seed, 60, 1.0, 0.0, 0.0, slip_step=slip)
-        rows = track.run_tracker("cpfrp", frames, truth, seed, None)
+        rec = record_sequence(seed, 60, 1.0, 0.0, 0.0, slip_step=slip)
+        rows = run_tracker("cpfrp", rec, seed, None)
         if any(r["recovered"] for r in rows[slip:slip + 8]):
             reinit_after_slip += 1
         end = rows[-10:]
-        if (np.median([r["rel_pos_err_mm"] for r in end]) < 1.0
-                and np.median([r["rel_rot_err_deg"] for r in end]) < 8.0):
+        if (np.median([r["rel_pos_mm"] for r in end]) < 1.0
+                and np.median([r["rel_rot_deg"] for r in end]) < 8.0):
             reacquired += 1
-        frames, truth = track.record_sequence(seed, 60, 1.0, 0.0, 0.0)
-        rows = track.run_tracker("cpfrp", frames, truth, seed, None)
+        rec = record_sequence(seed, 60, 1.0, 0.0, 0.0)
+        rows = run_tracker("cpfrp", rec, seed, None)
         spurious += sum(r["recovered"] for r in rows[1:])
     assert spurious == 0
     assert reinit_after_slip >= 2

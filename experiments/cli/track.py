@@ -1,0 +1,136 @@
+"""Tracking experiment: the paper's Fig. 4 in NeedleRegrasp-v0 (see :mod:`experiments.tracking`).
+
+    python scripts/track.py --quick                  # a small run, well under a minute
+    python scripts/track.py --out runs/track         # 20 trials x 100 steps x sigma_n 1..5
+    python scripts/track.py --ee-noise --out runs/track_ee   # and the three EE-noise levels
+    python scripts/track.py --slip 50 --out runs/slip        # needle slips at step 50
+
+Outputs in ``--out``: ``steps.csv`` (one row per tracker and step; errors in the columns
+``pos_mm``, ``rot_deg``, ``rel_pos_mm``, ``rel_rot_deg``), ``summary.md`` (per tracker and noise
+level, mean over trials of the per-trial mean error, +- std), ``errors.png``; with ``--slip``,
+``slip.md`` with the steps each tracker needs to re-acquire the needle.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import pathlib
+import sys
+
+from experiments import cli
+from experiments.grid import DEFAULT_NEEDLE_RADIUS_MM, REPO_ROOT
+from experiments.runner import check_needle_radius
+from experiments.store import check_writable
+from experiments.tracking import (
+    EE_LEVELS,
+    KEYPOINT_LEVELS,
+    OUTPUT_FILES,
+    TRACKER_ORDER,
+    TrackingConfig,
+    run_experiment,
+    write_reports,
+)
+
+QUICK_TRIALS, QUICK_STEPS, QUICK_PARTICLES = 2, 30, 500
+QUICK_KEYPOINT_LEVELS = KEYPOINT_LEVELS[::2]
+"""``--quick``: at most 2 trials of 30 steps, 500 particles, sigma_n 1, 3, 5 px by default."""
+
+
+def _levels(text: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be comma-separated numbers, got {text!r}") \
+            from None
+    if any(not math.isfinite(v) or v < 0 for v in values):
+        raise argparse.ArgumentTypeError(f"values must be finite and >= 0, got {text!r}")
+    return values
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    """Parse the command line (errors: one line, exit code 2); ``args.config`` is the
+    experiment's :class:`~experiments.tracking.TrackingConfig`."""
+    ap = cli.Parser(description="Tracking experiment (the paper's Fig. 4).")
+    ap.add_argument("--trackers", default=",".join(TRACKER_ORDER),
+                    help="comma-separated tracker names (default: all five)")
+    ap.add_argument("--trials", type=cli.positive_int, default=20)
+    ap.add_argument("--steps", type=int, default=100, help="steps per trial (>= 2)")
+    ap.add_argument("--keypoint-noise-px", type=_levels, default=None,
+                    help="comma-separated sigma_n values (px; default 1,2,3,4,5)")
+    ap.add_argument("--ee-noise", action="store_true",
+                    help="also the paper's EE-noise levels (1 mm, 5 deg) and (2 mm, 10 deg)")
+    ap.add_argument("--n-particles", type=cli.positive_int, default=None,
+                    help="default: each config's")
+    ap.add_argument("--seed", type=cli.nonneg_int, default=0)
+    ap.add_argument("--slip", type=int, default=None, metavar="STEP",
+                    help="the needle slips in PSM1's jaws to a new grasp at this step")
+    ap.add_argument("--keypoints", choices=("projected", "rendered"), default="projected")
+    ap.add_argument("--ee-filter", choices=("none", "kinematic"), default="none",
+                    help="EE detections raw (default) or filtered through the kinematics")
+    cli.add_needle_radius(ap)
+    ap.add_argument("--quick", action="store_true", help="a small run (seconds)")
+    ap.add_argument("--out", default=None, help="output directory (default runs/track)")
+    ap.add_argument("--no-progress", action="store_true")
+    args = ap.parse_args(argv)
+    kps = args.keypoint_noise_px
+    if args.quick:
+        args.trials, args.steps = min(args.trials, QUICK_TRIALS), min(args.steps, QUICK_STEPS)
+        kps = QUICK_KEYPOINT_LEVELS if kps is None else kps
+        args.n_particles = QUICK_PARTICLES if args.n_particles is None else args.n_particles
+    from trackers import TRACKERS
+
+    names = [t.strip().lower() for t in args.trackers.split(",") if t.strip()]
+    bad = [t for t in names if t not in TRACKERS]
+    if bad or not names:
+        ap.error(f"argument --trackers: unknown tracker(s) {bad}; choose from {list(TRACKERS)}")
+    if args.steps < 2:
+        ap.error(f"argument --steps: must be >= 2, got {args.steps}")
+    if args.slip is not None and not 1 <= args.slip < args.steps:
+        ap.error(f"argument --slip: must be a step between 1 and --steps - 1 = "
+                 f"{args.steps - 1}, got {args.slip}")
+    try:
+        args.config = TrackingConfig(
+            trackers=tuple(names), trials=args.trials, steps=args.steps,
+            keypoint_noise_px=KEYPOINT_LEVELS if kps is None else kps,
+            ee_noise=EE_LEVELS if args.ee_noise else EE_LEVELS[:1],
+            n_particles=args.n_particles, seed=args.seed, slip_step=args.slip,
+            keypoints=args.keypoints, ee_filter=args.ee_filter,
+            needle_radius_mm=(DEFAULT_NEEDLE_RADIUS_MM if args.needle_radius is None
+                              else args.needle_radius))
+    except ValueError as exc:
+        ap.error(str(exc))
+    return args
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the tracking experiment the command line asks for; return the exit code."""
+    args = parse_args(argv)
+    cfg: TrackingConfig = args.config
+    out = pathlib.Path(args.out) if args.out else REPO_ROOT / "runs" / (
+        "track_quick" if args.quick else "track")
+    try:
+        check_writable(out, OUTPUT_FILES)
+        check_needle_radius(cfg.needle_radius_mm, "--needle-radius")
+        out.mkdir(parents=True, exist_ok=True)
+    except cli.USAGE_ERRORS as exc:
+        return cli.fail(exc)
+    bar = None
+    if not args.no_progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(cfg.levels()) * cfg.trials * len(cfg.trackers),
+                   desc="tracker runs", unit="run", file=sys.stderr)
+    result = run_experiment(cfg, on_run=None if bar is None else lambda: bar.update(1))
+    if bar is not None:
+        bar.close()
+    text, slip_text = write_reports(out, cfg, result)
+    print(text)
+    if slip_text is not None:
+        print(slip_text)
+    print(f"wrote {out}/steps.csv, summary.md, errors.png" + (", slip.md" if slip_text else ""))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

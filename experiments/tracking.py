@@ -1,0 +1,479 @@
+"""The tracking experiment: the paper's Fig. 4 in ``NeedleRegrasp-v0``.
+
+PSM1 holds the needle and moves along a smooth random trajectory (:func:`smooth_trajectory`, a
+bounded sum of sinusoids in position and orientation about its starting pose); PSM2 stays at home.
+For every trial and noise level the environment's perception (detected end-effector poses, noisy
+stereo keypoints) is recorded once (:func:`record_sequence`) and replayed to every tracker
+(:func:`run_tracker`), so all trackers see identical frames: comparisons are paired. Trial ``i``
+uses seed ``seed + i``; the trajectory and the tracker draw from generators derived from it
+(``[seed, 7]`` and ``[seed, 11]``), never from the environment's stream.
+
+Per step and tracker a *row* holds the step, the four tracking errors
+(:func:`regrasp_env.perception.tracking_errors` in display units,
+:data:`experiments.metrics.DISPLAY_ERROR_KEYS`: camera-frame position (mm) and orientation (deg)
+of the needle, paper Eq. (20), and the same for the needle pose relative to PSM1's end-effector,
+what regrasping needs), ``feasible`` and ``recovered`` (the estimate's flags) and ``ms`` (the update
+time); :func:`run_experiment` adds the tracker, trial, seed and noise level. Outputs
+(:func:`write_reports`): ``steps.csv`` (the rows), ``summary.md`` (:func:`summarize`: per tracker
+and noise level, mean +- std over trials of each trial's mean error, first frame excluded),
+``errors.png``; with a slip (:attr:`TrackingConfig.slip_step`: the needle slips in PSM1's jaws to
+a new grasp), ``slip.md`` with the steps each tracker needs to re-acquire the needle
+(:func:`slip_result`).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import pathlib
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from experiments.grid import (
+    DEFAULT_NEEDLE_RADIUS_MM,
+    ee_filter_field,
+    ee_noise_field,
+    keypoint_noise_field,
+    keypoints_field,
+    n_particles_field,
+    needle_radius_field,
+    seed_field,
+)
+from experiments.metrics import DISPLAY_ERROR_KEYS, ERROR_TITLES, to_display_units
+from regrasp_env import config as C
+from regrasp_env.camera import StereoCamera
+from regrasp_env.geometry import GraspBox
+from regrasp_env.noise import PAPER_EE_NOISE_MM_DEG, PAPER_KEYPOINT_NOISE_PX
+
+TRACKER_ORDER: tuple[str, ...] = ("pf", "chfrj", "cpfrj", "chfrp", "cpfrp")
+"""The trackers of the experiment, in the order of the paper's Fig. 4."""
+EE_LEVELS: tuple[tuple[float, float], ...] = PAPER_EE_NOISE_MM_DEG
+"""The paper's end-effector noise levels ``(sigma_ep [mm], sigma_eo [deg])``."""
+KEYPOINT_LEVELS: tuple[float, ...] = PAPER_KEYPOINT_NOISE_PX
+"""The paper's keypoint noise levels ``sigma_n`` (px)."""
+
+Row = dict[str, Any]
+Level = tuple[float, float, float]
+"""``(sigma_ep [mm], sigma_eo [deg], sigma_n [px])``."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class TrackingConfig(C.Config):
+    """What the tracking experiment runs (defaults: the paper's keypoint-noise sweep)."""
+
+    trackers: tuple[str, ...] = C.param(TRACKER_ORDER, C.sequence(C.string, min_length=1),
+                                        "tracker names")
+    trials: int = C.param(20, C.integer(min=1), "trials per noise level")
+    steps: int = C.param(100, C.integer(min=2), "steps per trial")
+    keypoint_noise_px: tuple[float, ...] = keypoint_noise_field(KEYPOINT_LEVELS)
+    ee_noise: tuple[tuple[float, float], ...] = ee_noise_field(EE_LEVELS[:1])
+    n_particles: int | None = n_particles_field(None)
+    seed: int = seed_field()
+    slip_step: int | None = C.param(None, C.optional(C.integer(min=1)),
+                                    "the needle slips in PSM1's jaws at this step (null: never)")
+    keypoints: str = keypoints_field()
+    ee_filter: str = ee_filter_field()
+    needle_radius_mm: float = needle_radius_field()
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        from trackers import TRACKERS
+
+        bad = [t for t in self.trackers if t not in TRACKERS]
+        if bad:
+            raise C.ConfigError(f"TrackingConfig.trackers ('trackers'): unknown tracker(s) {bad}; "
+                              f"choose from {list(TRACKERS)}")
+        if self.slip_step is not None and self.slip_step >= self.steps:
+            raise C.ConfigError(f"TrackingConfig.slip_step ('slip_step') must be a step between 1 "
+                              f"and steps - 1 = {self.steps - 1}, got {self.slip_step}")
+
+    def levels(self) -> list[Level]:
+        """Every noise level ``(sigma_ep, sigma_eo, sigma_n)``, EE noise outermost."""
+        return [(ep, eo, kp) for ep, eo in self.ee_noise for kp in self.keypoint_noise_px]
+
+
+@dataclass(frozen=True)
+class Recording:
+    """The perception and truth of one trial, replayable to any tracker.
+
+    :param frames: the environment's :class:`~regrasp_env.perception.Measurement` per step
+        (``n_steps + 1``, the reset first).
+    :param truth: per step, the true needle pose in the camera frame ``H_c_n`` (4, 4) and relative
+        to PSM1's end-effector ``H_e_n`` (4, 4).
+    :param camera: the environment's stereo camera.
+    :param needle_radius: the needle radius (m).
+    :param box: the environment's feasible grasp box G.
+    """
+
+    frames: list[Any]
+    truth: list[tuple[np.ndarray, np.ndarray]]
+    camera: StereoCamera
+    needle_radius: float
+    box: GraspBox
+
+
+def smooth_trajectory(rng: np.random.Generator, n_steps: int, pos_amp: float = 3e-3,
+                      rot_amp: float = 0.15, n_waves: int = 3) -> np.ndarray:
+    """Pose offsets from the start pose along a smooth, bounded random trajectory.
+
+    Each of the 3 position and 3 rotation-vector coordinates is a sum of ``n_waves`` sinusoids
+    (periods 30-120 steps, random phases), shifted to start at zero.
+
+    :param rng: the generator of the periods, phases and amplitudes.
+    :param n_steps: steps; the result has ``n_steps + 1`` poses, the first the identity.
+    :param pos_amp: bound of each position coordinate's amplitude (m).
+    :param rot_amp: bound of each rotation-vector coordinate's amplitude (rad).
+    :param n_waves: sinusoids per coordinate.
+    :return: offsets, shape ``(n_steps + 1, 4, 4)``.
+    """
+    t = np.arange(n_steps + 1)
+    out = np.zeros((n_steps + 1, 4, 4))
+    pos = np.zeros((n_steps + 1, 3))
+    rot = np.zeros((n_steps + 1, 3))
+    for _ in range(n_waves):
+        period = rng.uniform(30, 120)
+        phase = rng.uniform(0, 2 * np.pi, 6)
+        amp = rng.uniform(0.5, 1.0, 6) / n_waves
+        w = 2 * np.pi / period
+        pos += pos_amp * amp[:3] * (np.sin(w * t[:, None] + phase[:3]) - np.sin(phase[:3]))
+        rot += rot_amp * amp[3:] * (np.sin(w * t[:, None] + phase[3:]) - np.sin(phase[3:]))
+    out[:, :3, :3] = Rotation.from_rotvec(rot).as_matrix()
+    out[:, :3, 3] = pos
+    out[:, 3, 3] = 1.0
+    return out
+
+
+def record_sequence(seed: int, n_steps: int, keypoint_noise_px: float, ee_pos_noise_mm: float,
+                    ee_rot_noise_deg: float, slip_step: int | None = None,
+                    keypoints: str = "projected", ee_filter: str = "none",
+                    needle_radius_mm: float = DEFAULT_NEEDLE_RADIUS_MM) -> Recording:
+    """Run PSM1 along a :func:`smooth_trajectory` (PSM2 idle, open) and record every step.
+
+    The recording stops early if the episode terminates.
+
+    :param seed: the environment's reset seed; the trajectory uses ``[seed, 7]``.
+    :param n_steps: steps after the reset.
+    :param keypoint_noise_px: ``sigma_n`` (px).
+    :param ee_pos_noise_mm: ``sigma_ep`` (mm).
+    :param ee_rot_noise_deg: ``sigma_eo`` (deg).
+    :param slip_step: the needle slips in PSM1's jaws at this step (``None``: never).
+    :param keypoints: ``"projected"`` or ``"rendered"``.
+    :param ee_filter: ``"none"`` or ``"kinematic"``.
+    :param needle_radius_mm: needle radius (mm).
+    """
+    from regrasp_env import actions as act
+    from regrasp_env import geometry as geo
+    from regrasp_env.env import NeedleRegraspEnv
+
+    kw: dict[str, Any] = {} if keypoints == "projected" else {"keypoints": keypoints}
+    if ee_filter != "none":
+        kw["ee_filter"] = ee_filter
+    env = NeedleRegraspEnv(tracker=None, keypoint_noise_px=keypoint_noise_px,
+                           ee_pos_noise_m=ee_pos_noise_mm * 1e-3,
+                           ee_rot_noise_rad=math.radians(ee_rot_noise_deg),
+                           max_episode_steps=n_steps + 1, slip_step=slip_step,
+                           needle_radius=needle_radius_mm * 1e-3, **kw)
+    _, info = env.reset(seed=seed)
+    traj = smooth_trajectory(np.random.default_rng([seed, 7]), n_steps)
+    H0 = env.psms[0].H_c_e.copy()
+    frames = [env.measurement]
+    truth = [(info["needle_pose_c"], info["needle_pose_in_ee1"])]
+    for k in range(n_steps):
+        target = H0 @ traj[k + 1]
+        delta = geo.invert_transform(env.psms[0].H_c_e) @ target
+        a = np.zeros(act.ACTION_SIZE)
+        a[act.motion(act.PSM1)] = act.motion_entries(
+            delta[:3, 3], Rotation.from_matrix(delta[:3, :3]).as_rotvec())
+        a[act.jaw(act.PSM1)] = act.CLOSE  # PSM1 holds
+        a[act.jaw(act.PSM2)] = act.OPEN   # PSM2 open, idle
+        _, _, term, _, info = env.step(np.clip(a, -1, 1))
+        frames.append(env.measurement)
+        truth.append((info["needle_pose_c"], info["needle_pose_in_ee1"]))
+        if term:
+            break
+    env.close()
+    return Recording(frames, truth, env.camera, env.needle_radius, env.box)
+
+
+def run_tracker(name: str, recording: Recording, seed: int, n_particles: int | None) -> list[Row]:
+    """Replay a recording to a fresh tracker; one row per frame (see the module docstring).
+
+    :param name: tracker name (``"pf"``, ``"cpfrp"``, ...).
+    :param recording: the trial's :func:`record_sequence`.
+    :param seed: the trial's seed; the tracker's generator is ``[seed, 11]``.
+    :param n_particles: particles (``None``: the config's own).
+    """
+    from regrasp_env.perception import tracking_errors
+    from trackers import make_tracker
+
+    overrides = {} if n_particles is None else {"n_particles": n_particles}
+    tracker = make_tracker(name, camera=recording.camera, radius=recording.needle_radius,
+                           box=recording.box, **overrides)
+    rng = np.random.default_rng([seed, 11])
+    rows = []
+    for k, (frame, (H_true, H_rel_true)) in enumerate(
+            zip(recording.frames, recording.truth, strict=True)):
+        t0 = time.perf_counter()
+        est = tracker.reset(frame, rng) if k == 0 else tracker.update(frame)
+        ms = 1e3 * (time.perf_counter() - t0)
+        errors = tracking_errors(est, H_true, H_rel_true, frame.H_c_e)
+        rows.append({"step": k, **to_display_units(errors), "feasible": bool(est.feasible),
+                     "recovered": bool(est.recovered), "ms": ms})
+    return rows
+
+
+# ------------------------------------------------------------------------------------- slips
+def reacquisition_steps(rows: Sequence[Row], slip_step: int, pos_tol_mm: float,
+                        rot_tol_deg: float) -> int | None:
+    """Steps after the slip until the relative-pose error is back within tolerance for 5
+    consecutive steps.
+
+    :param rows: one tracker's rows of one trial (``rel_pos_mm``, ``rel_rot_deg`` used).
+    :param slip_step: the step at which the needle slipped.
+    :param pos_tol_mm: relative position tolerance (mm).
+    :param rot_tol_deg: relative orientation tolerance (deg).
+    :return: the steps, or ``None`` if the error never settles within tolerance.
+    """
+    ok = [(r["rel_pos_mm"] <= pos_tol_mm and r["rel_rot_deg"] <= rot_tol_deg) for r in rows]
+    for k in range(slip_step, len(ok) - 4):
+        if all(ok[k:k + 5]):
+            return k - slip_step
+    return None
+
+
+def slip_result(rows: Sequence[Row], slip_step: int) -> dict[str, Any]:
+    """Re-acquisition of one tracker in one trial: tolerances ``max(1 mm, 2x)`` and
+    ``max(5 deg, 2x)`` the median relative error over the (up to) 20 steps before the slip.
+
+    :param rows: one tracker's rows of one trial.
+    :param slip_step: the step at which the needle slipped.
+    :return: ``tol_mm``, ``tol_deg`` and ``steps`` (:func:`reacquisition_steps`).
+    """
+    pre = rows[max(1, slip_step - 20):slip_step]
+    tol_p = max(1.0, 2 * float(np.median([r["rel_pos_mm"] for r in pre])))
+    tol_r = max(5.0, 2 * float(np.median([r["rel_rot_deg"] for r in pre])))
+    return {"tol_mm": tol_p, "tol_deg": tol_r,
+            "steps": reacquisition_steps(rows, slip_step, tol_p, tol_r)}
+
+
+# --------------------------------------------------------------------------------- experiment
+@dataclass
+class TrackingResult:
+    """What :func:`run_experiment` measured.
+
+    :param rows: every row of every tracker, trial and level.
+    :param slips: per tracker and trial, :func:`slip_result` with ``tracker``, ``trial``,
+        ``sigma_n`` and ``ee`` (empty without a slip).
+    """
+
+    rows: list[Row]
+    slips: list[dict[str, Any]]
+
+
+def run_experiment(cfg: TrackingConfig,
+                   on_run: Callable[[], None] | None = None) -> TrackingResult:
+    """Record every trial of every level once and replay it to every tracker.
+
+    :param cfg: the experiment.
+    :param on_run: called after each tracker run (progress).
+    """
+    rows_all: list[Row] = []
+    slips: list[dict[str, Any]] = []
+    for ep, eo, kp in cfg.levels():
+        for trial in range(cfg.trials):
+            seed = cfg.seed + trial
+            recording = record_sequence(seed, cfg.steps, kp, ep, eo, cfg.slip_step,
+                                        cfg.keypoints, cfg.ee_filter, cfg.needle_radius_mm)
+            for name in cfg.trackers:
+                rows = run_tracker(name, recording, seed, cfg.n_particles)
+                for r in rows:
+                    r.update({"tracker": name, "trial": trial, "seed": seed,
+                              "keypoint_noise_px": kp, "ee_pos_noise_mm": ep,
+                              "ee_rot_noise_deg": eo})
+                rows_all.extend(rows)
+                if cfg.slip_step is not None:
+                    slips.append({"tracker": name, "trial": trial, "sigma_n": kp, "ee": (ep, eo),
+                                  **slip_result(rows, cfg.slip_step)})
+                if on_run is not None:
+                    on_run()
+    return TrackingResult(rows_all, slips)
+
+
+# ------------------------------------------------------------------------------------ reports
+Summary = dict[tuple[str, float, float, float], dict[str, Any]]
+
+
+def summarize(rows: Sequence[Row], trackers: Sequence[str], levels: Sequence[Level]) -> Summary:
+    """Mean and std over trials of each trial's mean error (first frame excluded) and of each
+    trial's median update time, and the share of feasible estimates.
+
+    :param rows: rows of :func:`run_experiment`.
+    :param trackers: tracker names to summarize.
+    :param levels: noise levels to summarize.
+    :return: ``{(tracker, sigma_ep, sigma_eo, sigma_n): {key: (mean, std), "feasible": share}}``
+        for the :data:`~experiments.metrics.DISPLAY_ERROR_KEYS` and ``ms``; levels without rows
+        left out.
+    """
+    out = {}
+    for name in trackers:
+        for lvl in levels:
+            per_trial: dict[int, list[Row]] = {}
+            for r in rows:
+                if r["tracker"] == name and (r["ee_pos_noise_mm"], r["ee_rot_noise_deg"],
+                                             r["keypoint_noise_px"]) == lvl:
+                    per_trial.setdefault(r["trial"], []).append(r)
+            if not per_trial:
+                continue
+            stats: dict[str, Any] = {}
+            for key in (*DISPLAY_ERROR_KEYS, "ms"):
+                means = [np.median([x[key] for x in v]) if key == "ms"
+                         else np.mean([x[key] for x in v[1:]]) for v in per_trial.values()]
+                stats[key] = (float(np.mean(means)), float(np.std(means)))
+            stats["feasible"] = float(np.mean([x["feasible"] for v in per_trial.values()
+                                               for x in v]))
+            cell = (name, *lvl)
+            out[cell] = stats
+    return out
+
+
+def markdown(summary: Summary, cfg: TrackingConfig) -> str:
+    """``summary.md``: per EE-noise level and error, a table of trackers x keypoint noise, and
+    the update time and feasible share per tracker.
+
+    :param summary: :func:`summarize` of the experiment.
+    :param cfg: the experiment.
+    """
+    radius = ("" if cfg.needle_radius_mm == DEFAULT_NEEDLE_RADIUS_MM
+              else f", needle radius {cfg.needle_radius_mm:g} mm")
+    lines = [f"# Tracking errors ({cfg.trials} trials x {cfg.steps} steps, "
+             f"{cfg.n_particles or 2000} particles{radius}; mean +- std over trials of the "
+             f"per-trial mean error, first frame excluded)", ""]
+    levels = cfg.levels()
+    ee_levels = sorted({lvl[:2] for lvl in levels})
+    kps = sorted({lvl[2] for lvl in levels})
+    for ep, eo in ee_levels:
+        for key in DISPLAY_ERROR_KEYS:
+            lines += [f"**{ERROR_TITLES[key]}; EE noise {ep:g} mm, {eo:g} deg**", "",
+                      "| tracker | " + " | ".join(f"sigma_n {k:g} px" for k in kps) + " |",
+                      "|---|" + "---|" * len(kps)]
+            for name in cfg.trackers:
+                cells = []
+                for kp in kps:
+                    s = summary.get((name, ep, eo, kp))
+                    cells.append("-" if s is None else f"{s[key][0]:.2f} +- {s[key][1]:.2f}")
+                lines.append(f"| {name} | " + " | ".join(cells) + " |")
+            lines.append("")
+    lines += ["**update time per stereo frame (ms, median) and share of feasible estimates**", "",
+              "| tracker | ms/frame | feasible |", "|---|---|---|"]
+    for name in cfg.trackers:
+        ss = [v for k, v in summary.items() if k[0] == name]
+        if ss:
+            lines.append(f"| {name} | {np.median([s['ms'][0] for s in ss]):.2f} | "
+                         f"{np.mean([s['feasible'] for s in ss]):.2f} |")
+    return "\n".join(lines) + "\n"
+
+
+_PLOT_LABELS = {"pos_mm": "position error (mm)", "rot_deg": "orientation error (deg)",
+                "rel_pos_mm": "relative position error (mm)",
+                "rel_rot_deg": "relative orientation error (deg)"}
+
+
+def plot(path: pathlib.Path, summary: Summary, cfg: TrackingConfig) -> None:
+    """``errors.png``: each error against keypoint noise (log scale), a row per EE-noise level.
+
+    :param path: the image to write.
+    :param summary: :func:`summarize` of the experiment.
+    :param cfg: the experiment.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    levels = cfg.levels()
+    ee_levels = sorted({lvl[:2] for lvl in levels})
+    kps = sorted({lvl[2] for lvl in levels})
+    fig, axes = plt.subplots(len(ee_levels), 4, figsize=(16, 3.4 * len(ee_levels)),
+                             squeeze=False)
+    for i, (ep, eo) in enumerate(ee_levels):
+        for j, key in enumerate(DISPLAY_ERROR_KEYS):
+            ax = axes[i][j]
+            for name in cfg.trackers:
+                ys = [summary.get((name, ep, eo, k)) for k in kps]
+                x = [k for k, s in zip(kps, ys, strict=True) if s]
+                m = np.array([s[key][0] for s in ys if s])
+                e = np.array([s[key][1] for s in ys if s])
+                # log axes: the lower bar stops short of zero
+                ax.errorbar(x, m, yerr=[np.minimum(e, 0.9 * m), e], marker="o", capsize=3,
+                            label=name)
+            ax.set_yscale("log")
+            ax.set_xlabel("keypoint noise sigma_n (px)")
+            ax.set_ylabel(_PLOT_LABELS[key])
+            ax.set_title(f"EE noise {ep:g} mm, {eo:g} deg")
+            ax.grid(alpha=0.3)
+    axes[0][0].legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def slip_markdown(slips: Sequence[dict[str, Any]], cfg: TrackingConfig) -> str:
+    """``slip.md``: per tracker, the trials that re-acquired the needle and the steps it took.
+
+    :param slips: :attr:`TrackingResult.slips`.
+    :param cfg: the experiment (with a ``slip_step``).
+    """
+    lines = [f"# Re-acquisition after a slip at step {cfg.slip_step}", "",
+             "Steps until the relative-pose error is back within max(1 mm, 2x the pre-slip "
+             "median) and max(5 deg, 2x) for 5 consecutive steps.", "",
+             "| tracker | trials | re-acquired | median steps | max steps |",
+             "|---|---|---|---|---|"]
+    for name in cfg.trackers:
+        rs = [r["steps"] for r in slips if r["tracker"] == name]
+        ok = [s for s in rs if s is not None]
+        lines.append(f"| {name} | {len(rs)} | {len(ok)} | "
+                     f"{np.median(ok) if ok else float('nan'):.0f} | "
+                     f"{max(ok) if ok else float('nan')} |")
+    return "\n".join(lines) + "\n"
+
+
+def write_steps_csv(path: pathlib.Path, rows: Sequence[Row]) -> None:
+    """``steps.csv``: one line per row, columns in the rows' key order.
+
+    :param path: the file to write.
+    :param rows: :attr:`TrackingResult.rows` (not empty).
+    """
+    with open(path, "w", newline="", encoding="utf-8") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0].keys()))
+        w.writeheader()
+        w.writerows(rows)
+
+
+def write_reports(out: pathlib.Path, cfg: TrackingConfig,
+                  result: TrackingResult) -> tuple[str, str | None]:
+    """Write ``steps.csv``, ``summary.md``, ``errors.png`` (and ``slip.md``) into ``out``.
+
+    :param out: an existing output directory.
+    :param cfg: the experiment.
+    :param result: :func:`run_experiment` of it.
+    :return: the texts of ``summary.md`` and ``slip.md`` (``None`` without a slip).
+    """
+    write_steps_csv(out / "steps.csv", result.rows)
+    summary = summarize(result.rows, cfg.trackers, cfg.levels())
+    text = markdown(summary, cfg)
+    (out / "summary.md").write_text(text, encoding="utf-8")
+    plot(out / "errors.png", summary, cfg)
+    slip_text = None
+    if cfg.slip_step is not None:
+        slip_text = slip_markdown(result.slips, cfg)
+        (out / "slip.md").write_text(slip_text, encoding="utf-8")
+    return text, slip_text
+
+
+OUTPUT_FILES: tuple[str, ...] = ("steps.csv", "summary.md", "errors.png", "slip.md")
+"""The files the experiment writes into its output directory."""
