@@ -1,8 +1,8 @@
 """Experiments: the evaluation grid (the paper's Table I), the tracking experiment (its Fig. 4),
 the reconstruction figure (its Figs. 1 and 5) and the speed benchmarks, as importable library code.
 
-The command lines in ``scripts/`` are to be thin front ends over :mod:`experiments.cli`, with
-everything they run here, documented and tested (done for ``evaluate.py`` and ``track.py``):
+The command lines in ``scripts/`` are thin front ends over :mod:`experiments.cli`; everything
+they run lives here, documented and tested:
 
 * :mod:`experiments.grid`: :class:`~experiments.grid.Grid`, the evaluation grid config (trackers x
   end-effector noise x keypoint noise x trials), loaded from ``configs/experiments/*.yaml``.
@@ -16,6 +16,8 @@ everything they run here, documented and tested (done for ``evaluate.py`` and ``
   shared by the grid's records and the tracking experiment's tables.
 * :mod:`experiments.tracking`: the tracking experiment (recorded perception replayed to every
   tracker, error summaries, slip re-acquisition).
+* :mod:`experiments.reconstruction`: the reconstruction figure.
+* :mod:`experiments.benchmark`: environment speed figures.
 
 Units follow the paper's tables at this edge: noise in px, mm and deg, the needle radius in mm;
 everything handed to the environment is converted to SI (m, rad) in one place per module.

@@ -3,10 +3,7 @@
 import hashlib
 import json
 import math
-import subprocess
-import sys
 import warnings
-from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -362,16 +359,27 @@ def test_make_with_rendered_keypoints_and_rgb_array():
     env.close()
 
 
-def test_reconstruct_script_smoke(tmp_path):
-    root = Path(__file__).resolve().parent.parent
-    out = subprocess.run(
-        [sys.executable, "scripts/reconstruct.py", "--episodes", "1", "--seed", "0", "--steps",
-         "3", "--n-particles", "200", "--out", str(tmp_path), "--json"],
-        capture_output=True, text=True, cwd=root, check=True, timeout=120)
-    res = json.loads(out.stdout)
+@pytest.mark.slow
+def test_reconstruct_smoke(tmp_path, capsys):
+    from experiments.cli.reconstruct import main
+
+    assert main(["--episodes", "1", "--seed", "0", "--steps", "3", "--n-particles", "200",
+                 "--out", str(tmp_path), "--json"]) == 0
+    out = capsys.readouterr()
+    res = json.loads(out.out)
     assert (tmp_path / "reconstruction.png").stat().st_size > 10_000
     assert set(res["episodes"][0]) == {"seed", "pf", "cpfrp"}
-    assert "not paired" not in out.stderr
+    assert set(res["episodes"][0]["pf"]) == {"steps", "feasible", "rel_pos_mm", "rel_rot_deg"}
+    assert "not paired" not in out.err
+
+
+@pytest.mark.parametrize("argv", [["--needle-radius", "60"], ["--seed", "-1"],
+                                  ["--n-particles", "0"]])
+def test_reconstruct_bad_input_is_one_line(tmp_path, cli_fails, argv):
+    from experiments.cli.reconstruct import main
+
+    cli_fails(main, [*argv, "--out", str(tmp_path / "r")], argv[0])
+    assert not (tmp_path / "r").exists()
 
 
 def test_needle_link_colouring_and_exact_thickness():

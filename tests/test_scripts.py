@@ -1,4 +1,4 @@
-"""The command-line scripts run end to end on small inputs."""
+"""The command-line scripts are thin front ends that run end to end on small inputs."""
 
 import json
 import pathlib
@@ -7,12 +7,23 @@ import sys
 
 import pytest
 
+from regrasp_env.task import FAILURE_REASONS
+
 ROOT = pathlib.Path(__file__).resolve().parent.parent
+FRONT_ENDS = ("evaluate", "track", "reconstruct", "bench")
 
 
 def _run(*args, check=True):
     return subprocess.run([sys.executable, *args], capture_output=True, text=True, cwd=ROOT,
                           check=check, timeout=300)
+
+
+@pytest.mark.parametrize("name", FRONT_ENDS)
+def test_front_ends_are_thin_and_have_help(name):
+    path = ROOT / "scripts" / f"{name}.py"
+    assert len(path.read_text().splitlines()) <= 250
+    out = _run(f"scripts/{name}.py", "--help")
+    assert out.stdout.startswith("usage:")
 
 
 def test_evaluate_json_single_cell():
@@ -21,8 +32,7 @@ def test_evaluate_json_single_cell():
     res = json.loads(out.stdout)
     assert res["episodes"] == 5
     assert 0.0 <= res["success_rate"] <= 1.0
-    assert set(res["failure_reasons"]) == {"missed", "collision", "dropped", "timeout",
-                                           "unreachable"}
+    assert set(res["failure_reasons"]) == set(FAILURE_REASONS)
     assert res["successes"] + sum(res["failure_reasons"].values()) == 5
     lo, hi = res["wilson95"]
     assert lo <= res["success_rate"] <= hi
@@ -34,14 +44,15 @@ def test_evaluate_readable_and_noise_flags():
     assert "success rate" in out.stdout
 
 
-@pytest.mark.parametrize("flag", [["--episodes", "0"], ["--ee-pos-noise-mm", "-1"],
-                                  ["--tracker", "nonsense"], ["--policy", "nonsense"]])
-def test_evaluate_bad_input_is_a_clear_error(flag):
-    out = _run("scripts/evaluate.py", *flag, "--no-progress", check=False)
-    assert out.returncode != 0
-    assert "error" in out.stderr.lower()
+def test_bad_input_through_the_script_is_one_line():
+    out = _run("scripts/track.py", "--n-particles", "0", check=False)
+    assert out.returncode == 2
+    assert out.stderr.strip().splitlines() == [
+        "track.py: error: argument --n-particles: must be an integer >= 1, got '0' "
+        "(see --help)"]
 
 
+@pytest.mark.slow
 def test_bench_json():
     out = _run("scripts/bench.py", "--json", "--steps", "50", "--resets", "5",
                "--tracker-frames", "2")

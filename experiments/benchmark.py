@@ -1,0 +1,156 @@
+"""Speed figures of the environment (and the trackers, and optionally the full evaluation grid).
+
+* :func:`bench_reset`: median ``reset`` time (ms).
+* :func:`bench_steps`: ``step`` throughput under uniformly random actions (steps/s), of ``step``
+  alone (resets excluded; random actions open PSM1's jaws within a few steps, so episodes are
+  short) and including the resets.
+* :func:`bench_render`: median time of one ``env.render()`` (ms; the stereo pair, PyBullet's CPU
+  renderer, no overlay); :func:`bench_rendered_steps`: steps/s with ``keypoints="rendered"`` (two
+  rendered images with segmentation per step; tracker None), PSM1's jaw kept closed.
+* :func:`bench_full_grid`: wall time (s) of the paper grid with two worker processes.
+* :func:`run_benchmarks`: all of them as one flat mapping (what ``scripts/bench.py`` prints).
+
+Figures only: nothing is asserted. Run on an otherwise idle machine.
+"""
+
+from __future__ import annotations
+
+import platform
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from typing import Any
+
+import numpy as np
+
+from regrasp_env import actions as act
+
+
+def _make(tracker: str | None = None, **kwargs: Any) -> Any:
+    import gymnasium as gym
+
+    import regrasp_env  # noqa: F401  (registers the environment)
+
+    return gym.make("NeedleRegrasp-v0", tracker=tracker, **kwargs)
+
+
+def bench_reset(tracker: str | None, n: int) -> float:
+    """Median ``reset`` time (ms) over ``n`` seeds after a first reset.
+
+    :param tracker: the environment's tracker (``None``, ``"oracle"``, a name).
+    :param n: number of timed resets.
+    """
+    env = _make(tracker)
+    env.reset(seed=0)
+    times = []
+    for seed in range(1, n + 1):
+        t0 = time.perf_counter()
+        env.reset(seed=seed)
+        times.append(time.perf_counter() - t0)
+    env.close()
+    return 1e3 * statistics.median(times)
+
+
+def bench_steps(tracker: str | None, n: int, keep_psm1_closed: bool = False,
+                **env_kwargs: Any) -> tuple[float, float]:
+    """Steps/s of ``step`` alone and including resets, under uniformly random actions.
+
+    :param tracker: the environment's tracker.
+    :param n: number of steps.
+    :param keep_psm1_closed: hold PSM1's jaw closed (the needle stays held, episodes run long).
+    :param env_kwargs: further arguments of the environment.
+    """
+    env = _make(tracker, **env_kwargs)
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-1, 1, (n, act.ACTION_SIZE)).astype(np.float32)
+    if keep_psm1_closed:
+        actions[:, act.jaw(act.PSM1)] = act.CLOSE
+    env.reset(seed=0)
+    step_time = 0.0
+    t_all = time.perf_counter()
+    for a in actions:
+        t0 = time.perf_counter()
+        _, _, term, trunc, _ = env.step(a)
+        step_time += time.perf_counter() - t0
+        if term or trunc:
+            env.reset()
+    total = time.perf_counter() - t_all
+    env.close()
+    return n / step_time, n / total
+
+
+def bench_render(n: int) -> float:
+    """Median time (ms) of one ``env.render()``, a new frame each time.
+
+    :param n: number of timed renders.
+    """
+    env = _make(render_mode="rgb_array")
+    env.reset(seed=0)
+    env.render()  # builds the PyBullet scene
+    a = act.make()  # nothing moves: PSM1 holds, PSM2 open
+    times = []
+    for _ in range(n):
+        env.step(a)  # a new frame each time: render() must not reuse images
+        t0 = time.perf_counter()
+        env.render()
+        times.append(time.perf_counter() - t0)
+    env.close()
+    return 1e3 * statistics.median(times)
+
+
+def bench_rendered_steps(n: int) -> float:
+    """Steps/s with rendered keypoints (no tracker, PSM1's jaw closed).
+
+    :param n: number of steps.
+    """
+    return bench_steps(None, n, True, keypoints="rendered")[0]
+
+
+def bench_full_grid(policy: str | None) -> float:
+    """Wall time (s) of ``scripts/evaluate.py --grid paper --jobs 2`` into a fresh directory.
+
+    :param policy: the policy (``None``: the grid's own).
+    """
+    with tempfile.TemporaryDirectory(prefix="regrasp_grid_") as tmp:
+        cmd = [sys.executable, "-m", "experiments.cli.evaluate", "--grid", "paper", "--out", tmp,
+               "--jobs", "2", "--no-progress"]
+        if policy:
+            cmd += ["--policy", policy]
+        t0 = time.perf_counter()
+        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        return time.perf_counter() - t0
+
+
+def run_benchmarks(steps: int = 5000, resets: int = 200, tracker_frames: int = 50,
+                   renders: int | None = None, rendered_steps: int | None = None,
+                   full_grid: bool = False, grid_policy: str | None = None) -> dict[str, Any]:
+    """Every figure of the module docstring, keyed by name (plus the machine).
+
+    :param steps: steps per throughput figure.
+    :param resets: resets for the reset figure.
+    :param tracker_frames: frames per tracker timing
+        (:func:`trackers.benchmark.benchmark_trackers`).
+    :param renders: ``render()`` calls (default: ``steps / 50``, at least 10).
+    :param rendered_steps: steps with rendered keypoints (default: ``steps / 10``, at least 20).
+    :param full_grid: also time the full paper grid (minutes).
+    :param grid_policy: the policy of the full grid (``None``: the grid's own).
+    """
+    out: dict[str, Any] = {"machine": {"python": platform.python_version(),
+                                       "platform": platform.platform()}}
+    out["env_reset_ms"] = bench_reset(None, resets)
+    out["env_steps_per_s"], out["env_steps_per_s_with_resets"] = bench_steps(None, steps)
+    out["env_steps_per_s_oracle"], _ = bench_steps("oracle", steps)
+    out["env_steps_per_s_oracle_psm1_closed"], _ = bench_steps("oracle", steps, True)
+    n_render = renders if renders is not None else max(10, steps // 50)
+    n_rendered = rendered_steps if rendered_steps is not None else max(20, steps // 10)
+    out["render_ms"] = bench_render(n_render)
+    out["env_steps_per_s_rendered"] = bench_rendered_steps(n_rendered)
+    from trackers.benchmark import benchmark_trackers
+
+    out["tracker_ms"] = benchmark_trackers(n_frames=tracker_frames)
+    out["env_steps_per_s_cpfrp"], _ = bench_steps("cpfrp", max(200, steps // 10), True)
+    if full_grid:
+        out["eval_full_grid_s"] = bench_full_grid(grid_policy)
+    return out

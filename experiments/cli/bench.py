@@ -1,0 +1,49 @@
+"""Benchmarks of the environment and the trackers (see :mod:`experiments.benchmark`). Prints
+figures; asserts nothing.
+
+    python scripts/bench.py            # readable table
+    python scripts/bench.py --json     # one JSON object
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+
+from experiments import cli
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the benchmarks and print them; return the exit code."""
+    ap = cli.Parser(description=(__doc__ or "").splitlines()[0])
+    ap.add_argument("--json", action="store_true", help="print one JSON object")
+    ap.add_argument("--steps", type=cli.positive_int, default=5000,
+                    help="steps per throughput figure")
+    ap.add_argument("--resets", type=cli.positive_int, default=200,
+                    help="resets for the reset figure")
+    ap.add_argument("--tracker-frames", type=cli.positive_int, default=50,
+                    help="frames per tracker timing")
+    ap.add_argument("--full-grid", action="store_true",
+                    help="also time the full default evaluation grid (900 episodes, --jobs 2, "
+                         "minutes) as eval_full_grid_s")
+    ap.add_argument("--grid-policy", default=None,
+                    help="policy for --full-grid (default: the grid's own)")
+    ap.add_argument("--renders", type=cli.positive_int, default=None,
+                    help="render() calls for render_ms (default: steps / 50, at least 10)")
+    ap.add_argument("--rendered-steps", type=cli.positive_int, default=None,
+                    help="steps for env_steps_per_s_rendered (default: steps / 10, at least 20)")
+    args = ap.parse_args(argv)
+    from experiments.benchmark import run_benchmarks
+
+    out = run_benchmarks(args.steps, args.resets, args.tracker_frames, args.renders,
+                         args.rendered_steps, args.full_grid, args.grid_policy)
+    if args.json:
+        print(json.dumps(out))
+        return 0
+    for k, v in out.items():
+        print(f"{k:36s} {v:10.3f}" if isinstance(v, float) else f"{k:36s} {v}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
