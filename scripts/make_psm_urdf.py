@@ -34,7 +34,6 @@ Every link has an explicit inertial (small masses, box/cylinder inertia about it
 from __future__ import annotations
 
 import argparse
-import importlib
 import math
 import sys
 from pathlib import Path
@@ -51,10 +50,10 @@ JAW_WIDTH = 0.002  # along the yaw axis z_e
 
 
 def _kinematics():
-    """Import regrasp_env.kinematics, also when run as a plain script from anywhere."""
-    if str(ROOT) not in sys.path:
-        sys.path.insert(0, str(ROOT))
-    return importlib.import_module("regrasp_env.kinematics")
+    """regrasp_env.kinematics (the package installed, ``pip install -e .``, or on PYTHONPATH)."""
+    from regrasp_env import kinematics
+
+    return kinematics
 
 
 # ------------------------------------------------------------------------------------------

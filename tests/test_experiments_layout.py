@@ -1,4 +1,5 @@
-"""Layout of the experiments package: importable, documented, packaged; no path hacks."""
+"""Layout of the experiments package: importable, documented, packaged; no changes of the import
+path in scripts/ or tests/ (the packages are imported as installed)."""
 
 import importlib
 import pathlib
@@ -9,12 +10,7 @@ import pytest
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 MODULES = sorted(".".join(p.relative_to(ROOT).with_suffix("").parts).removesuffix(".__init__")
                  for p in (ROOT / "experiments").rglob("*.py"))
-# the experiments' scripts and tests (scripts/train.py, make_psm_urdf.py and test_learned.py
-# belong to the training work and are not covered here)
-OURS = [ROOT / "scripts" / f"{n}.py" for n in ("evaluate", "track", "reconstruct", "bench")] + [
-    ROOT / "tests" / f"test_{n}.py" for n in ("evaluate", "track", "scripts", "trackers_slip",
-                                               "render")] + sorted(
-    (ROOT / "tests").glob("test_experiments_*.py"))
+PY_FILES = sorted([*(ROOT / "scripts").glob("*.py"), *(ROOT / "tests").glob("*.py")])
 
 
 @pytest.mark.parametrize("name", MODULES)
@@ -30,6 +26,6 @@ def test_packaged():
     assert "experiments" in names and "experiments.cli" in names
 
 
-@pytest.mark.parametrize("path", OURS, ids=[p.name for p in OURS])
+@pytest.mark.parametrize("path", PY_FILES, ids=[p.name for p in PY_FILES])
 def test_no_import_path_manipulation(path):
     assert "sys." + "path" not in path.read_text()
