@@ -138,7 +138,7 @@ class PolicyInputs:
     def for_env(cls, env: gym.Env | None, **kwargs: Any) -> PolicyInputs:
         if env is None:
             return cls(**kwargs)
-        u = env.unwrapped
+        u: Any = env.unwrapped
         return cls(u.needle_radius, u.wire_radius, u.box, **kwargs)
 
     def reset(self) -> None:
@@ -242,12 +242,16 @@ class LearnedObservation(gym.ObservationWrapper):
 
     def __init__(self, env: gym.Env) -> None:
         super().__init__(env)
-        space = env.observation_space["observation"]
+        full = env.observation_space
+        if not isinstance(full, spaces.Dict) or not isinstance(full["observation"], spaces.Box):
+            raise ValueError(f"LearnedObservation wraps NeedleRegrasp-v0's Dict observation, "
+                             f"got {full}")
+        space = full["observation"]
         lo, hi = ob.bounds()
         jlo = [lo[ob.LAYOUT["jaw1"]][0], lo[ob.LAYOUT["jaw2"]][0]]
         jhi = [hi[ob.LAYOUT["jaw1"]][0], hi[ob.LAYOUT["jaw2"]][0]]
         self.observation_space = spaces.Dict({
-            **env.observation_space.spaces,
+            **full.spaces,
             "observation": spaces.Box(
                 np.concatenate([space.low, jlo, [0.0], -np.ones(4)]).astype(np.float32),
                 np.concatenate([space.high, jhi, [1.0], np.ones(4)]).astype(np.float32),
@@ -309,7 +313,8 @@ class RegraspFeatures(BaseFeaturesExtractor):
 
     def __init__(self, observation_space: spaces.Dict) -> None:
         super().__init__(observation_space, FEATURES_DIM)
-        n = observation_space["observation"].shape[0]
+        shape = observation_space["observation"].shape
+        n = shape[0] if shape else 0
         if n != AUGMENTED_SIZE:
             raise ValueError(f"RegraspFeatures expects the policy's observation "
                              f"({AUGMENTED_SIZE} entries), got {n}")
