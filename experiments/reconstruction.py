@@ -194,7 +194,7 @@ def run_episode(tracker: str, seed: int, cfg: ReconstructionConfig) -> Snapshot:
                               keypoint_noise_px=cfg.keypoint_noise_px,
                               ee_pos_noise_m=cfg.ee_pos_noise_mm * 1e-3,
                               ee_rot_noise_rad=math.radians(cfg.ee_rot_noise_deg),
-                              needle_radius=cfg.needle_radius_mm * 1e-3)
+                              needle_radius=cfg.needle_radius_mm * 1e-3, info_level="full")
     if cfg.n_particles is not None:
         kw["tracker_overrides"] = {"n_particles": cfg.n_particles}
     env: Any = gym.make("NeedleRegrasp-v0", **kw)
@@ -221,7 +221,7 @@ def run_episode(tracker: str, seed: int, cfg: ReconstructionConfig) -> Snapshot:
     for t in range(cfg.steps):
         a = policy.act(obs) if policy is not None else _action(cfg.motion, t)
         obs, _, term, trunc, info = env.step(a)
-        if not info["holds"][0]:
+        if not info["holds"][0] or info["failure_reason"] is not None:
             break
         snap = snapshot(info, t + 1)
         if term or trunc:

@@ -60,6 +60,8 @@ def env_kwargs(task: Task) -> dict[str, Any]:
         "ee_rot_noise_rad": math.radians(task["ee_rot_noise_deg"]),
         "max_episode_steps": task["max_steps"],
         "needle_radius": task["needle_radius_mm"] * 1e-3,
+        "end_on_failure": True,       # a failed episode is over for the table
+        "info_level": "full",         # the truth and the tracking errors for the record
     }
     if task.get("n_particles") and spec is not None and str(spec).lower() != "oracle":
         kwargs["tracker_overrides"] = {"n_particles": int(task["n_particles"])}
@@ -131,19 +133,20 @@ def run_task(task: Task) -> Record:
 
 
 def check_needle_radius(radius_mm: float, where: str) -> None:
-    """Ask the environment (the one owner of the valid range) whether it accepts a radius.
+    """Check a needle radius against the environment's range
+    (:data:`regrasp_env.env.NEEDLE_RADIUS_RANGE`, the one place it is defined).
 
     :param radius_mm: needle radius (mm).
     :param where: what the message names as the source of the value (a flag or a file).
     :raises ConfigError: the environment refuses the radius.
     """
-    from regrasp_env.env import NeedleRegraspEnv
+    from regrasp_env.env import NEEDLE_RADIUS_RANGE
 
-    try:
-        NeedleRegraspEnv(needle_radius=radius_mm * 1e-3).close()
-    except ValueError as exc:
-        raise ConfigError(f"{where}: the environment refuses a needle radius of "
-                          f"{radius_mm:g} mm ({exc})") from None
+    lo, hi = (1e3 * r for r in NEEDLE_RADIUS_RANGE)
+    if not lo <= radius_mm <= hi:
+        raise ConfigError(f"{where}: the needle radius must be between {lo:g} mm and {hi:g} mm "
+                          f"(the range in which the environment finds scenes), "
+                          f"got {radius_mm:g} mm")
 
 
 def check_setup(grid: Grid, radius_source: str = "needle_radius_mm") -> None:

@@ -177,7 +177,7 @@ def record_sequence(seed: int, n_steps: int, keypoint_noise_px: float, ee_pos_no
                            ee_pos_noise_m=ee_pos_noise_mm * 1e-3,
                            ee_rot_noise_rad=math.radians(ee_rot_noise_deg),
                            max_episode_steps=n_steps + 1, slip_step=slip_step,
-                           needle_radius=needle_radius_mm * 1e-3, **kw)
+                           needle_radius=needle_radius_mm * 1e-3, info_level="full", **kw)
     _, info = env.reset(seed=seed)
     traj = smooth_trajectory(np.random.default_rng([seed, 7]), n_steps)
     H0 = env.psms[0].H_c_e.copy()
@@ -192,6 +192,8 @@ def record_sequence(seed: int, n_steps: int, keypoint_noise_px: float, ee_pos_no
         a[act.jaw(act.PSM1)] = act.CLOSE  # PSM1 holds
         a[act.jaw(act.PSM2)] = act.OPEN   # PSM2 open, idle
         _, _, term, _, info = env.step(np.clip(a, -1, 1))
+        if info["failure_reason"] is not None:
+            break                          # the trajectory left the scene (absorbing state)
         frames.append(env.measurement)
         truth.append((info["needle_pose_c"], info["needle_pose_in_ee1"]))
         if term:

@@ -62,3 +62,33 @@ def check_smoothing(smoothing: str) -> str:
     if smoothing not in SMOOTHING:
         raise ValueError(f"smoothing must be 'none' or 'kinematic', got {smoothing!r}")
     return smoothing
+
+
+class EstimateSmoother:
+    """Exponential moving average of the tracker's needle estimate relative to PSM1 (policy-side
+    memory, from the observation only): positions averaged, rotations by the chordal mean of
+    the averaged matrices. The needle sits still in PSM1's jaws between slips, while a tracked
+    estimate jitters from frame to frame with the detection noise.
+
+    :param weight: weight of the newest estimate in ``(0, 1]`` (1: no smoothing).
+    """
+
+    def __init__(self, weight: float) -> None:
+        if isinstance(weight, bool) or not isinstance(weight, (int, float)) \
+                or not 0.0 < weight <= 1.0:
+            raise ValueError(f"estimate_smoothing must be in (0, 1], got {weight!r}")
+        self.weight = float(weight)
+        self.reset()
+
+    def reset(self) -> None:
+        self._pos: np.ndarray | None = None
+        self._rot = np.zeros((3, 3))
+
+    def __call__(self, H: np.ndarray) -> np.ndarray:
+        """The smoothed pose ``(4, 4)`` after adding estimate ``H``."""
+        if self._pos is None or self.weight == 1.0:
+            self._pos, self._rot = H[:3, 3].copy(), H[:3, :3].copy()
+        else:
+            self._pos += self.weight * (H[:3, 3] - self._pos)
+            self._rot += self.weight * (H[:3, :3] - self._rot)
+        return geo.make_transform(geo.project_to_so3(self._rot), self._pos)

@@ -82,8 +82,9 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 
-from policies.base import ArmsRelativeFilter, Policy, check_smoothing
+from policies.base import ArmsRelativeFilter, EstimateSmoother, Policy, check_smoothing
 from policies.planning import GraspPlanner, approach_angles
+from policies.scripted import ESTIMATE_SMOOTHING as SCRIPTED_ESTIMATE_SMOOTHING
 from policies.scripted import MAX_SETTLE_STEPS, SETTLE_STD
 from regrasp_env import geometry as geo
 from regrasp_env import observation as ob
@@ -102,9 +103,9 @@ PLAN_SIZE = 5
 AUGMENTED_SIZE = ob.OBS_SIZE + HISTORY_SIZE + PLAN_SIZE
 """Length of the policy's observation vector (the environment's plus :class:`PolicyInputs`)."""
 
-ESTIMATE_SMOOTHING = 0.3
+ESTIMATE_SMOOTHING = SCRIPTED_ESTIMATE_SMOOTHING
 """Weight of the newest tracker estimate in the policy's moving average of it
-(:meth:`PolicyInputs._smoothed`; 1 = no smoothing)."""
+(:meth:`PolicyInputs._smoothed`; 1 = no smoothing), as the scripted planner's."""
 
 POS_SCALE = 100.0
 """Positions enter the network in cm."""
@@ -128,10 +129,8 @@ class PolicyInputs:
                  estimate_smoothing: float = ESTIMATE_SMOOTHING) -> None:
         self.planning = GraspPlanner(needle_radius, wire_radius, box)
         self.smoothing = check_smoothing(smoothing)
-        a = estimate_smoothing
-        if isinstance(a, bool) or not isinstance(a, (int, float)) or not 0.0 < a <= 1.0:
-            raise ValueError(f"estimate_smoothing must be in (0, 1], got {a!r}")
-        self.estimate_smoothing = float(a)
+        self._ema = EstimateSmoother(estimate_smoothing)
+        self.estimate_smoothing = self._ema.weight
         self._filter = ArmsRelativeFilter()
         self.reset()
 
@@ -144,8 +143,7 @@ class PolicyInputs:
 
     def reset(self) -> None:
         self._filter.reset()
-        self._est_pos: np.ndarray | None = None
-        self._est_rot = np.zeros((3, 3))
+        self._ema.reset()
         self._prev: np.ndarray | None = None
         self._plan: np.ndarray = np.zeros(PLAN_SIZE, dtype=np.float32)
         self._steps = 0
@@ -197,15 +195,10 @@ class PolicyInputs:
         if self.estimate_smoothing < 1.0 and o["est_valid"][0] > 0.5:
             H = ob.pose_from(o["est_pos"], o["est_rot"])
             alpha = ob.goal_angle(desired, H)       # the goal's angle on the raw estimate
-            a = self.estimate_smoothing
-            if self._est_pos is None:
-                self._est_pos, self._est_rot = H[:3, 3].copy(), H[:3, :3].copy()
-            else:
-                self._est_pos += a * (H[:3, 3] - self._est_pos)
-                self._est_rot += a * (H[:3, :3] - self._est_rot)
-            R = geo.project_to_so3(self._est_rot)
-            vec[L["est_pos"]], vec[L["est_rot"]] = self._est_pos, ob.rot6(R)
-            desired[:3] = R @ geo.needle_points(alpha, self.planning.needle_radius) + self._est_pos
+            S = self._ema(H)
+            vec[L["est_pos"]], vec[L["est_rot"]] = S[:3, 3], ob.rot6(S)
+            desired[:3] = S[:3, :3] @ geo.needle_points(alpha, self.planning.needle_radius) \
+                + S[:3, 3]
         if self.smoothing == "kinematic":
             H12 = self._filter(o)
             vec[L["ee2_in_ee1_pos"]], vec[L["ee2_in_ee1_rot"]] = H12[:3, 3], ob.rot6(H12)

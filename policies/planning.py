@@ -95,11 +95,15 @@ class GraspPlanner:
         return self._filter(o)
 
     # ------------------------------------------------------------------------ planning
-    def plan(self, o: Decoded) -> np.ndarray | None:
-        """A feasible PSM2 grasp ``H_n_e`` at the goal point from the estimate, or ``None``:
-        reachable, its approach clear of the wire and (with ``tool_clearance``) of PSM1's tool,
-        checked on the robot's own collision model at the arms' bases as detected."""
-        H_e1_n = self.needle_estimate(o)
+    def plan(self, o: Decoded, H_e1_n: np.ndarray | None = None, wire_margin: float = 0.0,
+             tool_margin: float = 0.0) -> np.ndarray | None:
+        """A feasible PSM2 grasp ``H_n_e`` at the goal point from the estimate (or ``H_e1_n``),
+        or ``None``: reachable, its approach clear of the wire (grown by ``wire_margin``) and
+        (with ``tool_clearance``) of PSM1's tool by the candidates' ``min_tool_clearance`` plus
+        ``tool_margin``, checked on the robot's own collision model at the arms' bases as
+        detected."""
+        if H_e1_n is None:
+            H_e1_n = self.needle_estimate(o)
         H_c_e1 = ob.pose_from(o["ee1_pos"], o["ee1_rot"])
         H_c_e2 = ob.pose_from(o["ee2_pos"], o["ee2_rot"])
         q1 = np.asarray(o["q1"], dtype=float)
@@ -113,19 +117,26 @@ class GraspPlanner:
                 self._tools = ToolModel((np.eye(4), np.eye(4)))
             self._tools.set_bases(H_c_e1 @ geo.invert_transform(kin.fk(q1)), H_c_b2)
             tools = self._tools
-        found = feasible_psm2_grasps(H_c_e1 @ H_e1_n, self.goal_angle(o), self.needle_radius,
-                                     self.wire_radius, psm2, H_c_e1, self.candidates,
+        cands = self.candidates
+        if tool_margin:
+            cands = cands.replace(min_tool_clearance=cands.min_tool_clearance + tool_margin)
+        found = feasible_psm2_grasps(H_c_e1 @ H_e1_n, self.goal_angle(o),
+                                     self.needle_radius, self.wire_radius, psm2, H_c_e1, cands,
                                      max_results=1, tools=tools, q1=q1,
-                                     jaw1=float(o["jaw1"][0]))
+                                     jaw1=float(o["jaw1"][0]), wire_margin=wire_margin)
         return found[0].H_n_e if found else None
 
     def servo(self, o: Decoded, grasp_H_n_e: np.ndarray, back: float,
-              H_e1_e2: np.ndarray) -> tuple[np.ndarray, bool]:
+              H_e1_e2: np.ndarray, H_e1_n: np.ndarray | None = None
+              ) -> tuple[np.ndarray, bool]:
         """PSM2's 6 motion entries toward the grasp ``grasp_H_n_e`` backed off by ``back`` (m)
         along its jaw axis, saturated at one step, and whether it has converged (within
-        ``pos_tol`` / ``rot_tol``). The target is ``H_e1_n_est grasp_H_n_e`` in PSM1's detected
-        frame; the error is taken in PSM2's own frame (the action frame)."""
-        target = self.needle_estimate(o) @ grasp_H_n_e
+        ``pos_tol`` / ``rot_tol``). The target is ``H_e1_n grasp_H_n_e`` in PSM1's detected
+        frame (the estimate, unless ``H_e1_n`` is given); the error is taken in PSM2's own frame
+        (the action frame)."""
+        if H_e1_n is None:
+            H_e1_n = self.needle_estimate(o)
+        target = H_e1_n @ grasp_H_n_e
         if back:
             target = target.copy()
             target[:3, 3] -= back * target[:3, 1]
@@ -139,3 +150,21 @@ def approach_angles(grasp_H_n_e: np.ndarray, alpha: float, radius: float) -> tup
     v = grasp_H_n_e[:3, 3] - geo.needle_points(alpha, radius)
     v = v / np.linalg.norm(v)
     return math.atan2(v[1], v[0]), math.acos(float(np.clip(v[2], -1.0, 1.0)))
+
+
+def clamped_angle(H_e1_n: np.ndarray, H_e1_e2: np.ndarray, radius: float,
+                  jaw_length: float) -> tuple[float, float]:
+    """Where the (estimated) needle meets PSM2's jaw: the needle angle of the needle point
+    nearest PSM2's jaw axis within the jaw (``0 < y <= jaw_length``), and that point's distance
+    from the axis (m; ``inf`` if no part of the needle is alongside the jaw). This is the point
+    closing fingers clamp (:func:`regrasp_env.task.wire_in_jaws`)."""
+    g = np.linspace(0.5 * math.pi, 1.5 * math.pi, 721)
+    H = geo.invert_transform(H_e1_e2) @ H_e1_n
+    p = geo.needle_points(g, radius) @ H[:3, :3].T + H[:3, 3]
+    inside = (p[:, 1] > 0.0) & (p[:, 1] <= jaw_length)
+    if not inside.any():
+        return math.nan, math.inf
+    d = np.hypot(p[:, 0], p[:, 2])
+    d[~inside] = np.inf
+    k = int(np.argmin(d))
+    return float(g[k]), float(d[k])

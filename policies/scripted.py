@@ -1,67 +1,89 @@
 """Scripted regrasp planner: a closed-loop state machine on the policy-facing observation.
 
-It reads only what a policy may know (exact joints, detected end-effector poses, the needle
-estimate, the goal angle) and never the true needle pose:
+It reads only what a policy may know (exact joints and jaw angles, detected end-effector poses,
+the needle estimate, the desired goal, the sensor-noise levels it is told about) and never the
+true needle pose. Every step it first updates its two pieces of memory: the arms' relative pose
+through the kinematic filter of the detections (``smoothing="kinematic"``, the default; the raw
+single-frame pose is the option ``"none"``) and the moving average of the tracker's estimate
+(``estimate_smoothing``). Then, by phase:
 
-1. ``plan``: hold still until the tracker's spread has settled, then, from the estimated needle
-   pose, pick a PSM2 grasp at the goal point
-   (:func:`regrasp_env.task.feasible_psm2_grasps`: reachable, collision-free approach, clear of
-   PSM1's jaws, least rotation from where PSM2 is).
-2. ``approach_far`` then ``approach``: servo PSM2 to a far (15 mm) and a near (6 mm) pre-grasp
-   pose back along its jaw axis, jaws open (the line between them is checked collision-free).
-   PSM1 holds still: it already presents the needle in the shared workspace.
-3. ``insert``: slide along the jaw axis onto the goal point.
-4. ``close``: close PSM2's jaws until they rest on the wire.
-5. ``release``: open PSM1's jaws; the environment ends the episode when the needle has passed.
-   If PSM2's jaws shut on nothing, it re-opens and re-approaches (``max_retries``), then holds
-   the needle rather than drop it.
+1. ``settle``: hold still until the tracker's position spread is below ``settle_fraction`` of the
+   goal tolerance, or for at most ``max_settle_steps``.
+2. ``plan``: pick a PSM2 grasp at the goal point (:meth:`policies.planning.GraspPlanner.plan`:
+   reachable, clear of the wire and of PSM1's tool along the whole approach), with clearances
+   that grow with the uncertainty: the estimate's spread and the EE noise it is told about
+   (``clearance_gain``); if nothing fits, smaller margins, then wait and re-plan.
+3. ``approach_far``, ``approach``, ``insert``: servo PSM2 to the far and the near pre-grasp back
+   along its jaw axis, then onto the goal point, jaws open (each phase ends when converged or
+   after its budget).
+4. ``close``: close PSM2's jaws until they stop.
+5. ``verify``: before PSM1 lets go, check the clamp from what the robot knows: the exact jaw
+   angle (shut through, at or near zero, means the wire slipped out or was missed) and, from the
+   estimate, which point of the needle PSM2's jaw holds against the goal (within
+   ``verify_fraction`` of the goal tolerance).
+6. ``release``: open PSM1's jaws (keeping PSM2's squeezed) until the needle has passed.
 
-Servoing is re-evaluated every step from the newest estimate (closed loop): the target is
-``H_e1_n_est H_n_e2*`` in PSM1's detected frame, the error is taken in PSM2's own frame (the
-environment's ego-centric action frame) and saturated at one step.
+After a failed clamp it re-opens (``reopen``), backs off to the near pre-grasp (``back_off``),
+lets the estimate settle again and re-plans, up to ``max_attempts`` attempts in all; after the
+last it holds the needle in PSM1 (``hold``) rather than drop it.
 """
 
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 
-from policies.base import Policy
-from policies.planning import GraspPlanner
+from policies.base import EstimateSmoother, Policy
+from policies.planning import GraspPlanner, clamped_angle
 from regrasp_env import actions as act
 from regrasp_env import geometry as geo
+from regrasp_env import kinematics as kin
 from regrasp_env import observation as ob
 from regrasp_env.task import GraspCandidates
 
-PHASES = ("plan", "approach_far", "approach", "insert", "close", "release", "hold")
+PHASES = ("settle", "approach_far", "approach", "insert", "close", "verify", "release",
+          "reopen", "back_off", "hold")
 SETTLE_STD = 1.0e-3
-"""Plan once the tracker's position spread is below this (m) ..."""
-MAX_SETTLE_STEPS = 15
+"""Plan once the tracker's position spread is below this (m; 0.4 of the 2.5 mm goal
+tolerance) ..."""
+MAX_SETTLE_STEPS = 30
 """... or after this many steps of holding still."""
+ESTIMATE_SMOOTHING = 0.1
+"""Weight of the newest tracker estimate in the moving average the policies act on."""
+SHUT_ANGLE = 0.02
+"""A jaw that stops at or below this angle (rad) holds nothing: a wire between the fingers
+keeps them at least ``2 atan(rho / L)`` (0.039 rad for a 0.2 mm wire at the 10.2 mm tip)
+apart."""
 
 
 class ScriptedPlanner(Policy):
-    """Closed-loop handover planner. ``env`` is used once for constants (needle radius, wire
-    radius, box), never for the state.
+    """Closed-loop handover planner (see the module docstring). ``env`` (:meth:`for_env`) is
+    used once for constants (needle and wire radius, box, goal tolerance, the noise levels the
+    robot is told about), never for the state.
 
-    :param pos_tol: servo convergence tolerance (m).
-    :param rot_tol: servo convergence tolerance (rad).
+    :param goal_tolerance: the task's goal tolerance (m of arc); the settling and verification
+        thresholds are fractions of it.
+    :param ee_noise: ``(sigma_ep [m], sigma_eo [rad])`` the robot is told its end-effector
+        detections have (widens the clearances).
+    :param pos_tol, rot_tol: servo convergence tolerances (m, rad).
     :param phase_budget: steps after which ``approach_far``, ``approach`` and ``insert`` end even
-        if the servo has not converged: with noisy end-effector detections (white noise each
-        step, the paper's setting) the servo error never falls below the noise, so the planner
-        commits to the last target, as a policy acting on raw detections would.
-    :param max_retries: how often to re-open and re-approach after PSM2's jaws shut on nothing.
-    :param settle_std: plan once the tracker's position spread is below this (m) ...
-    :param max_settle_steps: ... or after this many steps of holding still.
-    :param smoothing: ``"none"`` (default, the paper's setting: every step acts on the raw
-        detections) or ``"kinematic"``: the pose of PSM2's base relative to PSM1's base is
-        constant, and each step's detections give a sample of it through the exact joint
-        kinematics (:class:`policies.base.ArmsRelativeFilter`); their running mean replaces the
-        single-frame relative pose of the arms.
-
-    The grasp planning, the goal angle, the estimate (or prior) and the servo are the public
-    :class:`policies.planning.GraspPlanner` (:attr:`planning`).
+        if the servo has not converged (with noisy detections it may never).
+    :param max_attempts: clamp attempts per episode.
+    :param settle_fraction: plan once the estimate's spread is below this fraction of the goal
+        tolerance ...
+    :param max_settle_steps: ... or after this many steps (also after each failed attempt).
+    :param verify_fraction: release only when the estimated clamped point is within this
+        fraction of the goal tolerance of the goal.
+    :param clearance_gain: clearance margins (m) = gain x (the estimate's position spread +
+        sigma_ep), for the wire and for PSM1's tool.
+    :param smoothing: ``"kinematic"`` (default) or ``"none"`` (raw relative pose each step).
+    :param estimate_smoothing: weight of the newest estimate in its moving average (1: none).
+    :param approach_jaw: PSM2's jaw opening (rad) on the way to the grasp.
+    :param capture_jaw: PSM2's jaw opening (rad) while it slides onto the goal point: wider
+        opens a wider V to catch a wire the estimate misplaces (the tool opens to 80 deg).
+    :param max_retries: legacy name: ``max_attempts - 1``.
     """
 
     name = "scripted"
@@ -70,21 +92,37 @@ class ScriptedPlanner(Policy):
                  wire_radius: float = geo.WIRE_RADIUS, box: geo.GraspBox | None = None,
                  pos_tol: float = 0.15e-3, rot_tol: float = 0.01,
                  candidates: GraspCandidates | None = None,
-                 phase_budget: tuple[int, int, int] = (40, 15, 12), max_retries: int = 1,
-                 settle_std: float = SETTLE_STD, max_settle_steps: int = MAX_SETTLE_STEPS,
-                 smoothing: str = "none") -> None:
+                 phase_budget: tuple[int, int, int] = (40, 15, 12), max_attempts: int = 3,
+                 goal_tolerance: float = 2.5e-3, ee_noise: tuple[float, float] = (0.0, 0.0),
+                 settle_fraction: float = SETTLE_STD / 2.5e-3,
+                 max_settle_steps: int = MAX_SETTLE_STEPS, verify_fraction: float = 0.8,
+                 clearance_gain: float = 1.0, smoothing: str = "kinematic",
+                 estimate_smoothing: float = ESTIMATE_SMOOTHING,
+                 approach_jaw: float = act.JAW_OPEN,
+                 capture_jaw: float = act.JAW_OPEN, max_retries: int | None = None) -> None:
+        self.approach_jaw = float(approach_jaw)
+        self.capture_jaw = float(capture_jaw)
         self.planning = GraspPlanner(needle_radius, wire_radius, box, candidates, pos_tol,
                                      rot_tol, smoothing)
         self.phase_budget = dict(zip(("approach_far", "approach", "insert"), phase_budget,
                                      strict=True))
-        self.max_retries = max_retries
-        self.settle_std = settle_std
-        self.max_settle_steps = max_settle_steps
+        self.max_attempts = int(max_attempts if max_retries is None else max_retries + 1)
+        if self.max_attempts < 1:
+            raise ValueError(f"max_attempts must be >= 1, got {self.max_attempts}")
+        self.goal_tolerance = float(goal_tolerance)
+        self.ee_noise = (float(ee_noise[0]), float(ee_noise[1]))
+        self.settle_std = settle_fraction * self.goal_tolerance
+        self.max_settle_steps = int(max_settle_steps)
+        self.verify_tol = verify_fraction * self.goal_tolerance
+        self.clearance_gain = float(clearance_gain)
+        self._ema = EstimateSmoother(estimate_smoothing)
         self.reset()
 
     @classmethod
-    def for_env(cls, env, **kwargs) -> ScriptedPlanner:
+    def for_env(cls, env: Any, **kwargs: Any) -> ScriptedPlanner:
         u = env.unwrapped
+        kwargs.setdefault("goal_tolerance", u.goal_tolerance)
+        kwargs.setdefault("ee_noise", (u.noise.ee_pos_m, u.noise.ee_rot_rad))
         return cls(u.needle_radius, u.wire_radius, u.box, **kwargs)
 
     @property
@@ -96,63 +134,127 @@ class ScriptedPlanner(Policy):
         return self.planning.candidates
 
     def reset(self) -> None:
-        self.phase = "plan"
+        self.phase = "settle"
         self.phase_steps = 0
-        self.retries = 0
+        self.attempts = 0
         self.settle_steps = 0
+        self.wait = 0
         self.planning.reset()
+        self._ema.reset()
         self.grasp_H_n_e: np.ndarray | None = None
-        self.close_steps = 0
         self.last_jaw2 = math.nan
+        self.failures: list[str] = []
+
+    # ------------------------------------------------------------------------ helpers
+    def _estimate(self, o: dict[str, np.ndarray]) -> np.ndarray:
+        raw = self.planning.needle_estimate(o)
+        return self._ema(raw) if o["est_valid"][0] > 0.5 else raw
+
+    def _margins(self, o: dict[str, np.ndarray], scale: float) -> tuple[float, float]:
+        spread = float(o["est_pos_std"][0]) if o["est_valid"][0] > 0.5 else 0.0
+        m = scale * self.clearance_gain * (spread + self.ee_noise[0])
+        return m, m
+
+    def _plan(self, o: dict[str, np.ndarray], H_e1_n: np.ndarray) -> bool:
+        for scale in (1.0, 0.5, 0.0):     # the widest margins first
+            wire_m, tool_m = self._margins(o, scale)
+            grasp = self.planning.plan(o, H_e1_n, wire_margin=wire_m, tool_margin=tool_m)
+            if grasp is not None:
+                self.grasp_H_n_e = grasp
+                return True
+            if wire_m == 0.0:
+                break
+        return False
+
+    def _fail(self, reason: str) -> None:
+        """A clamp attempt failed: reopen, back off, settle, re-plan (or hold after the last)."""
+        self.failures.append(reason)
+        self.attempts += 1
+        self.phase, self.phase_steps, self.last_jaw2 = "reopen", 0, math.nan
+
+    def _verified(self, o: dict[str, np.ndarray], H_e1_n: np.ndarray,
+                  H_e1_e2: np.ndarray) -> str | None:
+        """``None`` if the clamp looks good, else why not."""
+        if float(o["jaw2"][0]) <= SHUT_ANGLE:
+            return "shut"
+        g, dist = clamped_angle(H_e1_n, H_e1_e2, self.needle_radius, kin.JAW_LENGTH)
+        if not math.isfinite(dist):
+            return "not_in_jaw"
+        if abs(g - self.planning.goal_angle(o)) * self.needle_radius > self.verify_tol:
+            return "off_goal"
+        return None
 
     # ------------------------------------------------------------------------------- act
     def act(self, observation: dict[str, np.ndarray]) -> np.ndarray:
         o = ob.decode_dict(observation)
         P = self.planning
         H_e1_e2 = P.arms_relative(o)
-        a = act.make(jaw1=act.CLOSE, jaw2=act.OPEN)  # PSM1 keeps its jaw closed, PSM2 open
+        H_e1_n = self._estimate(o)
         jaw1, jaw2 = act.jaw(act.PSM1), act.jaw(act.PSM2)
-        if self.phase == "plan":
-            # hold still until the tracker has settled (or for at most max_settle_steps)
+        setpoint2 = float(o["jaw2_set"][0])
+        # PSM1 keeps squeezing; PSM2's jaw goes to (or stays at) its approach opening
+        a = act.make(jaw1=act.CLOSE, jaw2=act.jaw_command(self.approach_jaw - setpoint2))
+        cands = P.candidates
+        if self.phase == "settle":
             valid = o["est_valid"][0] > 0.5
             if self.settle_steps < self.max_settle_steps and (
                     not valid or o["est_pos_std"][0] > self.settle_std):
                 self.settle_steps += 1
                 return a
-            self.grasp_H_n_e = P.plan(o)
-            if self.grasp_H_n_e is None:
-                return a  # nothing reachable: hold still
-            self.phase = "approach_far"
-        cands = P.candidates
+            if self.wait > 0:
+                self.wait -= 1
+                return a
+            if not self._plan(o, H_e1_n):
+                self.wait = 5                 # nothing fits now: hold still and try again
+                return a
+            self.phase, self.phase_steps = "approach_far", 0
         for phase, back, nxt in (("approach_far", cands.far, "approach"),
                                  ("approach", cands.approach, "insert"),
                                  ("insert", 0.0, "close")):
             if self.phase == phase:
                 assert self.grasp_H_n_e is not None
-                u, done = P.servo(o, self.grasp_H_n_e, back, H_e1_e2)
+                u, done = P.servo(o, self.grasp_H_n_e, back, H_e1_e2, H_e1_n)
                 a[act.motion(act.PSM2)] = u
+                if phase == "insert":
+                    a[jaw2] = act.jaw_command(self.capture_jaw - setpoint2)
                 self.phase_steps += 1
                 if done or self.phase_steps >= self.phase_budget[phase]:
                     self.phase, self.phase_steps = nxt, 0
                 return a
         if self.phase == "close":
             a[jaw2] = act.CLOSE
-            jaw_angle = float(o["jaw2"][0])
-            self.close_steps += 1
-            if abs(jaw_angle - self.last_jaw2) < 1e-9:  # the jaw has stopped (wire or shut)
-                if jaw_angle <= 1e-9 and self.retries < self.max_retries:
-                    # shut on nothing: open again and re-approach from the near pre-grasp
-                    self.retries += 1
-                    self.phase, self.phase_steps, self.last_jaw2 = "approach", 0, math.nan
-                    a[jaw2] = act.OPEN
-                    return a
-                self.phase = "release" if jaw_angle > 1e-9 else "hold"
-            self.last_jaw2 = jaw_angle
-            return a
-        if self.phase == "hold":  # nothing in PSM2's jaws: never drop the needle
+            angle = float(o["jaw2"][0])
+            if abs(angle - self.last_jaw2) < 1e-9:   # the jaw has stopped (wire, or shut)
+                self.phase = "verify"
+            self.last_jaw2 = angle
+            if self.phase != "verify":
+                return a
+        if self.phase == "verify":
             a[jaw2] = act.CLOSE
+            why = self._verified(o, H_e1_n, H_e1_e2)
+            if why is not None:
+                self._fail(why)
+                a[jaw2] = act.jaw_command(self.approach_jaw - setpoint2)
+                return a
+            self.phase = "release"
+        if self.phase == "release":
+            a[jaw2] = act.CLOSE
+            a[jaw1] = act.OPEN
             return a
-        # release
-        a[jaw2] = act.CLOSE
-        a[jaw1] = act.OPEN
-        return a
+        if self.phase == "reopen":                   # let go of the wire before moving
+            if float(o["jaw2"][0]) >= self.approach_jaw - 1e-6:
+                self.phase, self.phase_steps = "back_off", 0
+            return a
+        if self.phase == "back_off":
+            assert self.grasp_H_n_e is not None
+            u, done = P.servo(o, self.grasp_H_n_e, cands.approach, H_e1_e2, H_e1_n)
+            a[act.motion(act.PSM2)] = u
+            self.phase_steps += 1
+            if done or self.phase_steps >= self.phase_budget["approach"]:
+                if self.attempts >= self.max_attempts:
+                    self.phase = "hold"
+                else:                               # re-estimate, re-plan from here
+                    self.phase, self.settle_steps = "settle", self.max_settle_steps - 5
+                self.phase_steps = 0
+            return a
+        return a                                     # hold: keep the needle in PSM1

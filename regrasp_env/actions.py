@@ -19,9 +19,9 @@ jaw(arm)                  1  jaw command: moves the jaw's set point (:func:`jaw_
 Ego-centric motion is exact (joint encoders); a pose the arm cannot reach leaves it where it is.
 
 The jaw is position-controlled, as on the dVRK: the command moves the controller's set point,
-between ``-20 deg`` (the dVRK's lower jaw limit: a set point below the angle at which the fingers
-rest on the wire squeezes it) and :data:`JAW_OPEN`; the fingers follow it unless the wire stops
-them (:class:`regrasp_env.task.GraspJudge`). Releasing a needle therefore takes a deliberate,
+between ``-20 deg`` (the dVRK's lower jaw limit: a set point below the angle at which the
+fingers rest on the wire squeezes it) and :data:`JAW_MAX` (80 deg); the fingers follow it unless
+the wire stops them (:class:`regrasp_env.task.GraspJudge`). Releasing a needle therefore takes a deliberate,
 sustained opening command: the set point must travel from the squeeze back past the wire (about
 0.4 rad, three full-scale steps), which the zero action and random actions rarely do.
 """
@@ -45,7 +45,9 @@ MAX_STEP_RAD = 0.08
 JAW_SPEED = 0.2
 """Jaw angle change per step (rad)."""
 JAW_OPEN = math.radians(40.0)
-"""The angle the jaws open to (rad); the tool itself opens to 80 deg."""
+"""The usual opening of the jaws (rad): PSM2's at home, the approach's."""
+JAW_MAX = math.radians(80.0)
+"""The widest the tool opens (rad), the dVRK's upper jaw limit: the highest set point."""
 
 JAW_DEAD_BAND = 0.5
 """Jaw commands with ``|u| <= JAW_DEAD_BAND`` keep the set point; beyond it the set point moves
@@ -87,6 +89,15 @@ def jaw_rate(action: np.ndarray, arm: int) -> float:
     if excess <= 0.0:
         return 0.0
     return math.copysign(JAW_SPEED * min(excess, 1.0), u)
+
+
+def jaw_command(rate: float) -> float:
+    """The jaw command that moves the set point by ``rate`` (rad) this step (the inverse of
+    :func:`jaw_rate`, saturated at :data:`JAW_SPEED`)."""
+    r = max(-JAW_SPEED, min(JAW_SPEED, float(rate)))
+    if abs(r) < 1e-12:
+        return HOLD
+    return math.copysign(JAW_DEAD_BAND + (1.0 - JAW_DEAD_BAND) * abs(r) / JAW_SPEED, r)
 
 
 def make(motion1: np.ndarray | None = None, motion2: np.ndarray | None = None,

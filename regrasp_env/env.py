@@ -420,7 +420,7 @@ class NeedleRegraspEnv(gym.Env):
             p1, p2 = self.psms
             if (self.tools.distance(p1.q, p1.jaw, p2.q, p2.jaw)
                     < self.judge.config.tool_contact_tol):
-                st.fail("collision")
+                st.fail("collision", "the tools touch")
 
     def _sense(self) -> Measurement:
         holder = 0 if self.state.holder is None else self.state.holder
@@ -452,6 +452,7 @@ class NeedleRegraspEnv(gym.Env):
             return info
         info.update({
             "failed_at": st.failed_at,
+            "failure_detail": st.failure_detail,
             "needle_pose_c": st.H_c_n.copy(),
             "needle_pose_in_ee1": self.relative_needle(0),
             "true_grasp_state": np.array(st.grasp_state, dtype=float),

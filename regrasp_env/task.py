@@ -53,7 +53,7 @@ from scipy.spatial.transform import Rotation
 
 from regrasp_env import geometry as geo
 from regrasp_env import kinematics as kin
-from regrasp_env.actions import JAW_OPEN, displacement, step_toward
+from regrasp_env.actions import JAW_MAX, JAW_OPEN, displacement, step_toward
 from regrasp_env.camera import DEFAULT_WORKING_DISTANCE, StereoCamera
 from regrasp_env.config import Config, integer, nonneg, number, param, positive, sequence
 from regrasp_env.psm import Psm
@@ -254,8 +254,8 @@ def feasible_psm2_grasps(H_c_n: np.ndarray, alpha: float, radius: float, wire_ra
                          psm2: Psm, H_c_e1: np.ndarray, cands: GraspCandidates,
                          H_b2_c: np.ndarray | None = None,
                          max_results: int | None = None, tools: Any = None,
-                         q1: np.ndarray | None = None, jaw1: float = 0.0
-                         ) -> list[CandidateResult]:
+                         q1: np.ndarray | None = None, jaw1: float = 0.0,
+                         wire_margin: float = 0.0) -> list[CandidateResult]:
     """PSM2 grasps at needle angle ``alpha`` that are reachable (IK, joint limits) for the
     pre-grasp and the grasp, whose open jaws do not penetrate the wire along the approach, and
     that keep ``min_clearance`` from PSM1's jaws. Sorted by the rotation from PSM2's current
@@ -264,7 +264,8 @@ def feasible_psm2_grasps(H_c_n: np.ndarray, alpha: float, radius: float, wire_ra
 
     With ``tools`` (a :class:`regrasp_env.scene.ToolModel` at the bases the caller knows) and
     PSM1's joints ``q1`` / jaw angle ``jaw1``, the whole approach (:func:`approach_path`, jaws
-    open) must also keep ``min_tool_clearance`` between the two tools.
+    open) must also keep ``min_tool_clearance`` between the two tools. ``wire_margin`` (m) grows
+    the wire for the approach's finger-penetration test (room for an uncertain estimate).
     """
     H_b2_c = psm2.H_base_c if H_b2_c is None else H_b2_c
     params = cands.params(alpha)
@@ -294,7 +295,8 @@ def feasible_psm2_grasps(H_c_n: np.ndarray, alpha: float, radius: float, wire_ra
                 or abs(hit.g_first - alpha) * radius > psm2.jaw_geometry.width):
             continue
         shifted = (wire_e[None] + shifts[:, None, :]).reshape(-1, 3)
-        if psm2.finger_penetration(shifted, wire_radius, jaw_angle=cands.open_jaw).max() > 0:
+        if psm2.finger_penetration(shifted, wire_radius + wire_margin,
+                                   jaw_angle=cands.open_jaw).max() > 0:
             continue
         far = H_b_e[k].copy()
         far[:3, 3] -= cands.far * far[:3, 1]
@@ -341,7 +343,7 @@ class EpisodeState:
     holder: int | None = 0                      # arm that carries the needle (0 PSM1, 1 PSM2)
     H_e_n: list = field(default_factory=lambda: [None, None])  # seated grasp pose per arm
     clamp_ref: list = field(default_factory=lambda: [None, None])  # needle in EE at the clamp
-    clamp_angle: list = field(default_factory=lambda: [math.nan, math.nan])  # jaw angle on wire
+    clamp_angle: list = field(default_factory=lambda: [math.nan, math.nan])  # grip lost above
     holds: list = field(default_factory=lambda: [False, False])
     slipped: list = field(default_factory=lambda: [False, False])  # wire slipped out, jaw shut
     grasp_alpha: list = field(default_factory=lambda: [math.nan, math.nan])
@@ -351,6 +353,7 @@ class EpisodeState:
     ik_failures: int = 0
     steps: int = 0
     done_reason: str | None = None
+    failure_detail: str | None = None           # e.g. which collision
     failed_at: int | None = None                # step of the failure
     success: bool = False
 
@@ -359,10 +362,11 @@ class EpisodeState:
         """The episode has ended (success or a failure)."""
         return self.success or self.done_reason is not None
 
-    def fail(self, reason: str) -> None:
+    def fail(self, reason: str, detail: str | None = None) -> None:
         """Record the episode's failure (the first one counts)."""
         if self.done_reason is None and not self.success:
             self.done_reason = reason
+            self.failure_detail = detail
             self.failed_at = self.steps
 
     def carry_needle(self, psms: tuple[Psm, ...]) -> None:
@@ -565,11 +569,12 @@ class GraspJudge:
     """Jaws, clamps, collisions and the episode's outcome on the true state.
 
     Jaw model: each arm has a jaw *set point* (the controller's target angle, in
-    ``[JAW_SETPOINT_MIN, JAW_OPEN]``), which the jaw command moves (see
+    ``[JAW_SETPOINT_MIN, JAW_MAX]``), which the jaw command moves (see
     :func:`regrasp_env.actions.jaw_rate`). The fingers go to the set point (at most closed, 0)
     unless the wire stops them: a closing jaw reaches the wire at the first-contact angle and
-    clamps it (:meth:`clamp`); a clamping jaw holds while its set point stays below the angle at
-    which the fingers rest on the wire, and lets go when the set point opens past it.
+    clamps it (:meth:`clamp`), the fingers resting on the seated wire; a clamping jaw holds while
+    its set point stays below the angle at which the fingers first met the wire, and lets go when
+    the set point opens past it.
 
     :param config: the thresholds.
     :param needle_radius: needle radius (m).
@@ -644,7 +649,7 @@ class GraspJudge:
         if st.over:
             return
         psm = psms[k]
-        psm.jaw_setpoint = min(max(psm.jaw_setpoint + rate, JAW_SETPOINT_MIN), JAW_OPEN)
+        psm.jaw_setpoint = min(max(psm.jaw_setpoint + rate, JAW_SETPOINT_MIN), JAW_MAX)
         target = max(psm.jaw_setpoint, 0.0)
         if st.holds[k]:
             if psm.jaw_setpoint < st.clamp_angle[k]:
@@ -678,7 +683,9 @@ class GraspJudge:
         st.grasp_alpha[k] = clamp.g
         st.H_e_n[k] = clamp.H_e_n
         st.clamp_ref[k] = H_e_n.copy()
-        st.clamp_angle[k] = clamp.jaw_angle
+        # the grip holds while the set point stays below the angle at which the fingers first
+        # met the wire (they rest, seated, at the smaller clamp.jaw_angle)
+        st.clamp_angle[k] = max(hit.stop_angle, clamp.jaw_angle)
         psm.jaw = clamp.jaw_angle
         if st.holder is None:
             st.holder = k
@@ -732,13 +739,14 @@ class GraspJudge:
                                            tol=self.config.penetration_tol)
             if depth.max() <= 0.0:
                 continue
-            hit = self._contact(psm, H_e_n)
-            if hit is not None:
-                depth = depth[~hit.between]
-            elif st.slipped[k]:
+            if st.slipped[k]:            # pushed aside by the shutting fingers
                 depth = depth[~self._in_jaw_rectangle(psm, wire_e)]
+            else:
+                hit = self._contact(psm, H_e_n)
+                if hit is not None:
+                    depth = depth[~hit.between]
             if depth.size and depth.max() > 0.0:
-                st.fail("collision")
+                st.fail("collision", f"psm{k + 1} finger in the wire")
 
     def _in_jaw_rectangle(self, psm: Psm, wire_e: np.ndarray) -> np.ndarray:
         g, rho = psm.jaw_geometry, self.wire_radius

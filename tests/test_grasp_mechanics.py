@@ -179,3 +179,21 @@ def test_handover_after_an_off_axis_clamp_settles_in_the_seat():
         judge.jaw_step(st, psms, 0, OPEN)
     assert st.success and st.holder == 1
     np.testing.assert_allclose(st.needle_in(psms[1]), st.H_e_n[1], atol=1e-12)
+
+
+def test_a_clamp_made_above_the_seated_angle_keeps_holding_as_the_jaw_closes_on():
+    """A wire 1 mm off the midplane meets the closing fingers at about 2 atan(1.2 / 5) = 27 deg;
+    seated, they rest at a few degrees: the grip must survive the set point's way down (it is
+    lost only when the set point opens past the angle of first contact)."""
+    judge = GraspJudge(JudgeConfig(), R, RHO)
+    psms, st = _scene(_shift(x=1.0e-3))
+    for _ in range(2):                           # 40 -> 28.5 -> 17 deg: contact, clamp
+        judge.jaw_step(st, psms, 1, CLOSE)
+    assert st.holds[1] and psms[1].jaw < psms[1].jaw_setpoint
+    first_contact = st.clamp_angle[1]
+    assert first_contact == pytest.approx(2 * math.atan2(1.0e-3 + RHO, 5e-3), abs=0.02)
+    for _ in range(4):
+        judge.jaw_step(st, psms, 1, CLOSE)
+        assert st.holds[1] and not st.over
+    judge.check_collision(st, psms)
+    assert not st.over

@@ -253,8 +253,11 @@ def test_jaw_history_is_the_previous_step(env):
 
 
 def test_features_reproduce_the_environment_geometry(env):
-    """Goal point and tangent computed from desired_goal equal the env's own goal_in_ee2 and
-    tangent_in_ee2; the planned target lies where the planner would put the grasp."""
+    """The goal point and tangent in PSM2's frame that the features compute (torch, from
+    desired_goal) equal the numpy geometry of the observation; the planned target lies where the
+    planner would put the grasp."""
+    from regrasp_env import geometry as geo
+
     wrapped = LearnedObservation(gym.make("NeedleRegrasp-v0", tracker="oracle"))
     feats = RegraspFeatures(wrapped.observation_space)
     obs, _ = wrapped.reset(seed=7)
@@ -263,12 +266,17 @@ def test_features_reproduce_the_environment_geometry(env):
     batch = {k: th.as_tensor(v[None]) for k, v in obs.items()}
     f = feats(batch)[0].numpy()
     assert f.shape == (feats.features_dim,) and np.all(np.isfinite(f))
-    o = ob.decode(obs["observation"][:ob.OBS_SIZE])
-    np.testing.assert_allclose(f[12:15], o["goal_in_ee2"] * 100, atol=1e-4)
-    np.testing.assert_allclose(f[18:21], o["tangent_in_ee2"], atol=1e-4)
+    o = ob.decode_dict({**obs, "observation": obs["observation"][:ob.OBS_SIZE]})
+    H12 = ob.pose_from(o["ee2_in_ee1_pos"], o["ee2_in_ee1_rot"])
+    H1n = ob.pose_from(o["est_pos"], o["est_rot"])
+    goal_e2 = H12[:3, :3].T @ (o["desired_goal"][:3] - H12[:3, 3])
+    alpha = ob.goal_angle(o["desired_goal"], H1n)
+    tangent_e2 = H12[:3, :3].T @ H1n[:3, :3] @ geo.needle_tangents(alpha)
+    np.testing.assert_allclose(f[12:15], goal_e2 * 100, atol=1e-4)
+    np.testing.assert_allclose(f[18:21], tangent_e2, atol=1e-4)
     # target: the planned grasp's pivot sits d = 5 mm from the goal point
     target = f[23:26] / 100
-    assert np.linalg.norm(target - o["goal_in_ee2"]) == pytest.approx(5e-3, abs=1e-5)
+    assert np.linalg.norm(target - goal_e2) == pytest.approx(5e-3, abs=1e-5)
     R = f[29:38].reshape(3, 3)
     np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-4)
     wrapped.close()
@@ -309,14 +317,14 @@ def test_smoothed_relative_pose_converges_to_the_truth_under_ee_noise():
                                   seed=4, steps=40):
         true12 = geo.invert_transform(H1) @ H2
         o_raw = ob.decode(obs["observation"].astype(float))
-        o_s = ob.decode(inputs(obs)["observation"][:ob.OBS_SIZE].astype(float))
+        out = inputs(obs)
+        o_s = ob.decode(out["observation"][:ob.OBS_SIZE].astype(float))
         for o, errs in ((o_raw, raw_err), (o_s, smooth_err)):
             errs.append(np.linalg.norm(o["ee2_in_ee1_pos"] - true12[:3, 3]))
-        # the goal point moves with the relative pose: raw frame -> filtered frame
+        # PSM2's grasp point (the achieved goal) moves with the filtered relative pose
         H12 = ob.pose_from(o_s["ee2_in_ee1_pos"], o_s["ee2_in_ee1_rot"])
-        goal_e1 = ob.pose_from(o_raw["ee2_in_ee1_pos"], o_raw["ee2_in_ee1_rot"]) @ np.r_[
-            o_raw["goal_in_ee2"], 1.0]
-        np.testing.assert_allclose(H12 @ np.r_[o_s["goal_in_ee2"], 1.0], goal_e1, atol=1e-5)
+        np.testing.assert_allclose(out["achieved_goal"][:3],
+                                   H12[:3, 3] + 5e-3 * H12[:3, 1], atol=1e-6)
     raw_late, smooth_late = np.mean(raw_err[20:]), np.mean(smooth_err[20:])
     assert raw_late > 1.0e-3                # two independent 1 mm / 5 deg detections
     assert smooth_late < 0.35 * raw_late    # a mean of 20-40 samples: ~1/sqrt(30) of it
@@ -346,8 +354,8 @@ def test_estimate_smoothing_is_an_exponential_moving_average():
         np.testing.assert_allclose(s_["est_pos"], ema, atol=1e-6)
         # the desired goal is the goal point on the smoothed needle
         H = ob.pose_from(s_["est_pos"], s_["est_rot"])
-        c, sn = o["goal_cos_sin"]
-        g = H[:3, :3] @ geo.needle_points(np.arctan2(sn, c), 5.4e-3) + H[:3, 3]
+        alpha = ob.goal_angle(obs["desired_goal"], ob.pose_from(o["est_pos"], o["est_rot"]))
+        g = H[:3, :3] @ geo.needle_points(alpha, 5.4e-3) + H[:3, 3]
         np.testing.assert_allclose(out["desired_goal"][:3], g, atol=1e-6)
         if prev is not None:
             raw_jit.append(np.linalg.norm(o["est_pos"] - prev[0]))

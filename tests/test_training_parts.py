@@ -11,6 +11,7 @@ from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 import regrasp_env  # noqa: F401
+from policies.learned import AUGMENTED_SIZE
 from policies.training import (
     EnvVariants,
     Episodes,
@@ -65,7 +66,7 @@ def test_recorded_episodes_are_consistent(demos):
     assert len(data) == sum(len(e["label"]) for e in data.episodes)
     for e in data.episodes:
         T = len(e["label"])
-        assert e["obs"]["observation"].shape == (T, 103) and e["action"].shape == (T, 14)
+        assert e["obs"]["observation"].shape == (T, AUGMENTED_SIZE) and e["action"].shape == (T, 14)
         np.testing.assert_array_equal(e["action"], e["label"])   # no DART noise asked for
         assert e["success"] and e["terminated"][-1] and not e["terminated"][:-1].any()
         np.testing.assert_array_equal(e["reward"][:-1], -1.0)      # the sparse -1/0 reward
@@ -86,7 +87,7 @@ def test_dart_noise_changes_the_executed_motion_only(env):
 class _Linear(th.nn.Module):
     def __init__(self):
         super().__init__()
-        self.lin = th.nn.Linear(103, 14)
+        self.lin = th.nn.Linear(AUGMENTED_SIZE, 14)
 
     def forward(self, obs):
         return th.tanh(self.lin(obs["observation"]))

@@ -81,7 +81,9 @@ class Teacher(ScriptedPlanner):
         extra = vec[ob.OBS_SIZE:]
         jaw2, prev2 = float(o["jaw2"][0]), float(extra[1])
         planned, ct, st, cp, sp = extra[2:7]
-        a = act.make(jaw1=act.CLOSE, jaw2=act.OPEN)   # PSM1 closed, PSM2 open
+        # PSM1 squeezes, PSM2's jaw goes to (or stays at) the usual opening
+        a = act.make(jaw1=act.CLOSE,
+                     jaw2=act.jaw_command(JAW_OPEN - float(o["jaw2_set"][0])))
         jaw1_cmd, jaw2_cmd = act.jaw(act.PSM1), act.jaw(act.PSM2)
         self.last_back = math.inf
         if 1e-9 < jaw2 < JAW_OPEN - 1e-6 and abs(jaw2 - prev2) < 1e-9:
