@@ -17,7 +17,7 @@ error is about the best that tracker can do in the loop.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -111,7 +111,7 @@ def run_episode(env: Any, policy: Any, seed: int, kind: str, level: float) -> di
 
 
 def tolerance_curve(make_env: Callable[[], Any], make_policy: Callable[[Any], Any],
-                    levels: dict[str, Iterable[float]], episodes: int, seed: int = 0,
+                    levels: Mapping[str, Iterable[float]], episodes: int, seed: int = 0,
                     progress: Callable[[int], None] | None = None) -> ToleranceResult:
     """Success per error level: ``episodes`` paired trials (seeds ``seed + i``) per level.
 

@@ -1,34 +1,32 @@
-"""A regrasping policy learned with stable-baselines3 (TD3 + HER, warm-started from the planner).
+"""A regrasping policy learned with stable-baselines3: a residual on the scripted planner.
 
-The network is an SB3 ``MultiInputPolicy`` (TD3 actor, deterministic) on ``NeedleRegrasp-v0``'s
-goal-conditioned ``Dict`` observation. Two additions are part of the policy and are applied
-identically in training (:class:`LearnedObservation`, a gym wrapper) and in
-:meth:`LearnedPolicy.act` (both run :class:`PolicyInputs`):
+The policy is the closed-loop scripted planner (:class:`policies.scripted.ScriptedPlanner`,
+which settles, plans, approaches, closes, verifies the clamp and retries) plus a learned
+correction of PSM2's motion (residual policy learning, Silver et al. 2018; Johannink et al.
+2019): the action is the planner's, with ``RESIDUAL_SCALE`` times the network's output added to
+PSM2's six motion entries (:func:`compose`). The network is an SB3 ``MultiInputPolicy`` (a TD3
+actor, deterministic) trained by :mod:`policies.training` with TD3 from the planner's
+demonstrations; its output layer starts at zero, so the untrained policy *is* the planner and
+RL can only move it from there. Three parts are applied identically in training
+(:class:`LearnedEnv`, a gym wrapper) and in :meth:`LearnedPolicy.act` (both run
+:class:`PolicyInputs`):
 
-1. **Its own inputs** (:class:`PolicyInputs`): seven entries appended to
-   ``observation["observation"]`` (96 -> :data:`AUGMENTED_SIZE` = 103):
+1. **Its own inputs** (:class:`PolicyInputs`), appended to ``observation["observation"]``
+   (:data:`ob.OBS_SIZE` -> :data:`AUGMENTED_SIZE`):
 
    * ``jaw1_prev, jaw2_prev``: the previous step's jaw angles (rad; at reset the current ones).
-     Whether PSM2's jaw has stopped on the wire (time to release PSM1) is not visible in one
-     observation: a jaw resting at 0.10 rad and a jaw passing 0.10 rad while closing look alike.
-   * ``planned, cos theta, sin theta, cos phi, sin phi``: PSM2's grasp *approach*, chosen once
-     per episode exactly as the scripted planner chooses it
-     (:meth:`policies.planning.GraspPlanner.plan`: the
-     reachable grasp at the goal point with a collision-free approach, clear of PSM1, with the
-     least rotation; planned once the estimate has settled), given as the spherical angles
-     ``(theta, phi)`` of the grasp (paper Sec. II-B; ``d`` is the candidates' 5 mm);
-     ``planned = 0`` (and zeros) until then. This is the goal-conditioning that carries the grasp
-     choice. Which of the 72 candidate approaches is feasible is a discontinuous function of the
-     scene: a behaviour-cloned MLP without this input averages neighbouring choices into
-     approaches that collide, and reached 91 % at best. What the network learns is everything
-     else: the closed-loop servo onto the grasp from the newest needle estimate, the approach
-     funnel, when to close PSM2's jaw and when to release PSM1's.
+   * ``planned, cos theta, sin theta, cos phi, sin phi``: the grasp approach the planner has
+     chosen (:meth:`policies.planning.GraspPlanner.plan`), as the spherical angles ``(theta,
+     phi)`` of the grasp (paper Sec. II-B); zeros until it has planned.
+   * the planner's action this step (14) and its phase (one-hot over
+     :data:`policies.scripted.PHASES`).
+
+   The planner plans for the episode's goal, so these entries depend on ``desired_goal``: the
+   residual is trained without HER relabelling (:mod:`policies.training`).
 
 2. **Features** (:class:`RegraspFeatures`, a parameter-free SB3 features extractor in torch):
-   scaled geometry computed from the dict. Every goal-dependent feature is computed from
-   ``desired_goal`` (the goal point in PSM1's detected end-effector frame), not copied from the
-   observation's ``goal_*`` entries, so that transitions whose goal HER relabels stay
-   consistent. Positions are in cm, with fine copies ``tanh(x / 2 mm)``:
+   scaled geometry computed from the dict. Positions are in cm, with fine copies
+   ``tanh(x / 2 mm)``:
 
    =========================  ====  ==========================================================
    feature                    size  content
@@ -47,14 +45,15 @@ identically in training (:class:`LearnedObservation`, a gym wrapper) and in
    estimate                      8  est_state (4), est_valid, est_ess, pos_std (cm), rot_std
    goal error                    3  achieved minus desired goal point (PSM1's frame)
    flags                         2  achieved and desired handover flags
+   planner                   14, 10  the planner's action and phase
    =========================  ====  ==========================================================
 
 3. **Smoothing** of two inputs (policy-side memory, from the observation only; the trackers
    still get the raw detections): the relative pose of the arms is replaced by a kinematic filter
    of the detections (:class:`policies.base.ArmsRelativeFilter`; ``smoothing="kinematic"``), and
    the tracker's estimate of the needle in PSM1's frame by its exponential moving average
-   (:data:`ESTIMATE_SMOOTHING` = 0.3 on the newest), with the goal entries that depend on them.
-   Both are identities for exact inputs (no noise, the oracle).
+   (:data:`ESTIMATE_SMOOTHING` on the newest), with the goals that depend on them. Both are
+   identities for exact inputs (no noise, the oracle); the planner keeps its own, identical ones.
 
 :class:`LearnedPolicy` loads a checkpoint (the SB3 ``.zip`` written by ``scripts/train.py``, i.e.
 :mod:`policies.training`, or its run directory) and acts deterministically;
@@ -83,25 +82,39 @@ from gymnasium import spaces
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 
 from policies.base import ArmsRelativeFilter, EstimateSmoother, Policy, check_smoothing
-from policies.planning import GraspPlanner, approach_angles
+from policies.planning import approach_angles
 from policies.scripted import ESTIMATE_SMOOTHING as SCRIPTED_ESTIMATE_SMOOTHING
-from policies.scripted import MAX_SETTLE_STEPS, SETTLE_STD
+from policies.scripted import PHASES, ScriptedPlanner
+from regrasp_env import actions as act
 from regrasp_env import geometry as geo
 from regrasp_env import observation as ob
 from regrasp_env.config import ConfigError, read_yaml
 
 CHECKPOINT_DIR = pathlib.Path(__file__).resolve().parent / "checkpoints"
-DEFAULT_CHECKPOINT = CHECKPOINT_DIR / "td3_her_noisy" / "model.zip"
+DEFAULT_CHECKPOINT = CHECKPOINT_DIR / "residual_noisy" / "model.zip"
 """The committed policy, trained over the trackers and noise levels of the paper's Table I
-(``configs/train/td3_her_noisy.yaml``)."""
-ORACLE_CHECKPOINT = CHECKPOINT_DIR / "td3_her_oracle" / "model.zip"
-"""The policy trained with the oracle tracker and no noise (``configs/train/td3_her.yaml``):
-200/200 there, but it fails under noise."""
+(``configs/train/residual_noisy.yaml``)."""
 
 HISTORY_SIZE = 2
 PLAN_SIZE = 5
-AUGMENTED_SIZE = ob.OBS_SIZE + HISTORY_SIZE + PLAN_SIZE
+PLANNER_SIZE = act.ACTION_SIZE + len(PHASES)
+AUGMENTED_SIZE = ob.OBS_SIZE + HISTORY_SIZE + PLAN_SIZE + PLANNER_SIZE
 """Length of the policy's observation vector (the environment's plus :class:`PolicyInputs`)."""
+RESIDUAL_SCALE = 0.3
+"""A full-scale network output moves PSM2's motion entries by this much of their full scale."""
+RESIDUAL_ENTRIES = act.motion(act.PSM2)
+"""The action entries the residual corrects: PSM2's translation and rotation (the jaws and PSM1
+stay the planner's)."""
+
+
+def compose(planner_action: np.ndarray, residual: np.ndarray) -> np.ndarray:
+    """The environment action ``(14,)`` float32: the planner's, with ``RESIDUAL_SCALE`` times
+    the residual's PSM2 motion entries added (clipped to [-1, 1])."""
+    a = np.array(planner_action, dtype=np.float32)
+    r = np.asarray(residual, dtype=np.float32)
+    a[RESIDUAL_ENTRIES] = np.clip(a[RESIDUAL_ENTRIES] + RESIDUAL_SCALE * r[RESIDUAL_ENTRIES],
+                                  -1.0, 1.0)
+    return a
 
 ESTIMATE_SMOOTHING = SCRIPTED_ESTIMATE_SMOOTHING
 """Weight of the newest tracker estimate in the policy's moving average of it
@@ -115,23 +128,32 @@ FINE_SCALE = 500.0
 
 # ------------------------------------------------------------------------------ inputs
 class PolicyInputs:
-    """The learned policy's per-episode state: the jaw history and PSM2's planned grasp.
+    """The learned policy's per-episode state: the scripted planner it corrects (run on every
+    observation), the jaw history and the smoothed inputs.
 
     Call :meth:`reset` at the start of an episode and the instance on every observation (in
-    order); it returns the observation dict with the :data:`AUGMENTED_SIZE` vector.
+    order); it returns the observation dict with the :data:`AUGMENTED_SIZE` vector, and keeps
+    the planner's action of that step in :attr:`planner_action`.
 
-    :param needle_radius, wire_radius, box: the environment's constants (for the planning).
+    :param needle_radius, wire_radius, box: the environment's constants.
+    :param planner: the scripted planner's keyword arguments (goal tolerance, EE noise, ...).
     """
 
     def __init__(self, needle_radius: float = geo.DEFAULT_NEEDLE_RADIUS,
                  wire_radius: float = geo.WIRE_RADIUS, box: geo.GraspBox | None = None,
                  smoothing: str = "kinematic",
-                 estimate_smoothing: float = ESTIMATE_SMOOTHING) -> None:
-        self.planning = GraspPlanner(needle_radius, wire_radius, box)
+                 estimate_smoothing: float = ESTIMATE_SMOOTHING,
+                 planner: Mapping[str, Any] | None = None) -> None:
+        self.planner = ScriptedPlanner(needle_radius, wire_radius, box, **dict(planner or {}))
+        self.needle_radius = float(needle_radius)
         self.smoothing = check_smoothing(smoothing)
         self._ema = EstimateSmoother(estimate_smoothing)
         self.estimate_smoothing = self._ema.weight
         self._filter = ArmsRelativeFilter()
+        self.planner_action = act.make()
+        self.env: gym.Env | None = None
+        """The environment whose sensor noise the planner is told at each episode's start
+        (:meth:`for_env`; it changes between the variants of a training mixture)."""
         self.reset()
 
     @classmethod
@@ -139,18 +161,19 @@ class PolicyInputs:
         if env is None:
             return cls(**kwargs)
         u: Any = env.unwrapped
-        return cls(u.needle_radius, u.wire_radius, u.box, **kwargs)
+        planner = {"goal_tolerance": u.goal_tolerance,
+                   "ee_noise": (u.noise.ee_pos_m, u.noise.ee_rot_rad),
+                   **dict(kwargs.pop("planner", None) or {})}
+        inputs = cls(u.needle_radius, u.wire_radius, u.box, planner=planner, **kwargs)
+        inputs.env = env
+        return inputs
 
     def reset(self) -> None:
+        self.planner.reset()
         self._filter.reset()
         self._ema.reset()
         self._prev: np.ndarray | None = None
-        self._plan: np.ndarray = np.zeros(PLAN_SIZE, dtype=np.float32)
-        self._steps = 0
-
-    @property
-    def planned(self) -> bool:
-        return bool(self._plan[0] > 0.5)
+        self.planner_action = act.make()
 
     def __call__(self, observation: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         raw = np.asarray(observation["observation"], dtype=np.float32)
@@ -158,27 +181,41 @@ class PolicyInputs:
             raise ValueError(f"observation vector must have {ob.OBS_SIZE} entries (the "
                              f"environment's default layout, goal_in_observation=False), "
                              f"got shape {raw.shape}")
+        if self._prev is None and self.env is not None:   # an episode's first observation
+            noise = getattr(self.env.unwrapped, "noise", None)
+            if noise is not None:
+                self.planner.ee_noise = (noise.ee_pos_m, noise.ee_rot_rad)
+        self.planner_action = self.planner.act(observation)
         out = dict(observation)
         if self.estimate_smoothing < 1.0 or self.smoothing == "kinematic":
             raw, out["achieved_goal"], out["desired_goal"] = self._smoothed(observation, raw)
-        o = ob.decode_dict({**out, "observation": raw})
+        o = ob.decode(raw.astype(float))
         jaws = np.array([o["jaw1"][0], o["jaw2"][0]], dtype=np.float32)
         prev = jaws if self._prev is None else self._prev
         self._prev = jaws
-        if not self.planned:
-            self._try_plan(o)
-        self._steps += 1
-        out["observation"] = np.concatenate([raw, prev, self._plan]).astype(np.float32)
+        phase = np.zeros(len(PHASES), dtype=np.float32)
+        phase[PHASES.index(self.planner.phase)] = 1.0
+        out["observation"] = np.concatenate([raw, prev, self._plan(observation),
+                                             self.planner_action, phase]).astype(np.float32)
         return out
+
+    def _plan(self, observation: dict[str, np.ndarray]) -> np.ndarray:
+        """The planner's grasp as ``[planned, cos theta, sin theta, cos phi, sin phi]``."""
+        H_n_e = self.planner.grasp_H_n_e
+        if H_n_e is None:
+            return np.zeros(PLAN_SIZE, dtype=np.float32)
+        o = ob.decode_dict(observation)
+        theta, phi = approach_angles(H_n_e, self.planner.planning.goal_angle(o),
+                                     self.needle_radius)
+        return np.array([1.0, math.cos(theta), math.sin(theta), math.cos(phi), math.sin(phi)],
+                        dtype=np.float32)
 
     def _smoothed(self, observation: dict[str, np.ndarray], raw: np.ndarray):
         """The observation vector, achieved goal and desired goal with the two smoothed inputs:
 
         * the tracker's estimate of the needle in PSM1's frame by its exponential moving average
-          (weight ``estimate_smoothing`` on the newest; rotations by the chordal mean): the
-          needle pose in PSM1's jaws is constant between slips, while a tracked estimate
-          jitters from frame to frame with the end-effector noise. Invalid estimates pass
-          unchanged; a constant one (the oracle's) is returned as it is;
+          (:class:`policies.base.EstimateSmoother`, weight ``estimate_smoothing`` on the newest);
+          invalid estimates pass unchanged; a constant one (the oracle's) is returned as it is;
         * the arms' relative pose by the kinematic filter (``smoothing="kinematic"``,
           :class:`policies.base.ArmsRelativeFilter`);
 
@@ -197,8 +234,7 @@ class PolicyInputs:
             alpha = ob.goal_angle(desired, H)       # the goal's angle on the raw estimate
             S = self._ema(H)
             vec[L["est_pos"]], vec[L["est_rot"]] = S[:3, 3], ob.rot6(S)
-            desired[:3] = S[:3, :3] @ geo.needle_points(alpha, self.planning.needle_radius) \
-                + S[:3, 3]
+            desired[:3] = S[:3, :3] @ geo.needle_points(alpha, self.needle_radius) + S[:3, 3]
         if self.smoothing == "kinematic":
             H12 = self._filter(o)
             vec[L["ee2_in_ee1_pos"]], vec[L["ee2_in_ee1_rot"]] = H12[:3, 3], ob.rot6(H12)
@@ -209,55 +245,47 @@ class PolicyInputs:
                 np.clip(achieved, glo, ghi).astype(np.float32),
                 np.clip(desired, glo, ghi).astype(np.float32))
 
-    def _try_plan(self, o: dict[str, np.ndarray]) -> None:
-        """Plan as the scripted planner does: once the estimate has settled (or after its
-        settling budget), the feasible grasp with the least rotation."""
-        p = self.planning
-        settled = o["est_valid"][0] > 0.5 and o["est_pos_std"][0] <= SETTLE_STD
-        if not (settled or self._steps >= MAX_SETTLE_STEPS):
-            return
-        H_n_e = p.plan(o)
-        if H_n_e is None:
-            return
-        theta, phi = approach_angles(H_n_e, p.goal_angle(o), p.needle_radius)
-        self._plan = np.array([1.0, math.cos(theta), math.sin(theta), math.cos(phi),
-                               math.sin(phi)], dtype=np.float32)
 
-
-class LearnedObservation(gym.ObservationWrapper):
-    """The environment as the learned policy sees it: :class:`PolicyInputs` on every
-    observation (stateful; :meth:`reset` restarts it)."""
+class LearnedEnv(gym.Wrapper):
+    """The environment as the learned policy's network sees it, for training: observations
+    through :class:`PolicyInputs`, actions the residual (composed with the planner's action of
+    the same step, :func:`compose`). Stateful; :meth:`reset` restarts the inputs."""
 
     def __init__(self, env: gym.Env) -> None:
         super().__init__(env)
         full = env.observation_space
         if not isinstance(full, spaces.Dict) or not isinstance(full["observation"], spaces.Box):
-            raise ValueError(f"LearnedObservation wraps NeedleRegrasp-v0's Dict observation, "
-                             f"got {full}")
+            raise ValueError(f"LearnedEnv wraps NeedleRegrasp-v0's Dict observation, got {full}")
         space = full["observation"]
         lo, hi = ob.bounds()
         jlo = [lo[ob.LAYOUT["jaw1"]][0], lo[ob.LAYOUT["jaw2"]][0]]
         jhi = [hi[ob.LAYOUT["jaw1"]][0], hi[ob.LAYOUT["jaw2"]][0]]
+        extra_lo = np.concatenate([jlo, [0.0], -np.ones(4), -np.ones(act.ACTION_SIZE),
+                                   np.zeros(len(PHASES))])
+        extra_hi = np.concatenate([jhi, [1.0], np.ones(4), np.ones(act.ACTION_SIZE),
+                                   np.ones(len(PHASES))])
         self.observation_space = spaces.Dict({
             **full.spaces,
-            "observation": spaces.Box(
-                np.concatenate([space.low, jlo, [0.0], -np.ones(4)]).astype(np.float32),
-                np.concatenate([space.high, jhi, [1.0], np.ones(4)]).astype(np.float32),
-                dtype=np.float32),
+            "observation": spaces.Box(np.concatenate([space.low, extra_lo]).astype(np.float32),
+                                      np.concatenate([space.high, extra_hi]).astype(np.float32),
+                                      dtype=np.float32),
         })
         self.inputs = PolicyInputs.for_env(env)
 
     def reset(self, **kwargs: Any):
         self.inputs.reset()
-        return super().reset(**kwargs)
+        obs, info = self.env.reset(**kwargs)
+        return self.inputs(obs), info
 
-    def observation(self, observation: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        return self.inputs(observation)
+    def step(self, action: Any):
+        obs, reward, terminated, truncated, info = self.env.step(
+            compose(self.inputs.planner_action, action))
+        return self.inputs(obs), reward, terminated, truncated, info
 
 
 def wrap_env(env: gym.Env) -> gym.Env:
-    """The environment as the learned policy sees it (training and evaluation)."""
-    return LearnedObservation(env)
+    """The environment as the learned policy's network sees it (training)."""
+    return LearnedEnv(env)
 
 
 # ----------------------------------------------------------------------------- features
@@ -289,7 +317,7 @@ def _rotvec(R: th.Tensor) -> th.Tensor:
     return w * th.where(s > 1e-6, angle / s.clamp_min(1e-6), th.ones_like(s))
 
 
-FEATURES_DIM = 12 + 6 + 3 + 2 + 18 + 5 + 12 + 12 + 8 + 8 + 3 + 2
+FEATURES_DIM = 12 + 6 + 3 + 2 + 18 + 5 + 12 + 12 + 8 + 8 + 3 + 2 + PLANNER_SIZE
 
 
 class RegraspFeatures(BaseFeaturesExtractor):
@@ -354,6 +382,7 @@ class RegraspFeatures(BaseFeaturesExtractor):
             jaw1, jaw2, prev1, prev2, (jaw2 - prev2) * 5.0, (jaw1 - prev1) * 5.0,
             o[:, L["jaw1_set"]], o[:, L["jaw2_set"]], est,
             (ag[:, :3] - g1) * S, ag[:, 3:4], dg[:, 3:4],
+            o[:, n + HISTORY_SIZE + PLAN_SIZE:n + HISTORY_SIZE + PLAN_SIZE + PLANNER_SIZE],
         ], dim=-1)
 
 
@@ -414,10 +443,13 @@ class LearnedPolicy(Policy):
                           stacklevel=2)
 
     def act(self, observation: dict[str, np.ndarray]) -> np.ndarray:
-        return self.act_augmented(self.inputs(observation))
+        """The planner's action with the network's residual (:func:`compose`)."""
+        aug = self.inputs(observation)
+        return compose(self.inputs.planner_action, self.act_augmented(aug))
 
     def act_augmented(self, observation: dict[str, np.ndarray]) -> np.ndarray:
-        """The action for an observation already passed through :class:`PolicyInputs`.
+        """The network's residual for an observation already passed through
+        :class:`PolicyInputs`.
 
         The SB3 policy's deterministic forward pass (``policy(obs, deterministic=True)``, on
         the tensors of its public ``obs_to_tensor``), clipped to [-1, 1]. Not

@@ -1,5 +1,5 @@
 """Grasp planning for PSM2 from what a policy may know: the public component that the scripted
-planner, the learned policy's inputs and the training teacher compose.
+planner and the learned policy's inputs compose.
 
 Everything here reads the policy-facing observation only (decoded with
 :func:`regrasp_env.observation.decode_dict`): exact joints, detected end-effector poses, the

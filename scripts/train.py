@@ -1,17 +1,18 @@
 """Train the learned regrasp policy on ``NeedleRegrasp-v0``: demonstrations of the scripted
-planner, behaviour cloning and DAgger, then TD3 + HER fine-tuning (stable-baselines3).
+planner, behaviour cloning of the zero residual, then TD3 on a residual correction of the
+planner's PSM2 motion (stable-baselines3; :mod:`policies.learned`).
 
-    python scripts/train.py                                   # configs/train/td3_her.yaml defaults
+    python scripts/train.py                                   # configs/train/residual.yaml defaults
     python scripts/train.py --tracker cpfrp --out runs/cpfrp --set total_timesteps=50000
     python scripts/train.py --set bc_epochs=10 --set env_kwargs.keypoint_noise_px=3
-    python scripts/train.py --config configs/train/td3_her_noisy.yaml --out runs/noisy
+    python scripts/train.py --config configs/train/residual_noisy.yaml --out runs/noisy
 
-The library is :mod:`policies.training` (the stages, the teacher, TD3+BC, the config and its
+The library is :mod:`policies.training` (the stages, TD3+BC, the config and its
 keys: :class:`policies.training.config.TrainConfig`); this script parses the command line and
 prints. Configs are YAML keyed by environment id with a ``default`` section; ``--set key=value``
 (values as YAML, ``env_kwargs.NAME=value``) and the flags below override the file.
 
-Outputs in ``--out`` (default ``runs/td3_her_<tracker>_seed<seed>``): ``model.zip`` (the best
+Outputs in ``--out`` (default ``runs/residual_<tracker>_seed<seed>``): ``model.zip`` (the best
 evaluation), ``last_model.zip``, ``config.yaml``, ``meta.json``, ``log.csv`` and ``curve.png``.
 Ctrl-C stops the current stage and saves what exists (exit code 130). A bad config, key or value
 is one line on stderr naming the file or flag and the key, exit code 2, and nothing is written.
@@ -28,14 +29,15 @@ import sys
 from collections.abc import Sequence
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
-DEFAULT_CONFIG = pathlib.Path("configs") / "train" / "td3_her.yaml"
+DEFAULT_CONFIG = pathlib.Path("configs") / "train" / "residual.yaml"
 
 
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     from policies.training.config import DEFAULT_ENV_ID
 
-    ap = argparse.ArgumentParser(description="Train the learned regrasp policy (BC + DAgger + "
-                                             "TD3/HER) on NeedleRegrasp-v0.")
+    ap = argparse.ArgumentParser(description="Train the learned regrasp policy (a TD3 "
+                                             "residual on the scripted planner) on "
+                                             "NeedleRegrasp-v0.")
     ap.add_argument("--config", default=str(DEFAULT_CONFIG),
                     help="hyperparameter YAML keyed by env id (default: %(default)s)")
     ap.add_argument("--env-id", default=DEFAULT_ENV_ID,
@@ -47,7 +49,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--demo-episodes", type=int, help="override demo_episodes")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="override any config key (repeatable; env_kwargs.NAME=VALUE)")
-    ap.add_argument("--out", help="output directory (default: runs/td3_her_<tracker>_seed<seed>)")
+    ap.add_argument("--out", help="output directory (default: runs/residual_<tracker>_seed<seed>)")
     ap.add_argument("--no-progress", action="store_true", help="no progress bars")
     return ap.parse_args(argv)
 
@@ -85,7 +87,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         cfg = resolve(args)
     except ConfigError as exc:
         return error(exc)
-    out = pathlib.Path(args.out or f"runs/td3_her_{cfg.tracker_label}_seed{cfg.seed}")
+    out = pathlib.Path(args.out or f"runs/residual_{cfg.tracker_label}_seed{cfg.seed}")
     argv_list = sys.argv[1:] if argv is None else list(argv)
     command = shlex.join(["python", "scripts/train.py", *argv_list])
     try:

@@ -21,11 +21,11 @@ from policies import load_policy
 from policies.learned import (
     AUGMENTED_SIZE,
     DEFAULT_CHECKPOINT,
-    ORACLE_CHECKPOINT,
-    LearnedObservation,
+    LearnedEnv,
     LearnedPolicy,
     PolicyInputs,
     RegraspFeatures,
+    compose,
     trained_needle_radii,
 )
 from regrasp_env import observation as ob
@@ -54,8 +54,8 @@ def _episode_actions(env, policy, seed, steps=30):
 
 
 # ------------------------------------------------------------------ committed checkpoint
-@pytest.mark.parametrize("checkpoint", [DEFAULT_CHECKPOINT, ORACLE_CHECKPOINT])
-def test_committed_checkpoint_and_its_records_exist(checkpoint):
+def test_committed_checkpoint_and_its_records_exist():
+    checkpoint = DEFAULT_CHECKPOINT
     run = checkpoint.parent
     assert checkpoint.is_file()
     assert checkpoint.stat().st_size < 5e6, "the committed checkpoint must stay small"
@@ -82,9 +82,8 @@ def test_committed_checkpoint_acts_finite_in_range(env):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("checkpoint", [DEFAULT_CHECKPOINT, ORACLE_CHECKPOINT])
-def test_committed_checkpoint_succeeds_on_a_few_episodes(env, checkpoint):
-    policy = load_policy(str(checkpoint), env)
+def test_committed_checkpoint_succeeds_on_a_few_episodes(env):
+    policy = load_policy(str(DEFAULT_CHECKPOINT), env)
     wins = 0
     for seed in range(2000, 2004):
         obs, _ = env.reset(seed=seed)
@@ -184,7 +183,7 @@ def test_bad_checkpoint_is_one_clear_line_naming_the_file(tmp_path, kind):
 
 
 def test_directory_of_run_directories_names_them():
-    with pytest.raises(ValueError, match="td3_her_noisy, td3_her_oracle"):
+    with pytest.raises(ValueError, match="residual_noisy"):
         LearnedPolicy(DEFAULT_CHECKPOINT.parent.parent)
 
 
@@ -217,24 +216,46 @@ def test_checkpoint_for_another_env_layout_is_refused(env):
 
 # ------------------------------------------------------------------- inputs and features
 def test_wrapper_and_policy_inputs_agree(env):
-    wrapped = LearnedObservation(gym.make("NeedleRegrasp-v0", tracker="oracle"))
+    """LearnedEnv (training) sees what LearnedPolicy's inputs see, and steps the environment
+    with the planner's action plus the scaled residual."""
+    wrapped = LearnedEnv(gym.make("NeedleRegrasp-v0", tracker="oracle"))
     inputs = PolicyInputs.for_env(env)
     obs_w, _ = wrapped.reset(seed=5)
     obs, _ = env.reset(seed=5)
     inputs.reset()
     rng = np.random.default_rng(0)
-    for _ in range(6):
+    planned = []
+    for _ in range(8):
         mine = inputs(obs)
         assert mine["observation"].shape == (AUGMENTED_SIZE,)
+        assert wrapped.observation_space["observation"].contains(mine["observation"])
         np.testing.assert_array_equal(mine["observation"], obs_w["observation"])
-        a = rng.uniform(-1, 1, 14).astype(np.float32)
-        a[6] = -1.0
-        obs_w, *_ = wrapped.step(a)
-        obs, *_ = env.step(a)
+        planned.append(mine["observation"][ob.OBS_SIZE + 2])
+        residual = rng.uniform(-1, 1, 14).astype(np.float32)
+        obs_w, *_ = wrapped.step(residual)
+        obs, *_ = env.step(compose(inputs.planner_action, residual))
     extra = mine["observation"][ob.OBS_SIZE:]
-    assert extra[2] == 1.0, "the oracle's estimate has settled: a grasp is planned at once"
+    assert planned[-1] == 1.0, "the oracle's estimate is exact: a grasp is planned"
     assert np.hypot(extra[3], extra[4]) == pytest.approx(1.0, abs=1e-5)
+    # the planner's action and phase ride along: its action is the one composed with the residual
+    np.testing.assert_array_equal(extra[7:21], inputs.planner_action)
+    assert extra[21:].sum() == 1.0
     wrapped.close()
+
+
+def test_policy_action_is_the_planner_action_plus_the_residual(env):
+    policy = LearnedPolicy(DEFAULT_CHECKPOINT, env)
+    obs, _ = env.reset(seed=8)
+    policy.reset()
+    shadow = PolicyInputs.for_env(env)
+    for _ in range(20):
+        a = policy.act(obs)
+        aug = shadow(obs)
+        np.testing.assert_array_equal(a, compose(shadow.planner_action,
+                                                 policy.act_augmented(aug)))
+        obs, _, term, trunc, _ = env.step(a)
+        if term or trunc:
+            break
 
 
 def test_jaw_history_is_the_previous_step(env):
@@ -258,11 +279,11 @@ def test_features_reproduce_the_environment_geometry(env):
     planner would put the grasp."""
     from regrasp_env import geometry as geo
 
-    wrapped = LearnedObservation(gym.make("NeedleRegrasp-v0", tracker="oracle"))
+    wrapped = LearnedEnv(gym.make("NeedleRegrasp-v0", tracker="oracle"))
     feats = RegraspFeatures(wrapped.observation_space)
     obs, _ = wrapped.reset(seed=7)
     for _ in range(3):
-        obs, *_ = wrapped.step(np.r_[np.zeros(6), -1.0, np.zeros(6), 1.0].astype(np.float32))
+        obs, *_ = wrapped.step(np.zeros(14, dtype=np.float32))
     batch = {k: th.as_tensor(v[None]) for k, v in obs.items()}
     f = feats(batch)[0].numpy()
     assert f.shape == (feats.features_dim,) and np.all(np.isfinite(f))
@@ -420,9 +441,8 @@ def _radius_warnings(run, radius):
 
 
 def test_committed_checkpoints_were_trained_at_the_default_radius():
-    for ckpt in (DEFAULT_CHECKPOINT, ORACLE_CHECKPOINT):
-        radii, record = trained_needle_radii(ckpt)
-        assert radii == (5.4e-3,) and record == ckpt.parent / "config.yaml"
+    radii, record = trained_needle_radii(DEFAULT_CHECKPOINT)
+    assert radii == (5.4e-3,) and record == DEFAULT_CHECKPOINT.parent / "config.yaml"
 
 
 def test_radius_mismatch_warns_once_naming_both_radii(tmp_path):

@@ -31,8 +31,8 @@ def test_every_committed_config_loads(path):
     assert cfg.env_specs(), "it makes at least one environment"
 
 
-def test_td3_her_yaml_spells_out_the_defaults():
-    path = ROOT / "configs" / "train" / "td3_her.yaml"
+def test_residual_yaml_spells_out_the_defaults():
+    path = ROOT / "configs" / "train" / "residual.yaml"
     assert load_train_config(path, ENV) == TrainConfig()
     raw = yaml.safe_load(path.read_text())
     assert set(raw) == {"default", ENV}
@@ -40,7 +40,7 @@ def test_td3_her_yaml_spells_out_the_defaults():
 
 
 def test_noisy_config_trains_over_the_table_i_conditions():
-    cfg = load_train_config(ROOT / "configs" / "train" / "td3_her_noisy.yaml", ENV)
+    cfg = load_train_config(ROOT / "configs" / "train" / "residual_noisy.yaml", ENV)
     assert len(cfg.variants) == 21
     specs = cfg.env_specs()
     assert {t for t, _ in specs} == {"oracle", "cpfrp", "pf"}
@@ -52,14 +52,11 @@ def test_noisy_config_trains_over_the_table_i_conditions():
 @pytest.mark.parametrize("run", sorted(p.parent for p in CHECKPOINT_DIR.glob("*/config.yaml")),
                          ids=lambda p: p.name)
 def test_committed_run_records_load_as_the_config_they_record(run):
-    """config.yaml beside a checkpoint (written before needle_radius_mm existed) loads and is
-    the configuration meta.json recorded, at the default radius."""
+    """config.yaml beside a checkpoint loads and is the configuration meta.json recorded, at
+    the default radius."""
     got = load_train_config(run / "config.yaml", ENV).to_dict()
     recorded = json.loads((run / "meta.json").read_text())["config"]
-    assert {k: got[k] for k in recorded} == recorded
-    newer = {k: v for k, v in got.items() if k not in recorded}   # keys added since
-    assert newer == {k: TrainConfig().to_dict()[k] for k in newer}
-    assert set(newer) <= {"needle_radius_mm", "variants"} and got["needle_radius_mm"] == 5.4
+    assert got == recorded and got["needle_radius_mm"] == 5.4
 
 
 def test_needle_radius_key_is_millimetres_for_the_env_in_metres():
@@ -146,7 +143,7 @@ def test_missing_file_is_named(tmp_path):
     ("net_arch=[8, 8", r"--set net_arch:1:\d+: not valid YAML"),
     ("seed.x=1", r"--set seed.x: only env_kwargs takes a dotted key"),
     ("batch_size", r"--set expects key=value"),
-    ("goal_selection_strategy=best", r"--set goal_selection_strategy: .*future"),
+    ("demo_noise_fraction=1.5", r"--set demo_noise_fraction: .*in \[0, 1\], got 1.5"),
 ])
 def test_bad_override_names_the_flag_and_the_key(item, pattern):
     with pytest.raises(ConfigError, match=pattern):
@@ -161,4 +158,4 @@ def test_checks_between_fields():
     assert TrainConfig(gamma=1.0, clip_return=False).gamma == 1.0
     assert override_layer("env_kwargs.keypoint_noise_px=2") == (
         "--set env_kwargs.keypoint_noise_px", {"env_kwargs": {"keypoint_noise_px": 2}})
-    assert file_layers(ROOT / "configs" / "train" / "td3_her.yaml", "Unlisted-v0")[1][1] == {}
+    assert file_layers(ROOT / "configs" / "train" / "residual.yaml", "Unlisted-v0")[1][1] == {}

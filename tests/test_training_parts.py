@@ -1,5 +1,5 @@
-"""The parts of the training pipeline: teacher, rollouts and behaviour cloning, the wrappers,
-TD3+BC's update schedule and its public bookkeeping."""
+"""The parts of the training pipeline: the residual's composition, demonstrations of the planner
+and behaviour cloning, the wrappers, TD3+BC's update schedule and its public bookkeeping."""
 
 import math
 
@@ -11,12 +11,11 @@ from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 import regrasp_env  # noqa: F401
-from policies.learned import AUGMENTED_SIZE
+from policies.learned import AUGMENTED_SIZE, RESIDUAL_SCALE, LearnedPolicy, compose
+from policies.scripted import ScriptedPlanner
 from policies.training import (
+    AbsorbingFailure,
     EnvVariants,
-    Episodes,
-    FailureAsTimeout,
-    Teacher,
     TrainConfig,
     behaviour_clone,
     build_model,
@@ -28,60 +27,89 @@ from policies.training import (
 )
 from policies.training.config import ConfigError
 
+GAMMA = 0.98
+
 
 @pytest.fixture(scope="module")
 def env():
-    e = gym.make("NeedleRegrasp-v0", tracker="oracle")
+    e = make_raw_env(TrainConfig(tracker="oracle"))
     yield e
     e.close()
 
 
 @pytest.fixture(scope="module")
 def demos(env):
-    teacher = Teacher.for_env(env)
-    return rollout(env, range(300, 303), teacher, None, 0.0, 0.0, np.random.default_rng(0))
+    return rollout(env, range(300, 303), None, 0.0, 0.0, np.random.default_rng(0))
 
 
-# ------------------------------------------------------------------------------ teacher
-def test_teacher_is_a_function_of_the_policy_inputs_and_succeeds(env, demos):
+def _planner_episode(seed):
+    """The scripted planner alone in the same (training) environment: steps, success."""
+    e = make_raw_env(TrainConfig(tracker="oracle"))
+    planner = ScriptedPlanner.for_env(e)
+    obs, _ = e.reset(seed=seed)
+    planner.reset()
+    n = 0
+    while True:
+        obs, _, term, trunc, info = e.step(planner.act(obs))
+        n += 1
+        if term or trunc:
+            e.close()
+            return n, info["is_success"]
+
+
+# ------------------------------------------------------------------------------ residual
+def test_compose_adds_the_scaled_residual_to_psm2_motion_only():
+    planner = np.linspace(-0.9, 0.9, 14).astype(np.float32)
+    residual = np.full(14, 1.0, dtype=np.float32)
+    a = compose(planner, residual)
+    assert a.dtype == np.float32
+    np.testing.assert_array_equal(a[:7], planner[:7])            # PSM1 and its jaw
+    assert a[13] == planner[13]                                   # PSM2's jaw
+    np.testing.assert_allclose(a[7:13], np.minimum(planner[7:13] + RESIDUAL_SCALE, 1.0),
+                               rtol=0, atol=1e-7)
+    assert a[12] == 1.0 and a[7] == pytest.approx(planner[7] + 0.3)   # clipped, not clipped
+    np.testing.assert_array_equal(compose(planner, np.zeros(14)), planner)
+
+
+# ------------------------------------------------------------------------------ demonstrations
+def test_demonstrations_are_the_planner_acting_alone(demos):
+    """Zero residual: the recorded episodes have the lengths and outcomes of the scripted
+    planner run on its own in the same environment."""
     data, outcomes = demos
-    assert outcomes.get("success", 0) == 3
-    # relabelling the recorded inputs with a fresh teacher gives the same actions
-    fresh = Teacher.for_env(env)
-    ep = data.episodes[0]
-    for t in range(len(ep["label"])):
-        obs_t = {k: ep["obs"][k][t] for k in Episodes.KEYS}
-        np.testing.assert_array_equal(fresh.act(obs_t), ep["label"][t])
+    assert outcomes == {"success": 3}
+    for seed, e in zip(range(300, 303), data.episodes, strict=True):
+        assert (len(e["label"]), e["success"]) == _planner_episode(seed)
 
 
-def test_teacher_refuses_the_raw_observation(env):
-    obs, _ = env.reset(seed=0)
-    with pytest.raises(ValueError, match="PolicyInputs"):
-        Teacher.for_env(env).act(obs)
-
-
-# ------------------------------------------------------------------------------ data
 def test_recorded_episodes_are_consistent(demos):
     data, _ = demos
     assert len(data) == sum(len(e["label"]) for e in data.episodes)
     for e in data.episodes:
         T = len(e["label"])
         assert e["obs"]["observation"].shape == (T, AUGMENTED_SIZE) and e["action"].shape == (T, 14)
-        np.testing.assert_array_equal(e["action"], e["label"])   # no DART noise asked for
+        assert not e["label"].any() and not e["action"].any()     # zero residual, no noise
         assert e["success"] and e["terminated"][-1] and not e["terminated"][:-1].any()
         np.testing.assert_array_equal(e["reward"][:-1], -1.0)      # the sparse -1/0 reward
         assert e["reward"][-1] == 0.0
+        assert e["final_obs"]["observation"].shape == (AUGMENTED_SIZE,)
     obs, labels = data.bc_tensors()
     assert labels.shape == (len(data), 14) and obs["desired_goal"].shape == (len(data), 4)
 
 
-def test_dart_noise_changes_the_executed_motion_only(env):
-    teacher = Teacher.for_env(env)
-    data, _ = rollout(env, [300], teacher, None, 0.3, 1.0, np.random.default_rng(1))
+def test_exploration_noise_moves_psm2_during_the_far_approach_only(env):
+    data, _ = rollout(env, [300], None, 0.5, 1.0, np.random.default_rng(1))
     e = data.episodes[0]
-    moved = np.abs(e["action"] - e["label"]).max(axis=0)
-    assert moved[7:13].max() > 0.01 and moved[:7].max() == 0.0 and moved[13] == 0.0
+    moved = np.abs(e["action"]).max(axis=0)
+    assert moved[7:13].min() > 0.05 and moved[:7].max() == 0.0 and moved[13] == 0.0
     assert np.abs(e["action"]).max() <= 1.0
+    # the noisy steps are the far approach: the planner's phase is the one-hot after the action
+    phase = e["obs"]["observation"][:, -10:]
+    from policies.scripted import PHASES
+    noisy = np.abs(e["action"]).max(axis=1) > 0
+    assert noisy.any() and np.all(phase[noisy, PHASES.index("approach_far")] == 1.0)
+    assert not e["label"].any()                                   # the target stays zero
+    none, _ = rollout(env, [300], None, 0.5, 0.0, np.random.default_rng(1))
+    assert not none.episodes[0]["action"].any()                   # fraction 0: no noise
 
 
 class _Linear(th.nn.Module):
@@ -97,6 +125,8 @@ def test_behaviour_cloning_fits_the_labels(demos):
     data, _ = demos
     th.manual_seed(0)
     actor = _Linear()
+    with th.no_grad():
+        actor.lin.bias.fill_(0.5)                                 # far from the zero labels
     obs, labels = data.bc_tensors()
 
     def mse():
@@ -105,32 +135,58 @@ def test_behaviour_cloning_fits_the_labels(demos):
 
     before = mse()
     last = behaviour_clone(actor, data, 30, 64, 1e-2, np.random.default_rng(0))
-    assert mse() < 0.5 * before and last == pytest.approx(mse(), rel=0.5)
+    assert mse() < 0.2 * before and last == pytest.approx(mse(), rel=1.0, abs=1e-3)
     assert not actor.training
     assert math.isnan(behaviour_clone(actor, data, 0, 64, 1e-2, np.random.default_rng(0)))
 
 
 # ------------------------------------------------------------------------------ wrappers
-class _EndsOnFailure(gym.Env):
+class _OneStep(gym.Env):
     observation_space = gym.spaces.Box(-1, 1, (1,))
     action_space = gym.spaces.Box(-1, 1, (1,))
 
-    def __init__(self, success):
-        self.success = success
+    def __init__(self, terminated, truncated, success):
+        self.out = (terminated, truncated, success)
 
     def reset(self, *, seed=None, options=None):
         return np.zeros(1, np.float32), {}
 
     def step(self, action):
-        return np.zeros(1, np.float32), -1.0, True, False, {"is_success": self.success}
+        term, trunc, success = self.out
+        return np.zeros(1, np.float32), (0.0 if success else -1.0), term, trunc, \
+            {"is_success": success}
 
 
-@pytest.mark.parametrize("success", [True, False])
-def test_failure_is_a_time_out_success_terminates(success):
-    env = FailureAsTimeout(_EndsOnFailure(success))
+@pytest.mark.parametrize("terminated, truncated, success, reward", [
+    (True, False, False, -1.0 / (1.0 - GAMMA)),    # a failure: the absorbing state's value
+    (True, False, True, 0.0),                      # a success passes
+    (False, True, False, -1.0),                    # a time-out passes (TD3 bootstraps there)
+    (False, False, False, -1.0),                   # an ordinary step passes
+])
+def test_absorbing_failure_rewards_the_failed_state_value(terminated, truncated, success,
+                                                          reward):
+    env = AbsorbingFailure(_OneStep(terminated, truncated, success), GAMMA)
     env.reset()
-    _, _, terminated, truncated, _ = env.step(np.zeros(1))
-    assert (terminated, truncated) == ((True, False) if success else (False, True))
+    _, r, term, trunc, _ = env.step(np.zeros(1))
+    assert r == pytest.approx(reward) and (term, trunc) == (terminated, truncated)
+    with pytest.raises(ValueError, match="gamma"):
+        AbsorbingFailure(_OneStep(True, False, False), 1.0)
+
+
+def test_training_envs_end_a_failed_episode_at_once():
+    """Opening PSM1's jaw drops the needle: the training environment ends the episode there
+    (end_on_failure) with the absorbing value, where the evaluation environment runs on."""
+    e = make_raw_env(TrainConfig(tracker="oracle", gamma=GAMMA))
+    e.reset(seed=3)
+    a = np.zeros(14, dtype=np.float32)
+    a[6] = 1.0                                                    # open PSM1's jaw
+    for n in range(1, 40):
+        _, r, term, trunc, info = e.step(a)
+        if term or trunc:
+            break
+    assert term and not trunc and info["failure_reason"] == "dropped"
+    assert r == pytest.approx(-1.0 / (1.0 - GAMMA)) and n < 40
+    e.close()
 
 
 def test_env_variants_pick_the_variant_from_the_seed():
@@ -141,8 +197,8 @@ def test_env_variants_pick_the_variant_from_the_seed():
                       variants=[{"env_kwargs": k} for k in kwargs])
     mix = make_raw_env(cfg)
     assert isinstance(mix, EnvVariants)
-    alone = [gym.make("NeedleRegrasp-v0", tracker="oracle", max_episode_steps=20, **k)
-             for k in kwargs]
+    alone = [gym.make("NeedleRegrasp-v0", tracker="oracle", max_episode_steps=20,
+                      end_on_failure=True, **k) for k in kwargs]
     picks = [mix.variant_of(s) for s in range(200)]
     assert 60 < sum(picks) < 140, "both variants are drawn"
     for seed in (0, 1, 2, 3, 4, 5):
@@ -150,6 +206,7 @@ def test_env_variants_pick_the_variant_from_the_seed():
         ref, _ = alone[info["variant"]].reset(seed=seed)
         assert info["variant"] == mix.variant_of(seed)
         np.testing.assert_array_equal(obs["observation"], ref["observation"])
+        assert mix.noise.ee_pos_m == kwargs[info["variant"]].get("ee_pos_noise_m", 0.0)
         a = np.zeros(14, dtype=np.float32)
         a[6] = -1.0
         np.testing.assert_array_equal(mix.step(a)[0]["observation"],
@@ -176,6 +233,26 @@ def test_configured_env_has_the_configured_radius_and_refusals_are_named():
 
 
 # ------------------------------------------------------------------------------ TD3+BC
+def test_untrained_model_is_the_planner(demos, env):
+    """The actor's output layer starts at zero: the untrained learned policy's actions are the
+    scripted planner's, bit for bit."""
+    cfg = TrainConfig(net_arch=(16, 16), buffer_size=2000, batch_size=16)
+    venv = DummyVecEnv([lambda: make_train_env(cfg)])
+    model = build_model(cfg, venv)
+    learned = LearnedPolicy(None, env, sb3_policy=model.policy)
+    planner = ScriptedPlanner.for_env(env)
+    obs, _ = env.reset(seed=301)
+    learned.reset()
+    planner.reset()
+    for _ in range(60):
+        a = learned.act(obs)
+        np.testing.assert_array_equal(a, planner.act(obs))
+        obs, _, term, trunc, _ = env.step(a)
+        if term or trunc:
+            break
+    venv.close()
+
+
 def test_td3bc_update_schedule_and_bookkeeping(demos, tmp_path):
     """Critic pre-training leaves the actor and the counter alone; train() counts its critic
     updates, keeps the actor frozen through the warm-up, then updates it every policy_delay;
@@ -218,3 +295,31 @@ def test_td3bc_update_schedule_and_bookkeeping(demos, tmp_path):
     save_model(model, tmp_path / "m.zip")
     assert model.actor.optimizer.state_dict()["state"].keys() == state.keys()
     venv.close()
+
+
+def test_prefill_marks_time_outs_and_terminals(demos):
+    """The last transition of an episode is done; terminal (no bootstrap) where the episode
+    terminated, a time-out (bootstrap) where it was cut."""
+
+    class _Buffer:
+        def __init__(self):
+            self.rows = []
+
+        def add(self, obs, nxt, action, reward, done, infos):
+            self.rows.append((bool(done[0]), infos[0]["TimeLimit.truncated"]))
+
+    data, _ = demos
+    cut = {k: (dict(v) if isinstance(v, dict) else v) for k, v in data.episodes[0].items()}
+    T = len(cut["label"]) // 2
+    for k in ("label", "action", "reward", "terminated", "truncated"):
+        cut[k] = cut[k][:T]
+    cut["obs"] = {k: v[:T] for k, v in cut["obs"].items()}
+    from policies.training.data import Episodes
+    both = Episodes()
+    both.episodes = [data.episodes[0], cut]
+    buf = _Buffer()
+    assert prefill(buf, both) == len(data.episodes[0]["label"]) + T
+    n0 = len(data.episodes[0]["label"])
+    assert buf.rows[n0 - 1] == (True, False)               # terminated by the success
+    assert buf.rows[-1] == (True, True)                    # cut: a time-out
+    assert not any(d for d, _ in buf.rows[:n0 - 1])

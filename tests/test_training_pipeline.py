@@ -16,7 +16,7 @@ import pytest
 import regrasp_env  # noqa: F401
 from policies import load_policy
 from policies.learned import LearnedPolicy
-from policies.training import Teacher, load_train_config, pipeline, rollout
+from policies.training import load_train_config, pipeline, rollout
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 SCRIPT = ROOT / "scripts" / "train.py"
@@ -36,7 +36,7 @@ def env():
 
 def _actions(env, checkpoint, seed=11):
     """The actions of a checkpoint's policy in one (short) episode, recorded by rollout."""
-    data, _ = rollout(env, [seed], Teacher.for_env(env), LearnedPolicy(checkpoint, env), 0.0, 0.0,
+    data, _ = rollout(env, [seed], LearnedPolicy(checkpoint, env), 0.0, 0.0,
                       np.random.default_rng(0))
     return data.episodes[0]["action"]
 
@@ -85,12 +85,11 @@ def test_default_config_is_found_from_any_directory(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     args = runpy.run_path(str(SCRIPT), run_name="train_cli")
     cfg = args["resolve"](args["parse_args"](["--seed", "5"]))
-    assert cfg.seed == 5 and cfg.bc_epochs == 40
+    assert cfg.seed == 5 and cfg.bc_epochs == 3
 
 
 # --------------------------------------------------------------------- tiny training run
-TINY = ["demo_episodes=3", "bc_epochs=2", "dagger_rounds=1", "dagger_episodes=1",
-        "dagger_epochs=1", "net_arch=[16, 16]", "buffer_size=4000", "batch_size=32",
+TINY = ["demo_episodes=3", "bc_epochs=2", "net_arch=[16, 16]", "buffer_size=4000", "batch_size=32",
         "eval_freq=100", "eval_episodes=1", "critic_pretrain_steps=20",
         "critic_warmup_steps=20", "max_episode_steps=60"]
 
@@ -123,16 +122,17 @@ def test_tiny_training_run_saves_reloads_and_acts(tmp_path, env, capsys):
     assert cfg.to_dict() == meta["config"]
     with open(out / "log.csv") as f:
         rows = list(csv.DictReader(f))
-    assert [r["stage"] for r in rows] == ["bc", "dagger", "rl", "rl"]
+    assert [r["stage"] for r in rows] == ["bc", "rl", "rl"]
     # one critic update after each RL step (train_freq 1, learning_starts 0: the evaluation at
     # step t comes before that step's update), none before RL; losses where there were updates
-    assert [int(r["gradient_steps"]) for r in rows] == [0, 0, 99, 199]
-    assert [r["rl_steps"] for r in rows] == ["", "", "100", "200"]
+    assert [int(r["gradient_steps"]) for r in rows] == [0, 99, 199]
+    assert [r["rl_steps"] for r in rows] == ["", "100", "200"]
     assert meta["gradient_steps"] == 200 and meta["stages"]["rl"]["gradient_steps"] == 200
-    assert all(r["critic_loss"] == "" and r["bc_loss"] != "" for r in rows[:2])
-    assert all(float(r["critic_loss"]) > 0 and r["actor_loss"] != "" for r in rows[2:])
+    assert rows[0]["critic_loss"] == "" and rows[0]["bc_loss"] != ""
+    assert all(float(r["critic_loss"]) > 0 and r["actor_loss"] != "" for r in rows[1:])
     steps = [int(r["env_steps"]) for r in rows]
-    assert steps[3] - steps[2] == 100 and steps[2] - steps[1] == 100
+    assert steps[0] == meta["stages"]["demos"]["transitions"]
+    assert steps[2] - steps[1] == 100 and steps[1] - steps[0] == 100
     assert isinstance(load_policy(str(out / "model.zip"), env), LearnedPolicy)
     acts = _actions(env, out / "model.zip")
     assert len(acts) and np.all(np.isfinite(acts)) and np.all(np.abs(acts) <= 1.0)
@@ -145,19 +145,18 @@ def test_tiny_training_run_saves_reloads_and_acts(tmp_path, env, capsys):
 
 @pytest.mark.slow
 def test_interrupt_saves_what_exists(tmp_path, monkeypatch):
-    calls = {"n": 0}
-    real = pipeline.behaviour_clone
+    """Ctrl-C as RL starts: the stage is named, the behaviour-cloned policy (evaluated) is
+    saved and loads."""
+    def interrupt(*args, **kwargs):
+        raise KeyboardInterrupt
 
-    def interrupt_in_dagger(*args, **kwargs):
-        calls["n"] += 1
-        if calls["n"] == 2:
-            raise KeyboardInterrupt
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(pipeline, "behaviour_clone", interrupt_in_dagger)
+    monkeypatch.setattr(pipeline, "prefill", interrupt)
     out = tmp_path / "run"
     assert train_main(_tiny_argv(out, 100)) == 130
     meta = json.loads((out / "meta.json").read_text())
-    assert meta["interrupted"] and meta["interrupted_in"] == "dagger"
+    assert meta["interrupted"] and meta["interrupted_in"] == "rl"
+    assert meta["rl_timesteps"] == 0 and "bc" in meta["stages"]
     assert (out / "model.zip").is_file() and (out / "log.csv").is_file()
+    with open(out / "log.csv") as f:
+        assert [r["stage"] for r in csv.DictReader(f)] == ["bc"]
     LearnedPolicy(out / "model.zip")

@@ -2,7 +2,7 @@
 # Edit a copy and pass it with: python scripts/evaluate.py --grid my_grid.yaml --out runs/mine
 # Keys left out take their defaults (experiments.grid.Grid); this file equals them (a test says so).
 name: paper
-policy: learned            # learned (policies/checkpoints/td3_her_noisy), scripted, or a
+policy: learned            # learned (policies/checkpoints/residual_noisy), scripted, or a
                            # checkpoint path
 trackers: [pf, cpfrp]      # names, or paths to configs in configs/trackers/
 # ee_noise ((sigma_ep [mm], sigma_eo [deg]) pairs) and keypoint_noise_px (sigma_n values) are

@@ -14,7 +14,7 @@ Files (``configs/train/*.yaml``) are keyed by environment id, as in rl-zoo3::
 
 A configuration is resolved in layers, each over the one before (:func:`resolve_config`):
 
-1. the dataclass defaults (``configs/train/td3_her.yaml`` spells them all out),
+1. the dataclass defaults (``configs/train/residual.yaml`` spells them all out),
 2. the file's ``default`` section, then its section for the environment id,
 3. ``--set key=value`` overrides (values parsed as YAML; ``env_kwargs.NAME=value`` sets one
    keyword argument of the environment),
@@ -45,7 +45,6 @@ from regrasp_env.config import (
     ConfigError,
     FrozenDict,
     boolean,
-    choice,
     frozen,
     in_range,
     integer,
@@ -112,10 +111,11 @@ _int0, _int1 = integer(min=0), integer(min=1)
 class TrainConfig(Config):
     """Every option of the training pipeline (:func:`policies.training.pipeline.train`).
 
-    Stages and the keys that drive them: demonstrations (``demo_*``), behaviour cloning
-    (``bc_*``), DAgger (``dagger_*``), TD3 + HER with the TD3+BC actor loss (``net_arch`` to
-    ``clip_return``), evaluations (``eval_*``). ``demo_episodes = 0`` skips the first three
-    stages, ``total_timesteps = 0`` the last; not both.
+    Stages and the keys that drive them: demonstrations of the planner (``demo_*``), behaviour
+    cloning of the zero residual (``bc_*``), TD3 with the TD3+BC actor loss (``net_arch`` to
+    ``clip_return``), evaluations (``eval_*``). ``demo_episodes = 0`` skips the first two
+    stages, ``total_timesteps = 0`` the last; not both. Residual units: a residual of 1 moves
+    PSM2 by :data:`policies.learned.RESIDUAL_SCALE` of a full-scale step.
     """
 
     # the environment
@@ -129,25 +129,22 @@ class TrainConfig(Config):
                                           "extra gym.make kwargs (noise levels, ...)")
     variants: tuple[Mapping[str, Any], ...] = param(
         (), sequence(_variant), "per-episode [{tracker, env_kwargs}, ...] (EnvVariants)")
-    # demonstrations, behaviour cloning, DAgger
-    demo_episodes: int = param(2000, _int0, "episodes of the teacher (seeds demo_seed + i)")
+    # demonstrations, behaviour cloning
+    demo_episodes: int = param(400, _int0, "episodes of the planner (seeds demo_seed + i)")
     demo_seed: int = param(100000, _int0, "seed of the first demonstration")
-    demo_noise: float = param(0.3, nonneg, "std of the DART noise on PSM2's executed motion ...")
+    demo_noise: float = param(0.5, nonneg, "std of the exploration noise of the residual "
+                                           "(residual units) while PSM2 heads for the far "
+                                           "pre-grasp ...")
     demo_noise_fraction: float = param(0.5, unit_interval,
                                        "... in this fraction of the demonstrations")
-    bc_epochs: int = param(40, _int0, "behaviour-cloning epochs after the demonstrations")
+    bc_epochs: int = param(3, _int0, "behaviour-cloning epochs (of the zero residual)")
     bc_batch_size: int = param(256, _int1, "behaviour-cloning minibatch size")
-    bc_learning_rate: float = param(1e-3, positive,
-                                    "behaviour-cloning Adam learning rate (DAgger: a third)")
-    dagger_rounds: int = param(3, _int0, "DAgger rounds (rollouts of the learner + cloning)")
-    dagger_episodes: int = param(400, _int0, "learner episodes per DAgger round")
-    dagger_epochs: int = param(15, _int0, "cloning epochs per DAgger round")
-    dagger_seed: int = param(200000, _int0, "seed of the first DAgger episode")
-    # TD3 + HER
+    bc_learning_rate: float = param(1e-3, positive, "behaviour-cloning Adam learning rate")
+    # TD3
     net_arch: tuple[int, ...] = param((256, 256), sequence(_int1, min_length=1),
                                       "hidden layer sizes of the actor and the critics")
-    total_timesteps: int = param(20000, _int0,
-                                 "environment steps of TD3 + HER (0: behaviour cloning only)")
+    total_timesteps: int = param(30000, _int0,
+                                 "environment steps of TD3 (0: behaviour cloning only)")
     learning_rate: float = param(1e-4, positive, "TD3 learning rate (actor and critics)")
     buffer_size: int = param(300000, _int1, "replay buffer size (transitions)")
     batch_size: int = param(256, _int1, "TD3 minibatch size")
@@ -156,21 +153,20 @@ class TrainConfig(Config):
     train_freq: int = param(1, _int1, "environment steps between updates")
     gradient_steps: int = param(1, _int1, "gradient steps per update")
     policy_delay: int = param(2, _int1, "critic updates per actor update")
-    action_noise_std: float = param(0.05, nonneg, "std of the Gaussian exploration noise")
+    action_noise_std: float = param(0.3, nonneg, "std of the Gaussian exploration noise "
+                                                 "(residual units)")
     target_policy_noise: float = param(0.05, nonneg, "std of the target policy smoothing noise")
     target_noise_clip: float = param(0.1, nonneg, "clip of the target policy smoothing noise")
-    n_sampled_goal: int = param(4, _int1, "HER: relabelled goals per transition")
-    goal_selection_strategy: str = param("future", choice("future", "final", "episode"),
-                                         "HER goal selection strategy")
     critic_warmup_steps: int = param(
-        5000, _int0, "gradient steps with the actor frozen (the critic learns its value)")
+        3000, _int0, "gradient steps with the actor frozen (the critic learns its value)")
     critic_pretrain_steps: int = param(
-        5000, _int0, "critic-only gradient steps on the pre-filled buffer before RL")
-    rl_weight: float = param(0.05, nonneg,
+        3000, _int0, "critic-only gradient steps on the pre-filled buffer before RL")
+    rl_weight: float = param(0.5, nonneg,
                              "TD3+BC: actor loss = -rl_weight Q / mean|Q| + bc_weight BC")
-    bc_weight: float = param(1.0, nonneg, "TD3+BC: weight of the behaviour-cloning term")
-    q_filter: bool = param(False, boolean, "BC term only where the teacher's action has the "
-                                           "higher Q")
+    bc_weight: float = param(1.0, nonneg, "TD3+BC: weight of the behaviour-cloning term (pulls "
+                                          "the residual toward 0: toward the planner)")
+    q_filter: bool = param(False, boolean, "BC term only where the planner's action (zero "
+                                           "residual) has the higher Q")
     clip_return: bool = param(True, boolean,
                               "clip TD targets to [-1/(1-gamma), 0], the returns -1/0 allows")
     # evaluations

@@ -1,22 +1,25 @@
-"""Training data: episodes of the teacher or the learner, behaviour cloning, replay-buffer prefill.
+"""Training data: episodes of the planner or the learner, behaviour cloning, replay-buffer prefill.
 
 An episode (:class:`Episode`) holds, per step ``t`` of ``T``:
 
-* ``obs[k][t]`` for ``k`` in :data:`KEYS`: the observation as the policy sees it (augmented by
-  :class:`policies.learned.PolicyInputs`), float32, shapes ``(T, 103)``, ``(T, 4)``, ``(T, 4)``;
-  ``final_obs[k]``: the observation after the last step;
-* ``label[t]``: the teacher's action there, ``(T, 14)``, the target of behaviour cloning;
-* ``action[t]``: the action executed (the label, the label with DART noise, or the learner's);
-* ``reward[t]``, ``terminated[t]``, ``truncated[t]``: the transition as the RL learner sees it,
-  a failure counted as a time-out (:class:`policies.training.wrappers.FailureAsTimeout`);
+* ``obs[k][t]`` for ``k`` in :data:`KEYS`: the observation as the policy's network sees it
+  (augmented by :class:`policies.learned.PolicyInputs`), float32, shapes
+  ``(T, AUGMENTED_SIZE)``, ``(T, 4)``, ``(T, 4)``; ``final_obs[k]``: the observation after the
+  last step;
+* ``label[t]``: the residual of the planner itself, zero, ``(T, 14)``: the target of behaviour
+  cloning and of the TD3+BC term;
+* ``action[t]``: the residual executed (zero, zero plus exploration noise, or the learner's);
+  the environment got :func:`policies.learned.compose` of it with the planner's action;
+* ``reward[t]``, ``terminated[t]``, ``truncated[t]``: the transition as the RL learner sees it
+  (a failure ends the episode with the value of the absorbing failed state,
+  :class:`policies.training.wrappers.AbsorbingFailure`);
 * ``success``: whether the episode succeeded.
 
-:func:`rollout` records episodes in one of two ways: the teacher acts (*demonstrations*; with
-DART noise, Laskey et al. 2017, on PSM2's executed motion in a fraction of the episodes while it
-heads for the far pre-grasp, the label staying the clean action), or a learner acts and the
-teacher labels every state it reaches (*DAgger*, Ross et al. 2011). :func:`behaviour_clone`
-regresses the actor on the labels (MSE); :func:`prefill` puts the episodes into the (HER) replay
-buffer of the RL stage.
+:func:`rollout` records episodes in one of two ways: the planner acts alone (*demonstrations*:
+zero residual, with exploration noise on PSM2's motion in a fraction of the episodes while it
+heads for the far pre-grasp), or a learner adds its residual. :func:`behaviour_clone` regresses
+the actor on the labels (MSE); :func:`prefill` puts the episodes into the replay buffer of the
+RL stage.
 """
 
 from __future__ import annotations
@@ -30,8 +33,7 @@ import gymnasium as gym
 import numpy as np
 import torch as th
 
-from policies.learned import LearnedPolicy, PolicyInputs
-from policies.training.teacher import Teacher
+from policies.learned import LearnedPolicy, PolicyInputs, compose
 from regrasp_env import actions as act
 
 KEYS = ("observation", "achieved_goal", "desired_goal")
@@ -86,18 +88,19 @@ class Episodes:
         return obs, labels
 
 
-def rollout(env: gym.Env, seeds: Iterable[int], expert: Teacher, learner: LearnedPolicy | None,
+def rollout(env: gym.Env, seeds: Iterable[int], learner: LearnedPolicy | None,
             noise: float, noise_fraction: float, rng: np.random.Generator,
             bar: ProgressBar | None = None) -> tuple[Episodes, dict[str, int]]:
-    """Episodes on ``seeds``, labelled by the teacher.
+    """Episodes on ``seeds`` of the planner (``learner`` ``None``) or of the planner with a
+    learner's residual.
 
     :param env: the raw environment (:func:`policies.training.wrappers.make_raw_env`); the
-        observations are stored as the policy sees them.
+        observations are stored as the policy's network sees them.
     :param seeds: one reset seed per episode.
-    :param expert: the teacher; it labels every step (and acts when ``learner`` is ``None``).
-    :param learner: ``None`` (the teacher acts), or the policy that acts (DAgger).
-    :param noise: std of the DART noise on PSM2's executed motion (teacher acting only).
-    :param noise_fraction: the fraction of the episodes with DART noise.
+    :param learner: ``None`` (the planner acts), or the policy whose residual is added.
+    :param noise: std of the exploration noise of the residual (planner acting only), on PSM2's
+        motion while the planner heads for the far pre-grasp.
+    :param noise_fraction: the fraction of the episodes with that noise.
     :param rng: draws which episodes are noisy and the noise.
     :param bar: progress, one update per episode.
     :return: the episodes, and the count of each outcome (``success`` or the failure reason).
@@ -105,31 +108,30 @@ def rollout(env: gym.Env, seeds: Iterable[int], expert: Teacher, learner: Learne
     data = Episodes()
     outcomes: Counter[str] = Counter()
     inputs = PolicyInputs.for_env(env)
+    zero = np.zeros(act.ACTION_SIZE, dtype=np.float32)
+    m2 = act.motion(act.PSM2)
     for seed in seeds:
         obs, _ = env.reset(seed=int(seed))
         inputs.reset()
-        expert.reset()
         noisy = learner is None and noise > 0 and rng.random() < noise_fraction
         rec: dict[str, list[Any]] = {"obs": [], "label": [], "action": [], "reward": [],
                                      "terminated": [], "truncated": []}
         aug = inputs(obs)
         while True:
-            label = expert.act(aug)
             if learner is not None:
-                action = learner.act_augmented(aug)
+                residual = learner.act_augmented(aug)
             else:
-                action = label.copy()
-                if noisy and far_from_wire(expert, label):
-                    m2 = act.motion(act.PSM2)
-                    action[m2] = np.clip(action[m2] + rng.normal(0.0, noise, 6), -1, 1)
-            obs, reward, terminated, truncated, info = env.step(action)
+                residual = zero.copy()
+                if noisy and inputs.planner.phase == "approach_far":
+                    residual[m2] = np.clip(rng.normal(0.0, noise, 6), -1, 1)
+            obs, reward, terminated, truncated, info = env.step(
+                compose(inputs.planner_action, residual))
             rec["obs"].append(aug)
-            rec["label"].append(label)
-            rec["action"].append(action)
-            success = bool(info["is_success"])              # as FailureAsTimeout
+            rec["label"].append(zero)
+            rec["action"].append(residual)
             rec["reward"].append(float(reward))
-            rec["terminated"].append(bool(terminated) and success)
-            rec["truncated"].append(bool(truncated) or (bool(terminated) and not success))
+            rec["terminated"].append(bool(terminated))
+            rec["truncated"].append(bool(truncated))
             aug = inputs(obs)
             if terminated or truncated:
                 break
@@ -151,21 +153,9 @@ def rollout(env: gym.Env, seeds: Iterable[int], expert: Teacher, learner: Learne
     return data, dict(outcomes)
 
 
-def far_from_wire(expert: Teacher, label: np.ndarray) -> bool:
-    """Whether DART noise applies to this step: only while the teacher still heads for the far
-    pre-grasp (PSM2 misaligned, away from the wire) and its motion is saturated (so that the last
-    step onto the target, which is exact, stays clean).
-
-    :param expert: the teacher, right after it produced ``label``.
-    :param label: its action.
-    """
-    return bool(expert.decision == "servo" and expert.last_back >= expert.cands.far
-                and np.abs(label[act.motion(act.PSM2)]).max() > 0.999)
-
-
 def behaviour_clone(actor: th.nn.Module, data: Episodes, epochs: int, batch_size: int,
                     lr: float, rng: np.random.Generator, bar: ProgressBar | None = None) -> float:
-    """Regress the actor's action on the teacher's labels: MSE to the labels clipped to +-0.98
+    """Regress the actor's action on the labels (the zero residual): MSE to the labels clipped to +-0.98
     (inside tanh's range), Adam with cosine learning-rate decay over ``epochs``, minibatches in a
     fresh random order each epoch. The actor is left in eval mode.
 
@@ -207,9 +197,9 @@ def behaviour_clone(actor: th.nn.Module, data: Episodes, epochs: int, batch_size
 
 
 def prefill(buffer: Any, data: Episodes) -> int:
-    """Add whole episodes to the replay buffer of one environment (an SB3 ``HerReplayBuffer``
-    or ``DictReplayBuffer``), transition by transition through its public ``add``. The last
-    transition of an episode is ``done``; a done that is not a success is a time-out
+    """Add whole episodes to the replay buffer of one environment (an SB3
+    ``DictReplayBuffer``), transition by transition through its public ``add``. The last
+    transition of an episode is ``done``; a done that is not terminal is a time-out
     (``TimeLimit.truncated``), so that TD3 bootstraps there.
 
     :return: the number of transitions added.
@@ -229,5 +219,4 @@ def prefill(buffer: Any, data: Episodes) -> int:
     return n
 
 
-__all__ = ["KEYS", "Episode", "Episodes", "behaviour_clone", "far_from_wire", "prefill",
-           "rollout"]
+__all__ = ["KEYS", "Episode", "Episodes", "behaviour_clone", "prefill", "rollout"]

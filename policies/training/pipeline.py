@@ -1,28 +1,28 @@
-"""The training pipeline of the learned regrasp policy, one function per stage.
+"""The training pipeline of the learned regrasp policy (a residual on the scripted planner,
+:mod:`policies.learned`), one function per stage.
 
-:func:`train` runs, on one :class:`Run` (the environments, the TD3+BC model, the teacher, the
-data so far and the records):
+:func:`train` runs, on one :class:`Run` (the environments, the TD3+BC model, the data so far and
+the records):
 
-1. :func:`demonstrations`: the :class:`~policies.training.teacher.Teacher` on the seeds
-   ``demo_seed + i``, with DART noise in a fraction of the episodes
+1. :func:`demonstrations`: the scripted planner alone (zero residual) on the seeds
+   ``demo_seed + i``, with exploration noise on the residual in a fraction of the episodes
    (:func:`policies.training.data.rollout`);
-2. :func:`behaviour_cloning`: the TD3 actor regressed on the teacher's actions;
-3. :func:`dagger`: rounds of rollouts of the cloned policy on the seeds ``dagger_seed + i``,
-   labelled by the teacher, aggregated with all data so far and cloned again (at a third of the
-   learning rate);
-4. :func:`reinforcement`: TD3 + HER (:class:`~policies.training.td3bc.TD3BC`, a
-   ``HerReplayBuffer`` pre-filled with every transition so far), the critic pre-trained on that
-   buffer, the TD3+BC actor loss over the teacher's pairs.
+2. :func:`behaviour_cloning`: the TD3 actor regressed on the zero residual (it starts at zero;
+   this stage's evaluation is the planner's own success rate, the reference RL must beat);
+3. :func:`reinforcement`: TD3 (:class:`~policies.training.td3bc.TD3BC`, a replay buffer
+   pre-filled with every transition so far), the critic pre-trained on that buffer, the TD3+BC
+   actor loss pulling the residual toward zero where the critic sees no gain.
 
-Without demonstrations (``demo_episodes = 0``) stages 1-3 give way to one evaluation of the
+Without demonstrations (``demo_episodes = 0``) stages 1-2 give way to one evaluation of the
 untrained policy (:func:`initial_evaluation`). Every stage ends with an evaluation on the fixed
 seeds ``eval_seed + i`` (:meth:`Run.record`: a row of ``log.csv``; the best evaluation so far,
 ties to the later, is saved as ``model.zip``); RL evaluates every ``eval_freq`` steps.
 
 Random streams (so that a run is reproducible from ``seed``): SB3's ``set_random_seed(seed)``
 (Python, numpy and torch global state: network initialisation, replay sampling, target noise),
-a ``numpy`` generator ``default_rng(seed)`` for the DART noise and the cloning minibatches, and
-fixed episode seeds for every stage but RL (one seeded reset, then the environment's stream).
+a ``numpy`` generator ``default_rng(seed)`` for the exploration noise of the demonstrations and
+the cloning minibatches, and fixed episode seeds for every stage but RL (one seeded reset, then
+the environment's stream).
 
 Outputs in ``out``: ``model.zip`` (an SB3 zip without replay buffer and optimiser moments),
 ``last_model.zip``, ``config.yaml`` (the resolved config keyed by env id, loadable as a training
@@ -58,12 +58,11 @@ from policies.training.config import DEFAULT_ENV_ID, TrainConfig
 from policies.training.data import Episodes, behaviour_clone, prefill, rollout
 from policies.training.records import CsvLog, json_default, library_versions, plot_curve
 from policies.training.td3bc import TD3BC, build_model, save_model
-from policies.training.teacher import Teacher
 from policies.training.wrappers import make_raw_env, make_train_env
 from regrasp_env.task import FAILURE_REASONS
 
-ALGORITHM = ("TD3 + HerReplayBuffer (TD3+BC actor loss), warm-started by behaviour cloning and "
-             "DAgger on the scripted planner")
+ALGORITHM = ("residual TD3 (TD3+BC actor loss toward the zero residual) on the closed-loop "
+             "scripted planner, the replay buffer pre-filled with the planner's demonstrations")
 
 
 def evaluate(policy: BasePolicy, env: gym.Env, seeds: Iterable[int]) -> dict[str, Any]:
@@ -100,7 +99,7 @@ def evaluate(policy: BasePolicy, env: gym.Env, seeds: Iterable[int]) -> dict[str
 @dataclass
 class Run:
     """What the stages share: the config, the environments (``raw_env`` for rollouts,
-    ``eval_env`` for evaluations, ``venv`` for TD3), the model, the teacher, the data so far,
+    ``eval_env`` for evaluations, ``venv`` for TD3), the model, the data so far,
     the numpy generator, the counters and the records. Made by :func:`setup`."""
 
     cfg: TrainConfig
@@ -110,7 +109,6 @@ class Run:
     eval_env: gym.Env
     venv: DummyVecEnv
     model: TD3BC
-    expert: Teacher
     rng: np.random.Generator
     meta: dict[str, Any]
     log: CsvLog
@@ -165,7 +163,7 @@ class Run:
 
 def setup(cfg: TrainConfig, env_id: str, out: pathlib.Path, command: str, progress: bool = True,
           echo: Callable[[str], None] | None = None) -> Run:
-    """Seed, make the environments, the model and the teacher, then create ``out`` with
+    """Seed, make the environments and the model, then create ``out`` with
     ``config.yaml`` and the header of ``log.csv``.
 
     :raises ConfigError: the environment refuses the configuration (``out`` untouched).
@@ -185,8 +183,6 @@ def setup(cfg: TrainConfig, env_id: str, out: pathlib.Path, command: str, progre
             env.close()
         raise
     raw_env, eval_env, venv = envs
-    expert = Teacher.for_env(raw_env)
-    assert isinstance(expert, Teacher)
     out.mkdir(parents=True, exist_ok=True)
     cfg.save_yaml(out / "config.yaml", env_id)
     c = cfg
@@ -196,23 +192,21 @@ def setup(cfg: TrainConfig, env_id: str, out: pathlib.Path, command: str, progre
         "interrupted": False, "stages": {}, "evaluations": [],
         "eval_seeds": [c.eval_seed, c.eval_seed + c.eval_episodes - 1],
         "seeds_used": {"demos": [c.demo_seed, c.demo_seed + c.demo_episodes - 1],
-                       "dagger": [c.dagger_seed,
-                                  c.dagger_seed + c.dagger_rounds * c.dagger_episodes - 1],
                        "rl": f"one seeded reset (seed {c.seed}), then the env's stream"},
     }
     return Run(cfg=cfg, env_id=env_id, out=out, raw_env=raw_env, eval_env=eval_env, venv=venv,
-               model=model, expert=expert, rng=rng, meta=meta, log=CsvLog(out / "log.csv"),
+               model=model, rng=rng, meta=meta, log=CsvLog(out / "log.csv"),
                t_start=t_start, progress=progress, echo=echo)
 
 
 # ---------------------------------------------------------------------------- stages
 def demonstrations(run: Run) -> None:
-    """Stage 1: ``demo_episodes`` episodes of the teacher (DART noise in
+    """Stage 1: ``demo_episodes`` episodes of the planner (exploration noise in
     ``demo_noise_fraction`` of them), added to ``run.data``."""
     c, t0 = run.cfg, time.perf_counter()
     seeds = range(c.demo_seed, c.demo_seed + c.demo_episodes)
     with run.bar(len(seeds), "demos", "ep") as b:
-        demos, outcomes = rollout(run.raw_env, seeds, run.expert, None, c.demo_noise,
+        demos, outcomes = rollout(run.raw_env, seeds, None, c.demo_noise,
                                   c.demo_noise_fraction, run.rng, b)
     run.data.extend(demos)
     run.env_steps += len(demos)
@@ -238,30 +232,8 @@ def behaviour_cloning(run: Run) -> None:
     run.record("bc", bc_loss=loss)
 
 
-def dagger(run: Run) -> None:
-    """Stage 3: ``dagger_rounds`` rounds of ``dagger_episodes`` learner episodes labelled by the
-    teacher, each followed by ``dagger_epochs`` of cloning on all data so far (at a third of
-    ``bc_learning_rate``) and an evaluation."""
-    c, t0 = run.cfg, time.perf_counter()
-    for r in range(c.dagger_rounds):
-        s0 = c.dagger_seed + r * c.dagger_episodes
-        learner = LearnedPolicy(env=run.raw_env, sb3_policy=run.model.policy)
-        with run.bar(c.dagger_episodes, f"DAgger {r + 1}/{c.dagger_rounds}", "ep") as b:
-            new, outcomes = rollout(run.raw_env, range(s0, s0 + c.dagger_episodes), run.expert,
-                                    learner, 0.0, 0.0, run.rng, b)
-        run.data.extend(new)
-        run.env_steps += len(new)
-        loss = _clone(run, c.dagger_epochs, c.bc_learning_rate / 3, f"DAgger {r + 1} cloning")
-        run.meta["stages"].setdefault("dagger", []).append(
-            {"round": r + 1, "rollout_outcomes": outcomes, "transitions": len(new),
-             "loss": loss})
-        run.record("dagger", bc_loss=loss)
-    if c.dagger_rounds:
-        run.meta["stages"]["dagger_seconds"] = time.perf_counter() - t0
-
-
 def initial_evaluation(run: Run) -> None:
-    """Instead of stages 1-3 (no demonstrations): evaluate the untrained policy."""
+    """Instead of stages 1-2 (no demonstrations): evaluate the untrained policy."""
     run.record("init")
 
 
@@ -283,8 +255,9 @@ class _EvaluateEvery(BaseCallback):
 
 
 def reinforcement(run: Run) -> None:
-    """Stage 4: TD3 + HER for ``total_timesteps`` steps (nothing if 0): pre-fill the replay
-    buffer with every transition so far, give the BC term the teacher's pairs, pre-train the
+    """Stage 3: TD3 for ``total_timesteps`` steps (nothing if 0): pre-fill the replay
+    buffer with every transition so far, give the BC term the demonstrations' pairs (the zero
+    residual), pre-train the
     critic ``critic_pretrain_steps`` updates, learn (evaluating every ``eval_freq`` steps, and
     once more at the end unless the last step was an evaluation)."""
     c, model = run.cfg, run.model
@@ -306,7 +279,7 @@ def reinforcement(run: Run) -> None:
                 b.set_postfix(critic_loss=f"{closs:.4f}", refresh=False)
     run.meta["stages"]["rl_setup"] = {"prefilled_transitions": n_pre,
                                       "critic_pretrain_steps": pre}
-    rl_bar = run.bar(c.total_timesteps, "TD3+HER", "step")
+    rl_bar = run.bar(c.total_timesteps, "TD3", "step")
     try:
         # log_interval=None: SB3 must not dump (and so clear) the logger's loss means itself
         model.learn(total_timesteps=c.total_timesteps, callback=_EvaluateEvery(run, rl_bar),
@@ -353,7 +326,7 @@ def train(cfg: TrainConfig, out: str | pathlib.Path, env_id: str = DEFAULT_ENV_I
     """
     run = setup(cfg, env_id, pathlib.Path(out), command, progress, echo)
     stages: list[tuple[str, Callable[[Run], None]]] = (
-        [("demos", demonstrations), ("bc", behaviour_cloning), ("dagger", dagger)]
+        [("demos", demonstrations), ("bc", behaviour_cloning)]
         if cfg.demo_episodes else [("setup", initial_evaluation)])
     stages.append(("rl", reinforcement))
     stage = "setup"
@@ -370,5 +343,5 @@ def train(cfg: TrainConfig, out: str | pathlib.Path, env_id: str = DEFAULT_ENV_I
     return run.meta
 
 
-__all__ = ["ALGORITHM", "Run", "behaviour_cloning", "dagger", "demonstrations", "evaluate",
+__all__ = ["ALGORITHM", "Run", "behaviour_cloning", "demonstrations", "evaluate",
            "finish", "initial_evaluation", "reinforcement", "setup", "train"]

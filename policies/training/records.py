@@ -1,7 +1,7 @@
 """The records of a training run: ``log.csv``, ``curve.png``, ``meta.json`` helpers.
 
 ``log.csv`` has one row per evaluation (:data:`LOG_FIELDS`): the stage (``init``, ``bc``,
-``dagger``, ``rl``), RL steps, environment steps so far (demonstrations + DAgger + RL), gradient
+``rl``), RL steps, environment steps so far (demonstrations + RL), gradient
 steps of TD3 (:attr:`policies.training.td3bc.TD3BC.n_updates`), wall time, the evaluation's
 success rate, successes, episodes, mean episode length and the count of each failure reason, and
 the mean losses since the previous row. Floats are rounded to 6 decimals; a missing or NaN value
@@ -65,11 +65,12 @@ def plot_curve(log_path: pathlib.Path, png_path: pathlib.Path, title: str = "") 
     x = [int(r["env_steps"]) for r in rows]
     y = [float(r["success_rate"]) for r in rows]
     ax.plot(x, y, color="0.6", lw=1, zorder=1)
-    for stage, marker in (("bc", "s"), ("dagger", "D"), ("rl", "o")):
+    for stage, marker in (("bc", "s"), ("rl", "o")):
         pts = [(xi, yi) for xi, yi, r in zip(x, y, rows, strict=True) if r["stage"] == stage]
         if pts:
-            ax.scatter(*zip(*pts, strict=True), marker=marker, label=stage, zorder=2)
-    ax.set_xlabel("environment steps (demonstrations + DAgger + RL)")
+            label = {"bc": "planner (zero residual)", "rl": "residual RL"}[stage]
+            ax.scatter(*zip(*pts, strict=True), marker=marker, label=label, zorder=2)
+    ax.set_xlabel("environment steps (demonstrations + RL)")
     ax.set_ylabel(f"success rate ({rows[0]['episodes']} eval episodes)")
     ax.set_ylim(-0.02, 1.02)
     ax.grid(alpha=0.3)

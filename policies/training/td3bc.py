@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 import torch as th
-from stable_baselines3 import TD3, HerReplayBuffer
+from stable_baselines3 import TD3
 from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.noise import NormalActionNoise
 from stable_baselines3.common.type_aliases import DictReplayBufferSamples
@@ -77,7 +77,7 @@ class TD3BC(TD3):
         """The demonstration pairs of the BC term (actions clipped to [-1, 1]).
 
         :param obs: observation dict of ``(N, ...)`` tensors.
-        :param actions: ``(N, n_actions)`` teacher actions.
+        :param actions: ``(N, n_actions)`` demonstrated actions (residuals).
         """
         self.demo_obs, self.demo_actions = obs, actions.clamp(-1, 1)
 
@@ -165,10 +165,14 @@ class TD3BC(TD3):
 
 def build_model(cfg: TrainConfig, venv: VecEnv) -> TD3BC:
     """The TD3+BC learner of ``cfg`` on ``venv`` (one environment): an SB3
-    ``MultiInputPolicy`` with :class:`policies.learned.RegraspFeatures`, a ``HerReplayBuffer``,
-    Gaussian exploration noise, on the CPU, seeded with ``cfg.seed``. Its logger has no outputs
-    (``set_logger``; SB3's default for ``verbose=0`` is the same, but makes an empty directory in
-    the temporary directory at every ``learn``); set another logger to see the losses.
+    ``MultiInputPolicy`` with :class:`policies.learned.RegraspFeatures`, SB3's plain
+    ``DictReplayBuffer`` (no HER: the residual's inputs hold the planner's action for the
+    episode's goal, which a relabelled goal would contradict), Gaussian exploration noise, on the
+    CPU, seeded with ``cfg.seed``. The actor's output layer (and its target's) starts at zero, so
+    that the untrained residual is exactly zero: the policy starts as the planner. Its logger has
+    no outputs (``set_logger``; SB3's default for ``verbose=0`` is the same, but makes an empty
+    directory in the temporary directory at every ``learn``); set another logger to see the
+    losses.
 
     :param cfg: the training config (its TD3 + HER keys).
     :param venv: the vectorised training environment.
@@ -182,9 +186,6 @@ def build_model(cfg: TrainConfig, venv: VecEnv) -> TD3BC:
         buffer_size=cfg.buffer_size, learning_starts=0, batch_size=cfg.batch_size,
         tau=cfg.tau, gamma=cfg.gamma, train_freq=cfg.train_freq,
         gradient_steps=cfg.gradient_steps, action_noise=noise,
-        replay_buffer_class=HerReplayBuffer,
-        replay_buffer_kwargs={"n_sampled_goal": cfg.n_sampled_goal,
-                              "goal_selection_strategy": cfg.goal_selection_strategy},
         policy_delay=cfg.policy_delay, target_policy_noise=cfg.target_policy_noise,
         target_noise_clip=cfg.target_noise_clip,
         policy_kwargs={"net_arch": list(cfg.net_arch),
@@ -193,7 +194,18 @@ def build_model(cfg: TrainConfig, venv: VecEnv) -> TD3BC:
         bc_weight=cfg.bc_weight, rl_weight=cfg.rl_weight, q_filter=cfg.q_filter,
         critic_warmup=cfg.critic_warmup_steps, clip_return=cfg.clip_return)
     model.set_logger(Logger(folder=None, output_formats=[]))
+    zero_output_layer(model.actor)
+    model.actor_target.load_state_dict(model.actor.state_dict())
     return model
+
+
+def zero_output_layer(actor: th.nn.Module) -> None:
+    """Set the weights and bias of the actor's last linear layer to zero (its tanh output is
+    then 0 for every input: the residual starts at zero)."""
+    last = [m for m in actor.modules() if isinstance(m, th.nn.Linear)][-1]
+    with th.no_grad():
+        last.weight.zero_()
+        last.bias.zero_()
 
 
 def save_model(model: TD3BC, path: str | pathlib.Path) -> None:
@@ -212,4 +224,4 @@ def save_model(model: TD3BC, path: str | pathlib.Path) -> None:
             getattr(model, name).optimizer.load_state_dict(saved[name])
 
 
-__all__ = ["LOSSES", "TD3BC", "build_model", "save_model"]
+__all__ = ["LOSSES", "TD3BC", "build_model", "save_model", "zero_output_layer"]

@@ -1,20 +1,21 @@
-"""Environments for training: the failure-as-time-out wrapper, a mixture of environment variants,
-and the constructors that make them from a :class:`~policies.training.config.TrainConfig`.
+"""Environments for training: absorbing failures, a mixture of environment variants, and the
+constructors that make them from a :class:`~policies.training.config.TrainConfig`.
 
-Why :class:`FailureAsTimeout`: ``NeedleRegrasp-v0`` rewards -1 per step until success (0), and a
-failure ends the episode at once only with ``end_on_failure``; otherwise it leaves the episode in
-an absorbing failed state until the time limit. For TD3 a *terminal* failure would be worth 0 from
-then on, more than the -1s on the way to a success, so the critic would learn that crashing early
-pays. Reported as a truncation, the failed state keeps the value of going on: TD3 bootstraps
-there, as in the Fetch tasks where only time ends an episode.
+Why :class:`AbsorbingFailure`: ``NeedleRegrasp-v0`` rewards -1 per step until success (0); a
+failure leaves the episode in an absorbing failed state, -1 per step until the time limit, so
+that no failure is worth more than a success. Stepping through that state teaches nothing but
+its value, so the training environments end a failed episode at once (``end_on_failure``) and
+the wrapper hands the learner that value as the last reward: ``-1 / (1 - gamma)``, the
+discounted sum of the -1s forever (the lower bound of every return, where TD targets are also
+clipped).
 
 Why :class:`EnvVariants`: to train one policy over several conditions (trackers, noise levels),
 each episode runs in one variant drawn from its reset seed, so that a seeded episode is
 reproducible on its own and the same seed always gives the same variant.
 
-Constructors: :func:`make_raw_env` (the configured environment, as the policy's inputs are
-computed from it), :func:`make_train_env` (what SB3 steps: raw, then
-:func:`policies.learned.wrap_env`, then :class:`FailureAsTimeout`).
+Constructors: :func:`make_raw_env` (the configured environment, failures absorbing, as the
+policy's inputs are computed from it), :func:`make_train_env` (what SB3 steps: raw, then
+:func:`policies.learned.wrap_env`: observations augmented, actions the residual).
 """
 
 from __future__ import annotations
@@ -33,15 +34,24 @@ ObsType = dict[str, np.ndarray]
 StepResult = tuple[ObsType, SupportsFloat, bool, bool, dict[str, Any]]
 
 
-class FailureAsTimeout(gym.Wrapper):
-    """Only a success terminates; an episode that a failure (collision, drop, ...) ends is
-    reported as truncated, so that TD3 bootstraps there instead of treating it as terminal (see
-    the module docstring). ``info["is_success"]`` tells the two apart."""
+class AbsorbingFailure(gym.Wrapper):
+    """Ends a failed episode (the environment made with ``end_on_failure=True``) with the value
+    of the absorbing failed state as its reward, ``-1 / (1 - gamma)`` (see the module
+    docstring); successes and time-outs pass unchanged.
+
+    :param gamma: the learner's discount factor (< 1).
+    """
+
+    def __init__(self, env: gym.Env, gamma: float) -> None:
+        super().__init__(env)
+        if not 0.0 <= gamma < 1.0:
+            raise ValueError(f"gamma must be in [0, 1), got {gamma}")
+        self.failure_value = -1.0 / (1.0 - gamma)
 
     def step(self, action: Any) -> StepResult:
         obs, reward, terminated, truncated, info = self.env.step(action)
         if terminated and not info.get("is_success", False):
-            terminated, truncated = False, True
+            reward = self.failure_value
         return obs, reward, terminated, truncated, info
 
 
@@ -73,6 +83,7 @@ class EnvVariants(gym.Env):
         self.action_space = first.action_space
         u: Any = first.unwrapped  # the constants of NeedleRegraspEnv
         self.needle_radius, self.wire_radius, self.box = u.needle_radius, u.wire_radius, u.box
+        self.goal_tolerance = u.goal_tolerance
         self._rng: np.random.Generator | None = None
         self.current = 0
 
@@ -107,6 +118,12 @@ class EnvVariants(gym.Env):
     def step(self, action: Any) -> StepResult:
         return self._get(self.current).step(action)
 
+    @property
+    def noise(self) -> Any:
+        """The sensor noise of the current variant (what a policy is told)."""
+        env: Any = self._get(self.current).unwrapped
+        return env.noise
+
     def compute_reward(self, achieved_goal: np.ndarray, desired_goal: np.ndarray,
                        info: Any) -> np.ndarray:
         """The first variant's (batched) reward function, for HER relabelling."""
@@ -119,19 +136,22 @@ class EnvVariants(gym.Env):
                 env.close()
 
 
-def make_one(env_id: str, tracker: Any, max_steps: int, env_kwargs: dict[str, Any]) -> gym.Env:
-    """``gym.make(env_id, ...)`` with the tracker name ``"none"`` meaning no tracker.
+def make_one(env_id: str, tracker: Any, max_steps: int, env_kwargs: dict[str, Any],
+             gamma: float = 0.98) -> gym.Env:
+    """``gym.make(env_id, ..., end_on_failure=True)`` in :class:`AbsorbingFailure`, with the
+    tracker name ``"none"`` meaning no tracker.
 
     :raises ConfigError: the environment refuses the arguments (naming them).
     """
     if isinstance(tracker, str) and tracker.lower() == "none":
         tracker = None
     try:
-        return gym.make(env_id, tracker=plain(tracker), max_episode_steps=max_steps,
-                        **plain(env_kwargs))
+        env = gym.make(env_id, tracker=plain(tracker), max_episode_steps=max_steps,
+                       end_on_failure=True, **plain(env_kwargs))
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"cannot make the training environment {env_id} (tracker "
                           f"{plain(tracker)!r}, env_kwargs {plain(env_kwargs)}): {exc}") from None
+    return AbsorbingFailure(env, gamma)
 
 
 def make_raw_env(cfg: TrainConfig, env_id: str = DEFAULT_ENV_ID) -> gym.Env:
@@ -144,16 +164,17 @@ def make_raw_env(cfg: TrainConfig, env_id: str = DEFAULT_ENV_ID) -> gym.Env:
     specs = cfg.env_specs()
     if not cfg.variants:
         tracker, kwargs = specs[0]
-        return make_one(env_id, tracker, cfg.max_episode_steps, kwargs)
-    makers = [lambda t=tracker, k=kwargs: make_one(env_id, t, cfg.max_episode_steps, k)
+        return make_one(env_id, tracker, cfg.max_episode_steps, kwargs, cfg.gamma)
+    makers = [lambda t=tracker, k=kwargs: make_one(env_id, t, cfg.max_episode_steps, k,
+                                                   cfg.gamma)
               for tracker, kwargs in specs]
     return EnvVariants(makers)
 
 
 def make_train_env(cfg: TrainConfig, env_id: str = DEFAULT_ENV_ID) -> gym.Env:
-    """What the RL learner steps: :func:`make_raw_env`, the policy's inputs
-    (:func:`policies.learned.wrap_env`) and :class:`FailureAsTimeout`."""
-    return FailureAsTimeout(wrap_env(make_raw_env(cfg, env_id)))
+    """What the RL learner steps: :func:`make_raw_env` through the policy's inputs and residual
+    actions (:func:`policies.learned.wrap_env`)."""
+    return wrap_env(make_raw_env(cfg, env_id))
 
 
-__all__ = ["EnvVariants", "FailureAsTimeout", "make_one", "make_raw_env", "make_train_env"]
+__all__ = ["AbsorbingFailure", "EnvVariants", "make_one", "make_raw_env", "make_train_env"]

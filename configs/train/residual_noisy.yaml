@@ -1,9 +1,9 @@
-# The committed noise-robust learned policy (policies/checkpoints/td3_her_noisy): the same
-# pipeline as td3_her.yaml, but every episode (demonstrations, DAgger, TD3, evaluations) runs in
-# one of the variants below, drawn from its seed: the trackers of the paper's Table I with the
-# three end-effector noise levels and three keypoint noise levels, plus the oracle with
-# end-effector noise. Each variant sets a tracker and env_kwargs over the ones here.
-#   python scripts/train.py --config configs/train/td3_her_noisy.yaml --out policies/checkpoints/td3_her_noisy
+# The committed learned policy (policies/checkpoints/residual_noisy): the pipeline of
+# residual.yaml, every episode (demonstrations, TD3, evaluations) in one of the variants below,
+# drawn from its seed: the trackers of the paper's Table I (PF, cPFrp) at the three end-effector
+# noise levels and three keypoint noise levels, plus the oracle at the three end-effector noise
+# levels. Each variant sets a tracker and env_kwargs over the ones here.
+#   python scripts/train.py --config configs/train/residual_noisy.yaml --out policies/checkpoints/residual_noisy
 default:
   tracker: cpfrp
   variants:
