@@ -2,8 +2,11 @@
 
 * :func:`bench_reset`: median ``reset`` time (ms).
 * :func:`bench_steps`: ``step`` throughput under uniformly random actions (steps/s), of ``step``
-  alone (resets excluded; random actions open PSM1's jaws within a few steps, so episodes are
-  short) and including the resets.
+  alone (resets excluded) and including the resets.
+* :func:`bench_tool_collisions`: the cost of judging tool-tool collisions (PyBullet closest
+  points between the two arms' collision shapes): ``reset`` and ``step`` times with the check on
+  and off, on the same seeds, under the scripted planner (whose episodes bring the tools
+  together, so the check's broad phase does not skip it), and the PyBullet queries per step.
 * :func:`bench_render`: median time of one ``env.render()`` (ms; the stereo pair, PyBullet's CPU
   renderer, no overlay); :func:`bench_rendered_steps`: steps/s with ``keypoints="rendered"`` (two
   rendered images with segmentation per step; tracker None), PSM1's jaw kept closed.
@@ -81,6 +84,46 @@ def bench_steps(tracker: str | None, n: int, keep_psm1_closed: bool = False,
     return n / step_time, n / total
 
 
+def bench_tool_collisions(episodes: int) -> dict[str, float]:
+    """Reset and step times (ms) with ``tool_collisions`` on and off, the scripted planner
+    acting with the oracle on the same seeds (planner time excluded), and PyBullet queries per
+    step with the check on.
+
+    :param episodes: episodes per setting (seeds ``0 .. episodes - 1``).
+    """
+    from policies import load_policy
+
+    out: dict[str, float] = {}
+    for on in (True, False):
+        env = _make("oracle", tool_collisions=on)
+        policy = load_policy("scripted", env)
+        tools = env.unwrapped.tools
+        resets, step_s, n, queries = [], 0.0, 0, 0
+        for seed in range(episodes):
+            t0 = time.perf_counter()
+            obs, _ = env.reset(seed=seed)
+            resets.append(time.perf_counter() - t0)
+            policy.reset()
+            while True:
+                a = policy.act(obs)
+                q0, t0 = tools.queries, time.perf_counter()
+                obs, _, term, trunc, _ = env.step(a)
+                step_s += time.perf_counter() - t0
+                queries += tools.queries - q0
+                n += 1
+                if term or trunc:
+                    break
+        key = "on" if on else "off"
+        out[f"reset_ms_{key}"] = 1e3 * statistics.median(resets)
+        out[f"step_ms_{key}"] = 1e3 * step_s / n
+        if on:
+            out["queries_per_step"] = queries / n
+        env.close()
+    out["step_ms_cost"] = out["step_ms_on"] - out["step_ms_off"]
+    out["reset_ms_cost"] = out["reset_ms_on"] - out["reset_ms_off"]
+    return out
+
+
 def bench_render(n: int) -> float:
     """Median time (ms) of one ``env.render()``, a new frame each time.
 
@@ -151,6 +194,7 @@ def run_benchmarks(steps: int = 5000, resets: int = 200, tracker_frames: int = 5
 
     out["tracker_ms"] = benchmark_trackers(n_frames=tracker_frames)
     out["env_steps_per_s_cpfrp"], _ = bench_steps("cpfrp", max(200, steps // 10), True)
+    out["tool_collisions"] = bench_tool_collisions(max(5, steps // 250))
     if full_grid:
         out["eval_full_grid_s"] = bench_full_grid(grid_policy)
     return out

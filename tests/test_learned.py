@@ -478,3 +478,22 @@ def test_unreadable_record_is_a_warning_and_the_default(tmp_path):
     run = _run_dir(tmp_path, "NeedleRegrasp-v0: {needle_radius_mm: [7\n")
     with pytest.warns(UserWarning, match="config.yaml"):
         assert trained_needle_radii(run / "model.zip") == ((5.4e-3,), None)
+
+
+def test_plain_sb3_loads_the_committed_checkpoint():
+    """``TD3.load(path, env=LearnedEnv(...))`` (plain stable-baselines3, no warning) gives the
+    committed policy: its predictions are LearnedPolicy's residuals, and stepping the wrapped
+    environment with them is acting with LearnedPolicy."""
+    from stable_baselines3 import TD3
+
+    env = LearnedEnv(gym.make("NeedleRegrasp-v0", tracker="oracle"))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        model = TD3.load(DEFAULT_CHECKPOINT, env=env)
+    policy = LearnedPolicy(DEFAULT_CHECKPOINT, env.env)     # it checks the raw environment
+    obs, _ = env.reset(seed=12)
+    for _ in range(10):
+        residual, _ = model.predict(obs, deterministic=True)
+        np.testing.assert_allclose(residual, policy.act_augmented(obs), rtol=0, atol=2.0 ** -23)
+        obs, *_ = env.step(residual)
+    env.close()
