@@ -26,19 +26,26 @@ collision-free grasp at the goal. The goal is a needle angle ``alpha_goal`` at l
 
 Judging (true state only)
 -------------------------
-A closing jaw grasps the needle when part of the wire lies between its fingers (inside the jaw
-rectangle and the opening, :func:`wire_in_jaws`): the fingers stop at the first contact and the
-needle is re-seated to the contact grasp obtained by projecting its pose
-(:func:`regrasp_env.geometry.pose_to_params`), as a real jaw seats a wire, unless the jaw axis
-meets the wire more than ``max_pinch_offset`` of arc from the clamped point (then the fingers
-rest on the wire without a grasp). While both arms hold, PSM2's clamp slips off if PSM2 moves
-relative to the needle by more than ``max_drift_pos`` / ``max_drift_rot``. A finger that
-penetrates the wire (by more than ``penetration_tol``) while its arm is not holding the needle is
-a collision. When PSM1 opens with PSM2 holding, the needle passes to PSM2 and the episode ends: a
-success if PSM2's grasped point is within ``goal_tolerance`` of arc length from the goal point,
-else "missed". PSM1 opening with no other holder drops the needle. An episode that reaches its
-length is "unreachable" when PSM2's IK failed in more than ``unreachable_fraction`` of the steps,
-"missed" when PSM2 closed on the wire without a grasp (or held it without a handover), else
+A closing jaw with part of the wire between its fingers (inside the jaw rectangle and the
+opening, :func:`wire_in_jaws`) clamps the wire it touches (:meth:`GraspJudge.clamp`): the clamped
+point is the wire sample nearest the jaw's axis; the fingers squeeze it onto the jaw's midplane
+(the needle moves along the closing direction) and turn the needle about it until the local
+tangent lies in the midplane, the point keeping its place along and across the finger; the
+needle is then held at that relative pose, and the fingers rest at the wire's angle of first
+contact (:func:`contact_angle`; the grip holds while the set point stays below it). The clamp
+slips (the wire is pushed out, the jaw closes through, visible in the exact jaw angle) when the
+point lies within ``tip_margin`` of the finger tips or ``min_clamp_depth`` of the pivot, or the
+squeeze would turn the needle by more than ``max_seat_rotation``. While both arms hold, the
+second clamp slips off if its arm moves relative to the needle, after the clamp, by more than
+``max_drift_pos`` / ``max_drift_rot``. A finger that penetrates the wire (by more than
+``penetration_tol``) while its arm is not holding the needle is a collision, and so is a contact
+between the two tools' collision shapes (:class:`regrasp_env.scene.ToolModel`). When PSM1 opens
+with PSM2 holding, the needle passes to PSM2: a success if PSM2's clamped point is within
+``goal_tolerance`` of arc length from the goal point, else "missed". PSM1 opening with no other
+holder drops the needle. A failure leaves the episode in an absorbing failed state (the
+environment's ``end_on_failure`` ends it instead). An episode that reaches its length is
+"unreachable" when PSM2's IK failed in more than ``unreachable_fraction`` of the steps, "missed"
+when PSM2 closed on the wire without a grasp (or held it without a handover), else
 "timeout".
 """
 
