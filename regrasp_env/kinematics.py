@@ -55,7 +55,7 @@ z axis along the jaws; do not mix the two.)
 
 The two jaws rotate about ``z_e`` by +-jaw/2 each (jaw angle 0 = closed, the inner faces on the
 ``y_e z_e`` midplane; negative angles down to -20 deg are the dVRK's "squeeze" command). Jaw
-geometry lives in the URDF (``urdf/psm.urdf``, written by ``scripts/make_psm_urdf.py`` from the
+geometry lives in the URDF (``urdf/psm.urdf``, built by :mod:`regrasp_env.urdf_model` from the
 constants here).
 
 Inverse kinematics (closed form)

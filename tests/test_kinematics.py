@@ -7,7 +7,6 @@ generated URDF shows up as a mismatch.
 
 from __future__ import annotations
 
-import importlib.util
 import math
 from pathlib import Path
 
@@ -20,7 +19,6 @@ from regrasp_env import kinematics as K
 
 ROOT = Path(__file__).resolve().parents[1]
 URDF = ROOT / "urdf" / "psm.urdf"
-GENERATOR = ROOT / "scripts" / "make_psm_urdf.py"
 
 DEG = math.pi / 180.0
 # DESIGN.md section 2, retyped: (type, a_{i-1}, alpha_{i-1}, d_i (constant part), theta offset).
@@ -404,7 +402,6 @@ def test_ik_singular_configurations():
 # Generated URDF is current
 # ------------------------------------------------------------------------------------------
 def test_committed_urdf_equals_generator_output():
-    spec = importlib.util.spec_from_file_location("make_psm_urdf", GENERATOR)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    assert URDF.read_text() == mod.build_urdf(), "run: python scripts/make_psm_urdf.py"
+    from regrasp_env.urdf_model import build_urdf
+
+    assert URDF.read_text() == build_urdf(), "run: python scripts/make_psm_urdf.py"
