@@ -55,12 +55,13 @@ keypoints ``(2, K, 2)`` = ``[camera (0 left, 1 right), keypoint, (u, v)]``; visi
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from regrasp_env.camera import StereoCamera
-from trackers.poses import matrices_to_axes
+from trackers import kernels
+from trackers.poses import matrices_to_axes, transform_axes
 
 MIN_POINTS = 2
 """Fewest visible keypoints (both images together) for a likelihood update (DESIGN section 5)."""
@@ -90,6 +91,8 @@ class KeypointTerms:
     n_points: int
     ends: tuple[tuple[int, float, float, float], ...]
     body_rows: tuple[np.ndarray, np.ndarray]
+    ends_array: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
+    """``ends`` as a ``(E, 4)`` float array (for the compiled kernel)."""
 
     @property
     def n_body(self) -> tuple[int, int]:
@@ -136,7 +139,21 @@ def prepare_keypoints(keypoints: np.ndarray, visible: np.ndarray,
     ends = tuple((c, sign, float(kp[c, k, 0]), float(kp[c, k, 1]))
                  for c in range(2) for k, sign in ((0, -1.0), (last, 1.0)) if ok[c, k])
     body = tuple(_body_rows(kp[c, 1:last][ok[c, 1:last]], camera) for c in range(2))
-    return KeypointTerms(n_points=n_points, ends=ends, body_rows=(body[0], body[1]))
+    ends_array = np.array(ends, dtype=float).reshape(-1, 4)
+    return KeypointTerms(n_points=n_points, ends=ends, body_rows=(body[0], body[1]),
+                         ends_array=ends_array)
+
+
+def log_likelihood_relative(F_e: np.ndarray, H_c_e: np.ndarray, obs: KeypointTerms,
+                            camera: StereoCamera, radius: float, sigma_o: float) -> np.ndarray:
+    """Log-likelihood ``(N,)`` of the poses ``H_c_e @ F_e`` (``F_e`` ``(3, 4, N)`` axes relative
+    to the EE, ``H_c_e`` the detected EE pose); compiled, the camera-frame poses are never
+    stored."""
+    if kernels.ENABLED:
+        return kernels.loglik_kernel(F_e, obs.ends_array, obs.body_rows, camera.focal_px,
+                                     camera.cx, camera.cy, camera.baseline, camera.near,
+                                     radius, sigma_o, H=H_c_e)
+    return log_likelihood_axes(transform_axes(H_c_e, F_e), obs, camera, radius, sigma_o)
 
 
 def log_likelihood_axes(F: np.ndarray, obs: KeypointTerms, camera: StereoCamera,
@@ -144,8 +161,19 @@ def log_likelihood_axes(F: np.ndarray, obs: KeypointTerms, camera: StereoCamera,
     """Log-likelihood ``(N,)`` of needle poses ``F`` (``(3, 4, N)`` axes in {c}) for ``obs``.
 
     Vectorised over particles; the Python-level branches run over the (at most 2 x K)
-    detections and the two cameras, never over particles.
+    detections and the two cameras, never over particles. With :data:`trackers.kernels.ENABLED`
+    the compiled kernel computes the same (:mod:`trackers.kernels`).
     """
+    if kernels.ENABLED and F.flags.c_contiguous and F.dtype == np.float64:
+        return kernels.loglik_kernel(F, obs.ends_array, obs.body_rows, camera.focal_px,
+                                     camera.cx, camera.cy, camera.baseline, camera.near,
+                                     radius, sigma_o)
+    return log_likelihood_axes_numpy(F, obs, camera, radius, sigma_o)
+
+
+def log_likelihood_axes_numpy(F: np.ndarray, obs: KeypointTerms, camera: StereoCamera,
+                              radius: float, sigma_o: float) -> np.ndarray:
+    """The numpy form of :func:`log_likelihood_axes` (the reference of the compiled kernel)."""
     n = F.shape[-1]
     f, base = camera.focal_px, camera.baseline
     r1x, r1y, r1z = F[0, 0], F[1, 0], F[2, 0]

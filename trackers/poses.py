@@ -30,6 +30,7 @@ import numpy as np
 
 from regrasp_env.geometry import project_to_so3
 from regrasp_env.observation import rot_from6
+from trackers import kernels
 
 TWO_PI = 2.0 * np.pi
 
@@ -93,11 +94,20 @@ def grasp_axes(states: np.ndarray, radius: float, out: np.ndarray | None = None)
     :param states: ``(N, 4)`` states ``(alpha, w, u, v)`` (not validated: keep them in G).
     :param radius: needle radius (m).
     :param out: optional preallocated ``(3, 4, N)`` output.
+
+    With :data:`trackers.kernels.ENABLED` the compiled kernel computes the same, to the bit.
     """
     s = np.asarray(states, dtype=float)
     n = s.shape[0]
     if out is None:
         out = np.empty((3, 4, n))
+    if kernels.ENABLED and out.flags.c_contiguous:
+        return kernels.grasp_axes_kernel(s, radius, out)
+    return grasp_axes_numpy(s, radius, out)
+
+
+def grasp_axes_numpy(s: np.ndarray, radius: float, out: np.ndarray) -> np.ndarray:
+    """The numpy form of :func:`grasp_axes` (the reference of the compiled kernel)."""
     mul = np.multiply
     alpha = s[:, 0]
     ca, sa = np.cos(alpha), np.sin(alpha)
