@@ -26,6 +26,18 @@ part of the problem (paper Sec. III-C).
 Defaults (256 x 256 px, f = 450 px, b = 5 mm): at the 10 cm working distance the 10.8 mm diameter of
 the default needle spans about 49 px, the disparity is about 22 px and the field of view is
 31.7 deg (5.7 cm wide at 10 cm).
+
+Field of view (intrinsics as an option)
+---------------------------------------
+The horizontal field of view and the focal length fix each other through the image width:
+``f = (W / 2) / tan(fov / 2)``. Real endoscopes are much wider than the default's 31.7 deg (60-90
+deg are common); at the same resolution a wider view means a smaller focal length, so fewer pixels
+per millimetre and a coarser depth (``dz ~ z^2 / (f b)``): at 65 deg, ``f = 201 px`` and the depth
+error per pixel of disparity is 2.2x the default's. Build such a camera with
+:meth:`StereoCamera.from_fov` (``StereoCamera.from_fov(65.0)``), or from a mapping (a config file)
+with :meth:`StereoCamera.from_dict`, which takes ``fov_deg`` in place of ``focal_px``; the
+environment takes it as ``camera=`` (``gym.make("NeedleRegrasp-v0", camera=...)``).
+:attr:`StereoCamera.fov_deg` reports the horizontal field of view of any camera.
 """
 
 from __future__ import annotations
@@ -70,6 +82,39 @@ class StereoCamera:
                 raise ValueError(f"StereoCamera.{name} must be finite")
 
     # ---------------------------------------------------------------- intrinsics / extrinsics
+    @classmethod
+    def from_fov(cls, fov_deg: float, width: int = 256, height: int = 256,
+                 baseline: float = 5.0e-3, near: float = 1.0e-3) -> StereoCamera:
+        """A camera with horizontal field of view ``fov_deg`` (degrees, in (0, 180)):
+        ``focal_px = (width / 2) / tan(fov / 2)``, principal point at the image centre."""
+        fov = float(fov_deg)
+        if not 0.0 < fov < 180.0:
+            raise ValueError(f"StereoCamera field of view must lie in (0, 180) deg, got {fov}")
+        focal = 0.5 * int(width) / math.tan(0.5 * math.radians(fov))
+        return cls(width=width, height=height, focal_px=focal, baseline=baseline, near=near)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> StereoCamera:
+        """A camera from a mapping of its fields (e.g. a config file's), where ``fov_deg`` (the
+        horizontal field of view, degrees) may stand for ``focal_px`` (not both)."""
+        data = dict(data)
+        known = {"width", "height", "focal_px", "baseline", "cx", "cy", "near", "fov_deg"}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"unknown StereoCamera key(s) {unknown}; valid keys: {sorted(known)}")
+        if "fov_deg" in data:
+            if "focal_px" in data:
+                raise ValueError("give StereoCamera either fov_deg or focal_px, not both")
+            fov = data.pop("fov_deg")
+            width = int(data.get("width", 256))
+            data["focal_px"] = cls.from_fov(fov, width=width).focal_px
+        return cls(**data)
+
+    @property
+    def fov_deg(self) -> float:
+        """Horizontal field of view (degrees): ``2 atan(W / (2 f))``."""
+        return math.degrees(2.0 * math.atan(0.5 * self.width / self.focal_px))
+
     @property
     def K(self) -> np.ndarray:
         return np.array([[self.focal_px, 0.0, self.cx], [0.0, self.focal_px, self.cy],

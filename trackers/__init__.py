@@ -8,7 +8,7 @@ defaults in ``configs/trackers/``). Trackers are registered by their modules
 
     from regrasp_env.perception import Measurement
     from trackers import make_tracker
-    tracker = make_tracker("cpfrp", camera=camera, radius=5.4e-3)
+    tracker = make_tracker("cpfrp", camera=camera, radius=5.4e-3)   # or "cpfrp_tuned"
     estimate = tracker.reset(Measurement(H_c_e, keypoints, visible), rng)
 """
 
@@ -29,7 +29,9 @@ from trackers.config import (
 from trackers.constrained import CHFrp, CPFrp
 from trackers.pf import PF
 from trackers.registry import (
+    NAMED_CONFIGS,
     config_class,
+    config_names,
     make_tracker,
     register_tracker,
     tracker_class,
@@ -41,8 +43,13 @@ TRACKERS: tuple[str, ...] = tracker_names()
 """Registered tracker names, in registration order: ``('pf', 'cpfrp', 'chfrp', 'cpfrj',
 'chfrj')``, the paper's order of comparison."""
 
+TRACKER_CONFIGS: tuple[str, ...] = config_names()
+"""Every name a tracker can be built from: :data:`TRACKERS`, then the named configurations
+(``'cpfrp_tuned'``, :data:`trackers.registry.NAMED_CONFIGS`)."""
+
 __all__ = [
-    "TRACKERS", "Tracker", "make_tracker", "register_tracker", "tracker_class", "config_class",
-    "tracker_names", "TrackerConfig", "PFConfig", "CPFrpConfig", "CHFrpConfig", "CPFrjConfig",
+    "TRACKERS", "TRACKER_CONFIGS", "NAMED_CONFIGS", "Tracker", "make_tracker", "register_tracker",
+    "tracker_class", "config_class", "tracker_names", "config_names", "TrackerConfig", "PFConfig",
+    "CPFrpConfig", "CHFrpConfig", "CPFrjConfig",
     "CHFrjConfig", "load_config", "PF", "CPFrp", "CHFrp", "CPFrj", "CHFrj",
 ]

@@ -14,13 +14,23 @@ Particle filters (:class:`ParticleFilterConfig`)
     ``resample_threshold`` (resample when ``N_eff < threshold * N``) and ``resampling``
     (``'stratified'``, the paper's choice, ``'systematic'`` or ``'multinomial'``).
 
+Observation noise (:class:`TrackerConfig`, all methods)
+    ``sigma_o_mode`` chooses the likelihood's std: ``'fixed'`` (``sigma_o``, the paper's 3 px
+    whatever the keypoint noise), ``'keypoint_noise'`` (``max(keypoint_noise_px, sigma_o_min)``:
+    the keypoint noise the tracker is told about, e.g. by ``tracker_overrides``) or ``'online'``
+    (estimated from the residuals of the tracker's own estimates, see
+    :mod:`trackers.filtering`: it also absorbs what the keypoints do not explain, such as the
+    EE-detection noise). The lost detector always reads the likelihood at the configured
+    ``sigma_o``, so its thresholds keep their meaning in pixels.
+
 Recovery
     If, after a likelihood update, the best posterior log-weight ``max_i(log w_i + log L_i)``
     (log-weights normalised, ``log L`` = 0 for a perfect match) is below ``recovery_loglik``, the
     weights of a linear-domain filter would all have underflowed (``log`` of the smallest normal
     float64 is -708.4): the tracker re-initialises and flags ``recovered``.
 
-Load with :func:`load_config` from a method name, a dict, a config object or a YAML path.
+Load with :func:`load_config` from a method name, a named configuration (``'cpfrp_tuned'``,
+:data:`trackers.registry.NAMED_CONFIGS`), a dict, a config object or a YAML path.
 Unknown keys and invalid values raise ``ValueError`` naming the key.
 """
 
@@ -39,10 +49,12 @@ from regrasp_env.config import (
     integer,
     negative,
     nonneg,
+    optional,
     param,
     positive,
     read_yaml,
     sequence,
+    unit_interval,
 )
 from trackers.resampling import RESAMPLERS
 
@@ -50,6 +62,11 @@ RESAMPLING_SCHEMES: tuple[str, ...] = tuple(RESAMPLERS)
 """Names of the resampling schemes (the keys of :data:`trackers.resampling.RESAMPLERS`)."""
 
 _f = param
+
+SIGMA_O_MODES: tuple[str, ...] = ("fixed", "keypoint_noise", "online")
+MOVES: tuple[str, ...] = ("gaussian", "resample_move")
+NOISE_SPACES: tuple[str, ...] = ("state", "physical")
+BOUNDARIES: tuple[str, ...] = ("clip", "reflect")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -75,6 +92,21 @@ class TrackerConfig(Config):
                                  "contact tolerance (m): EE pivot vs. its grasp projection")
     feasible_rot_tol: float = _f(0.0873, positive,
                                  "contact tolerance (rad, 5 deg): EE rotation vs. projection")
+    sigma_o_mode: str = _f("fixed", choice(*SIGMA_O_MODES),
+                           "observation std: 'fixed' (sigma_o, the paper), 'keypoint_noise' "
+                           "(the keypoint noise the tracker is told) or 'online' (residuals)")
+    keypoint_noise_px: float | None = _f(None, optional(positive),
+                                         "keypoint noise (px) the tracker is told about "
+                                         "(sigma_o_mode 'keypoint_noise'); null: unknown")
+    sigma_o_min: float = _f(0.5, positive, "lower bound (px) of a told or estimated sigma_o")
+    sigma_o_window: int = _f(20, integer(min=1),
+                             "frames averaged by the online sigma_o estimate")
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.sigma_o_mode == "keypoint_noise" and self.keypoint_noise_px is None:
+            raise ConfigError(f"{type(self).__name__}.sigma_o_mode 'keypoint_noise' needs "
+                              "keypoint_noise_px ('keypoint_noise_px')")
 
     def to_dict(self) -> dict[str, Any]:
         """Plain dict with the ``method`` key (YAML-serialisable; tuples become lists)."""
@@ -113,12 +145,58 @@ class CPFrpConfig(ParticleFilterConfig):
     ``motion_std`` is in state units of ``(alpha [rad], w [m^3], u [1], v [1])``. The defaults
     are 1% of the default box's ranges (pi, 7.21e-7 m^3, 0.5, 0.233): the grasped needle does not
     move in the jaw, the noise only keeps the particle set diverse.
+
+    Options beyond the paper (the defaults are the paper's cPFrp; ``cpfrp_tuned.yaml`` sets them;
+    :mod:`trackers.constrained` explains each):
+
+    ``move``
+        ``'gaussian'``: every particle gets the motion noise every frame (the paper; a static
+        grasp keeps forgetting). ``'resample_move'``: no motion noise; after each resampling only
+        the duplicates (every copy of an ancestor after the first) are jittered, with a std of
+        ``move_scale`` times the set's std per parameter (at least ``move_min_std`` of the
+        parameter's range): the set keeps what it has learnt and its spread follows the posterior.
+    ``noise_space``
+        ``'state'``: noise on ``(alpha, w, u, v)`` (the paper; a fixed step in ``w = d^3`` moves
+        ``d`` 20x more at 2 mm than at 9 mm, and one in ``v`` moves ``phi`` 3x more at 15 deg than
+        at 60 deg). ``'physical'``: noise on ``(alpha, d, theta, phi)``, even steps across G
+        (``motion_std_params`` is then the Gaussian move's std).
+    ``boundary``
+        ``'clip'`` (the paper; piles particles on the faces of G) or ``'reflect'`` (folds a step
+        that leaves G back into it).
+    ``reseed_fraction``
+        share of the particles replaced by draws from U(G) every frame, keeping their weights
+        (the motion model becomes a mixture with a jump anywhere in G: a slip), so that a wrong
+        mode can be left.
+    ``init_particles``
+        particles drawn from U(G) at (re-)initialisation, weighed with that frame and resampled
+        down to ``n_particles`` (0: ``n_particles``, the paper): the first frame finds the right
+        mode far more often.
     """
 
     method: ClassVar[str] = "cpfrp"
     motion_std: tuple[float, float, float, float] = _f(
         (0.0314, 7.21e-9, 0.005, 0.00233), sequence(nonneg, length=4),
         "per-step std of (alpha, w, u, v)")
+    move: str = _f("gaussian", choice(*MOVES),
+                   "'gaussian' (every particle, every frame: the paper) or 'resample_move' "
+                   "(jitter only the resampled duplicates, scaled to the spread)")
+    move_scale: float = _f(0.5, positive, "resample_move: jitter std / the set's std")
+    move_min_std: float = _f(0.001, nonneg,
+                             "resample_move: smallest jitter std (share of each range)")
+    noise_space: str = _f("state", choice(*NOISE_SPACES),
+                          "noise on the state (alpha, w, u, v) (paper) or on the physical "
+                          "parameters (alpha, d, theta, phi)")
+    motion_std_params: tuple[float, float, float, float] = _f(
+        (0.0314, 7.0e-5, 0.0314, 0.00785), sequence(nonneg, length=4),
+        "per-step std of (alpha [rad], d [m], theta [rad], phi [rad]) when noise_space is "
+        "'physical' and move 'gaussian' (1% of the default ranges)")
+    boundary: str = _f("clip", choice(*BOUNDARIES),
+                       "keep noisy states in G by clipping (paper) or by reflection")
+    reseed_fraction: float = _f(0.0, unit_interval,
+                                "share of particles redrawn from U(G) every frame")
+    init_particles: int = _f(0, integer(min=0),
+                             "particles drawn from U(G) at (re)initialisation, resampled down "
+                             "to n_particles (0: n_particles)")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -210,7 +288,13 @@ def load_yaml(path: str | os.PathLike) -> TrackerConfig:
 
 def load_config(source: str | os.PathLike | Mapping[str, Any] | TrackerConfig) -> TrackerConfig:
     """A config from a method name, a mapping, a config object or a YAML path."""
-    from trackers.registry import config_class, tracker_names
+    from trackers.registry import (
+        NAMED_CONFIGS,
+        config_class,
+        config_names,
+        named_config_path,
+        tracker_names,
+    )
 
     if isinstance(source, TrackerConfig):
         return source
@@ -220,9 +304,11 @@ def load_config(source: str | os.PathLike | Mapping[str, Any] | TrackerConfig) -
         text = os.fspath(source)
         if isinstance(source, str) and text.lower() in tracker_names():
             return config_class(text)()
+        if isinstance(source, str) and text.lower() in NAMED_CONFIGS:
+            return load_yaml(named_config_path(text))
         if text.lower().endswith((".yaml", ".yml")) or os.path.isfile(text):
             return load_yaml(text)
-        raise ConfigError(f"unknown tracker {source!r}: not a method name in {tracker_names()} "
+        raise ConfigError(f"unknown tracker {source!r}: not a name in {config_names()} "
                           "and not a YAML file")
     raise ConfigError(f"cannot build a tracker config from {type(source).__name__}")
 

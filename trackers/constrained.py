@@ -19,6 +19,32 @@ cPFrp (particle filter)
     resampling when ``N_eff < resample_threshold * N``; output ``s = sum_i w_i s_i``.
     Recovery: re-draw the particles from ``U(G)``.
 
+cPFrp options (``trackers.config.CPFrpConfig``; defaults = the paper; ``cpfrp_tuned.yaml``)
+    The paper's filter keeps a static grasp's posterior poorly: every particle gets motion noise
+    every frame, so it keeps forgetting what earlier frames taught it (halving the noise starves
+    the set instead); a fixed step in ``w = d^3`` or ``v = (cos phi + 1)/2`` is a large step in
+    ``d`` at 2 mm and a tiny one at 9 mm (and in ``phi`` at 15 vs 60 deg); clipping piles
+    particles on the faces of G; and 2000 uniform particles often find a wrong mode of the
+    first frame's likelihood, from which a whole trial never escapes.
+
+    * ``move='resample_move'``: the prediction adds no noise (the grasp does not change); after a
+      resampling, each ancestor's first copy stays where it is and its other copies are jittered
+      by ``N(0, (move_scale * std)^2)`` per parameter, with ``std`` the resampled set's std (at
+      least ``move_min_std`` of the range): a resample-move step whose kernel shrinks with the
+      posterior, so the set neither forgets nor collapses.
+    * ``noise_space='physical'``: noise (motion or jitter) on ``(alpha, d, theta, phi)`` and
+      mapped back to the state (``motion_std_params`` for the Gaussian move).
+    * ``boundary='reflect'``: a noisy value that leaves ``[lo, hi]`` is folded back into it (a
+      reflected random walk keeps the uniform density uniform; clipping puts mass on the faces).
+    * ``reseed_fraction``: that share of the particles (drawn at random every frame) are replaced
+      by draws from U(G) and keep their weights: sampling from the motion model "stay, or slip
+      anywhere in G with probability reseed_fraction", so a better mode found by a fresh particle
+      takes the weight over (slips, wrong modes).
+    * ``init_particles``: at (re-)initialisation, that many states are drawn from U(G), weighed
+      with the frame and resampled (stratified) down to ``n_particles`` (then moved as after any
+      resampling); their log-weights cancel the frame's likelihood, which the filter loop then
+      applies, so the frame counts once.
+
 cHFrp (histogram filter)
     ``N`` fixed states ``s_i ~ U(G)`` drawn at reset; predict ``w <- T w`` with the column-
     stochastic Gaussian kernel ``T_ij ~ exp(-|u_i - u_j|^2 / (2 kernel_std^2))`` between the
@@ -37,11 +63,14 @@ import numpy as np
 from scipy import sparse
 from scipy.spatial import cKDTree
 
+from regrasp_env import geometry as geo
 from regrasp_env.perception import Measurement, NeedleEstimate
 from trackers.config import CHFrpConfig, CPFrpConfig
 from trackers.filtering import FilterTracker, weighted_state_mean
+from trackers.likelihood import KeypointTerms, log_likelihood_relative, prepare_keypoints
 from trackers.poses import axes_to_matrices, grasp_axes, transform_axes
 from trackers.registry import register_tracker
+from trackers.resampling import normalize_log_weights, weights_from_log
 
 
 class _ReparameterisedTracker(FilterTracker):
@@ -53,6 +82,11 @@ class _ReparameterisedTracker(FilterTracker):
     def _camera_axes(self, m: Measurement) -> np.ndarray:
         self._refresh_ee_axes()
         return transform_axes(m.H_c_e, self._F_e, out=self._F_c)
+
+    def _loglik(self, m: Measurement, obs: KeypointTerms) -> np.ndarray:
+        self._refresh_ee_axes()
+        return log_likelihood_relative(self._F_e, m.H_c_e, obs, self.camera, self.radius,
+                                       self._sigma_o)
 
     def _refresh_ee_axes(self) -> None:
         if not self._axes_fresh:
@@ -88,22 +122,117 @@ class CPFrp(_ReparameterisedTracker):
     config: CPFrpConfig
 
     def _initialise(self, m: Measurement, recovery: bool, info: dict[str, Any]) -> None:
-        self._S = self.box.sample(self.rng, self.n_particles)
-        self._allocate()
-        self._std = np.asarray(self.config.motion_std, dtype=float)
+        cfg = self.config
+        n = self.n_particles
+        self._init_log_w: np.ndarray | None = None
+        self._std = np.asarray(cfg.motion_std, dtype=float)
+        self._std_params = np.asarray(cfg.motion_std_params, dtype=float)
+        if cfg.init_particles > n:
+            self._S = self.box.sample(self.rng, cfg.init_particles)
+            self._allocate()
+            obs = prepare_keypoints(m.keypoints, m.visible, self.camera)
+            if obs is not None:
+                ll = self._loglik(m, obs)
+                idx = self._resampler(weights_from_log(ll), self.rng, n)
+                self._move_after_resample(idx)
+                self._allocate()
+                self._init_log_w = -self._loglik(m, obs)  # the loop applies this frame again
+            else:
+                self._S = self._S[:n]
+                self._allocate()
+            info["init_particles"] = int(cfg.init_particles)
+        else:
+            self._S = self.box.sample(self.rng, n)
+            self._allocate()
         self._noise = np.empty_like(self._S)
 
+    def _initial_log_weights(self) -> np.ndarray:
+        if self._init_log_w is None:
+            return super()._initial_log_weights()
+        log_w, _ = normalize_log_weights(self._init_log_w)
+        return log_w
+
     def _predict(self, m: Measurement, info: dict[str, Any]) -> None:
-        S, noise = self._S, self._noise
-        self.rng.standard_normal(out=noise)
-        noise *= self._std
-        S += noise
-        np.minimum(np.maximum(S, self.box.s_min, out=S), self.box.s_max, out=S)
-        self._axes_fresh = False
+        cfg = self.config
+        if cfg.move == "gaussian":
+            if cfg.noise_space == "state" and cfg.boundary == "clip":  # the paper's model
+                S, noise = self._S, self._noise
+                self.rng.standard_normal(out=noise)
+                noise *= self._std
+                S += noise
+                np.minimum(np.maximum(S, self.box.s_min, out=S), self.box.s_max, out=S)
+            else:
+                self._S = self._perturb(self._S, self._std if cfg.noise_space == "state"
+                                        else self._std_params)
+            self._axes_fresh = False
+        if cfg.reseed_fraction > 0.0:
+            n = self._S.shape[0]
+            k = int(self.rng.binomial(n, cfg.reseed_fraction))
+            if k:
+                idx = self.rng.integers(0, n, size=k)
+                self._S[idx] = self.box.sample(self.rng, k)
+                self._axes_fresh = False
+                info["reseeded"] = k
+
+    def _perturb(self, S: np.ndarray, std: np.ndarray) -> np.ndarray:
+        """``S`` plus Gaussian noise of std ``std`` per parameter, in ``config.noise_space``,
+        kept in G by ``config.boundary``."""
+        box = self.box
+        noise = self.rng.standard_normal(S.shape) * std
+        if self.config.noise_space == "state":
+            return keep_in_box(S + noise, box.s_min, box.s_max, self.config.boundary)
+        lo, hi = _param_bounds(box)
+        P = keep_in_box(geo.state_to_params(S) + noise, lo, hi, self.config.boundary)
+        return np.clip(geo.params_to_state(P), box.s_min, box.s_max)  # rounding only
 
     def _apply_resample(self, idx: np.ndarray) -> None:
-        self._S = self._S[idx]
+        if self.config.move == "resample_move":
+            self._move_after_resample(idx)
+        else:
+            self._S = self._S[idx]
         self._axes_fresh = False  # the next prediction recomputes the poses anyway
+
+    def _move_after_resample(self, idx: np.ndarray) -> None:
+        """Resample to ``idx`` and jitter the duplicates (``move='resample_move'``)."""
+        cfg = self.config
+        S = self._S[idx]
+        dup = duplicates(idx)
+        k = int(dup.sum())
+        if k:
+            if cfg.noise_space == "state":
+                X, lo, hi = S, self.box.s_min, self.box.s_max
+            else:
+                lo, hi = _param_bounds(self.box)
+                X = geo.state_to_params(S)
+            std = np.maximum(cfg.move_scale * X.std(axis=0), cfg.move_min_std * (hi - lo))
+            moved = self._perturb(S[dup], std)
+            S[dup] = moved
+        self._S = S
+        self._axes_fresh = False
+
+
+def _param_bounds(box: geo.GraspBox) -> tuple[np.ndarray, np.ndarray]:
+    """Bounds of G in the physical parameters ``(alpha, d, theta, phi)``."""
+    return (np.array([box.alpha_min, box.d_min, box.theta_min, box.phi_min]),
+            np.array([box.alpha_max, box.d_max, box.theta_max, box.phi_max]))
+
+
+def keep_in_box(X: np.ndarray, lo: np.ndarray, hi: np.ndarray, boundary: str) -> np.ndarray:
+    """``X`` ``(N, D)`` brought into ``[lo, hi]`` by clipping or by reflection at the faces
+    (repeated folding, so any overshoot lands inside)."""
+    if boundary == "clip":
+        return np.minimum(np.maximum(X, lo), hi)
+    span = hi - lo
+    y = np.mod(X - lo, 2.0 * span)
+    return lo + np.where(y > span, 2.0 * span - y, y)
+
+
+def duplicates(idx: np.ndarray) -> np.ndarray:
+    """Mask ``(n,)`` of the resampled positions that repeat an ancestor already taken (every
+    copy after the first, in order of position)."""
+    dup = np.ones(idx.size, dtype=bool)
+    dup[np.unique(idx, return_index=True)[1]] = False
+    return dup
 
 
 @register_tracker

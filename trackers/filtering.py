@@ -24,11 +24,25 @@ Recovery: if every posterior weight would underflow (``max(log_w + log L)`` belo
 log-likelihood is :data:`trackers.likelihood.LOG_LIK_PENALTY`), the tracker re-initialises
 (``_initialise(recovery=True)``), weighs the new set with the same frame and flags
 ``recovered``; if even the new set matches nothing the weights stay uniform (``updated`` False).
+
+Observation std (``config.sigma_o_mode``, :class:`~trackers.config.TrackerConfig`): ``'fixed'``
+uses ``sigma_o`` (the paper); ``'keypoint_noise'`` the keypoint noise the tracker is told about
+(``keypoint_noise_px``, at least ``sigma_o_min``); ``'online'`` estimates it from the residuals of
+the tracker's own estimate: after every update, the mean square of the estimate's pixel residuals
+(tail/tip in u and v, body points' distances to the ellipse) is recorded, and ``sigma_o`` is the
+square root of the median of the last ``sigma_o_window`` such values (at least ``sigma_o_min``;
+``sigma_o`` until the first one). A converged estimate averages many frames, so its residual is
+the keypoint noise plus what the model does not explain (the EE-detection noise, a slip), which is
+the std the likelihood should have; early on, while the estimate is poor, it is large, so the first
+frames are weighed softly (an annealing the filter sets itself). The lost detector reads the
+log-likelihood rescaled to the configured ``sigma_o`` whatever the mode.
 """
 
 from __future__ import annotations
 
+import bisect
 import math
+from collections import deque
 from typing import Any, ClassVar
 
 import numpy as np
@@ -38,8 +52,13 @@ from regrasp_env.perception import Measurement, NeedleEstimate
 from trackers.base import Tracker
 from trackers.config import ParticleFilterConfig
 from trackers.feasibility import grasp_feasibility, project_states
-from trackers.likelihood import KeypointTerms, log_likelihood_axes, prepare_keypoints
-from trackers.poses import axes_to_matrices, pose_spread
+from trackers.likelihood import (
+    LOG_LIK_PENALTY,
+    KeypointTerms,
+    log_likelihood_axes,
+    prepare_keypoints,
+)
+from trackers.poses import axes_to_matrices, matrices_to_axes, pose_spread
 from trackers.resampling import get_resampler, normalize_log_weights, weights_from_log
 
 
@@ -57,6 +76,7 @@ class FilterTracker(Tracker):
         self._log_w = np.zeros(0)
         self._prev_H_c_e = np.eye(4)
         self._last: NeedleEstimate | None = None
+        self._sigma_o = float(self.config.sigma_o)
         if self.resamples:
             assert isinstance(self.config, ParticleFilterConfig)
             self._resampler = get_resampler(self.config.resampling)
@@ -87,11 +107,13 @@ class FilterTracker(Tracker):
         self._rng = rng
         self._last = None
         self._lost = 0
-        self._fit_history: list[float] = []
+        self._fit_history = _RunningMedian(50)
+        self._sigma_o = self._initial_sigma_o()
+        self._residuals = _RunningMedian(self.config.sigma_o_window)
         self._prev_H_c_e = measurement.H_c_e
         info: dict[str, Any] = {}
         self._initialise(measurement, recovery=False, info=info)
-        self._log_w = np.full(self._size(), -math.log(self._size()))
+        self._log_w = self._initial_log_weights()
         return self._step(measurement, predict=False, info=info)
 
     def update(self, measurement: Measurement) -> NeedleEstimate:
@@ -113,6 +135,8 @@ class FilterTracker(Tracker):
         w = weights_from_log(self._log_w)
         ess = float(1.0 / np.dot(w, w))
         est = self._output(m, w, ess, updated, recovered, info)
+        if obs is not None and self.config.sigma_o_mode == "online":
+            self._update_sigma_o(est, obs, info)
         if self.resamples and ess < self._resample_threshold * w.size:
             self._apply_resample(self._resampler(w, self.rng, None))
             self._log_w = np.full(w.size, -math.log(w.size))
@@ -121,7 +145,39 @@ class FilterTracker(Tracker):
 
     def _loglik(self, m: Measurement, obs: KeypointTerms) -> np.ndarray:
         return log_likelihood_axes(self._camera_axes(m), obs, self.camera, self.radius,
-                                   self.config.sigma_o)
+                                   self._sigma_o)
+
+    # ------------------------------------------------------------------- observation std
+    @property
+    def sigma_o(self) -> float:
+        """The observation-model std (px) in use (see ``config.sigma_o_mode``)."""
+        return self._sigma_o
+
+    def _initial_sigma_o(self) -> float:
+        cfg = self.config
+        if cfg.sigma_o_mode == "keypoint_noise":
+            assert cfg.keypoint_noise_px is not None  # the config checks it
+            return max(float(cfg.keypoint_noise_px), cfg.sigma_o_min)
+        return float(cfg.sigma_o)
+
+    def _update_sigma_o(self, est: NeedleEstimate, obs: KeypointTerms,
+                        info: dict[str, Any]) -> None:
+        """Online ``sigma_o``: the median over recent frames of the mean square residual (px^2)
+        of the estimate's pose (module docstring)."""
+        H = est.camera_pose(self._prev_H_c_e)
+        ll = float(log_likelihood_axes(matrices_to_axes(H), obs, self.camera, self.radius,
+                                       self._sigma_o)[0])
+        n_residuals = 2 * len(obs.ends) + sum(obs.n_body)
+        if ll <= LOG_LIK_PENALTY or n_residuals == 0:
+            return
+        self._residuals.push(-2.0 * self._sigma_o * self._sigma_o * ll / n_residuals)
+        self._sigma_o = max(math.sqrt(self._residuals.median()), self.config.sigma_o_min)
+        info["sigma_o"] = self._sigma_o
+
+    def _initial_log_weights(self) -> np.ndarray:
+        """Log-weights of a freshly initialised set (uniform; a subclass whose initial set is
+        already drawn from the first frame's posterior cancels that frame's likelihood)."""
+        return np.full(self._size(), -math.log(self._size()))
 
     def _weigh(self, m: Measurement, obs: KeypointTerms,
                info: dict[str, Any]) -> tuple[bool, bool]:
@@ -131,9 +187,12 @@ class FilterTracker(Tracker):
         # lost: even the best particle explains the detections badly for several frames (e.g.
         # the needle slipped in the jaws to a grasp far from every particle)
         cfg = self.config
-        best = float(ll.max()) / max(obs.n_points, 1)
+        best_ll = float(ll.max())
+        if self._sigma_o != cfg.sigma_o:  # the lost thresholds are in units of sigma_o
+            best_ll *= (self._sigma_o / cfg.sigma_o) ** 2
+        best = best_ll / max(obs.n_points, 1)
         history = self._fit_history
-        typical = float(np.median(history)) if len(history) >= 5 else 0.0
+        typical = history.median() if len(history) >= 5 else 0.0
         lost_now = cfg.lost_patience > 0 and (
             best < cfg.lost_loglik_per_point
             or (len(history) >= 5 and best < min(typical - cfg.lost_drop, -2.0)))
@@ -141,8 +200,7 @@ class FilterTracker(Tracker):
             self._lost += 1
         else:
             self._lost = 0
-            history.append(best)
-            del history[:-50]
+            history.push(best)
         if self._lost >= max(cfg.lost_patience, 1):
             info["lost"] = True
             self._lost = 0
@@ -151,7 +209,7 @@ class FilterTracker(Tracker):
         if not post.max() >= self.config.recovery_loglik:
             recovered = True
             self._initialise(m, recovery=True, info=info)
-            self._log_w = np.full(self._size(), -math.log(self._size()))
+            self._log_w = self._initial_log_weights()
             post = self._log_w + self._loglik(m, obs)
             if not post.max() >= self.config.recovery_loglik:
                 return False, True
@@ -230,3 +288,34 @@ def weighted_state_mean(S: np.ndarray, w: np.ndarray,
     var = w @ (S * S) - mean * mean  # raw moments: one pass, fine in float64 at these scales
     std = np.sqrt(np.maximum(var, 0.0)) / box.s_range
     return np.clip(mean, box.s_min, box.s_max), std
+
+
+class _RunningMedian:
+    """The median of the last ``size`` pushed values, kept sorted as they arrive (no sort, no
+    ``np.median`` per frame; the same value as ``np.median`` of the window)."""
+
+    def __init__(self, size: int) -> None:
+        self.size = int(size)
+        self._fifo: deque[float] = deque()
+        self._sorted: list[float] = []
+
+    def __len__(self) -> int:
+        return len(self._fifo)
+
+    def push(self, value: float) -> None:
+        value = float(value)
+        self._fifo.append(value)
+        bisect.insort(self._sorted, value)
+        if len(self._fifo) > self.size:
+            old = self._fifo.popleft()
+            del self._sorted[bisect.bisect_left(self._sorted, old)]
+
+    def clear(self) -> None:
+        self._fifo.clear()
+        self._sorted.clear()
+
+    def median(self) -> float:
+        s, n = self._sorted, len(self._sorted)
+        if n == 0:
+            raise ValueError("median of an empty window")
+        return s[n // 2] if n % 2 else (s[n // 2 - 1] + s[n // 2]) / 2.0

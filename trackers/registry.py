@@ -10,12 +10,19 @@ touches one place: its own module (imported by ``trackers/__init__.py``)::
     class MyTracker(FilterTracker):
         name = "mine"
         config_class = MyConfig          # a TrackerConfig subclass with method = "mine"
+
+Named configurations: a name that is not a method but resolves to a committed YAML file under
+``configs/trackers/`` (:data:`NAMED_CONFIGS`, e.g. ``'cpfrp_tuned'``: cPFrp with the options
+beyond the paper), accepted wherever a method name is (``make_tracker('cpfrp_tuned')``,
+``gym.make('NeedleRegrasp-v0', tracker='cpfrp_tuned')``). :func:`config_names` lists both.
 """
 
 from __future__ import annotations
 
 import os
 from collections.abc import Mapping
+from importlib import resources
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -25,6 +32,37 @@ if TYPE_CHECKING:  # pragma: no cover
     from trackers.config import TrackerConfig
 
 _REGISTRY: dict[str, type[Tracker]] = {}
+
+NAMED_CONFIGS: dict[str, str] = {
+    "cpfrp_tuned": "cpfrp_tuned.yaml",
+}
+"""Named configurations: name -> YAML file in ``configs/trackers/`` (see the module docstring)."""
+
+
+def named_config_path(name: str) -> Path:
+    """The YAML file of a named configuration (the source checkout's ``configs/trackers/``, or
+    the installed package data ``trackers.configs``)."""
+    key = str(name).lower()
+    if key not in NAMED_CONFIGS:
+        raise ValueError(f"unknown named tracker configuration {name!r}; choose from "
+                         f"{tuple(NAMED_CONFIGS)}")
+    filename = NAMED_CONFIGS[key]
+    path = Path(__file__).resolve().parent.parent / "configs" / "trackers" / filename
+    if path.is_file():
+        return path
+    try:
+        packaged = resources.files("trackers.configs") / filename
+        if packaged.is_file():
+            return Path(str(packaged))
+    except ModuleNotFoundError:
+        pass
+    raise FileNotFoundError(f"tracker configuration {name!r} not found (looked at {path} and in "
+                            "the package data trackers.configs)")
+
+
+def config_names() -> tuple[str, ...]:
+    """Every name a tracker can be built from: the methods, then the named configurations."""
+    return tracker_names() + tuple(n for n in NAMED_CONFIGS if n not in _REGISTRY)
 
 
 def register_tracker(cls: type[Tracker]) -> type[Tracker]:

@@ -50,6 +50,7 @@ from trackers.config import CHFrjConfig, CPFrjConfig
 from trackers.constrained import gaussian_kernel_matrix, kernel_predict
 from trackers.feasibility import grasp_feasibility, project_states
 from trackers.filtering import FilterTracker, projected_state_std, weighted_state_mean
+from trackers.likelihood import KeypointTerms, log_likelihood_relative
 from trackers.pf import PF, sample_poses_around
 from trackers.poses import (
     axes_to_matrices,
@@ -379,6 +380,10 @@ class CHFrj(FilterTracker):
 
     def _camera_axes(self, m: Measurement) -> np.ndarray:
         return transform_axes(m.H_c_e, self.grid.F_e, out=self._F_c)
+
+    def _loglik(self, m: Measurement, obs: KeypointTerms) -> np.ndarray:
+        return log_likelihood_relative(self.grid.F_e, m.H_c_e, obs, self.camera, self.radius,
+                                       self._sigma_o)
 
     def _apply_resample(self, idx: np.ndarray) -> None:  # pragma: no cover - never resamples
         raise RuntimeError("histogram filters do not resample")

@@ -14,7 +14,21 @@ lost_drop: 10.0             # ... or when it falls this far below its median sin
 lost_patience: 3            # consecutive lost frames before re-initialising (0 disables)
 feasible_pos_tol: 0.0005    # contact tolerance (m) of the `feasible` flag (always true here)
 feasible_rot_tol: 0.0873    # contact tolerance (rad) of the `feasible` flag
+sigma_o_mode: fixed         # fixed (sigma_o, the paper) | keypoint_noise (told, below) | online (residuals)
+keypoint_noise_px: null     # keypoint noise (px) the tracker is told about (sigma_o_mode keypoint_noise)
+sigma_o_min: 0.5            # lower bound (px) of a told or estimated sigma_o
+sigma_o_window: 20          # frames in the online sigma_o estimate (median of mean square residuals)
 
 # per-step std of (alpha, w, u, v): 1% of the default box ranges (pi, 7.21e-7 m^3, 0.5, 0.233).
 # Scale these with the box if you change GraspBox.
 motion_std: [0.0314, 7.21e-9, 0.005, 0.00233]
+
+# Options beyond the paper (these values are the paper's cPFrp; cpfrp_tuned.yaml sets them):
+move: gaussian              # gaussian (noise on every particle every frame) | resample_move (jitter only resampled duplicates)
+move_scale: 0.5             # resample_move: jitter std / the particle set's std per parameter
+move_min_std: 0.001         # resample_move: smallest jitter std, as a share of each parameter's range
+noise_space: state          # noise on the state (alpha, w, u, v) | physical (alpha, d, theta, phi)
+motion_std_params: [0.0314, 7.0e-5, 0.0314, 0.00785]   # gaussian move, physical space: std of (alpha rad, d m, theta rad, phi rad)
+boundary: clip              # clip to G (piles particles on its faces) | reflect at the faces
+reseed_fraction: 0.0        # share of particles redrawn from U(G) every frame (keeping their weights)
+init_particles: 0           # particles drawn from U(G) at (re)initialisation, resampled to n_particles (0: n_particles)
