@@ -84,3 +84,31 @@ def test_invalid_camera_parameters():
         StereoCamera(width=0)
     with pytest.raises(ValueError, match="shape"):
         StereoCamera().project(np.zeros(2))
+
+
+def test_field_of_view_and_focal_length_fix_each_other():
+    cam = StereoCamera()
+    # default: f = 450 px over 256 px -> 2 atan(128 / 450) = 31.76 deg (the docstring's 31.7)
+    assert cam.fov_deg == pytest.approx(np.degrees(2 * np.arctan(128 / 450)))
+    assert cam.fov_deg == pytest.approx(31.76, abs=0.01)
+    wide = StereoCamera.from_fov(90.0)  # tan(45 deg) = 1: f = W / 2
+    assert wide.focal_px == pytest.approx(128.0) and wide.fov_deg == pytest.approx(90.0)
+    assert StereoCamera.from_fov(cam.fov_deg) == cam  # round trip to the default camera
+    w512 = StereoCamera.from_fov(60.0, width=512, height=384)
+    assert w512.focal_px == pytest.approx(256 / np.tan(np.radians(30)))
+    assert (w512.cx, w512.cy) == (256.0, 192.0)
+    # a point at the edge of the field of view projects to the image border
+    x = 0.1 * np.tan(np.radians(30))
+    assert w512.project([x, 0.0, 0.1])[0, 0] == pytest.approx(512.0)
+
+
+def test_camera_from_a_mapping_takes_a_field_of_view():
+    cam = StereoCamera.from_dict({"fov_deg": 65.0, "baseline": 4e-3})
+    assert cam.fov_deg == pytest.approx(65.0) and cam.baseline == 4e-3
+    assert StereoCamera.from_dict(StereoCamera().as_dict()) == StereoCamera()
+    with pytest.raises(ValueError, match="not both"):
+        StereoCamera.from_dict({"fov_deg": 65.0, "focal_px": 300.0})
+    with pytest.raises(ValueError, match="field of view"):
+        StereoCamera.from_fov(180.0)
+    with pytest.raises(ValueError, match="zoom"):
+        StereoCamera.from_dict({"zoom": 2.0})

@@ -133,3 +133,20 @@ def test_exponent_floats_in_tracker_yaml(tmp_path):
     path.write_text("method: cpfrp\nfeasible_pos_tol: 1e-4\nmotion_std: [0.03, 7e-9, 5e-3, 2e-3]\n")
     cfg = cfgmod.load_config(path)
     assert cfg.feasible_pos_tol == 1e-4 and cfg.motion_std[1] == 7e-9
+
+
+def test_named_configuration_file_spells_out_every_field():
+    from trackers import NAMED_CONFIGS, TRACKER_CONFIGS
+    from trackers.registry import named_config_path
+
+    assert TRACKER_CONFIGS == TRACKERS + tuple(NAMED_CONFIGS)
+    for name in NAMED_CONFIGS:
+        path = named_config_path(name)
+        assert path.parent == CONFIG_DIR and path.name == f"{name}.yaml"
+        raw = yaml.safe_load(path.read_text())
+        cfg = cfgmod.load_config(name)
+        assert cfg == cfgmod.load_config(path) and cfg.method == raw["method"]
+        assert set(raw) - {"method"} == {f.name for f in dataclasses.fields(cfg)}
+        assert cfg != config_class(cfg.method)()  # a named configuration is not the defaults
+    with pytest.raises(ValueError, match="cpfrp_tuned"):
+        cfgmod.load_config("cpfrp_tunned")

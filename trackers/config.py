@@ -20,8 +20,8 @@ Observation noise (:class:`TrackerConfig`, all methods)
     the keypoint noise the tracker is told about, e.g. by ``tracker_overrides``) or ``'online'``
     (estimated from the residuals of the tracker's own estimates, see
     :mod:`trackers.filtering`: it also absorbs what the keypoints do not explain, such as the
-    EE-detection noise). The lost detector always reads the likelihood at the configured
-    ``sigma_o``, so its thresholds keep their meaning in pixels.
+    EE-detection noise) or ``'auto'`` (``'keypoint_noise'`` when ``keypoint_noise_px`` is given,
+    else ``'online'``). The lost detector's thresholds are in units of the ``sigma_o`` in use.
 
 Recovery
     If, after a likelihood update, the best posterior log-weight ``max_i(log w_i + log L_i)``
@@ -63,7 +63,7 @@ RESAMPLING_SCHEMES: tuple[str, ...] = tuple(RESAMPLERS)
 
 _f = param
 
-SIGMA_O_MODES: tuple[str, ...] = ("fixed", "keypoint_noise", "online")
+SIGMA_O_MODES: tuple[str, ...] = ("fixed", "keypoint_noise", "online", "auto")
 MOVES: tuple[str, ...] = ("gaussian", "resample_move")
 NOISE_SPACES: tuple[str, ...] = ("state", "physical")
 BOUNDARIES: tuple[str, ...] = ("clip", "reflect")
@@ -94,7 +94,8 @@ class TrackerConfig(Config):
                                  "contact tolerance (rad, 5 deg): EE rotation vs. projection")
     sigma_o_mode: str = _f("fixed", choice(*SIGMA_O_MODES),
                            "observation std: 'fixed' (sigma_o, the paper), 'keypoint_noise' "
-                           "(the keypoint noise the tracker is told) or 'online' (residuals)")
+                           "(the keypoint noise the tracker is told), 'online' (residuals) or "
+                           "'auto' (told if keypoint_noise_px is given, else online)")
     keypoint_noise_px: float | None = _f(None, optional(positive),
                                          "keypoint noise (px) the tracker is told about "
                                          "(sigma_o_mode 'keypoint_noise'); null: unknown")

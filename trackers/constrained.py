@@ -121,12 +121,17 @@ class CPFrp(_ReparameterisedTracker):
     config_class = CPFrpConfig
     config: CPFrpConfig
 
+    def __init__(self, config: Any = None, camera: Any = None,
+                 radius: float = geo.DEFAULT_NEEDLE_RADIUS,
+                 box: geo.GraspBox = geo.DEFAULT_BOX) -> None:
+        super().__init__(config, camera=camera, radius=radius, box=box)
+        self._std = np.asarray(self.config.motion_std, dtype=float)
+        self._std_params = np.asarray(self.config.motion_std_params, dtype=float)
+
     def _initialise(self, m: Measurement, recovery: bool, info: dict[str, Any]) -> None:
         cfg = self.config
         n = self.n_particles
         self._init_log_w: np.ndarray | None = None
-        self._std = np.asarray(cfg.motion_std, dtype=float)
-        self._std_params = np.asarray(cfg.motion_std_params, dtype=float)
         if cfg.init_particles > n:
             self._S = self.box.sample(self.rng, cfg.init_particles)
             self._allocate()

@@ -27,15 +27,18 @@ log-likelihood is :data:`trackers.likelihood.LOG_LIK_PENALTY`), the tracker re-i
 
 Observation std (``config.sigma_o_mode``, :class:`~trackers.config.TrackerConfig`): ``'fixed'``
 uses ``sigma_o`` (the paper); ``'keypoint_noise'`` the keypoint noise the tracker is told about
-(``keypoint_noise_px``, at least ``sigma_o_min``); ``'online'`` estimates it from the residuals of
+(``keypoint_noise_px``, at least ``sigma_o_min``); ``'auto'`` that when it is told, otherwise
+``'online'``; ``'online'`` estimates it from the residuals of
 the tracker's own estimate: after every update, the mean square of the estimate's pixel residuals
 (tail/tip in u and v, body points' distances to the ellipse) is recorded, and ``sigma_o`` is the
 square root of the median of the last ``sigma_o_window`` such values (at least ``sigma_o_min``;
 ``sigma_o`` until the first one). A converged estimate averages many frames, so its residual is
 the keypoint noise plus what the model does not explain (the EE-detection noise, a slip), which is
 the std the likelihood should have; early on, while the estimate is poor, it is large, so the first
-frames are weighed softly (an annealing the filter sets itself). The lost detector reads the
-log-likelihood rescaled to the configured ``sigma_o`` whatever the mode.
+frames are weighed softly (an annealing the filter sets itself). The lost detector's thresholds
+are log-likelihoods, i.e. in units of the ``sigma_o`` in use (``-18`` per point: a 6 sigma_o
+residual), so a told 1 px makes it more sensitive to a slip and an estimate inflated by EE noise
+less prone to false alarms.
 """
 
 from __future__ import annotations
@@ -51,7 +54,7 @@ from regrasp_env import geometry as geo
 from regrasp_env.perception import Measurement, NeedleEstimate
 from trackers.base import Tracker
 from trackers.config import ParticleFilterConfig
-from trackers.feasibility import grasp_feasibility, project_states
+from trackers.feasibility import pose_feasibility, project_states
 from trackers.likelihood import (
     LOG_LIK_PENALTY,
     KeypointTerms,
@@ -77,6 +80,8 @@ class FilterTracker(Tracker):
         self._prev_H_c_e = np.eye(4)
         self._last: NeedleEstimate | None = None
         self._sigma_o = float(self.config.sigma_o)
+        mode, told = self.config.sigma_o_mode, self.config.keypoint_noise_px
+        self._online_sigma_o = mode == "online" or (mode == "auto" and told is None)
         if self.resamples:
             assert isinstance(self.config, ParticleFilterConfig)
             self._resampler = get_resampler(self.config.resampling)
@@ -135,7 +140,7 @@ class FilterTracker(Tracker):
         w = weights_from_log(self._log_w)
         ess = float(1.0 / np.dot(w, w))
         est = self._output(m, w, ess, updated, recovered, info)
-        if obs is not None and self.config.sigma_o_mode == "online":
+        if obs is not None and self._online_sigma_o:
             self._update_sigma_o(est, obs, info)
         if self.resamples and ess < self._resample_threshold * w.size:
             self._apply_resample(self._resampler(w, self.rng, None))
@@ -155,8 +160,7 @@ class FilterTracker(Tracker):
 
     def _initial_sigma_o(self) -> float:
         cfg = self.config
-        if cfg.sigma_o_mode == "keypoint_noise":
-            assert cfg.keypoint_noise_px is not None  # the config checks it
+        if cfg.sigma_o_mode in ("keypoint_noise", "auto") and cfg.keypoint_noise_px is not None:
             return max(float(cfg.keypoint_noise_px), cfg.sigma_o_min)
         return float(cfg.sigma_o)
 
@@ -187,10 +191,7 @@ class FilterTracker(Tracker):
         # lost: even the best particle explains the detections badly for several frames (e.g.
         # the needle slipped in the jaws to a grasp far from every particle)
         cfg = self.config
-        best_ll = float(ll.max())
-        if self._sigma_o != cfg.sigma_o:  # the lost thresholds are in units of sigma_o
-            best_ll *= (self._sigma_o / cfg.sigma_o) ** 2
-        best = best_ll / max(obs.n_points, 1)
+        best = float(ll.max()) / max(obs.n_points, 1)
         history = self._fit_history
         typical = history.median() if len(history) >= 5 else 0.0
         lost_now = cfg.lost_patience > 0 and (
@@ -258,8 +259,8 @@ class FilterTracker(Tracker):
         if state is not None:
             feasible = bool(self.box.contains(state))
         else:
-            fz = grasp_feasibility(geo.invert_transform(H_e_n), self.radius, self.box,
-                                   self.config.feasible_pos_tol, self.config.feasible_rot_tol)
+            fz = pose_feasibility(geo.invert_transform(H_e_n), self.radius, self.box,
+                                  self.config.feasible_pos_tol, self.config.feasible_rot_tol)
             state = fz.states[0] if fz.defined[0] else None
             feasible = bool(fz.feasible[0])
             info["pos_residual_m"] = float(fz.pos_err[0])

@@ -126,128 +126,138 @@ def grasp_axes_kernel(states: np.ndarray, radius: float, out: np.ndarray) -> np.
 
 
 @_jit
-def _loglik(F, transform, R, t, ends, rows0, rows1, f, cx, cy, base, near, radius, sigma_o,
-            out):  # pragma: no cover - compiled
+def _pose_rows(F, transform, R, t, W):  # pragma: no cover - compiled
+    """Rows 0..11 of ``W``: r1, r2, r3, t (x, y, z each) of the poses ``R F + t`` (or ``F``)."""
     n = F.shape[2]
-    n_ends = ends.shape[0]
+    if not transform:
+        for a in range(4):
+            for i in range(3):
+                for j in range(n):
+                    W[3 * a + i, j] = F[i, a, j]
+        return
+    for a in range(4):
+        for i in range(3):
+            ri0 = R[i, 0]
+            ri1 = R[i, 1]
+            ri2 = R[i, 2]
+            row = W[3 * a + i]
+            for j in range(n):
+                row[j] = ri0 * F[0, a, j] + ri1 * F[1, a, j] + ri2 * F[2, a, j]
+    for i in range(3):
+        row = W[9 + i]
+        ti = t[i]
+        for j in range(n):
+            row[j] = row[j] + ti
+
+
+@_jit
+def _loglik(F, transform, R, t, ends, rows0, rows1, f, cx, cy, base, near, radius, sigma_o,
+            out, W):  # pragma: no cover - compiled
+    # stage by stage over contiguous rows (each loop over particles vectorises); per particle
+    # the operations are those of trackers.likelihood.log_likelihood_axes_numpy, in its order
+    n = F.shape[2]
+    _pose_rows(F, transform, R, t, W)
+    r1x, r1y, r1z = W[0], W[1], W[2]
+    r2x, r2y, r2z = W[3], W[4], W[5]
+    r3x, r3y, r3z = W[6], W[7], W[8]
+    tx, ty, tz = W[9], W[10], W[11]
+    sq = W[12]
+    for j in range(n):
+        sq[j] = 0.0
+    # ---- tail / tip: reprojection error in pixels
+    for e in range(ends.shape[0]):
+        sr = ends[e, 1] * radius
+        du0 = cx - ends[e, 2]
+        dv0 = cy - ends[e, 3]
+        if ends[e, 0] == 0.0:
+            for j in range(n):
+                iz = f / (tz[j] + sr * r2z[j])
+                du = (tx[j] + sr * r2x[j]) * iz + du0
+                dv = (ty[j] + sr * r2y[j]) * iz + dv0
+                sq[j] += du * du
+                sq[j] += dv * dv
+        else:
+            for j in range(n):
+                iz = f / (tz[j] + sr * r2z[j])
+                du = (tx[j] + sr * r2x[j]) * iz - base * iz + du0
+                dv = (ty[j] + sr * r2y[j]) * iz + dv0
+                sq[j] += du * du
+                sq[j] += dv * dv
+    # ---- body: first-order geometric distance to the projected circle
     p0 = rows0.shape[0] // 3
     p1 = rows1.shape[0] // 3
-    r_sq = radius * radius
-    scale = -0.5 / (sigma_o * sigma_o)
-    ff = 0.25 * f * f
-    for j in range(n):
-        if transform:
-            e0 = F[0, 0, j]
-            e1 = F[1, 0, j]
-            e2 = F[2, 0, j]
-            r1x = R[0, 0] * e0 + R[0, 1] * e1 + R[0, 2] * e2
-            r1y = R[1, 0] * e0 + R[1, 1] * e1 + R[1, 2] * e2
-            r1z = R[2, 0] * e0 + R[2, 1] * e1 + R[2, 2] * e2
-            e0 = F[0, 1, j]
-            e1 = F[1, 1, j]
-            e2 = F[2, 1, j]
-            r2x = R[0, 0] * e0 + R[0, 1] * e1 + R[0, 2] * e2
-            r2y = R[1, 0] * e0 + R[1, 1] * e1 + R[1, 2] * e2
-            r2z = R[2, 0] * e0 + R[2, 1] * e1 + R[2, 2] * e2
-            e0 = F[0, 2, j]
-            e1 = F[1, 2, j]
-            e2 = F[2, 2, j]
-            r3x = R[0, 0] * e0 + R[0, 1] * e1 + R[0, 2] * e2
-            r3y = R[1, 0] * e0 + R[1, 1] * e1 + R[1, 2] * e2
-            r3z = R[2, 0] * e0 + R[2, 1] * e1 + R[2, 2] * e2
-            e0 = F[0, 3, j]
-            e1 = F[1, 3, j]
-            e2 = F[2, 3, j]
-            tx = (R[0, 0] * e0 + R[0, 1] * e1 + R[0, 2] * e2) + t[0]
-            ty = (R[1, 0] * e0 + R[1, 1] * e1 + R[1, 2] * e2) + t[1]
-            tz = (R[2, 0] * e0 + R[2, 1] * e1 + R[2, 2] * e2) + t[2]
-        else:
-            r1x = F[0, 0, j]
-            r1y = F[1, 0, j]
-            r1z = F[2, 0, j]
-            r2x = F[0, 1, j]
-            r2y = F[1, 1, j]
-            r2z = F[2, 1, j]
-            r3x = F[0, 2, j]
-            r3y = F[1, 2, j]
-            r3z = F[2, 2, j]
-            tx = F[0, 3, j]
-            ty = F[1, 3, j]
-            tz = F[2, 3, j]
-        sq = 0.0
-        # ---- tail / tip: reprojection error in pixels
-        for e in range(n_ends):
-            sr = ends[e, 1] * radius
-            iz = f / (tz + sr * r2z)
-            xf = (tx + sr * r2x) * iz
-            yf = (ty + sr * r2y) * iz
-            if ends[e, 0] == 0.0:
-                du = xf + (cx - ends[e, 2])
+    if p0 + p1 > 0:
+        r_sq = radius * radius
+        a1x, a2x, a1y, a1z, a2y, a2z = W[13], W[14], W[15], W[16], W[17], W[18]
+        c0, c1, c2, c3, c4, c5 = W[19], W[20], W[21], W[22], W[23], W[24]
+        acc = W[25]
+        for j in range(n):
+            a1x[j] = r2y[j] * tz[j] - r2z[j] * ty[j]
+            a2x[j] = ty[j] * r1z[j] - tz[j] * r1y[j]
+            a1y[j] = r2z[j] * tx[j] - r2x[j] * tz[j]
+            a1z[j] = r2x[j] * ty[j] - r2y[j] * tx[j]
+            a2y[j] = tz[j] * r1x[j] - tx[j] * r1z[j]
+            a2z[j] = tx[j] * r1y[j] - ty[j] * r1x[j]
+            m3x = r_sq * r3x[j]
+            c0[j] = a1x[j] * a1x[j] + a2x[j] * a2x[j] - m3x * r3x[j]
+        for c in range(2):
+            if c == 0:
+                p = p0
+                rows = rows0
             else:
-                du = xf - base * iz + (cx - ends[e, 2])
-            dv = yf + (cy - ends[e, 3])
-            sq += du * du
-            sq += dv * dv
-        # ---- body: first-order geometric distance to the projected circle
-        if p0 + p1 > 0:
-            a1x = r2y * tz - r2z * ty
-            a2x = ty * r1z - tz * r1y
-            a1y = r2z * tx - r2x * tz
-            a1z = r2x * ty - r2y * tx
-            a2y = tz * r1x - tx * r1z
-            a2z = tx * r1y - ty * r1x
-            m3x = r_sq * r3x
-            m3y = r_sq * r3y
-            m3z = r_sq * r3z
-            c0 = a1x * a1x + a2x * a2x - m3x * r3x
-            s0 = m3x * r3y
-            s1 = m3x * r3z
-            s2 = m3y * r3y
-            s3 = m3y * r3z
-            s4 = m3z * r3z
-            for c in range(2):
-                if c == 1:
-                    a1y = a1y - base * r2z
-                    a1z = a1z + base * r2y
-                    a2y = a2y + base * r1z
-                    a2z = a2z - base * r1y
-                    p = p1
-                    rows = rows1
-                else:
-                    p = p0
-                    rows = rows0
-                if p == 0:
-                    continue
-                c1 = a1x * a1y + a2x * a2y - s0
-                c2 = a1x * a1z + a2x * a2z - s1
-                c3 = a1y * a1y + a2y * a2y - s2
-                c4 = a1y * a1z + a2y * a2z - s3
-                c5 = a1z * a1z + a2z * a2z - s4
-                acc = 0.0
-                for i in range(p):
-                    q = (rows[i, 0] * c0 + rows[i, 1] * c1 + rows[i, 2] * c2
-                         + rows[i, 3] * c3 + rows[i, 4] * c4 + rows[i, 5] * c5)
-                    k = p + i
-                    g0 = (rows[k, 0] * c0 + rows[k, 1] * c1 + rows[k, 2] * c2
-                          + rows[k, 3] * c3 + rows[k, 4] * c4 + rows[k, 5] * c5)
-                    k = 2 * p + i
-                    g1 = (rows[k, 0] * c0 + rows[k, 1] * c1 + rows[k, 2] * c2
-                          + rows[k, 3] * c3 + rows[k, 4] * c4 + rows[k, 5] * c5)
+                p = p1
+                rows = rows1
+                for j in range(n):  # camera 1: t_c = t - [b, 0, 0]
+                    a1y[j] = a1y[j] - base * r2z[j]
+                    a1z[j] = a1z[j] + base * r2y[j]
+                    a2y[j] = a2y[j] + base * r1z[j]
+                    a2z[j] = a2z[j] - base * r1y[j]
+            if p == 0:
+                continue
+            for j in range(n):
+                m3x = r_sq * r3x[j]
+                m3y = r_sq * r3y[j]
+                m3z = r_sq * r3z[j]
+                c1[j] = a1x[j] * a1y[j] + a2x[j] * a2y[j] - m3x * r3y[j]
+                c2[j] = a1x[j] * a1z[j] + a2x[j] * a2z[j] - m3x * r3z[j]
+                c3[j] = a1y[j] * a1y[j] + a2y[j] * a2y[j] - m3y * r3y[j]
+                c4[j] = a1y[j] * a1z[j] + a2y[j] * a2z[j] - m3y * r3z[j]
+                c5[j] = a1z[j] * a1z[j] + a2z[j] * a2z[j] - m3z * r3z[j]
+                acc[j] = 0.0
+            for i in range(p):
+                q0, q1, q2, q3, q4, q5 = (rows[i, 0], rows[i, 1], rows[i, 2], rows[i, 3],
+                                          rows[i, 4], rows[i, 5])
+                k = p + i
+                u0, u1, u2, u3, u4, u5 = (rows[k, 0], rows[k, 1], rows[k, 2], rows[k, 3],
+                                          rows[k, 4], rows[k, 5])
+                k = 2 * p + i
+                v0, v1, v2, v3, v4, v5 = (rows[k, 0], rows[k, 1], rows[k, 2], rows[k, 3],
+                                          rows[k, 4], rows[k, 5])
+                for j in range(n):
+                    q = (q0 * c0[j] + q1 * c1[j] + q2 * c2[j] + q3 * c3[j] + q4 * c4[j]
+                         + q5 * c5[j])
+                    g0 = (u0 * c0[j] + u1 * c1[j] + u2 * c2[j] + u3 * c3[j] + u4 * c4[j]
+                          + u5 * c5[j])
+                    g1 = (v0 * c0[j] + v1 * c1[j] + v2 * c2[j] + v3 * c3[j] + v4 * c4[j]
+                          + v5 * c5[j])
                     g = g0 * g0
                     g += g1 * g1
                     g = max(g, _TINY)
                     q *= q
                     q /= g
-                    acc += q
-                sq += ff * acc
-        ll = sq * scale
-        z_min = tz - radius * math.sqrt(r1z * r1z + r2z * r2z)
-        if z_min > near and math.isfinite(ll):
-            out[j] = ll
-        else:
-            out[j] = LOG_LIK_PENALTY
+                    acc[j] += q
+            ff = 0.25 * f * f
+            for j in range(n):
+                sq[j] += ff * acc[j]
+    scale = -0.5 / (sigma_o * sigma_o)
+    for j in range(n):
+        ll = sq[j] * scale
+        z_min = tz[j] - radius * math.sqrt(r1z[j] * r1z[j] + r2z[j] * r2z[j])
+        ok = (z_min > near) & (abs(ll) < np.inf)
+        out[j] = ll if ok else LOG_LIK_PENALTY
 
 
+_WORK_ROWS = 26
 _NO_ROWS = np.zeros((0, 6))
 _EYE = np.eye(3)
 _ZERO = np.zeros(3)
@@ -273,5 +283,6 @@ def loglik_kernel(F: np.ndarray, ends: np.ndarray, body_rows: tuple[np.ndarray, 
     r0 = body_rows[0] if body_rows[0].size else _NO_ROWS
     r1 = body_rows[1] if body_rows[1].size else _NO_ROWS
     _loglik(F, transform, R, t, ends, r0, r1, float(focal), float(cx), float(cy),
-            float(baseline), float(near), float(radius), float(sigma_o), out)
+            float(baseline), float(near), float(radius), float(sigma_o), out,
+            np.empty((_WORK_ROWS, n)))
     return out

@@ -11,7 +11,7 @@ lost_drop: 10.0             # ... or when it falls this far below its median sin
 lost_patience: 3            # consecutive lost frames before re-initialising (0 disables)
 feasible_pos_tol: 0.0005    # contact tolerance (m) of the `feasible` flag (always true here)
 feasible_rot_tol: 0.0873    # contact tolerance (rad) of the `feasible` flag
-sigma_o_mode: fixed         # fixed (sigma_o, the paper) | keypoint_noise (told, below) | online (residuals)
+sigma_o_mode: fixed         # fixed (sigma_o, the paper) | keypoint_noise (told, below) | online (residuals) | auto (told, else online)
 keypoint_noise_px: null     # keypoint noise (px) the tracker is told about (sigma_o_mode keypoint_noise)
 sigma_o_min: 0.5            # lower bound (px) of a told or estimated sigma_o
 sigma_o_window: 20          # frames in the online sigma_o estimate (median of mean square residuals)

@@ -1,0 +1,174 @@
+"""The compiled kernels against the numpy forms, and whole tracking runs with and without them.
+
+The faithful trackers must decide exactly as the numpy code does (same resampling, same
+recoveries, estimates equal to 1e-9) on recorded sequences, and reproduce the tracking figures
+of the code before the kernels existed.
+"""
+
+import math
+import pathlib
+import sys
+
+import numpy as np
+import pytest
+
+from regrasp_env import geometry as G
+from regrasp_env.camera import StereoCamera
+from regrasp_env.noise import NoiseModel
+from trackers import TRACKERS, kernels, make_tracker
+from trackers.likelihood import (
+    LOG_LIK_PENALTY,
+    log_likelihood_axes,
+    log_likelihood_axes_numpy,
+    log_likelihood_relative,
+    prepare_keypoints,
+)
+from trackers.poses import grasp_axes, grasp_axes_numpy, matrices_to_axes, transform_axes
+from trackers.synthetic import make_sequence
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+CAM = StereoCamera()
+RADIUS = G.DEFAULT_NEEDLE_RADIUS
+
+needs_numba = pytest.mark.skipif(not kernels.AVAILABLE, reason="numba not installed")
+
+
+@pytest.fixture
+def numpy_only():
+    old = kernels.use_numba(False)
+    yield
+    kernels.use_numba(old)
+
+
+def _with_kernels(flag, fn):
+    old = kernels.use_numba(flag)
+    try:
+        return fn()
+    finally:
+        kernels.use_numba(old)
+
+
+def test_penalty_constant_is_shared():
+    assert kernels.LOG_LIK_PENALTY == LOG_LIK_PENALTY
+
+
+@needs_numba
+def test_grasp_axes_kernel_equals_numpy_to_the_bit():
+    S = G.DEFAULT_BOX.sample(np.random.default_rng(0), 3000)
+    fast = _with_kernels(True, lambda: grasp_axes(S, RADIUS))
+    ref = grasp_axes_numpy(S, RADIUS, np.empty((3, 4, 3000)))
+    assert np.array_equal(fast, ref)
+    # and both are the geometry module's pose (an independent formula)
+    H = G.invert_transform(G.state_to_pose(S[:50], RADIUS))
+    np.testing.assert_allclose(np.moveaxis(fast[:, :, :50], -1, 0), H[:, :3, :], atol=1e-12)
+
+
+@needs_numba
+@pytest.mark.parametrize("drop", [(), ((0, 0),), ((0, 4), (1, 0), (1, 2)),
+                                  ((0, 1), (0, 2), (0, 3))])
+def test_likelihood_kernel_equals_numpy(drop):
+    rng = np.random.default_rng(1)
+    seq = make_sequence(rng, n_steps=3, noise=NoiseModel(2.0))
+    m = seq.measurements[1]
+    vis = np.array(m.visible)
+    for c, k in drop:  # missing tail/tip/body points in either image
+        vis[c, k] = False
+    obs = prepare_keypoints(m.keypoints, vis, CAM)
+    S = G.DEFAULT_BOX.sample(rng, 2500)
+    F_e = grasp_axes(S, RADIUS)
+    H = np.array(m.H_c_e)
+    H[2, 3] = 0.004  # some needles reach behind the near plane: the penalty
+    F_c = transform_axes(H, F_e)
+    ref = log_likelihood_axes_numpy(F_c, obs, CAM, RADIUS, 2.5)
+    fast = _with_kernels(True, lambda: log_likelihood_axes(F_c, obs, CAM, RADIUS, 2.5))
+    rel = _with_kernels(True, lambda: log_likelihood_relative(F_e, H, obs, CAM, RADIUS, 2.5))
+    assert (ref == LOG_LIK_PENALTY).any() and (ref > LOG_LIK_PENALTY).any()
+    for got in (fast, rel):
+        assert np.array_equal(got == LOG_LIK_PENALTY, ref == LOG_LIK_PENALTY)
+        np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-12)
+
+
+def _recorded(seed, kp, ee=(0.0, 0.0), n_steps=25):
+    sys.path.insert(0, str(ROOT / "scripts"))
+    import track
+
+    return track.record_sequence(seed, n_steps, kp, ee[0], ee[1])
+
+
+def _run(name, frames, seed, **overrides):
+    tracker = make_tracker(name, camera=CAM, **overrides)
+    rng = np.random.default_rng([seed, 11])
+    return [tracker.reset(m, rng) if k == 0 else tracker.update(m) for k, m in enumerate(frames)]
+
+
+@needs_numba
+@pytest.mark.slow
+@pytest.mark.parametrize("name", TRACKERS + ("cpfrp_tuned",))
+def test_trackers_decide_the_same_with_and_without_kernels_on_recorded_sequences(name):
+    frames, _ = _recorded(2, 2.0, ee=(1.0, 5.0))
+    kw = {"n_particles": 300}
+    if name == "cpfrp_tuned":
+        kw["init_particles"] = 3000
+    fast = _with_kernels(True, lambda: _run(name, frames, 2, **kw))
+    ref = _with_kernels(False, lambda: _run(name, frames, 2, **kw))
+    for a, b in zip(fast, ref, strict=True):
+        assert (a.updated, a.recovered, a.feasible) == (b.updated, b.recovered, b.feasible)
+        assert a.info.get("lost") == b.info.get("lost")
+        np.testing.assert_allclose(a.H_e_n, b.H_e_n, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(a.H_c_n, b.H_c_n, rtol=0, atol=1e-9)
+        assert a.ess == pytest.approx(b.ess, rel=1e-9)  # same resampling history
+        assert a.pos_std == pytest.approx(b.pos_std, rel=1e-7, abs=1e-9)
+        assert a.rot_std == pytest.approx(b.rot_std, rel=1e-7, abs=1e-8)
+
+
+# mean camera-frame position (mm) / orientation (deg) errors over frames 1..24 of two recorded
+# sequences (scripts/track.py, seeds 0 at 1 px and 1 at 3 px, 300 particles), computed by the
+# trackers as they were before the kernels and options existed
+BEFORE = {
+    (0, "pf"): (2.850952236270932, 14.892625715544876),
+    (0, "cpfrp"): (0.5307012186803909, 5.667117861167566),
+    (0, "chfrp"): (0.884544908002804, 8.093316094785024),
+    (0, "cpfrj"): (1.032018742660103, 14.072157242729372),
+    (0, "chfrj"): (3.154757748617099, 27.68594531284258),
+    (1, "pf"): (0.5718066908192715, 6.439919307265259),
+    (1, "cpfrp"): (0.3642536716244526, 6.825357341160178),
+    (1, "chfrp"): (0.560060961330769, 15.846800762720495),
+    (1, "cpfrj"): (0.34797881839365324, 5.643322086183656),
+    (1, "chfrj"): (1.1953656629226044, 18.027631422453258),
+}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed, kp", [(0, 1.0), (1, 3.0)])
+def test_faithful_configurations_reproduce_the_figures_from_before(seed, kp):
+    frames, truth = _recorded(seed, kp)
+    for name in TRACKERS:
+        est = _run(name, frames, seed, n_particles=300)
+        pos = [1e3 * np.linalg.norm(e.H_c_n[:3, 3] - t[0][:3, 3])
+               for e, t in zip(est, truth, strict=True)]
+        rot = [math.degrees(G.rotation_angle(e.H_c_n[:3, :3], t[0][:3, :3]))
+               for e, t in zip(est, truth, strict=True)]
+        assert np.mean(pos[1:]) == pytest.approx(BEFORE[seed, name][0], rel=1e-9), name
+        assert np.mean(rot[1:]) == pytest.approx(BEFORE[seed, name][1], rel=1e-9), name
+
+
+def test_numpy_fallback_runs_every_tracker(numpy_only):
+    assert not kernels.ENABLED
+    seq = make_sequence(np.random.default_rng(3), n_steps=4, noise=NoiseModel(1.0))
+    for name in TRACKERS:
+        est = _run(name, seq.measurements, 3, n_particles=100)
+        assert np.all(np.isfinite(est[-1].H_c_n))
+    # the single-pose path of the likelihood
+    F = matrices_to_axes(seq.H_c_n[0])
+    obs = prepare_keypoints(seq.measurements[0].keypoints, seq.measurements[0].visible, CAM)
+    assert log_likelihood_axes(F, obs, CAM, RADIUS, 1.0)[0] > -50.0
+
+
+def test_environment_variable_disables_the_kernels():
+    import subprocess
+
+    code = "from trackers import kernels; print(kernels.ENABLED)"
+    env = {"NEEDLE_REGRASP_NUMBA": "0", "PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                         check=True)
+    assert out.stdout.strip() == "False"
