@@ -9,6 +9,16 @@ includes the resets; ``env_reset_ms`` is the median reset time. ``render_ms`` is
 one ``env.render()`` (the stereo pair, PyBullet's CPU renderer, no overlay) and
 ``env_steps_per_s_rendered`` the step rate with ``keypoints="rendered"`` (two rendered images with
 segmentation per step; tracker None), PSM1's jaw kept closed.
+
+Trackers (``tracker_ms``): the median ``update`` time per stereo frame of every tracker and named
+configuration at 2000 particles (:func:`trackers.benchmark.benchmark_trackers`, interleaved in
+blocks so that ratios from one run hold under a changing load), ``tracker_ratio_to_pf`` the same
+divided by PF's; ``--tracker-numpy`` also times each with the compiled kernels off (the numpy
+code, ``<name>/numpy``); ``--reference MODULE:FUNC`` times another implementation in the same
+blocks as ``reference_pf`` (``FUNC()`` returns a callable that runs one frame given a
+:class:`regrasp_env.perception.Measurement`; the module is yours, on ``PYTHONPATH``), and the
+ratios are then also given to it (``tracker_ratio_to_reference``). ``--trackers-only`` skips the
+environment figures.
 """
 
 from __future__ import annotations
@@ -112,8 +122,18 @@ def main(argv=None) -> int:
                     help="render() calls for render_ms (default: steps / 50, at least 10)")
     ap.add_argument("--rendered-steps", type=int, default=None,
                     help="steps for env_steps_per_s_rendered (default: steps / 10, at least 20)")
+    ap.add_argument("--tracker-numpy", action="store_true",
+                    help="also time every tracker with the compiled kernels off")
+    ap.add_argument("--reference", default=None, metavar="MODULE:FUNC",
+                    help="time another tracker implementation in the same run (reference_pf)")
+    ap.add_argument("--trackers-only", action="store_true", help="skip the environment figures")
     args = ap.parse_args(argv)
-    out: dict = {"machine": {"python": platform.python_version(), "platform": platform.platform()}}
+    out: dict = {"machine": {"python": platform.python_version(), "platform": platform.platform(),
+                             "load_average": list(_load_average())}}
+    if args.trackers_only:
+        _bench_trackers(args, out)
+        _print(out, args.json)
+        return 0
     out["env_reset_ms"] = bench_reset(None, args.resets)
     out["env_steps_per_s"], out["env_steps_per_s_with_resets"] = bench_steps(None, args.steps)
     out["env_steps_per_s_oracle"], _ = bench_steps("oracle", args.steps)
@@ -124,11 +144,11 @@ def main(argv=None) -> int:
     out["render_ms"] = bench_render(n_render)
     out["env_steps_per_s_rendered"] = bench_rendered_steps(n_rendered)
     try:
-        from trackers.benchmark import benchmark_trackers
+        import trackers.benchmark  # noqa: F401
     except ImportError:
         pass
     else:
-        out["tracker_ms"] = benchmark_trackers(n_frames=args.tracker_frames)
+        _bench_trackers(args, out)
         try:
             out["env_steps_per_s_cpfrp"], _ = bench_steps("cpfrp", max(200, args.steps // 10),
                                                           True)
@@ -136,15 +156,48 @@ def main(argv=None) -> int:
             out["env_steps_per_s_cpfrp"] = f"unavailable: {exc}"
     if args.full_grid:
         out["eval_full_grid_s"] = bench_full_grid(args.grid_policy)
-    if args.json:
-        print(json.dumps(out))
-    else:
-        for k, v in out.items():
-            if isinstance(v, float):
-                print(f"{k:36s} {v:10.3f}")
-            else:
-                print(f"{k:36s} {v}")
+    _print(out, args.json)
     return 0
+
+
+def _load_average() -> tuple[float, ...]:
+    import os
+
+    try:
+        return tuple(round(x, 2) for x in os.getloadavg())
+    except OSError:  # pragma: no cover - not on every platform
+        return ()
+
+
+def _bench_trackers(args, out: dict) -> None:
+    from trackers.benchmark import benchmark_trackers, timing_table
+
+    extra = {}
+    if args.reference:
+        import importlib
+
+        module, _, func = args.reference.partition(":")
+        extra["reference_pf"] = getattr(importlib.import_module(module), func or "make_step")()
+    ms = benchmark_trackers(n_frames=args.tracker_frames, numpy=args.tracker_numpy, extra=extra)
+    out["tracker_ms"] = ms
+    out["tracker_ratio_to_pf"] = {k: v / ms["pf"] for k, v in ms.items()}
+    if "reference_pf" in ms:
+        out["tracker_ratio_to_reference"] = {k: v / ms["reference_pf"] for k, v in ms.items()}
+    out["tracker_table"] = timing_table(ms)
+    out["load_average_after_trackers"] = list(_load_average())
+
+
+def _print(out: dict, as_json: bool) -> None:
+    if as_json:
+        print(json.dumps(out))
+        return
+    for k, v in out.items():
+        if k == "tracker_table":
+            print(v)
+        elif isinstance(v, float):
+            print(f"{k:36s} {v:10.3f}")
+        else:
+            print(f"{k:36s} {v}")
 
 
 if __name__ == "__main__":

@@ -286,3 +286,61 @@ def loglik_kernel(F: np.ndarray, ends: np.ndarray, body_rows: tuple[np.ndarray, 
             float(baseline), float(near), float(radius), float(sigma_o), out,
             np.empty((_WORK_ROWS, n)))
     return out
+
+
+@_jit
+def _rotate_body(F, omega, series, sinc, cosc):  # pragma: no cover - compiled
+    # trackers.poses.rodrigues then rotate_body, per particle, in their order of operations
+    n = F.shape[2]
+    n_c = sinc.shape[0]
+    for j in range(n):
+        wx = omega[0, j]
+        wy = omega[1, j]
+        wz = omega[2, j]
+        th2 = wx * wx + wy * wy + wz * wz
+        if series:
+            a = sinc[n_c - 1]
+            b = cosc[n_c - 1]
+            for k in range(n_c - 2, -1, -1):
+                a *= th2
+                a += sinc[k]
+                b *= th2
+                b += cosc[k]
+        else:
+            th = math.sqrt(th2)
+            if th < 1e-6:
+                a = 1.0 - th2 / 6.0
+                b = 0.5 - th2 / 24.0
+            else:
+                a = math.sin(th) / th
+                b = (1.0 - math.cos(th)) / (th * th)
+        c = 1.0 - b * th2
+        bxy = b * wx * wy
+        bxz = b * wx * wz
+        byz = b * wy * wz
+        awx = a * wx
+        awy = a * wy
+        awz = a * wz
+        e00 = c + b * wx * wx
+        e01 = bxy - awz
+        e02 = bxz + awy
+        e10 = bxy + awz
+        e11 = c + b * wy * wy
+        e12 = byz - awx
+        e20 = bxz - awy
+        e21 = byz + awx
+        e22 = c + b * wz * wz
+        for i in range(3):
+            r1 = F[i, 0, j]
+            r2 = F[i, 1, j]
+            r3 = F[i, 2, j]
+            F[i, 0, j] = r1 * e00 + r2 * e10 + r3 * e20
+            F[i, 1, j] = r1 * e01 + r2 * e11 + r3 * e21
+            F[i, 2, j] = r1 * e02 + r2 * e12 + r3 * e22
+
+
+def rotate_body_kernel(F: np.ndarray, omega: np.ndarray, series: bool, sinc: np.ndarray,
+                       cosc: np.ndarray) -> np.ndarray:
+    """Compiled :func:`trackers.poses.rotate_body` (in place on C-contiguous ``F``)."""
+    _rotate_body(F, np.ascontiguousarray(omega, dtype=float), bool(series), sinc, cosc)
+    return F

@@ -135,10 +135,21 @@ def prepare_keypoints(keypoints: np.ndarray, visible: np.ndarray,
     n_points = int(ok.sum())
     if n_points < MIN_POINTS:
         return None
+    # a handful of points: plain floats (the same IEEE operations as _body_rows) cost less than
+    # numpy's per-call overhead
     last = kp.shape[1] - 1
-    ends = tuple((c, sign, float(kp[c, k, 0]), float(kp[c, k, 1]))
-                 for c in range(2) for k, sign in ((0, -1.0), (last, 1.0)) if ok[c, k])
-    body = tuple(_body_rows(kp[c, 1:last][ok[c, 1:last]], camera) for c in range(2))
+    px, okl = kp.tolist(), ok.tolist()
+    ends = tuple((c, sign, px[c][k][0], px[c][k][1])
+                 for c in range(2) for k, sign in ((0, -1.0), (last, 1.0)) if okl[c][k])
+    cx, cy, f = camera.cx, camera.cy, camera.focal_px
+    body = []
+    for c in range(2):
+        pts = [((u - cx) / f, (v - cy) / f) for k, (u, v) in enumerate(px[c])
+               if 0 < k < last and okl[c][k]]
+        rows = ([[x * x, 2 * x * y, 2 * x, y * y, 2 * y, 1.0] for x, y in pts]
+                + [[x, y, 1.0, 0.0, 0.0, 0.0] for x, y in pts]
+                + [[0.0, x, 0.0, y, 1.0, 0.0] for x, y in pts])
+        body.append(np.array(rows, dtype=float).reshape(-1, 6))
     ends_array = np.array(ends, dtype=float).reshape(-1, 4)
     return KeypointTerms(n_points=n_points, ends=ends, body_rows=(body[0], body[1]),
                          ends_array=ends_array)

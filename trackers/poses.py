@@ -159,6 +159,8 @@ def _series(first: int) -> tuple[float, ...]:
 
 _SINC_SERIES = _series(1)   # sin(th) / th         = sum (-1)^k th^2k / (2k + 1)!
 _COSC_SERIES = _series(2)   # (1 - cos th) / th^2  = sum (-1)^k th^2k / (2k + 2)!
+_SINC_ARRAY = np.array(_SINC_SERIES)
+_COSC_ARRAY = np.array(_COSC_SERIES)
 
 
 def _horner(x: np.ndarray, coeffs: tuple[float, ...]) -> np.ndarray:
@@ -203,8 +205,14 @@ def rotate_body(F: np.ndarray, omega: np.ndarray) -> np.ndarray:
     :param F: ``(3, 4, N)`` poses; only the rotation blocks ``F[:, :3]`` change.
     :param omega: ``(3, N)`` rotation vectors in the body (needle) frame (rad).
 
-    The new column ``k`` is ``sum_j r_j E[j, k]`` (:func:`rodrigues`).
+    The new column ``k`` is ``sum_j r_j E[j, k]`` (:func:`rodrigues`); compiled with
+    :data:`trackers.kernels.ENABLED` (the same operations, to the bit).
     """
+    if kernels.ENABLED and F.flags.c_contiguous and F.dtype == np.float64:
+        wx, wy, wz = omega
+        th2 = wx * wx + wy * wy + wz * wz
+        series = bool(th2.size and float(th2.max()) < 0.25)
+        return kernels.rotate_body_kernel(F, omega, series, _SINC_ARRAY, _COSC_ARRAY)
     e00, e01, e02, e10, e11, e12, e20, e21, e22 = rodrigues(omega)
     r1, r2, r3 = F[:, 0].copy(), F[:, 1].copy(), F[:, 2].copy()
     F[:, 0] = r1 * e00 + r2 * e10 + r3 * e20
