@@ -238,7 +238,7 @@ def test_tuned_configuration_is_named_and_differs_from_the_paper_in_the_options_
     changed = {k for k in paper.field_names() if getattr(tuned, k) != getattr(paper, k)}
     options = {"move", "move_scale", "move_min_std", "noise_space", "motion_std_params",
                "boundary", "reseed_fraction", "init_particles", "sigma_o_mode",
-               "keypoint_noise_px", "sigma_o_min", "sigma_o_window", "lost_drop"}
+               "keypoint_noise_px", "sigma_o_min", "sigma_o_window", "lost_drop", "lost_patience"}
     assert changed and changed <= options
     assert tuned.move == "resample_move" and tuned.init_particles > tuned.n_particles
     t = make_tracker("CPFRP_TUNED", n_particles=50)
@@ -256,3 +256,58 @@ def test_tuned_configuration_runs_in_the_environment():
     _, _, _, _, info = env.step(np.zeros(14, dtype=np.float32))
     assert info["estimate"].n_particles == 100
     env.close()
+
+
+# ------------------------------------------------------------------------ EE-detection noise
+def test_ee_noise_likelihood_is_the_gaussian_with_the_full_covariance():
+    from trackers import kernels
+    from trackers.likelihood import (
+        ee_noise_jacobian,
+        log_likelihood_ee_noise,
+        prepare_keypoints,
+        residual_matrix,
+    )
+    from trackers.poses import grasp_axes, transform_axes
+
+    seq = make_sequence(np.random.default_rng(30), n_steps=3,
+                        noise=NoiseModel(1.0, 1e-3, math.radians(5.0)))
+    m = seq.measurements[1]
+    obs = prepare_keypoints(m.keypoints, m.visible, CAM)
+    F_e = grasp_axes(BOX.sample(np.random.default_rng(31), 200), G.DEFAULT_NEEDLE_RADIUS)
+    JP = ee_noise_jacobian(m.H_c_e, seq.H_e_n, obs, CAM, G.DEFAULT_NEEDLE_RADIUS, 1e-3,
+                           math.radians(5.0))
+    assert JP.shape == (14, 4)
+    sigma = 2.0
+    R, ok = residual_matrix(transform_axes(m.H_c_e, F_e), obs, CAM, G.DEFAULT_NEEDLE_RADIUS)
+    cov = sigma ** 2 * np.eye(14) + JP @ JP.T
+    direct = -0.5 * np.einsum("rn,rn->n", R, np.linalg.solve(cov, R))
+    for flag in (True, False):
+        old = kernels.use_numba(flag)
+        try:
+            ll = log_likelihood_ee_noise(F_e, m.H_c_e, obs, CAM, G.DEFAULT_NEEDLE_RADIUS, sigma,
+                                         JP)
+        finally:
+            kernels.use_numba(old)
+        np.testing.assert_allclose(ll[ok], direct[ok], rtol=1e-9)
+    # no EE noise: the plain likelihood
+    from trackers.likelihood import log_likelihood_relative
+
+    np.testing.assert_allclose(
+        log_likelihood_ee_noise(F_e, m.H_c_e, obs, CAM, G.DEFAULT_NEEDLE_RADIUS, sigma,
+                                np.zeros((14, 0))),
+        log_likelihood_relative(F_e, m.H_c_e, obs, CAM, G.DEFAULT_NEEDLE_RADIUS, sigma),
+        rtol=1e-9)
+
+
+def test_told_ee_noise_averages_a_static_grasp_over_frames():
+    told, untold = [], []
+    for seed in range(4):
+        seq = make_sequence(np.random.default_rng(40 + seed), n_steps=40,
+                            noise=NoiseModel(1.0, 2e-3, math.radians(10.0)))
+        for out, kw in ((untold, {}), (told, {"ee_pos_noise_m": 2e-3,
+                                               "ee_rot_noise_rad": math.radians(10.0)})):
+            t = make_tracker("cpfrp_tuned", n_particles=1000, init_particles=20000,
+                             keypoint_noise_px=1.0, **kw)
+            err = tracking_errors(run_tracker(t, seq, np.random.default_rng(seed)), seq)
+            out.append(err["rel_pos"][-20:].mean())
+    assert np.mean(told) < 0.7 * np.mean(untold)

@@ -23,6 +23,19 @@ Observation noise (:class:`TrackerConfig`, all methods)
     EE-detection noise) or ``'auto'`` (``'keypoint_noise'`` when ``keypoint_noise_px`` is given,
     else ``'online'``). The lost detector's thresholds are in units of the ``sigma_o`` in use.
 
+EE-detection noise (``ee_pos_noise_m``, ``ee_rot_noise_rad``; cPFrp and cHFrp)
+    When the tracker is told the EE-detection noise (both 0 by default: the paper's model, which
+    takes the detected EE pose as exact), the likelihood marginalises it: the detection error
+    moves all keypoints of a frame together, so the residuals are correlated; linearised at the
+    current estimate, they are ``N(0, sigma_o^2 I + J P J^T)``
+    (:func:`trackers.likelihood.log_likelihood_ee_noise`). A static grasp is then averaged over
+    frames instead of following each frame's detection error. The linearisation is crude (the
+    keypoints sit several pixels off the predicted ellipse at the detected EE pose, where the
+    first-order distance bends: a point ``s`` pixels off an ellipse of image radius ``R`` is
+    misjudged by ~``s^2 / 2R``), so ``sigma_o`` is kept at least ``ee_noise_floor * s^2 / R`` with
+    ``s = f ee_pos_noise_m / z`` and ``R = f r / z`` (``z`` the EE's depth): 2.5 px at 1 mm and 10
+    px at 2 mm with the default camera and needle.
+
 Recovery
     If, after a likelihood update, the best posterior log-weight ``max_i(log w_i + log L_i)``
     (log-weights normalised, ``log L`` = 0 for a perfect match) is below ``recovery_loglik``, the
@@ -102,6 +115,15 @@ class TrackerConfig(Config):
     sigma_o_min: float = _f(0.5, positive, "lower bound (px) of a told or estimated sigma_o")
     sigma_o_window: int = _f(20, integer(min=1),
                              "frames averaged by the online sigma_o estimate")
+    ee_pos_noise_m: float = _f(0.0, nonneg,
+                               "EE-detection position noise std (m) the tracker is told about; "
+                               "> 0: marginalised in the likelihood (cPFrp, cHFrp)")
+    ee_rot_noise_rad: float = _f(0.0, nonneg,
+                                 "EE-detection rotation noise std (rad, about the jaw axis) the "
+                                 "tracker is told about; > 0: marginalised (cPFrp, cHFrp)")
+    ee_noise_floor: float = _f(3.0, nonneg,
+                               "with told EE noise, sigma_o at least this times s^2 / R (px): s "
+                               "the image size of ee_pos_noise_m, R the needle's image radius")
 
     def __post_init__(self) -> None:
         super().__post_init__()

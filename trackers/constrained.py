@@ -41,9 +41,11 @@ cPFrp options (``trackers.config.CPFrpConfig``; defaults = the paper; ``cpfrp_tu
       anywhere in G with probability reseed_fraction", so a better mode found by a fresh particle
       takes the weight over (slips, wrong modes).
     * ``init_particles``: at (re-)initialisation, that many states are drawn from U(G), weighed
-      with the frame and resampled (stratified) down to ``n_particles`` (then moved as after any
-      resampling); their log-weights cancel the frame's likelihood, which the filter loop then
-      applies, so the frame counts once.
+      with the frame (after a lost detection, also with the earlier frames of the streak that
+      triggered it: the slipped grasp has been seen ``lost_patience`` times) and resampled
+      (stratified) down to ``n_particles`` (then moved as after any resampling); their
+      log-weights cancel the current frame's likelihood, which the filter loop then applies, so
+      that frame counts once.
 
 cHFrp (histogram filter)
     ``N`` fixed states ``s_i ~ U(G)`` drawn at reset; predict ``w <- T w`` with the column-
@@ -65,9 +67,16 @@ from scipy.spatial import cKDTree
 
 from regrasp_env import geometry as geo
 from regrasp_env.perception import Measurement, NeedleEstimate
+from trackers import kernels
 from trackers.config import CHFrpConfig, CPFrpConfig
 from trackers.filtering import FilterTracker, weighted_state_mean
-from trackers.likelihood import KeypointTerms, log_likelihood_relative, prepare_keypoints
+from trackers.likelihood import (
+    KeypointTerms,
+    ee_noise_jacobian,
+    log_likelihood_ee_noise,
+    log_likelihood_relative,
+    prepare_keypoints,
+)
 from trackers.poses import axes_to_matrices, grasp_axes, transform_axes
 from trackers.registry import register_tracker
 from trackers.resampling import normalize_log_weights, weights_from_log
@@ -85,15 +94,35 @@ class _ReparameterisedTracker(FilterTracker):
 
     def _loglik(self, m: Measurement, obs: KeypointTerms) -> np.ndarray:
         self._refresh_ee_axes()
+        cfg = self.config
+        if cfg.ee_pos_noise_m > 0.0 or cfg.ee_rot_noise_rad > 0.0:
+            JP = ee_noise_jacobian(m.H_c_e, self._linearisation_pose(m, obs), obs, self.camera,
+                                   self.radius, cfg.ee_pos_noise_m, cfg.ee_rot_noise_rad)
+            per_m = self.camera.focal_px / max(float(m.H_c_e[2, 3]), self.camera.near)  # px/m
+            floor = cfg.ee_noise_floor * (per_m * cfg.ee_pos_noise_m) ** 2 / (per_m * self.radius)
+            return log_likelihood_ee_noise(self._F_e, m.H_c_e, obs, self.camera, self.radius,
+                                           max(self._sigma_o, floor), JP)
         return log_likelihood_relative(self._F_e, m.H_c_e, obs, self.camera, self.radius,
                                        self._sigma_o)
+
+    def _linearisation_pose(self, m: Measurement, obs: KeypointTerms) -> np.ndarray:
+        """``H_e_n`` at which the EE-noise model is linearised: the last estimate, or right after
+        a (re-)initialisation the best state under the plain likelihood."""
+        if self._H_lin is None:
+            ll = log_likelihood_relative(self._F_e, m.H_c_e, obs, self.camera, self.radius,
+                                         self._sigma_o)
+            self._H_lin = axes_to_matrices(self._F_e[:, :, [int(np.argmax(ll))]])[0]
+        return self._H_lin
 
     def _refresh_ee_axes(self) -> None:
         if not self._axes_fresh:
             grasp_axes(self._S, self.radius, out=self._F_e)
             self._axes_fresh = True
 
+    _H_lin: np.ndarray | None = None
+
     def _allocate(self) -> None:
+        self._H_lin = None  # a new set: linearise the EE-noise model afresh
         n = self._S.shape[0]
         self._F_e = np.empty((3, 4, n))
         self._F_c = np.empty((3, 4, n))
@@ -104,6 +133,7 @@ class _ReparameterisedTracker(FilterTracker):
         self._refresh_ee_axes()
         state, state_std = weighted_state_mean(self._S, w, self.box)
         H_e_n = axes_to_matrices(grasp_axes(state[None], self.radius))[0]  # state_to_pose^-1
+        self._H_lin = H_e_n
         return self._estimate_from_relative(m, H_e_n, self._F_e, w, ess, updated, recovered,
                                             info, state=state, state_std=state_std)
 
@@ -138,6 +168,10 @@ class CPFrp(_ReparameterisedTracker):
             obs = prepare_keypoints(m.keypoints, m.visible, self.camera)
             if obs is not None:
                 ll = self._loglik(m, obs)
+                # after a lost detection, the frames that triggered it show the new grasp too
+                for m_k, obs_k in self._reinit_frames if recovery else ():
+                    ll = ll + self._loglik(m_k, obs_k)
+                info["init_frames"] = 1 + (len(self._reinit_frames) if recovery else 0)
                 idx = self._resampler(weights_from_log(ll), self.rng, n)
                 self._move_after_resample(idx)
                 self._allocate()
@@ -189,6 +223,24 @@ class CPFrp(_ReparameterisedTracker):
         lo, hi = _param_bounds(box)
         P = keep_in_box(geo.state_to_params(S) + noise, lo, hi, self.config.boundary)
         return np.clip(geo.params_to_state(P), box.s_min, box.s_max)  # rounding only
+
+    def _output(self, m: Measurement, w: np.ndarray, ess: float, updated: bool,
+                recovered: bool, info: dict[str, Any]) -> NeedleEstimate:
+        if not kernels.ENABLED:
+            return super()._output(m, w, ess, updated, recovered, info)
+        # compiled: the state's moments and the particles' spread about the output pose, each in
+        # one pass (the same quantities as weighted_state_mean and pose_spread, to rounding)
+        self._refresh_ee_axes()
+        box = self.box
+        mean, second = kernels.weighted_moments(self._S, w)
+        state = np.minimum(np.maximum(mean, box.s_min), box.s_max)
+        state_std = np.sqrt(np.maximum(second - mean * mean, 0.0)) / box.s_range
+        H_e_n = axes_to_matrices(grasp_axes(state[None], self.radius))[0]  # state_to_pose^-1
+        self._H_lin = H_e_n
+        spread = kernels.pose_spread_kernel(self._F_e, w, H_e_n[:3, :3], H_e_n[:3, 3])
+        return self._estimate_from_relative(m, H_e_n, self._F_e, w, ess, updated, recovered,
+                                            info, state=state, state_std=state_std,
+                                            spread=spread)
 
     def _apply_resample(self, idx: np.ndarray) -> None:
         if self.config.move == "resample_move":

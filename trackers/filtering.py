@@ -17,7 +17,9 @@ weighted set *before* resampling (same expectation as after, lower variance).
 Lost: if the best particle's log-likelihood per usable keypoint stays below
 ``config.lost_loglik_per_point``, or more than ``config.lost_drop`` below its median over the
 frames since the last (re)initialisation, for ``config.lost_patience`` consecutive frames (the
-needle slipped in the jaws, say), the tracker re-initialises the same way (``info["lost"]``).
+needle slipped in the jaws, say), the tracker re-initialises the same way (``info["lost"]``);
+the earlier frames of that streak are kept in ``_reinit_frames`` for an initialisation that can
+use them (cPFrp with ``init_particles``).
 
 Recovery: if every posterior weight would underflow (``max(log_w + log L)`` below
 ``config.recovery_loglik``; this includes every particle being behind the camera, whose
@@ -112,6 +114,8 @@ class FilterTracker(Tracker):
         self._rng = rng
         self._last = None
         self._lost = 0
+        self._lost_frames: list[tuple[Measurement, KeypointTerms]] = []
+        self._reinit_frames: list[tuple[Measurement, KeypointTerms]] = []
         self._fit_history = _RunningMedian(50)
         self._sigma_o = self._initial_sigma_o()
         self._residuals = _RunningMedian(self.config.sigma_o_window)
@@ -199,17 +203,23 @@ class FilterTracker(Tracker):
             or (len(history) >= 5 and best < min(typical - cfg.lost_drop, -2.0)))
         if lost_now:
             self._lost += 1
+            self._lost_frames.append((m, obs))
         else:
             self._lost = 0
+            self._lost_frames.clear()
             history.push(best)
         if self._lost >= max(cfg.lost_patience, 1):
             info["lost"] = True
             self._lost = 0
             history.clear()
+            # the earlier frames of the streak, for a re-initialisation that can use them
+            self._reinit_frames = self._lost_frames[:-1]
+            self._lost_frames = []
             post = np.full_like(post, -np.inf)  # re-initialise below
         if not post.max() >= self.config.recovery_loglik:
             recovered = True
             self._initialise(m, recovery=True, info=info)
+            self._reinit_frames = []
             self._log_w = self._initial_log_weights()
             post = self._log_w + self._loglik(m, obs)
             if not post.max() >= self.config.recovery_loglik:
@@ -246,16 +256,18 @@ class FilterTracker(Tracker):
     def _estimate_from_relative(self, m: Measurement, H_e_n: np.ndarray, F_rel: np.ndarray,
                                 w: np.ndarray, ess: float, updated: bool, recovered: bool,
                                 info: dict[str, Any], state: np.ndarray | None = None,
-                                state_std: np.ndarray | None = None) -> NeedleEstimate:
+                                state_std: np.ndarray | None = None,
+                                spread: tuple[float, float] | None = None) -> NeedleEstimate:
         """NeedleEstimate from the output pose relative to the EE and the particles' relative poses
         ``F_rel`` (any frame rigidly attached to the EE gives the same spread).
 
         With ``state`` given (reparameterised trackers) the pose is a contact grasp by
         construction and ``feasible`` is ``state in G``; otherwise the pose is projected and
         tested with :func:`trackers.feasibility.grasp_feasibility`. ``state_std`` (normalised box
-        units) is passed through.
+        units) is passed through; so is ``spread`` ``(pos_std, rot_std)`` if already computed.
         """
-        pos_std, rot_std = pose_spread(F_rel, w, H_e_n[:3, :3], H_e_n[:3, 3])
+        pos_std, rot_std = (pose_spread(F_rel, w, H_e_n[:3, :3], H_e_n[:3, 3]) if spread is None
+                            else spread)
         if state is not None:
             feasible = bool(self.box.contains(state))
         else:

@@ -127,14 +127,15 @@ def grasp_axes_kernel(states: np.ndarray, radius: float, out: np.ndarray) -> np.
 
 @_jit
 def _pose_rows(F, transform, R, t, W):  # pragma: no cover - compiled
-    """Rows 0..11 of ``W``: r1, r2, r3, t (x, y, z each) of the poses ``R F + t`` (or ``F``)."""
+    """Rows 0..11 of ``W``: r1, r2, r3, t (x, y, z each) of the poses ``R F + t`` (or ``F``);
+    returns them."""
     n = F.shape[2]
     if not transform:
         for a in range(4):
             for i in range(3):
                 for j in range(n):
                     W[3 * a + i, j] = F[i, a, j]
-        return
+        return (W[0], W[1], W[2], W[3], W[4], W[5], W[6], W[7], W[8], W[9], W[10], W[11])
     for a in range(4):
         for i in range(3):
             ri0 = R[i, 0]
@@ -148,6 +149,7 @@ def _pose_rows(F, transform, R, t, W):  # pragma: no cover - compiled
         ti = t[i]
         for j in range(n):
             row[j] = row[j] + ti
+    return (W[0], W[1], W[2], W[3], W[4], W[5], W[6], W[7], W[8], W[9], W[10], W[11])
 
 
 @_jit
@@ -156,11 +158,7 @@ def _loglik(F, transform, R, t, ends, rows0, rows1, f, cx, cy, base, near, radiu
     # stage by stage over contiguous rows (each loop over particles vectorises); per particle
     # the operations are those of trackers.likelihood.log_likelihood_axes_numpy, in its order
     n = F.shape[2]
-    _pose_rows(F, transform, R, t, W)
-    r1x, r1y, r1z = W[0], W[1], W[2]
-    r2x, r2y, r2z = W[3], W[4], W[5]
-    r3x, r3y, r3z = W[6], W[7], W[8]
-    tx, ty, tz = W[9], W[10], W[11]
+    r1x, r1y, r1z, r2x, r2y, r2z, r3x, r3y, r3z, tx, ty, tz = _pose_rows(F, transform, R, t, W)
     sq = W[12]
     for j in range(n):
         sq[j] = 0.0
@@ -344,3 +342,132 @@ def rotate_body_kernel(F: np.ndarray, omega: np.ndarray, series: bool, sinc: np.
     """Compiled :func:`trackers.poses.rotate_body` (in place on C-contiguous ``F``)."""
     _rotate_body(F, np.ascontiguousarray(omega, dtype=float), bool(series), sinc, cosc)
     return F
+
+
+@_jit
+def _residual_stats(F, R, t, ends, rows0, rows1, JP, f, cx, cy, base, near, radius, sq, b,
+                    ok, W):  # pragma: no cover - compiled
+    # residuals as trackers.likelihood.residual_matrix, reduced on the fly to |r|^2 and JP^T r
+    n = F.shape[2]
+    L = JP.shape[1]
+    r1x, r1y, r1z, r2x, r2y, r2z, r3x, r3y, r3z, tx, ty, tz = _pose_rows(F, True, R, t, W)
+    for j in range(n):
+        sq[j] = 0.0
+        for l in range(L):
+            b[l, j] = 0.0
+    row = 0
+    for e in range(ends.shape[0]):
+        sr = ends[e, 1] * radius
+        du0 = cx - ends[e, 2]
+        dv0 = cy - ends[e, 3]
+        shift = base if ends[e, 0] != 0.0 else 0.0
+        for j in range(n):
+            iz = f / (tz[j] + sr * r2z[j])
+            du = (tx[j] + sr * r2x[j]) * iz - shift * iz + du0
+            dv = (ty[j] + sr * r2y[j]) * iz + dv0
+            sq[j] += du * du + dv * dv
+            for l in range(L):
+                b[l, j] += JP[row, l] * du + JP[row + 1, l] * dv
+        row += 2
+    r_sq = radius * radius
+    for c in range(2):
+        rows = rows0 if c == 0 else rows1
+        p = rows.shape[0] // 3
+        bc = base if c == 1 else 0.0
+        for i in range(p):
+            for j in range(n):
+                tcx = tx[j] - bc
+                a1x = r2y[j] * tz[j] - r2z[j] * ty[j]
+                a1y = r2z[j] * tcx - r2x[j] * tz[j]
+                a1z = r2x[j] * ty[j] - r2y[j] * tcx
+                a2x = ty[j] * r1z[j] - tz[j] * r1y[j]
+                a2y = tz[j] * r1x[j] - tcx * r1z[j]
+                a2z = tcx * r1y[j] - ty[j] * r1x[j]
+                c00 = a1x * a1x + a2x * a2x - r_sq * r3x[j] * r3x[j]
+                c01 = a1x * a1y + a2x * a2y - r_sq * r3x[j] * r3y[j]
+                c02 = a1x * a1z + a2x * a2z - r_sq * r3x[j] * r3z[j]
+                c11 = a1y * a1y + a2y * a2y - r_sq * r3y[j] * r3y[j]
+                c12 = a1y * a1z + a2y * a2z - r_sq * r3y[j] * r3z[j]
+                c22 = a1z * a1z + a2z * a2z - r_sq * r3z[j] * r3z[j]
+                q = (rows[i, 0] * c00 + rows[i, 1] * c01 + rows[i, 2] * c02
+                     + rows[i, 3] * c11 + rows[i, 4] * c12 + rows[i, 5] * c22)
+                k = p + i
+                g0 = (rows[k, 0] * c00 + rows[k, 1] * c01 + rows[k, 2] * c02
+                      + rows[k, 3] * c11 + rows[k, 4] * c12 + rows[k, 5] * c22)
+                k = 2 * p + i
+                g1 = (rows[k, 0] * c00 + rows[k, 1] * c01 + rows[k, 2] * c02
+                      + rows[k, 3] * c11 + rows[k, 4] * c12 + rows[k, 5] * c22)
+                r = 0.5 * f * q / math.sqrt(max(g0 * g0 + g1 * g1, _TINY))
+                sq[j] += r * r
+                for l in range(L):
+                    b[l, j] += JP[row + i, l] * r
+        row += p
+    for j in range(n):
+        z_min = tz[j] - radius * math.sqrt(r1z[j] * r1z[j] + r2z[j] * r2z[j])
+        ok[j] = (z_min > near) & (abs(sq[j]) < np.inf)
+
+
+def residual_stats_kernel(F_e: np.ndarray, H: np.ndarray, ends: np.ndarray,
+                          body_rows: tuple[np.ndarray, np.ndarray], JP: np.ndarray,
+                          focal: float, cx: float, cy: float, baseline: float, near: float,
+                          radius: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``|r|^2`` ``(N,)``, ``JP^T r`` ``(L, N)`` and the in-front mask of the residuals of the
+    poses ``H @ F_e`` (:func:`trackers.likelihood.residual_matrix`, compiled and reduced)."""
+    n = F_e.shape[-1]
+    sq = np.empty(n)
+    b = np.empty((JP.shape[1], n))
+    ok = np.empty(n, dtype=np.bool_)
+    r0 = body_rows[0] if body_rows[0].size else _NO_ROWS
+    r1 = body_rows[1] if body_rows[1].size else _NO_ROWS
+    _residual_stats(F_e, np.ascontiguousarray(H[:3, :3]), np.ascontiguousarray(H[:3, 3]), ends,
+                    r0, r1, np.ascontiguousarray(JP, dtype=float), float(focal), float(cx),
+                    float(cy), float(baseline), float(near), float(radius), sq, b, ok,
+                    np.empty((_WORK_ROWS, n)))
+    return sq, b, ok
+
+
+@_jit
+def _moments(S, w, out):  # pragma: no cover - compiled
+    for k in range(8):
+        out[k] = 0.0
+    for j in range(S.shape[0]):
+        wj = w[j]
+        for k in range(4):
+            s = S[j, k]
+            out[k] += wj * s
+            out[4 + k] += wj * s * s
+
+
+def weighted_moments(S: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Weighted mean ``(4,)`` and raw second moment ``(4,)`` of states ``S`` ``(N, 4)`` in one
+    pass (:func:`trackers.filtering.weighted_state_mean`)."""
+    out = np.empty(8)
+    _moments(np.ascontiguousarray(S), w, out)
+    return out[:4], out[4:]
+
+
+@_jit
+def _spread(F, w, R, t, out):  # pragma: no cover - compiled
+    out[0] = 0.0
+    out[1] = 0.0
+    for j in range(F.shape[2]):
+        wj = w[j]
+        dx = F[0, 3, j] - t[0]
+        dy = F[1, 3, j] - t[1]
+        dz = F[2, 3, j] - t[2]
+        out[0] += wj * (dx * dx + dy * dy + dz * dz)
+        tr = 0.0
+        for a in range(3):
+            for i in range(3):
+                tr += R[i, a] * F[i, a, j]
+        ang = math.acos(min(max(0.5 * (tr - 1.0), -1.0), 1.0))
+        out[1] += wj * ang * ang
+
+
+def pose_spread_kernel(F: np.ndarray, w: np.ndarray, R_ref: np.ndarray,
+                       t_ref: np.ndarray) -> tuple[float, float]:
+    """Compiled :func:`trackers.poses.pose_spread`: weighted RMS position (m) and rotation (rad)
+    deviation of the poses ``F`` from ``(R_ref, t_ref)``."""
+    out = np.empty(2)
+    _spread(F, w, np.ascontiguousarray(R_ref), np.ascontiguousarray(t_ref), out)
+    return math.sqrt(max(out[0], 0.0)), math.sqrt(max(out[1], 0.0))

@@ -182,15 +182,17 @@ def log_likelihood_axes(F: np.ndarray, obs: KeypointTerms, camera: StereoCamera,
     return log_likelihood_axes_numpy(F, obs, camera, radius, sigma_o)
 
 
+def _components(F: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The 12 rows ``(N,)`` of ``(3, 4, N)`` poses: r1, r2, r3, t (x, y, z each)."""
+    return tuple(F[i, a] for a in range(4) for i in range(3))
+
+
 def log_likelihood_axes_numpy(F: np.ndarray, obs: KeypointTerms, camera: StereoCamera,
                               radius: float, sigma_o: float) -> np.ndarray:
     """The numpy form of :func:`log_likelihood_axes` (the reference of the compiled kernel)."""
     n = F.shape[-1]
     f, base = camera.focal_px, camera.baseline
-    r1x, r1y, r1z = F[0, 0], F[1, 0], F[2, 0]
-    r2x, r2y, r2z = F[0, 1], F[1, 1], F[2, 1]
-    r3x, r3y, r3z = F[0, 2], F[1, 2], F[2, 2]
-    tx, ty, tz = F[0, 3], F[1, 3], F[2, 3]
+    r1x, r1y, r1z, r2x, r2y, r2z, r3x, r3y, r3z, tx, ty, tz = _components(F)
     sq = np.zeros(n)
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         # ---- tail / tip: reprojection error in pixels
@@ -296,3 +298,117 @@ def conic_residuals(C: np.ndarray, uv: np.ndarray) -> np.ndarray:
     val = np.einsum("...i,...i->...", x, Cx)
     grad = 2.0 * Cx[..., :2]
     return val / np.linalg.norm(grad, axis=-1)
+
+
+# --------------------------------------------------------------------------------------------
+# residuals one by one: the EE-detection-noise model (TrackerConfig.ee_pos_noise_m / _rot_)
+# --------------------------------------------------------------------------------------------
+def n_residuals(obs: KeypointTerms) -> int:
+    """Number of scalar residuals of ``obs``: u and v of each tail/tip, one per body point."""
+    return 2 * len(obs.ends) + sum(obs.n_body)
+
+
+def residual_matrix(F: np.ndarray, obs: KeypointTerms, camera: StereoCamera,
+                    radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """Signed residuals ``(R, N)`` (px) of poses ``F`` (``(3, 4, N)`` axes in {c}) and a mask
+    ``(N,)`` of the poses in front of the near plane.
+
+    Rows: for each tail/tip detection of ``obs.ends`` (in order) its ``u`` and ``v`` errors
+    (projection minus detection), then each body point's first-order distance to the projected
+    circle ``f (x^T C x) / (2 |(C x)_{0,1}|)`` (camera 0's points, then camera 1's). The sum of
+    their squares over ``-2 sigma_o^2`` is :func:`log_likelihood_axes`.
+    """
+    n = F.shape[-1]
+    f, base = camera.focal_px, camera.baseline
+    r1x, r1y, r1z, r2x, r2y, r2z, r3x, r3y, r3z, tx, ty, tz = _components(F)
+    out = np.empty((n_residuals(obs), n))
+    row = 0
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        for cam, sign, u_obs, v_obs in obs.ends:
+            sr = sign * radius
+            iz = f / (tz + sr * r2z)
+            xf = (tx + sr * r2x) * iz
+            out[row] = (xf + (camera.cx - u_obs) if cam == 0
+                        else xf - base * iz + (camera.cx - u_obs))
+            out[row + 1] = (ty + sr * r2y) * iz + (camera.cy - v_obs)
+            row += 2
+        r_sq = radius * radius
+        for c, rows in enumerate(obs.body_rows):
+            p = rows.shape[0] // 3
+            if p == 0:
+                continue
+            t_c = (tx - base, ty, tz) if c == 1 else (tx, ty, tz)
+            a1 = (r2y * t_c[2] - r2z * t_c[1], r2z * t_c[0] - r2x * t_c[2],
+                  r2x * t_c[1] - r2y * t_c[0])
+            a2 = (t_c[1] * r1z - t_c[2] * r1y, t_c[2] * r1x - t_c[0] * r1z,
+                  t_c[0] * r1y - t_c[1] * r1x)
+            a3 = (r3x, r3y, r3z)
+            pairs = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
+            Cc = np.stack([a1[i] * a1[j] + a2[i] * a2[j] - r_sq * a3[i] * a3[j] for i, j in pairs])
+            R = rows @ Cc
+            q, g0, g1 = R[:p], R[p:2 * p], R[2 * p:]
+            out[row:row + p] = 0.5 * f * q / np.sqrt(np.maximum(g0 * g0 + g1 * g1, _TINY))
+            row += p
+        z_min = tz - radius * np.sqrt(r1z * r1z + r2z * r2z)
+        ok = (z_min > camera.near) & np.isfinite(out).all(axis=0)
+    return out, ok
+
+
+def ee_noise_jacobian(H_c_e: np.ndarray, H_e_n: np.ndarray, obs: KeypointTerms,
+                      camera: StereoCamera, radius: float, pos_std: float,
+                      rot_std: float) -> np.ndarray:
+    """``J P^(1/2)`` ``(R, L)``: how the residuals of the needle pose ``H_c_e H_e_n`` move with the
+    EE-detection error, scaled by its std (columns: a rotation about the EE's jaw axis ``y_e``,
+    std ``rot_std``, if > 0; a translation along each camera axis, std ``pos_std``, if > 0).
+    Central differences at the given pose."""
+    cols = []
+    base = H_c_e @ H_e_n
+    steps: list[tuple[np.ndarray, float]] = []
+    eps_r, eps_p = 1e-4, 1e-6
+    if rot_std > 0.0:
+        for s in (eps_r, -eps_r):
+            c, si = np.cos(s), np.sin(s)
+            Ry = np.array([[c, 0.0, si, 0.0], [0.0, 1.0, 0.0, 0.0], [-si, 0.0, c, 0.0],
+                           [0.0, 0.0, 0.0, 1.0]])
+            steps.append((H_c_e @ Ry @ H_e_n, rot_std / (2 * eps_r)))
+    if pos_std > 0.0:
+        for axis in range(3):
+            for s in (eps_p, -eps_p):
+                H = base.copy()
+                H[axis, 3] += s
+                steps.append((H, pos_std / (2 * eps_p)))
+    if not steps:
+        return np.zeros((n_residuals(obs), 0))
+    F = matrices_to_axes(np.stack([H for H, _ in steps]))
+    Rm, _ = residual_matrix(F, obs, camera, radius)
+    for k in range(0, len(steps), 2):
+        cols.append((Rm[:, k] - Rm[:, k + 1]) * steps[k][1])
+    return np.stack(cols, axis=1)
+
+
+def log_likelihood_ee_noise(F_e: np.ndarray, H_c_e: np.ndarray, obs: KeypointTerms,
+                            camera: StereoCamera, radius: float, sigma_o: float,
+                            JP: np.ndarray) -> np.ndarray:
+    """Log-likelihood ``(N,)`` of the poses ``H_c_e F_e`` with the EE-detection error marginalised
+    (linearised): the residual vector ``r`` is ``N(0, sigma_o^2 I + JP JP^T)`` with ``JP`` from
+    :func:`ee_noise_jacobian` (shared by all poses), so by Woodbury
+
+        log L = -(|r|^2 - b^T (sigma_o^2 I + JP^T JP)^-1 b) / (2 sigma_o^2),   b = JP^T r,
+
+    up to a constant. Errors that a rigid shift of the detected EE explains are discounted; the
+    rest weighs as before. Poses behind the near plane get :data:`LOG_LIK_PENALTY`."""
+    if kernels.ENABLED:
+        sq, b, ok = kernels.residual_stats_kernel(F_e, H_c_e, obs.ends_array, obs.body_rows, JP,
+                                                  camera.focal_px, camera.cx, camera.cy,
+                                                  camera.baseline, camera.near, radius)
+    else:
+        Rm, ok = residual_matrix(transform_axes(H_c_e, F_e), obs, camera, radius)
+        sq = np.einsum("rn,rn->n", Rm, Rm)
+        b = JP.T @ Rm
+    L = JP.shape[1]
+    A = sigma_o * sigma_o * np.eye(L) + JP.T @ JP
+    with np.errstate(invalid="ignore", over="ignore"):
+        quad = sq - np.einsum("ln,ln->n", b, np.linalg.solve(A, b)) if L else sq
+        ll = quad * (-0.5 / (sigma_o * sigma_o))
+        ok = ok & np.isfinite(ll)
+    return np.where(ok, ll, LOG_LIK_PENALTY)

@@ -15,6 +15,9 @@ sigma_o_mode: fixed         # fixed (sigma_o, the paper) | keypoint_noise (told,
 keypoint_noise_px: null     # keypoint noise (px) the tracker is told about (sigma_o_mode keypoint_noise)
 sigma_o_min: 0.5            # lower bound (px) of a told or estimated sigma_o
 sigma_o_window: 20          # frames in the online sigma_o estimate (median of mean square residuals)
+ee_pos_noise_m: 0.0         # EE-detection position noise (m) the tracker is told about (> 0: marginalised; cPFrp, cHFrp)
+ee_rot_noise_rad: 0.0       # EE-detection rotation noise (rad, about the jaw axis) the tracker is told about
+ee_noise_floor: 3.0         # with told EE noise: sigma_o >= this x s^2 / R (s, R: image sizes of the told position noise and the needle radius)
 
 kernel_std: 0.05            # transition-kernel std (normalised box units)
 kernel_cutoff: 3.0          # truncate the kernel at this many stds (sparse matrix)
