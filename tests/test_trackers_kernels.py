@@ -172,3 +172,15 @@ def test_environment_variable_disables_the_kernels():
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
                          check=True)
     assert out.stdout.strip() == "False"
+
+
+@needs_numba
+def test_merge_search_equals_searchsorted_for_sorted_uniforms():
+    rng = np.random.default_rng(5)
+    for _ in range(50):
+        w = rng.random(300) ** 8
+        w[rng.random(300) < 0.3] = 0.0  # ties in the cumulative sum
+        cum = np.cumsum(w / w.sum())
+        u = np.sort(np.concatenate([rng.random(300), cum[:5], [0.0, 1.0 - 1e-17]]))
+        np.testing.assert_array_equal(kernels.sorted_search(cum, u),
+                                      np.searchsorted(cum, u, side="right"))

@@ -228,8 +228,8 @@ class CPFrp(_ReparameterisedTracker):
                 recovered: bool, info: dict[str, Any]) -> NeedleEstimate:
         if not kernels.ENABLED:
             return super()._output(m, w, ess, updated, recovered, info)
-        # compiled: the state's moments and the particles' spread about the output pose, each in
-        # one pass (the same quantities as weighted_state_mean and pose_spread, to rounding)
+        # compiled: the state's moments in one pass (weighted_state_mean, to rounding); the
+        # spread about the output pose stays numpy's (its vectorised arccos is the faster)
         self._refresh_ee_axes()
         box = self.box
         mean, second = kernels.weighted_moments(self._S, w)
@@ -237,10 +237,8 @@ class CPFrp(_ReparameterisedTracker):
         state_std = np.sqrt(np.maximum(second - mean * mean, 0.0)) / box.s_range
         H_e_n = axes_to_matrices(grasp_axes(state[None], self.radius))[0]  # state_to_pose^-1
         self._H_lin = H_e_n
-        spread = kernels.pose_spread_kernel(self._F_e, w, H_e_n[:3, :3], H_e_n[:3, 3])
         return self._estimate_from_relative(m, H_e_n, self._F_e, w, ess, updated, recovered,
-                                            info, state=state, state_std=state_std,
-                                            spread=spread)
+                                            info, state=state, state_std=state_std)
 
     def _apply_resample(self, idx: np.ndarray) -> None:
         if self.config.move == "resample_move":

@@ -447,27 +447,20 @@ def weighted_moments(S: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarr
 
 
 @_jit
-def _spread(F, w, R, t, out):  # pragma: no cover - compiled
-    out[0] = 0.0
-    out[1] = 0.0
-    for j in range(F.shape[2]):
-        wj = w[j]
-        dx = F[0, 3, j] - t[0]
-        dy = F[1, 3, j] - t[1]
-        dz = F[2, 3, j] - t[2]
-        out[0] += wj * (dx * dx + dy * dy + dz * dz)
-        tr = 0.0
-        for a in range(3):
-            for i in range(3):
-                tr += R[i, a] * F[i, a, j]
-        ang = math.acos(min(max(0.5 * (tr - 1.0), -1.0), 1.0))
-        out[1] += wj * ang * ang
+def _merge_search(cum, u, out):  # pragma: no cover - compiled
+    # np.searchsorted(cum, u, side="right") for non-decreasing u: one merge pass
+    i = 0
+    n = cum.shape[0]
+    for k in range(u.shape[0]):
+        x = u[k]
+        while i < n and cum[i] <= x:
+            i += 1
+        out[k] = i
 
 
-def pose_spread_kernel(F: np.ndarray, w: np.ndarray, R_ref: np.ndarray,
-                       t_ref: np.ndarray) -> tuple[float, float]:
-    """Compiled :func:`trackers.poses.pose_spread`: weighted RMS position (m) and rotation (rad)
-    deviation of the poses ``F`` from ``(R_ref, t_ref)``."""
-    out = np.empty(2)
-    _spread(F, w, np.ascontiguousarray(R_ref), np.ascontiguousarray(t_ref), out)
-    return math.sqrt(max(out[0], 0.0)), math.sqrt(max(out[1], 0.0))
+def sorted_search(cum: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """``np.searchsorted(cum, u, side="right")`` for sorted ``u`` in one linear merge (the
+    stratified and systematic resamplers' uniforms are sorted): the same indices."""
+    out = np.empty(u.shape[0], dtype=np.int64)
+    _merge_search(cum, u, out)
+    return out

@@ -26,6 +26,8 @@ from collections.abc import Callable
 
 import numpy as np
 
+from trackers import kernels
+
 Resampler = Callable[[np.ndarray, np.random.Generator, "int | None"], np.ndarray]
 
 
@@ -61,10 +63,13 @@ def ess(log_w: np.ndarray) -> float:
     return float(1.0 / np.dot(w, w))
 
 
-def _inverse_cdf(weights: np.ndarray, u: np.ndarray) -> np.ndarray:
+def _inverse_cdf(weights: np.ndarray, u: np.ndarray, u_sorted: bool = False) -> np.ndarray:
     cum = np.cumsum(weights)
     cum /= cum[-1]  # exact 1 at the end despite rounding
-    idx = np.searchsorted(cum, u, side="right")
+    if u_sorted and kernels.ENABLED:
+        idx = kernels.sorted_search(cum, u)  # a linear merge: the same indices
+    else:
+        idx = np.searchsorted(cum, u, side="right")
     return np.minimum(idx, weights.size - 1)
 
 
@@ -78,14 +83,14 @@ def stratified(weights: np.ndarray, rng: np.random.Generator, n: int | None = No
     """Stratified resampling: one uniform per stratum ``[j/n, (j+1)/n)``."""
     n = weights.size if n is None else int(n)
     u = (np.arange(n) + rng.random(n)) / n
-    return _inverse_cdf(weights, u)
+    return _inverse_cdf(weights, u, u_sorted=True)
 
 
 def systematic(weights: np.ndarray, rng: np.random.Generator, n: int | None = None) -> np.ndarray:
     """Systematic resampling: one uniform offset shared by all strata."""
     n = weights.size if n is None else int(n)
     u = (np.arange(n) + rng.random()) / n
-    return _inverse_cdf(weights, u)
+    return _inverse_cdf(weights, u, u_sorted=True)
 
 
 RESAMPLERS: dict[str, Resampler] = {
