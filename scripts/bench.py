@@ -17,8 +17,9 @@ divided by PF's; ``--tracker-numpy`` also times each with the compiled kernels o
 code, ``<name>/numpy``); ``--reference MODULE:FUNC`` times another implementation in the same
 blocks as ``reference_pf`` (``FUNC()`` returns a callable that runs one frame given a
 :class:`regrasp_env.perception.Measurement`; the module is yours, on ``PYTHONPATH``), and the
-ratios are then also given to it (``tracker_ratio_to_reference``). ``--trackers-only`` skips the
-environment figures.
+ratios are then also given to it (``tracker_ratio_to_reference``); ``--tracker-clock cpu`` times
+the thread's CPU time instead of wall time (closer to an idle machine's figure when the machine is
+shared). ``--trackers-only`` skips the environment figures.
 """
 
 from __future__ import annotations
@@ -127,6 +128,8 @@ def main(argv=None) -> int:
     ap.add_argument("--reference", default=None, metavar="MODULE:FUNC",
                     help="time another tracker implementation in the same run (reference_pf)")
     ap.add_argument("--trackers-only", action="store_true", help="skip the environment figures")
+    ap.add_argument("--tracker-clock", choices=("wall", "cpu"), default="wall",
+                    help="tracker timings in wall time (default) or the thread's CPU time")
     args = ap.parse_args(argv)
     out: dict = {"machine": {"python": platform.python_version(), "platform": platform.platform(),
                              "load_average": list(_load_average())}}
@@ -178,7 +181,9 @@ def _bench_trackers(args, out: dict) -> None:
 
         module, _, func = args.reference.partition(":")
         extra["reference_pf"] = getattr(importlib.import_module(module), func or "make_step")()
-    ms = benchmark_trackers(n_frames=args.tracker_frames, numpy=args.tracker_numpy, extra=extra)
+    ms = benchmark_trackers(n_frames=args.tracker_frames, numpy=args.tracker_numpy, extra=extra,
+                            clock=args.tracker_clock)
+    out["tracker_clock"] = args.tracker_clock
     out["tracker_ms"] = ms
     out["tracker_ratio_to_pf"] = {k: v / ms["pf"] for k, v in ms.items()}
     if "reference_pf" in ms:

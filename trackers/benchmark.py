@@ -15,7 +15,10 @@ them alike, and :func:`timing_table` reports each tracker's time as a ratio to t
   (:mod:`trackers.kernels`: the numpy code, i.e. the implementation before the kernels), under the
   name ``<name>/numpy``, in the same blocks;
 * ``extra`` adds callables timed in the same blocks, e.g. another implementation to compare
-  with: ``extra={"reference_pf": step}`` where ``step(measurement)`` runs one frame of it.
+  with: ``extra={"reference_pf": step}`` where ``step(measurement)`` runs one frame of it;
+* ``clock="cpu"`` measures the CPU time of the calling thread (``time.thread_time``) instead of
+  wall time: on a machine shared with other work it leaves out the time the process waits for a
+  core, so it approaches the idle machine's figure (wall time includes the waiting).
 
 ::
 
@@ -39,14 +42,17 @@ from trackers.synthetic import make_sequence
 def benchmark_trackers(n_frames: int = 100, n_particles: int = 2000, seed: int = 0,
                        names: tuple[str, ...] = TRACKER_CONFIGS, block: int = 10,
                        numpy: bool = False,
-                       extra: Mapping[str, Callable[[Measurement], object]] | None = None
-                       ) -> dict[str, float]:
+                       extra: Mapping[str, Callable[[Measurement], object]] | None = None,
+                       clock: str = "wall") -> dict[str, float]:
     """Median ``update`` time (ms per frame) per tracker name (module docstring).
 
     The trackers take turns in blocks of ``block`` frames (each runs the block's frames
     back to back, with warm caches), so that a change of machine speed during the run (a busy
     neighbour, frequency scaling) affects all of them alike and their ratios stay meaningful.
     """
+    if clock not in ("wall", "cpu"):
+        raise ValueError(f"clock must be 'wall' or 'cpu', got {clock!r}")
+    now = time.perf_counter if clock == "wall" else time.thread_time
     seq = make_sequence(np.random.default_rng(seed), n_steps=n_frames + 1,
                         noise=NoiseModel(2.0, 1.0e-3, math.radians(5.0)))
     frames = seq.measurements[1:]
@@ -72,9 +78,9 @@ def benchmark_trackers(n_frames: int = 100, n_particles: int = 2000, seed: int =
             old = kernels.use_numba(compiled)
             try:
                 for m in frames[start:start + block]:
-                    t0 = time.perf_counter()
+                    t0 = now()
                     step(m)
-                    times[label].append(time.perf_counter() - t0)
+                    times[label].append(now() - t0)
             finally:
                 kernels.use_numba(old)
     return {label: 1e3 * float(np.median(t)) for label, t in times.items()}

@@ -197,9 +197,13 @@ class CPFrp(_ReparameterisedTracker):
             if cfg.noise_space == "state" and cfg.boundary == "clip":  # the paper's model
                 S, noise = self._S, self._noise
                 self.rng.standard_normal(out=noise)
-                noise *= self._std
-                S += noise
-                np.minimum(np.maximum(S, self.box.s_min, out=S), self.box.s_max, out=S)
+                if kernels.ENABLED and S.flags.c_contiguous:
+                    kernels.add_scaled_noise_and_clip(S, noise, self._std, self.box.s_min,
+                                                      self.box.s_max)
+                else:
+                    noise *= self._std
+                    S += noise
+                    np.minimum(np.maximum(S, self.box.s_min, out=S), self.box.s_max, out=S)
             else:
                 self._S = self._perturb(self._S, self._std if cfg.noise_space == "state"
                                         else self._std_params)
@@ -228,8 +232,9 @@ class CPFrp(_ReparameterisedTracker):
                 recovered: bool, info: dict[str, Any]) -> NeedleEstimate:
         if not kernels.ENABLED:
             return super()._output(m, w, ess, updated, recovered, info)
-        # compiled: the state's moments in one pass (weighted_state_mean, to rounding); the
-        # spread about the output pose stays numpy's (its vectorised arccos is the faster)
+        # compiled: the state's moments in one pass (weighted_state_mean, to rounding) and the
+        # spread's traces (pose_spread, to rounding; a particle set is never collapsed onto the
+        # output pose here: the paper's model adds noise every frame, resample-move jitters)
         self._refresh_ee_axes()
         box = self.box
         mean, second = kernels.weighted_moments(self._S, w)
@@ -237,8 +242,10 @@ class CPFrp(_ReparameterisedTracker):
         state_std = np.sqrt(np.maximum(second - mean * mean, 0.0)) / box.s_range
         H_e_n = axes_to_matrices(grasp_axes(state[None], self.radius))[0]  # state_to_pose^-1
         self._H_lin = H_e_n
+        spread = kernels.pose_spread_fast(self._F_e, w, H_e_n[:3, :3], H_e_n[:3, 3])
         return self._estimate_from_relative(m, H_e_n, self._F_e, w, ess, updated, recovered,
-                                            info, state=state, state_std=state_std)
+                                            info, state=state, state_std=state_std,
+                                            spread=spread)
 
     def _apply_resample(self, idx: np.ndarray) -> None:
         if self.config.move == "resample_move":

@@ -464,3 +464,52 @@ def sorted_search(cum: np.ndarray, u: np.ndarray) -> np.ndarray:
     out = np.empty(u.shape[0], dtype=np.int64)
     _merge_search(cum, u, out)
     return out
+
+
+@_jit
+def _add_scaled_clip(S, noise, std, lo, hi):  # pragma: no cover - compiled
+    for j in range(S.shape[0]):
+        for k in range(S.shape[1]):
+            x = S[j, k] + noise[j, k] * std[k]
+            S[j, k] = min(max(x, lo[k]), hi[k])
+
+
+def add_scaled_noise_and_clip(S: np.ndarray, noise: np.ndarray, std: np.ndarray,
+                              lo: np.ndarray, hi: np.ndarray) -> None:
+    """``S <- clip(S + noise * std, lo, hi)`` in place (the paper's cPFrp motion), with numpy's
+    operations in numpy's order: the same bits."""
+    _add_scaled_clip(S, noise, std, np.ascontiguousarray(lo), np.ascontiguousarray(hi))
+
+
+@_jit
+def _spread_terms(F, w, R, t, cos_out):  # pragma: no cover - compiled
+    n = F.shape[2]
+    pos = 0.0
+    for j in range(n):
+        dx = F[0, 3, j] - t[0]
+        dy = F[1, 3, j] - t[1]
+        dz = F[2, 3, j] - t[2]
+        pos += w[j] * (dx * dx + dy * dy + dz * dz)
+    for j in range(n):
+        cos_out[j] = 0.0
+    for a in range(3):
+        for i in range(3):
+            r = R[i, a]
+            row = F[i, a]
+            for j in range(n):
+                cos_out[j] += r * row[j]
+    for j in range(n):
+        cos_out[j] = min(max(0.5 * (cos_out[j] - 1.0), -1.0), 1.0)
+    return pos
+
+
+def pose_spread_fast(F: np.ndarray, w: np.ndarray, R_ref: np.ndarray,
+                     t_ref: np.ndarray) -> tuple[float, float]:
+    """:func:`trackers.poses.pose_spread` with the per-particle traces compiled (numpy's
+    vectorised ``arccos`` for the angles): the same spread to rounding. Not for sets whose weight
+    may sit on one pose equal to the reference (a histogram filter's collapsed grid), where the
+    angle of a rotation to itself is rounding noise of ~1e-8 rad either way."""
+    c = np.empty(F.shape[-1])
+    pos = _spread_terms(F, w, np.ascontiguousarray(R_ref), np.ascontiguousarray(t_ref), c)
+    ang = np.arccos(c)
+    return math.sqrt(max(pos, 0.0)), math.sqrt(max(float(np.dot(w, ang * ang)), 0.0))
