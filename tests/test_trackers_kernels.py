@@ -48,6 +48,25 @@ def _with_kernels(flag, fn):
         kernels.use_numba(old)
 
 
+def test_single_pose_feasibility_equals_the_batched_form_to_the_bit():
+    from scipy.spatial.transform import Rotation
+
+    from trackers.feasibility import grasp_feasibility, pose_feasibility
+
+    rng = np.random.default_rng(7)
+    H = G.state_to_pose(G.DEFAULT_BOX.sample(rng, 600), RADIUS)
+    H[200:, :3, 3] += rng.normal(0.0, 3e-4, (400, 3))  # off the grasp manifold
+    H[400:, :3, :3] = H[400:, :3, :3] @ Rotation.from_rotvec(
+        rng.normal(0.0, 0.1, (200, 3))).as_matrix()
+    H[580:, :3, :3] = Rotation.random(20, random_state=8).as_matrix()  # undefined, outside G
+    H[590, 2, 3] = 0.0
+    for h in H:
+        a = grasp_feasibility(h, RADIUS, G.DEFAULT_BOX, 5e-4, 0.0873)
+        b = pose_feasibility(h, RADIUS, G.DEFAULT_BOX, 5e-4, 0.0873)
+        for name in ("states", "defined", "in_box", "pos_err", "rot_err", "feasible"):
+            np.testing.assert_array_equal(getattr(b, name), getattr(a, name))
+
+
 def test_penalty_constant_is_shared():
     assert kernels.LOG_LIK_PENALTY == LOG_LIK_PENALTY
 
@@ -85,7 +104,9 @@ def test_likelihood_kernel_equals_numpy(drop):
     assert (ref == LOG_LIK_PENALTY).any() and (ref > LOG_LIK_PENALTY).any()
     for got in (fast, rel):
         assert np.array_equal(got == LOG_LIK_PENALTY, ref == LOG_LIK_PENALTY)
-        np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-12)
+        # to the bit: the kernel rounds numpy's BLAS products as FMA chains, which is how the
+        # BLAS of this project's machines accumulates them (the regression runs rely on it)
+        np.testing.assert_array_equal(got, ref)
 
 
 def _recorded(seed, kp, ee=(0.0, 0.0), n_steps=25):

@@ -228,25 +228,6 @@ class CPFrp(_ReparameterisedTracker):
         P = keep_in_box(geo.state_to_params(S) + noise, lo, hi, self.config.boundary)
         return np.clip(geo.params_to_state(P), box.s_min, box.s_max)  # rounding only
 
-    def _output(self, m: Measurement, w: np.ndarray, ess: float, updated: bool,
-                recovered: bool, info: dict[str, Any]) -> NeedleEstimate:
-        if not kernels.ENABLED:
-            return super()._output(m, w, ess, updated, recovered, info)
-        # compiled: the state's moments in one pass (weighted_state_mean, to rounding) and the
-        # spread's traces (pose_spread, to rounding; a particle set is never collapsed onto the
-        # output pose here: the paper's model adds noise every frame, resample-move jitters)
-        self._refresh_ee_axes()
-        box = self.box
-        mean, second = kernels.weighted_moments(self._S, w)
-        state = np.minimum(np.maximum(mean, box.s_min), box.s_max)
-        state_std = np.sqrt(np.maximum(second - mean * mean, 0.0)) / box.s_range
-        H_e_n = axes_to_matrices(grasp_axes(state[None], self.radius))[0]  # state_to_pose^-1
-        self._H_lin = H_e_n
-        spread = kernels.pose_spread_fast(self._F_e, w, H_e_n[:3, :3], H_e_n[:3, 3])
-        return self._estimate_from_relative(m, H_e_n, self._F_e, w, ess, updated, recovered,
-                                            info, state=state, state_std=state_std,
-                                            spread=spread)
-
     def _apply_resample(self, idx: np.ndarray) -> None:
         if self.config.move == "resample_move":
             self._move_after_resample(idx)

@@ -90,8 +90,10 @@ def pose_feasibility(H_n_e: np.ndarray, radius: float, box: geo.GraspBox, pos_to
                      rot_tol: float) -> Feasibility:
     """:func:`grasp_feasibility` of a single pose ``(4, 4)``, in scalar arithmetic (the output of
     the pose-state trackers needs it every frame; the batched form costs ~0.2 ms for one pose in
-    numpy overhead). The same formulas; results agree to rounding (tests pin the two together).
-    Returns arrays of length 1, as :func:`grasp_feasibility`."""
+    numpy overhead). The same operations in the same order, with numpy's own ``arctan2``,
+    ``arccos`` and ``power`` (they differ from the C library's in the last bit): the same
+    results (tests pin the two together). Returns arrays of length 1, as
+    :func:`grasp_feasibility`."""
     H = np.asarray(H_n_e, dtype=float)
     undefined = Feasibility(states=np.full((1, 4), np.nan), defined=np.zeros(1, dtype=bool),
                             in_box=np.zeros(1, dtype=bool), pos_err=np.full(1, np.inf),
@@ -106,12 +108,13 @@ def pose_feasibility(H_n_e: np.ndarray, radius: float, box: geo.GraspBox, pos_to
     # pose -> (alpha, d, theta, phi): the jaw axis meets the needle plane at g = b + beta y
     beta = -bz / yz
     gx, gy, gz = bx + beta * yx, by + beta * yy, bz + beta * yz
-    alpha = _wrap(math.atan2(gy, gx), box.alpha_center)
+    alpha = _wrap(_np1(np.arctan2, gy, gx), box.alpha_center)
     rx, ry, rz = bx - gx, by - gy, bz - gz
     d = math.sqrt(rx * rx + ry * ry + rz * rz)
-    theta = _wrap(math.atan2(ry, rx), box.theta_center)
-    phi = math.acos(min(max(rz / d, -1.0), 1.0))
-    state = np.array([alpha, d ** 3, theta / geo.TWO_PI, 0.5 * (math.cos(phi) + 1.0)])
+    theta = _wrap(_np1(np.arctan2, ry, rx), box.theta_center)
+    phi = _np1(np.arccos, min(max(rz / d, -1.0), 1.0))
+    state = np.array([alpha, _np1(np.power, d, 3), theta / geo.TWO_PI,
+                      0.5 * (math.cos(phi) + 1.0)])
     tol = 1e-12 * np.maximum(1.0, np.abs(box.s_max))  # as GraspBox.contains
     in_box = all(lo - e <= v <= hi + e for v, lo, hi, e in
                  zip(state.tolist(), box.s_min.tolist(), box.s_max.tolist(), tol.tolist(),
@@ -122,8 +125,8 @@ def pose_feasibility(H_n_e: np.ndarray, radius: float, box: geo.GraspBox, pos_to
         sc = math.sqrt(max(1.0 - cp * cp, 0.0)) * math.cos(geo.TWO_PI * state[2] - alpha)
         if cp * cp + sc * sc > 1e-18:  # the jaw axis is not along the wire tangent
             # state -> H_n_e of the contact grasp (geometry.state_to_pose, in scalars)
-            phi2 = math.acos(min(max(cp, -1.0), 1.0))
-            d2 = float(np.cbrt(state[1]))
+            phi2 = _np1(np.arccos, min(max(cp, -1.0), 1.0))
+            d2 = _np1(np.cbrt, float(state[1]))
             th2 = geo.TWO_PI * state[2]
             ca, sa = math.cos(alpha), math.sin(alpha)
             D = (math.sin(phi2) * math.cos(th2), math.sin(phi2) * math.sin(th2), math.cos(phi2))
@@ -134,19 +137,19 @@ def pose_feasibility(H_n_e: np.ndarray, radius: float, box: geo.GraspBox, pos_to
             nx = math.sqrt(x[0] * x[0] + x[1] * x[1] + x[2] * x[2])
             x = (x[0] / nx, x[1] / nx, x[2] / nx)
             z = (x[1] * y[2] - x[2] * y[1], x[2] * y[0] - x[0] * y[2], x[0] * y[1] - x[1] * y[0])
-            pos_err = math.sqrt((bx - b[0]) ** 2 + (by - b[1]) ** 2 + (bz - b[2]) ** 2)
-            # geodesic angle of R R_p^T (geometry.rotation_angle): R_p has columns x, y, z
-            R = H[:3, :3].tolist()
-            M = [[R[i][0] * x[j] + R[i][1] * y[j] + R[i][2] * z[j] for j in range(3)]
-                 for i in range(3)]
-            cos = (M[0][0] + M[1][1] + M[2][2] - 1.0) / 2.0
-            sin = 0.5 * math.sqrt((M[2][1] - M[1][2]) ** 2 + (M[0][2] - M[2][0]) ** 2
-                                  + (M[1][0] - M[0][1]) ** 2)
-            rot_err = math.atan2(sin, cos)
+            ex, ey, ez = bx - b[0], by - b[1], bz - b[2]
+            pos_err = math.sqrt(ex * ex + ey * ey + ez * ez)
+            Rp = np.array([x, y, z]).T  # columns x_e, y_e, z_e
+            rot_err = float(geo.rotation_angle(H[:3, :3], Rp))
     feasible = in_box and pos_err <= pos_tol and rot_err <= rot_tol
     return Feasibility(states=state[None], defined=np.ones(1, dtype=bool),
                        in_box=np.array([in_box]), pos_err=np.array([pos_err]),
                        rot_err=np.array([rot_err]), feasible=np.array([feasible]))
+
+
+def _np1(fn, *args: float) -> float:
+    """``fn`` (a numpy ufunc) on one value, through its array loop (numpy's SIMD functions)."""
+    return float(fn(*(np.array([a]) for a in args))[0])
 
 
 def _wrap(angle: float, center: float) -> float:

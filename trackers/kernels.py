@@ -67,6 +67,28 @@ def _jit(fn: Callable[..., Any]) -> Callable[..., Any]:
     return numba.njit(cache=True, error_model="numpy", nogil=True)(fn)
 
 
+if AVAILABLE:  # pragma: no branch
+    from llvmlite import ir
+    from numba import types
+    from numba.extending import intrinsic
+
+    @intrinsic
+    def _fma(typingctx, a, b, c):  # pragma: no cover - compiled
+        """``a * b + c`` rounded once (LLVM's fma): the BLAS kernels' accumulation step, so that
+        a product written as a chain of these rounds as numpy's matrix products do."""
+        sig = types.float64(types.float64, types.float64, types.float64)
+
+        def codegen(context, builder, signature, args):
+            d = ir.DoubleType()
+            fn = builder.module.declare_intrinsic("llvm.fma", [d], ir.FunctionType(d, [d, d, d]))
+            return builder.call(fn, args)
+
+        return sig, codegen
+else:  # pragma: no cover
+    def _fma(a, b, c):  # type: ignore[misc]
+        return a * b + c
+
+
 @_jit
 def _grasp_axes(S, d, radius, out):  # pragma: no cover - compiled
     two_pi = 2.0 * np.pi
@@ -142,14 +164,19 @@ def _pose_rows(F, transform, R, t, W):  # pragma: no cover - compiled
             ri1 = R[i, 1]
             ri2 = R[i, 2]
             row = W[3 * a + i]
-            for j in range(n):
-                row[j] = ri0 * F[0, a, j] + ri1 * F[1, a, j] + ri2 * F[2, a, j]
+            for j in range(n):  # as BLAS: ((r0 f0) + r1 f1) + r2 f2, each step one FMA
+                row[j] = _fma(ri2, F[2, a, j], _fma(ri1, F[1, a, j], ri0 * F[0, a, j]))
     for i in range(3):
         row = W[9 + i]
         ti = t[i]
         for j in range(n):
             row[j] = row[j] + ti
     return (W[0], W[1], W[2], W[3], W[4], W[5], W[6], W[7], W[8], W[9], W[10], W[11])
+
+
+@_jit
+def _dot6(a0, a1, a2, a3, a4, a5, b0, b1, b2, b3, b4, b5):  # pragma: no cover - compiled
+    return _fma(a5, b5, _fma(a4, b4, _fma(a3, b3, _fma(a2, b2, _fma(a1, b1, a0 * b0)))))
 
 
 @_jit
@@ -231,13 +258,10 @@ def _loglik(F, transform, R, t, ends, rows0, rows1, f, cx, cy, base, near, radiu
                 k = 2 * p + i
                 v0, v1, v2, v3, v4, v5 = (rows[k, 0], rows[k, 1], rows[k, 2], rows[k, 3],
                                           rows[k, 4], rows[k, 5])
-                for j in range(n):
-                    q = (q0 * c0[j] + q1 * c1[j] + q2 * c2[j] + q3 * c3[j] + q4 * c4[j]
-                         + q5 * c5[j])
-                    g0 = (u0 * c0[j] + u1 * c1[j] + u2 * c2[j] + u3 * c3[j] + u4 * c4[j]
-                          + u5 * c5[j])
-                    g1 = (v0 * c0[j] + v1 * c1[j] + v2 * c2[j] + v3 * c3[j] + v4 * c4[j]
-                          + v5 * c5[j])
+                for j in range(n):  # the (3P, 6) @ (6, N) product as BLAS rounds it
+                    q = _dot6(q0, q1, q2, q3, q4, q5, c0[j], c1[j], c2[j], c3[j], c4[j], c5[j])
+                    g0 = _dot6(u0, u1, u2, u3, u4, u5, c0[j], c1[j], c2[j], c3[j], c4[j], c5[j])
+                    g1 = _dot6(v0, v1, v2, v3, v4, v5, c0[j], c1[j], c2[j], c3[j], c4[j], c5[j])
                     g = g0 * g0
                     g += g1 * g1
                     g = max(g, _TINY)
@@ -427,26 +451,6 @@ def residual_stats_kernel(F_e: np.ndarray, H: np.ndarray, ends: np.ndarray,
 
 
 @_jit
-def _moments(S, w, out):  # pragma: no cover - compiled
-    for k in range(8):
-        out[k] = 0.0
-    for j in range(S.shape[0]):
-        wj = w[j]
-        for k in range(4):
-            s = S[j, k]
-            out[k] += wj * s
-            out[4 + k] += wj * s * s
-
-
-def weighted_moments(S: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Weighted mean ``(4,)`` and raw second moment ``(4,)`` of states ``S`` ``(N, 4)`` in one
-    pass (:func:`trackers.filtering.weighted_state_mean`)."""
-    out = np.empty(8)
-    _moments(np.ascontiguousarray(S), w, out)
-    return out[:4], out[4:]
-
-
-@_jit
 def _merge_search(cum, u, out):  # pragma: no cover - compiled
     # np.searchsorted(cum, u, side="right") for non-decreasing u: one merge pass
     i = 0
@@ -479,37 +483,3 @@ def add_scaled_noise_and_clip(S: np.ndarray, noise: np.ndarray, std: np.ndarray,
     """``S <- clip(S + noise * std, lo, hi)`` in place (the paper's cPFrp motion), with numpy's
     operations in numpy's order: the same bits."""
     _add_scaled_clip(S, noise, std, np.ascontiguousarray(lo), np.ascontiguousarray(hi))
-
-
-@_jit
-def _spread_terms(F, w, R, t, cos_out):  # pragma: no cover - compiled
-    n = F.shape[2]
-    pos = 0.0
-    for j in range(n):
-        dx = F[0, 3, j] - t[0]
-        dy = F[1, 3, j] - t[1]
-        dz = F[2, 3, j] - t[2]
-        pos += w[j] * (dx * dx + dy * dy + dz * dz)
-    for j in range(n):
-        cos_out[j] = 0.0
-    for a in range(3):
-        for i in range(3):
-            r = R[i, a]
-            row = F[i, a]
-            for j in range(n):
-                cos_out[j] += r * row[j]
-    for j in range(n):
-        cos_out[j] = min(max(0.5 * (cos_out[j] - 1.0), -1.0), 1.0)
-    return pos
-
-
-def pose_spread_fast(F: np.ndarray, w: np.ndarray, R_ref: np.ndarray,
-                     t_ref: np.ndarray) -> tuple[float, float]:
-    """:func:`trackers.poses.pose_spread` with the per-particle traces compiled (numpy's
-    vectorised ``arccos`` for the angles): the same spread to rounding. Not for sets whose weight
-    may sit on one pose equal to the reference (a histogram filter's collapsed grid), where the
-    angle of a rotation to itself is rounding noise of ~1e-8 rad either way."""
-    c = np.empty(F.shape[-1])
-    pos = _spread_terms(F, w, np.ascontiguousarray(R_ref), np.ascontiguousarray(t_ref), c)
-    ang = np.arccos(c)
-    return math.sqrt(max(pos, 0.0)), math.sqrt(max(float(np.dot(w, ang * ang)), 0.0))

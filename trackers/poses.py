@@ -241,7 +241,12 @@ def weighted_mean_pose(F: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.nda
 
 def pose_spread(F: np.ndarray, w: np.ndarray, R_ref: np.ndarray,
                 t_ref: np.ndarray) -> tuple[float, float]:
-    """Weighted RMS position (m) and rotation (rad) deviation of the poses from a reference."""
+    """Weighted RMS position (m) and rotation (rad) deviation of the poses from a reference.
+
+    Numpy even with the compiled kernels: the trace's (1, 9) @ (9, N) product does not always
+    round as an FMA chain, and where a histogram filter's weight sits on one grid pose equal to
+    the reference, the angle of a rotation to itself is that rounding (~1e-8 rad), which the
+    regression runs compare."""
     dt = F[:, 3] - t_ref[:, None]
     pos = float(np.sqrt(max(np.dot(w, (dt * dt).sum(axis=0)), 0.0)))
     trace = R_ref.reshape(1, 9) @ np.ascontiguousarray(F[:, :3]).reshape(9, -1)
