@@ -67,6 +67,29 @@ def test_single_pose_feasibility_equals_the_batched_form_to_the_bit():
             np.testing.assert_array_equal(getattr(b, name), getattr(a, name))
 
 
+@needs_numba
+def test_motion_kernels_equal_numpy_to_the_bit():
+    from trackers.poses import rotate_body
+
+    rng = np.random.default_rng(11)
+    F = rng.normal(size=(3, 4, 500))
+    for scale in (0.03, 0.8):  # the series and the closed form of Rodrigues' formula
+        omega = rng.normal(0.0, scale, (3, 500))
+        omega[:, :3] *= 1e-9
+        fast = _with_kernels(True, lambda omega=omega: rotate_body(F.copy(), omega))
+        ref = _with_kernels(False, lambda omega=omega: rotate_body(F.copy(), omega))
+        np.testing.assert_array_equal(fast, ref)
+    box = G.DEFAULT_BOX
+    S = box.sample(rng, 500)
+    noise = rng.normal(size=S.shape) * 40.0  # many land outside G and are clipped
+    std = np.array([0.0314, 7.21e-9, 0.005, 0.00233])
+    fast = S.copy()
+    kernels.add_scaled_noise_and_clip(fast, noise, std, box.s_min, box.s_max)
+    ref = np.minimum(np.maximum(S + noise * std, box.s_min), box.s_max)
+    np.testing.assert_array_equal(fast, ref)
+    assert (fast == box.s_min).any() and (fast == box.s_max).any()
+
+
 def test_penalty_constant_is_shared():
     assert kernels.LOG_LIK_PENALTY == LOG_LIK_PENALTY
 

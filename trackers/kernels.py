@@ -8,14 +8,19 @@ arithmetic once per particle, in registers:
 * :func:`grasp_axes_kernel`: the needle poses ``H_e_n`` of grasp states (``(3, 4, N)`` axes);
 * :func:`loglik_kernel`: the points-to-ellipse log-likelihood of ``(3, 4, N)`` needle poses,
   optionally composed with one rigid transform first (the detected EE pose), so the
-  camera-frame poses are never stored.
+  camera-frame poses are never stored;
+* :func:`rotate_body_kernel` (the PF's rotation noise), :func:`add_scaled_noise_and_clip` (the
+  paper's cPFrp motion), :func:`sorted_search` (resampling's inverse-CDF lookup),
+  :func:`residual_stats_kernel` (the EE-noise likelihood, an option).
 
-They perform the same IEEE operations in the same order as the numpy code, except where numpy
-calls BLAS (the conic's 6-term products and the 3x3 rotation of the poses, whose rounding depends
-on the BLAS kernel) and where numpy's own SIMD transcendental functions differ from the C
-library's by an ulp (``cbrt``, ``exp``, ``log``, ``arccos``: those stay numpy calls outside the
-kernels). Results agree with the numpy path to ~1e-15 relative, and the tests check that whole
-tracking runs give the same decisions and estimates to 1e-9.
+They perform the same IEEE operations in the same order as the numpy code, so they give the same
+bits: elementwise arithmetic rounds the same in both; numpy's BLAS products (the conic's 6-term
+products, the 3x3 rotation of the poses) accumulate as chains of fused multiply-adds, which the
+kernels write out with LLVM's ``fma``; numpy's own SIMD transcendental functions, which differ
+from the C library's in the last bit (``cbrt``, ``exp``, ``log``, ``arccos``, ``arctan2``,
+``power``), stay numpy calls outside the kernels (``sin``, ``cos`` and ``sqrt`` agree). The tests
+check the bits of each kernel against its numpy form, and whole tracking runs with and without
+the kernels.
 
 Numba is a dependency of the package; without it (or with ``NEEDLE_REGRASP_NUMBA=0`` in the
 environment, read at import) every caller uses the numpy code, with the same results.
