@@ -251,10 +251,12 @@ def test_tuned_configuration_runs_in_the_environment():
     import regrasp_env  # noqa: F401
 
     env = gym.make("NeedleRegrasp-v0", tracker="cpfrp_tuned",
-                   tracker_overrides={"n_particles": 100, "init_particles": 1000})
+                   tracker_overrides={"n_particles": 100, "init_particles": 1000},
+                   info_level="full")
     env.reset(seed=0)
     _, _, _, _, info = env.step(np.zeros(14, dtype=np.float32))
     assert info["estimate"].n_particles == 100
+    assert info["tracker"] == env.unwrapped.tracker_name == "cpfrp_tuned"
     env.close()
 
 

@@ -23,7 +23,7 @@ import gymnasium as gym
 
 from regrasp_env.env import NeedleRegraspEnv
 from trackers.base import Tracker
-from trackers.registry import make_tracker
+from trackers.registry import config_names, make_tracker
 
 
 def install_tracker(env: gym.Env, tracker: Any, **overrides: Any) -> Tracker:
@@ -41,6 +41,8 @@ def install_tracker(env: gym.Env, tracker: Any, **overrides: Any) -> Tracker:
         built = make_tracker(tracker, camera=base.camera, radius=base.needle_radius,
                              box=base.box, **overrides)
     base.set_tracker(built)
+    if isinstance(tracker, str) and tracker in config_names():
+        base.tracker_name = tracker          # a named configuration reports its own name
     return built
 
 
