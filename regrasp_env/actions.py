@@ -21,8 +21,8 @@ Ego-centric motion is exact (joint encoders); a pose the arm cannot reach leaves
 The jaw is position-controlled, as on the dVRK: the command moves the controller's set point,
 between ``-20 deg`` (the dVRK's lower jaw limit: a set point below the angle at which the
 fingers rest on the wire squeezes it) and :data:`JAW_MAX` (80 deg); the fingers follow it unless
-the wire stops them (:class:`regrasp_env.task.GraspJudge`). Releasing a needle therefore takes a deliberate,
-sustained opening command: the set point must travel from the squeeze back past the wire (about
+the wire stops them (:class:`regrasp_env.task.GraspJudge`). Releasing a needle therefore takes a
+deliberate, sustained opening command: the set point must travel from the squeeze back past the wire (about
 0.4 rad, three full-scale steps), which the zero action and random actions rarely do.
 """
 

@@ -180,12 +180,12 @@ def test_training_envs_end_a_failed_episode_at_once():
     e.reset(seed=3)
     a = np.zeros(14, dtype=np.float32)
     a[6] = 1.0                                                    # open PSM1's jaw
-    for n in range(1, 40):
+    for _ in range(40):
         _, r, term, trunc, info = e.step(a)
         if term or trunc:
             break
     assert term and not trunc and info["failure_reason"] == "dropped"
-    assert r == pytest.approx(-1.0 / (1.0 - GAMMA)) and n < 40
+    assert r == pytest.approx(-1.0 / (1.0 - GAMMA))
     e.close()
 
 

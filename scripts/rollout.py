@@ -1,0 +1,12 @@
+"""Rollout video: one episode of a policy, rendered with the tracker's estimate and its error.
+
+Usage: ``python scripts/rollout.py --help``. This is a front end only: the command line is
+:mod:`experiments.cli.rollout` and the work is done by :mod:`experiments.rollout`.
+"""
+
+import sys
+
+from experiments.cli.rollout import main
+
+if __name__ == "__main__":
+    sys.exit(main())
