@@ -156,8 +156,8 @@ def rollout(env: gym.Env, seeds: Iterable[int], learner: LearnedPolicy | None,
 def behaviour_clone(actor: th.nn.Module, data: Episodes, epochs: int, batch_size: int,
                     lr: float, rng: np.random.Generator, bar: ProgressBar | None = None) -> float:
     """Regress the actor's action on the labels (the zero residual): MSE to the labels clipped
-    to +-0.98 (inside tanh's range), Adam with cosine learning-rate decay over ``epochs``, minibatches in a
-    fresh random order each epoch. The actor is left in eval mode.
+    to +-0.98 (inside tanh's range), Adam with cosine learning-rate decay over ``epochs``,
+    minibatches in a fresh random order each epoch. The actor is left in eval mode.
 
     :param actor: the SB3 actor (observation dict -> action in [-1, 1]).
     :param data: the episodes whose transitions it fits.
