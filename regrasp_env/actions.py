@@ -23,7 +23,8 @@ between ``-20 deg`` (the dVRK's lower jaw limit: a set point below the angle at 
 fingers rest on the wire squeezes it) and :data:`JAW_MAX` (80 deg); the fingers follow it unless
 the wire stops them (:class:`regrasp_env.task.GraspJudge`). Releasing a needle therefore takes a
 deliberate, sustained opening command: the set point must travel from the squeeze back past
-the wire (about 0.4 rad, three full-scale steps), which the zero action and random actions rarely do.
+the wire (about 0.4 rad, three full-scale steps), which the zero action and random actions
+rarely do.
 """
 
 from __future__ import annotations
