@@ -117,6 +117,9 @@ class Grid(C.Config):
     keypoints: str = keypoints_field()
     ee_filter: str = ee_filter_field()
     needle_radius_mm: float = needle_radius_field()
+    oracle_row: bool = C.param(True, C.boolean,
+                               "also run the policy with the oracle at every EE-noise level (the "
+                               "ceiling of the table; keypoint noise does not reach the oracle)")
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -125,24 +128,29 @@ class Grid(C.Config):
             raise C.ConfigError(f"Grid.trackers ('trackers') must have unique labels (a config "
                               f"path is labelled by its file stem), got {labels}")
 
-    def tasks(self) -> list[Task]:
-        """Every episode of the grid, in a fixed order (tracker, EE noise, keypoint noise,
-        trial)."""
-        out = []
-        for tracker in self.trackers:
-            for ep, eo in self.ee_noise:
-                for kp in self.keypoint_noise_px:
-                    for trial in range(self.trials):
-                        out.append({"tracker": tracker_label(tracker), "tracker_spec": tracker,
-                                    "ee_pos_noise_mm": ep, "ee_rot_noise_deg": eo,
-                                    "keypoint_noise_px": kp, "trial": trial,
-                                    "seed": self.seed + trial, "policy": self.policy,
-                                    "n_particles": self.n_particles,
-                                    "max_steps": self.max_steps,
-                                    "keypoints": self.keypoints,
-                                    "ee_filter": self.ee_filter,
-                                    "needle_radius_mm": self.needle_radius_mm})
+    def cells(self) -> list[tuple[str, str, float, float, float]]:
+        """Every cell ``(label, tracker spec, sigma_ep, sigma_eo, sigma_n)`` in order: the
+        trackers' (tracker, EE noise, keypoint noise), then with :attr:`oracle_row` the oracle's
+        (:data:`ORACLE_LABEL`, one cell per EE-noise level at keypoint noise 0)."""
+        out = [(tracker_label(t), t, ep, eo, kp) for t in self.trackers
+               for ep, eo in self.ee_noise for kp in self.keypoint_noise_px]
+        if self.oracle_row and ORACLE_LABEL not in (c[0] for c in out):
+            out += [(ORACLE_LABEL, ORACLE_LABEL, ep, eo, 0.0) for ep, eo in self.ee_noise]
         return out
+
+    def tasks(self) -> list[Task]:
+        """Every episode of the grid, in a fixed order (the :meth:`cells`, then the trial)."""
+        return [{"tracker": label, "tracker_spec": spec, "ee_pos_noise_mm": ep,
+                 "ee_rot_noise_deg": eo, "keypoint_noise_px": kp, "trial": trial,
+                 "seed": self.seed + trial, "policy": self.policy,
+                 "n_particles": self.n_particles, "max_steps": self.max_steps,
+                 "keypoints": self.keypoints, "ee_filter": self.ee_filter,
+                 "needle_radius_mm": self.needle_radius_mm}
+                for label, spec, ep, eo, kp in self.cells() for trial in range(self.trials)]
+
+
+ORACLE_LABEL = "oracle"
+"""The label (and tracker) of the oracle row."""
 
 
 def tracker_label(spec: str) -> str:

@@ -9,12 +9,17 @@
     episodes, ``successes``, success ``rate`` (NaN without episodes), its ``wilson95`` interval,
     the count of each failure reason (:data:`regrasp_env.task.FAILURE_REASONS`), the medians of the
     relative tracking errors at the grasp (``rel_pos_mm``, ``rel_rot_deg``) and of ``ms_per_step``;
+``oracle``
+    ``{(sigma_ep, sigma_eo): cell}``: the oracle row (:attr:`experiments.grid.Grid.oracle_row`),
+    the policy with the true needle pose, the ceiling of each row;
 ``tests``
     per end-effector noise level, McNemar's exact test of the first two trackers over the row's
     paired episodes (only with two or more trackers).
 
 :func:`markdown_table` (``table.md``), :func:`write_csv` (``results.csv``) and :func:`plot`
-(``success.png``) render it; :func:`single_cell` is the one-cell result of the command line's
+(``success.png``) render it. Where a cell is one of the paper's Table I (PF or cPFrp at its noise
+levels, :data:`PAPER_TABLE_I`), the table shows ``ours / paper`` and the plot marks the paper's
+value; :func:`single_cell` is the one-cell result of the command line's
 ``--json``. :data:`REPORT_FILES` names the files a grid run writes besides the store's.
 """
 
@@ -27,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from experiments.grid import Grid, TaskKey, tracker_label
+from experiments.grid import ORACLE_LABEL, Grid, TaskKey, tracker_label
 from experiments.stats import mcnemar_exact, wilson_interval
 from regrasp_env.task import FAILURE_REASONS
 
@@ -36,6 +41,27 @@ Summary = dict[str, Any]
 
 REPORT_FILES: tuple[str, ...] = ("table.md", "results.csv", "success.png")
 """The report files of a grid run in its output directory."""
+
+PAPER_TABLE_I: dict[tuple[str, float, float], tuple[float, ...]] = {
+    ("pf", 0.0, 0.0): (0.9, 0.77, 0.6, 0.6, 0.43),
+    ("cpfrp", 0.0, 0.0): (0.97, 0.87, 0.97, 0.87, 0.77),
+    ("pf", 1.0, 5.0): (0.67, 0.6, 0.6, 0.37, 0.4),
+    ("cpfrp", 1.0, 5.0): (0.83, 0.9, 0.9, 0.87, 0.87),
+    ("pf", 2.0, 10.0): (0.0, 0.07, 0.03, 0.0, 0.0),
+    ("cpfrp", 2.0, 10.0): (0.63, 0.67, 0.6, 0.57, 0.73),
+}
+"""The paper's Table I (Chiu et al., ICRA 2023): regrasp success rates of its learned policy
+with PF and cPFrp, 30 trials per cell, keyed by ``(tracker, sigma_ep [mm], sigma_eo [deg])``,
+one value per ``sigma_n`` = 1, 2, 3, 4, 5 px."""
+
+
+def paper_value(label: str, ep: float, eo: float, kp: float) -> float | None:
+    """The paper's success rate of a cell, or ``None`` where the paper has none (another
+    tracker, noise level or keypoint noise)."""
+    row = PAPER_TABLE_I.get((label, float(ep), float(eo)))
+    if row is None or kp not in (1.0, 2.0, 3.0, 4.0, 5.0):
+        return None
+    return row[int(kp) - 1]
 
 
 def _median(values: list[float]) -> float:
@@ -49,25 +75,28 @@ def summarize(grid: Grid, records: Records) -> Summary:
     :param records: finished episodes keyed by :func:`experiments.grid.task_key`.
     """
     labels = [tracker_label(t) for t in grid.trackers]
-    cells = {}
-    for label in labels:
-        for ep, eo in grid.ee_noise:
-            for kp in grid.keypoint_noise_px:
-                recs = [records[k] for k in records
-                        if k[:4] == (label, float(ep), float(eo), float(kp))]
-                k_succ = sum(r["success"] for r in recs)
-                n = len(recs)
-                reasons = collections.Counter(r["failure_reason"] for r in recs
-                                              if not r["success"])
-                errs = [r["error_at_grasp"] for r in recs if "error_at_grasp" in r]
-                cells[(label, ep, eo, kp)] = {
-                    "n": n, "successes": k_succ, "rate": k_succ / n if n else float("nan"),
-                    "wilson95": wilson_interval(k_succ, n),
-                    "reasons": {r: reasons.get(r, 0) for r in FAILURE_REASONS},
-                    "rel_pos_mm": _median([e["rel_pos_mm"] for e in errs]),
-                    "rel_rot_deg": _median([e["rel_rot_deg"] for e in errs]),
-                    "ms_per_step": _median([r["ms_per_step"] for r in recs]),
-                }
+    by_cell: dict[tuple[str, float, float, float], list[dict[str, Any]]] = \
+        collections.defaultdict(list)
+    for k, r in records.items():
+        by_cell[k[:4]].append(r)
+    cells, oracle = {}, {}
+    for label, _, ep, eo, kp in grid.cells():
+        recs = by_cell.get((label, float(ep), float(eo), float(kp)), [])
+        k_succ = sum(r["success"] for r in recs)
+        n = len(recs)
+        reasons = collections.Counter(r["failure_reason"] for r in recs if not r["success"])
+        errs = [r["error_at_grasp"] for r in recs if "error_at_grasp" in r]
+        cell = {
+            "n": n, "successes": k_succ, "rate": k_succ / n if n else float("nan"),
+            "wilson95": wilson_interval(k_succ, n),
+            "reasons": {r: reasons.get(r, 0) for r in FAILURE_REASONS},
+            "rel_pos_mm": _median([e["rel_pos_mm"] for e in errs]),
+            "rel_rot_deg": _median([e["rel_rot_deg"] for e in errs]),
+            "ms_per_step": _median([r["ms_per_step"] for r in recs]),
+        }
+        cells[(label, ep, eo, kp)] = cell
+        if label == ORACLE_LABEL and label not in labels:
+            oracle[(ep, eo)] = cell
     tests = {}
     if len(labels) >= 2:
         a_lab, b_lab = labels[0], labels[1]
@@ -81,12 +110,13 @@ def summarize(grid: Grid, records: Records) -> Summary:
                         pa.append(records[ka]["success"])
                         pb.append(records[kb]["success"])
             tests[(ep, eo)] = {**mcnemar_exact(pa, pb), "pairs": len(pa)}
-    return {"labels": labels, "cells": cells, "tests": tests}
+    return {"labels": labels, "cells": cells, "oracle": oracle, "tests": tests}
 
 
 def markdown_table(grid: Grid, summary: Summary) -> str:
     """Table I: one table per end-effector noise level, a row per tracker, a column per keypoint
-    noise level, cells ``rate [Wilson 95 %]``, and the row's McNemar test.
+    noise level, cells ``rate [Wilson 95 %]`` (``/ paper`` where the paper has the cell), the
+    oracle row, the failure reasons per tracker, and the row's McNemar test.
 
     :param grid: the grid.
     :param summary: :func:`summarize` of its records.
@@ -104,12 +134,28 @@ def markdown_table(grid: Grid, summary: Summary) -> str:
             row = []
             for kp in kps:
                 c = summary["cells"][(label, ep, eo, kp)]
+                paper = paper_value(label, ep, eo, kp)
                 if c["n"] == 0:
-                    row.append("-")
+                    text = "-"
                 else:
                     lo, hi = c["wilson95"]
-                    row.append(f"{c['rate']:.2f} [{lo:.2f}, {hi:.2f}]")
+                    text = f"{c['rate']:.2f} [{lo:.2f}, {hi:.2f}]"
+                row.append(text if paper is None else f"{text} / {paper:.2f}")
             lines.append(f"| {label} | " + " | ".join(row) + " |")
+        o = summary.get("oracle", {}).get((ep, eo))
+        if o is not None and o["n"]:
+            lo, hi = o["wilson95"]
+            lines.append(f"| oracle (ceiling, any sigma_n) | {o['rate']:.2f} [{lo:.2f}, "
+                         f"{hi:.2f}] |" + " |" * (len(kps) - 1))
+        lines.append("")
+        fails = []
+        for label in labels + ([ORACLE_LABEL] if o is not None else []):
+            cells = ([summary["cells"][(label, ep, eo, kp)] for kp in kps]
+                     if label in labels else [o])
+            counts = {r: sum(c["reasons"][r] for c in cells) for r in FAILURE_REASONS}
+            failed = ", ".join(f"{r} {k}" for r, k in counts.items() if k) or "none"
+            fails.append(f"{label}: {failed}")
+        lines.append("Failures in this row: " + "; ".join(fails) + ".")
         t = summary["tests"].get((ep, eo))
         if t is not None:
             lines.append("")
@@ -118,7 +164,11 @@ def markdown_table(grid: Grid, summary: Summary) -> str:
                          f"succeeded {t['only_first']}, only {labels[1]} {t['only_second']}, "
                          f"p = {t['p_value']:.3g}")
         lines.append("")
-    lines.append("Cells: success rate [95 % Wilson interval].")
+    has_paper = any(paper_value(lab, ep, eo, kp) is not None for lab in labels
+                    for ep, eo in grid.ee_noise for kp in kps)
+    lines.append("Cells: success rate [95 % Wilson interval]"
+                 + (" / the paper's Table I (Chiu et al., ICRA 2023: its learned policy, 30 "
+                    "trials per cell)." if has_paper else "."))
     return "\n".join(lines) + "\n"
 
 
@@ -163,15 +213,24 @@ def plot(path: pathlib.Path, grid: Grid, summary: Summary) -> None:
                 if c["n"]:
                     x.append(kp)
                     y.append(c["rate"])
-                    lo.append(c["rate"] - c["wilson95"][0])
-                    hi.append(c["wilson95"][1] - c["rate"])
-            ax.errorbar(x, y, yerr=[lo, hi], marker="o", capsize=3, label=label)
+                    lo.append(max(0.0, c["rate"] - c["wilson95"][0]))
+                    hi.append(max(0.0, c["wilson95"][1] - c["rate"]))
+            line = ax.errorbar(x, y, yerr=[lo, hi], marker="o", capsize=3, label=label)
+            paper = [(kp, paper_value(label, ep, eo, kp)) for kp in grid.keypoint_noise_px]
+            paper = [(kp, v) for kp, v in paper if v is not None]
+            if paper:
+                ax.plot([p[0] for p in paper], [p[1] for p in paper], linestyle=":",
+                        marker="x", color=line[0].get_color(), label=f"{label} (paper)")
+        o = summary.get("oracle", {}).get((ep, eo))
+        if o is not None and o["n"]:
+            ax.axhline(o["rate"], color="0.3", linestyle="--", linewidth=1,
+                       label="oracle (ceiling)")
         ax.set_title(f"EE noise {ep:g} mm, {eo:g} deg")
         ax.set_xlabel("keypoint noise sigma_n (px)")
         ax.set_ylim(-0.03, 1.03)
         ax.grid(alpha=0.3)
     axes[0][0].set_ylabel("success rate (95 % Wilson)")
-    axes[0][-1].legend()
+    axes[0][-1].legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

@@ -225,7 +225,7 @@ def test_tracker_config_exponent_floats_are_numbers(tmp_path, capsys):
     assert main(["--tracker-config", str(path), "--out", str(out), "--policy", "scripted",
                  "--episodes", "1", "--keypoint-noise-px", "1", "--ee-pos-noise-mm", "0",
                  "--max-steps", "5", "--no-progress"]) == 0
-    assert [r["tracker"] for r in _lines(out)] == ["my_cpfrp"]
+    assert [r["tracker"] for r in _lines(out)] == ["my_cpfrp", "oracle"]   # + the oracle row
 
 
 @pytest.mark.parametrize("flag", [["--episodes", "0"], ["--ee-pos-noise-mm", "-1"],

@@ -32,12 +32,16 @@ def test_paper_grid_is_the_default_and_the_papers_table():
     assert paper.ee_noise == ((0.0, 0.0), (1.0, 5.0), (2.0, 10.0))
     assert paper.trackers == ("pf", "cpfrp") and paper.n_particles == 2000
     assert paper.needle_radius_mm == 5.4
-    assert len(paper.tasks()) == 2 * 3 * 5 * 30
+    assert len(paper.tasks()) == 2 * 3 * 5 * 30 + 3 * 30        # + the oracle row
+    oracle = [t for t in paper.tasks() if t["tracker"] == "oracle"]
+    assert {(t["ee_pos_noise_mm"], t["keypoint_noise_px"]) for t in oracle} == {
+        (0.0, 0.0), (1.0, 0.0), (2.0, 0.0)}
+    assert paper.replace(oracle_row=False).tasks() == paper.tasks()[:900]
 
 
 def test_tasks_are_paired_and_keyed():
     grid = Grid(trackers=("pf", "configs/trackers/cpfrp.yaml"), ee_noise=[[0, 0], [2, 10]],
-                keypoint_noise_px=[1], trials=3, seed=7)
+                keypoint_noise_px=[1], trials=3, seed=7, oracle_row=False)
     tasks = grid.tasks()
     assert len(tasks) == 2 * 2 * 1 * 3
     assert {t["tracker"] for t in tasks} == {"pf", "cpfrp"}

@@ -18,6 +18,7 @@ def test_wilson_interval_known_values():
     assert lo == 0.0 and hi == pytest.approx(0.43448, abs=1e-4)
     # k = n mirrors k = 0
     assert wilson_interval(5, 5)[0] == pytest.approx(1 - 0.43448, abs=1e-4)
+    assert wilson_interval(5, 5)[1] == 1.0 and wilson_interval(30, 30)[1] == 1.0   # exactly
     assert wilson_interval(0, 0) == (0.0, 1.0)
 
 

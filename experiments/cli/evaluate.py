@@ -61,6 +61,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--ee-filter", choices=("none", "kinematic"), default=None,
                     help="EE detections raw each step (default, the paper's) or filtered "
                          "through the exact kinematics")
+    ap.add_argument("--no-oracle-row", action="store_true",
+                    help="grid: leave out the oracle row (the policy with the oracle at every "
+                         "EE-noise level, the table's ceiling)")
     ap.add_argument("--json", action="store_true", help="single cell: print one JSON object")
     ap.add_argument("--grid", default=None,
                     help="grid: a name in configs/experiments (paper, quick) or a YAML path")
@@ -89,7 +92,7 @@ def grid_from_args(args: argparse.Namespace) -> tuple[Grid, str]:
     if is_single(args):
         grid = Grid(name="single", policy="scripted", trackers=("oracle",),
                     ee_noise=((0.0, 0.0),), keypoint_noise_px=(0.0,), trials=200, seed=0,
-                    n_particles=None)
+                    n_particles=None, oracle_row=False)
         source = "command line"
     else:
         path = grid_path("quick" if args.quick and not args.grid else (args.grid or "paper"))
@@ -114,6 +117,8 @@ def grid_from_args(args: argparse.Namespace) -> tuple[Grid, str]:
             kw[key] = getattr(args, key)
     if args.needle_radius is not None:
         kw["needle_radius_mm"] = args.needle_radius
+    if args.no_oracle_row:
+        kw["oracle_row"] = False
     try:
         return grid.replace(**kw), source
     except ValueError as exc:
