@@ -8,7 +8,7 @@ import pytest
 import yaml
 
 from regrasp_env.camera import StereoCamera
-from trackers import TRACKERS, config_class, make_tracker, tracker_class
+from trackers import TRACKERS, config_class, make_tracker, registry, tracker_class
 from trackers import config as cfgmod
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
@@ -20,7 +20,7 @@ def test_yaml_file_loads_and_equals_the_dataclass_defaults(method):
     path = CONFIG_DIR / f"{method}.yaml"
     raw = yaml.safe_load(path.read_text())
     assert raw["method"] == method
-    cfg = cfgmod.load_config(path)
+    cfg = registry.load_config(path)
     default = config_class(method)()
     assert cfg == default
     # every field is spelled out in the file (hand-editable, nothing hidden)
@@ -30,21 +30,21 @@ def test_yaml_file_loads_and_equals_the_dataclass_defaults(method):
 @pytest.mark.parametrize("method", TRACKERS)
 def test_to_dict_round_trip_and_save(method, tmp_path):
     cfg = config_class(method)(n_particles=123)
-    assert cfgmod.config_from_dict(cfg.to_dict()) == cfg
+    assert registry.config_from_dict(cfg.to_dict()) == cfg
     path = tmp_path / "c.yaml"
     cfgmod.save_yaml(cfg, path)
-    assert cfgmod.load_config(path) == cfg
+    assert registry.load_config(path) == cfg
 
 
 def test_unknown_key_is_named():
     with pytest.raises(ValueError, match="n_particle"):
-        cfgmod.config_from_dict({"method": "cpfrp", "n_particle": 10})
+        registry.config_from_dict({"method": "cpfrp", "n_particle": 10})
     with pytest.raises(ValueError, match="kernel_std"):  # valid for chfrp, not for cpfrp
-        cfgmod.config_from_dict({"method": "cpfrp", "kernel_std": 0.1})
+        registry.config_from_dict({"method": "cpfrp", "kernel_std": 0.1})
     with pytest.raises(ValueError, match="method"):
-        cfgmod.config_from_dict({"n_particles": 10})
+        registry.config_from_dict({"n_particles": 10})
     with pytest.raises(ValueError, match="unknown tracker method"):
-        cfgmod.config_from_dict({"method": "kalman"})
+        registry.config_from_dict({"method": "kalman"})
 
 
 @pytest.mark.parametrize("key, value", [
@@ -58,7 +58,7 @@ def test_unknown_key_is_named():
 ])
 def test_invalid_values_raise_naming_the_key(key, value):
     with pytest.raises(ValueError, match=key):
-        cfgmod.config_from_dict({"method": "cpfrp", key: value})
+        registry.config_from_dict({"method": "cpfrp", key: value})
 
 
 @pytest.mark.parametrize("method, key, value", [
@@ -68,11 +68,11 @@ def test_invalid_values_raise_naming_the_key(key, value):
 ])
 def test_method_specific_validation(method, key, value):
     with pytest.raises(ValueError, match=key):
-        cfgmod.config_from_dict({"method": method, key: value})
+        registry.config_from_dict({"method": method, key: value})
 
 
 def test_valid_coercions():
-    cfg = cfgmod.config_from_dict({"method": "CPFrp", "sigma_o": 2, "n_particles": 100.0,
+    cfg = registry.config_from_dict({"method": "CPFrp", "sigma_o": 2, "n_particles": 100.0,
                                    "resampling": "Systematic"})
     assert cfg.sigma_o == 2.0 and isinstance(cfg.sigma_o, float)
     assert cfg.n_particles == 100 and isinstance(cfg.n_particles, int)
@@ -121,7 +121,7 @@ def test_bad_tracker_yaml_gives_one_line_naming_the_file(tmp_path, text, match):
 
     path = tmp_path / "bad.yaml"
     path.write_text(text)
-    for build in (lambda: cfgmod.load_config(path),
+    for build in (lambda: registry.load_config(path),
                   lambda: gym.make("NeedleRegrasp-v0", tracker=str(path))):
         with pytest.raises(ValueError, match=match) as info:
             build()
@@ -131,7 +131,7 @@ def test_bad_tracker_yaml_gives_one_line_naming_the_file(tmp_path, text, match):
 def test_exponent_floats_in_tracker_yaml(tmp_path):
     path = tmp_path / "mine.yaml"
     path.write_text("method: cpfrp\nfeasible_pos_tol: 1e-4\nmotion_std: [0.03, 7e-9, 5e-3, 2e-3]\n")
-    cfg = cfgmod.load_config(path)
+    cfg = registry.load_config(path)
     assert cfg.feasible_pos_tol == 1e-4 and cfg.motion_std[1] == 7e-9
 
 
@@ -144,9 +144,58 @@ def test_named_configuration_file_spells_out_every_field():
         path = named_config_path(name)
         assert path.parent == CONFIG_DIR and path.name == f"{name}.yaml"
         raw = yaml.safe_load(path.read_text())
-        cfg = cfgmod.load_config(name)
-        assert cfg == cfgmod.load_config(path) and cfg.method == raw["method"]
+        cfg = registry.load_config(name)
+        assert cfg == registry.load_config(path) and cfg.method == raw["method"]
         assert set(raw) - {"method"} == {f.name for f in dataclasses.fields(cfg)}
         assert cfg != config_class(cfg.method)()  # a named configuration is not the defaults
     with pytest.raises(ValueError, match="cpfrp_tuned"):
-        cfgmod.load_config("cpfrp_tunned")
+        registry.load_config("cpfrp_tunned")
+
+
+def _imports_of_trackers_modules():
+    """``{module: {trackers modules it imports when it runs}}`` for every module of the package
+    (module-level and function-level imports; blocks under ``if TYPE_CHECKING`` left out)."""
+    import ast
+
+    root = pathlib.Path(cfgmod.__file__).resolve().parent
+    modules = {p.stem for p in root.glob("*.py") if p.stem != "__init__"}
+    graph = {}
+    for name in modules:
+        tree = ast.parse((root / f"{name}.py").read_text())
+        type_only = {id(n) for node in ast.walk(tree) if isinstance(node, ast.If)
+                     and "TYPE_CHECKING" in ast.unparse(node.test) for n in ast.walk(node)}
+        deps = set()
+        for node in ast.walk(tree):
+            if id(node) in type_only:
+                continue
+            if isinstance(node, ast.ImportFrom) and node.module:
+                if node.module == "trackers":
+                    deps |= {a.name for a in node.names if a.name in modules}
+                elif node.module.startswith("trackers."):
+                    deps.add(node.module.split(".")[1])
+            elif isinstance(node, ast.Import):
+                deps |= {a.name.split(".")[1] for a in node.names
+                         if a.name.startswith("trackers.")}
+        graph[name] = deps - {name}
+    return graph
+
+
+def test_the_trackers_import_graph_is_acyclic():
+    graph = _imports_of_trackers_modules()
+    # the loading of configs lives in the registry: config knows neither registry nor base
+    assert {"registry", "base"}.isdisjoint(graph["config"])
+    assert "base" not in graph["registry"] and "config" in graph["registry"]
+    assert "registry" in graph["base"]
+    state = dict.fromkeys(graph, 0)   # 0 unseen, 1 on the path, 2 done
+
+    def visit(node, path):
+        state[node] = 1
+        for dep in sorted(graph[node]):
+            assert state[dep] != 1, f"import cycle {' -> '.join([*path, node, dep])}"
+            if state[dep] == 0:
+                visit(dep, [*path, node])
+        state[node] = 2
+
+    for node in sorted(graph):
+        if state[node] == 0:
+            visit(node, [])

@@ -11,9 +11,10 @@ from regrasp_env.camera import StereoCamera
 from regrasp_env.noise import NoiseModel
 from regrasp_env.perception import Measurement
 from trackers import make_tracker
-from trackers.config import CPFrpConfig, load_config
+from trackers.config import CPFrpConfig
 from trackers.constrained import duplicates, keep_in_box
 from trackers.filtering import _RunningMedian
+from trackers.registry import load_config
 from trackers.synthetic import make_sequence, run_tracker, tracking_errors
 
 BOX = G.DEFAULT_BOX

@@ -24,7 +24,6 @@ from trackers.config import (
     CPFrpConfig,
     PFConfig,
     TrackerConfig,
-    load_config,
 )
 from trackers.constrained import CHFrp, CPFrp
 from trackers.pf import PF
@@ -32,6 +31,7 @@ from trackers.registry import (
     NAMED_CONFIGS,
     config_class,
     config_names,
+    load_config,
     make_tracker,
     register_tracker,
     tracker_class,

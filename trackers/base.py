@@ -29,13 +29,14 @@ import numpy as np
 from regrasp_env.camera import StereoCamera
 from regrasp_env.geometry import DEFAULT_BOX, DEFAULT_NEEDLE_RADIUS, GraspBox
 from regrasp_env.perception import Measurement, NeedleEstimate
-from trackers.config import TrackerConfig, load_config
+from trackers.config import TrackerConfig
+from trackers.registry import load_config
 
 
 class Tracker(ABC):
     """Abstract needle tracker. Subclasses set ``name`` and ``config_class``.
 
-    :param config: the method's config (any form :func:`trackers.config.load_config` accepts;
+    :param config: the method's config (any form :func:`trackers.registry.load_config` accepts;
         ``None`` for the defaults).
     :param camera: the stereo camera the keypoints come from.
     :param radius: needle radius (m).

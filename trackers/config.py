@@ -42,15 +42,16 @@ Recovery
     weights of a linear-domain filter would all have underflowed (``log`` of the smallest normal
     float64 is -708.4): the tracker re-initialises and flags ``recovered``.
 
-Load with :func:`load_config` from a method name, a named configuration (``'cpfrp_tuned'``,
-:data:`trackers.registry.NAMED_CONFIGS`), a dict, a config object or a YAML path.
-Unknown keys and invalid values raise ``ValueError`` naming the key.
+Load with :func:`trackers.registry.load_config` from a method name, a named configuration
+(``'cpfrp_tuned'``, :data:`trackers.registry.NAMED_CONFIGS`), a dict, a config object or a YAML
+path (the registry knows which config class a ``method`` names; this module imports no other
+module of the package but :mod:`trackers.resampling`). Unknown keys and invalid values raise
+``ValueError`` naming the key.
 """
 
 from __future__ import annotations
 
 import os
-from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -65,7 +66,6 @@ from regrasp_env.config import (
     optional,
     param,
     positive,
-    read_yaml,
     sequence,
     unit_interval,
 )
@@ -278,62 +278,6 @@ class CHFrjConfig(TrackerConfig):
     kernel_pos_std: float = _f(1.0e-3, positive, "transition-kernel position std (m)")
     kernel_rot_std: float = _f(0.1, positive, "transition-kernel rotation std (rad)")
     kernel_cutoff: float = _f(3.0, positive, "kernel truncation radius (in kernel stds)")
-
-
-def config_from_dict(data: Mapping[str, Any], source: str | None = None) -> TrackerConfig:
-    """Build a config from a mapping with a ``method`` key and any subset of the fields
-    (``source``, a file name, prefixes every error)."""
-    from trackers.registry import config_class
-
-    where = f"{source}: " if source else ""
-    if not isinstance(data, Mapping):
-        raise ConfigError(f"{where}a tracker config must be a mapping, got {type(data).__name__}")
-    data = dict(data)
-    if "method" not in data:
-        from trackers.registry import tracker_names
-
-        raise ConfigError(f"{where}a tracker config needs a 'method' key, one of "
-                          + ", ".join(tracker_names()))
-    try:
-        cls = config_class(data.pop("method"))
-    except ValueError as exc:
-        raise ConfigError(f"{where}{exc}") from None
-    return cls.from_dict(data, source=source)
-
-
-def load_yaml(path: str | os.PathLike) -> TrackerConfig:
-    """Load a tracker config from a YAML file (errors name the file)."""
-    data = read_yaml(path)
-    if data is None:
-        raise ConfigError(f"{os.fspath(path)}: empty tracker config")
-    return config_from_dict(data, source=os.fspath(path))
-
-
-def load_config(source: str | os.PathLike | Mapping[str, Any] | TrackerConfig) -> TrackerConfig:
-    """A config from a method name, a mapping, a config object or a YAML path."""
-    from trackers.registry import (
-        NAMED_CONFIGS,
-        config_class,
-        config_names,
-        named_config_path,
-        tracker_names,
-    )
-
-    if isinstance(source, TrackerConfig):
-        return source
-    if isinstance(source, Mapping):
-        return config_from_dict(source)
-    if isinstance(source, (str, os.PathLike)):
-        text = os.fspath(source)
-        if isinstance(source, str) and text.lower() in tracker_names():
-            return config_class(text)()
-        if isinstance(source, str) and text.lower() in NAMED_CONFIGS:
-            return load_yaml(named_config_path(text))
-        if text.lower().endswith((".yaml", ".yml")) or os.path.isfile(text):
-            return load_yaml(text)
-        raise ConfigError(f"unknown tracker {source!r}: not a name in {config_names()} "
-                          "and not a YAML file")
-    raise ConfigError(f"cannot build a tracker config from {type(source).__name__}")
 
 
 def save_yaml(config: TrackerConfig, path: str | os.PathLike) -> None:

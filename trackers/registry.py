@@ -15,6 +15,10 @@ Named configurations: a name that is not a method but resolves to a committed YA
 ``configs/trackers/`` (:data:`NAMED_CONFIGS`, e.g. ``'cpfrp_tuned'``: cPFrp with the options
 beyond the paper), accepted wherever a method name is (``make_tracker('cpfrp_tuned')``,
 ``gym.make('NeedleRegrasp-v0', tracker='cpfrp_tuned')``). :func:`config_names` lists both.
+
+Loading a config (:func:`load_config`, :func:`config_from_dict`, :func:`load_yaml`) lives here,
+beside the table it reads: the import graph is ``base -> registry -> config`` with no way back
+(the config dataclasses know no registry; the registry knows the tracker classes only as types).
 """
 
 from __future__ import annotations
@@ -25,11 +29,13 @@ from importlib import resources
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-if TYPE_CHECKING:  # pragma: no cover
+from regrasp_env.config import ConfigError, read_yaml
+from regrasp_env.geometry import DEFAULT_BOX, DEFAULT_NEEDLE_RADIUS, GraspBox
+from trackers.config import TrackerConfig
+
+if TYPE_CHECKING:  # pragma: no cover  (types only: trackers.base imports this module)
     from regrasp_env.camera import StereoCamera
-    from regrasp_env.geometry import GraspBox
     from trackers.base import Tracker
-    from trackers.config import TrackerConfig
 
 _REGISTRY: dict[str, type[Tracker]] = {}
 
@@ -109,12 +115,55 @@ def make_tracker(name_or_config: str | os.PathLike | Mapping[str, Any] | Tracker
     config object or a YAML path; ``overrides`` replace config fields (e.g. ``n_particles=500``).
     ``radius`` and ``box`` default to the package defaults.
     """
-    from regrasp_env.geometry import DEFAULT_BOX, DEFAULT_NEEDLE_RADIUS
-    from trackers.config import load_config
-
     cfg = load_config(name_or_config)
     if overrides:
         cfg = cfg.replace(**overrides)
     return tracker_class(cfg.method)(cfg, camera=camera,
                                      radius=DEFAULT_NEEDLE_RADIUS if radius is None else radius,
                                      box=DEFAULT_BOX if box is None else box)
+
+
+# ------------------------------------------------------------------------------ loading configs
+def config_from_dict(data: Mapping[str, Any], source: str | None = None) -> TrackerConfig:
+    """Build a config from a mapping with a ``method`` key and any subset of the fields
+    (``source``, a file name, prefixes every error)."""
+    where = f"{source}: " if source else ""
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"{where}a tracker config must be a mapping, got {type(data).__name__}")
+    data = dict(data)
+    if "method" not in data:
+        raise ConfigError(f"{where}a tracker config needs a 'method' key, one of "
+                          + ", ".join(tracker_names()))
+    try:
+        cls = config_class(data.pop("method"))
+    except ValueError as exc:
+        raise ConfigError(f"{where}{exc}") from None
+    return cls.from_dict(data, source=source)
+
+
+def load_yaml(path: str | os.PathLike) -> TrackerConfig:
+    """Load a tracker config from a YAML file (errors name the file)."""
+    data = read_yaml(path)
+    if data is None:
+        raise ConfigError(f"{os.fspath(path)}: empty tracker config")
+    return config_from_dict(data, source=os.fspath(path))
+
+
+def load_config(source: str | os.PathLike | Mapping[str, Any] | TrackerConfig) -> TrackerConfig:
+    """A config from a method name, a named configuration, a mapping, a config object or a YAML
+    path."""
+    if isinstance(source, TrackerConfig):
+        return source
+    if isinstance(source, Mapping):
+        return config_from_dict(source)
+    if isinstance(source, (str, os.PathLike)):
+        text = os.fspath(source)
+        if isinstance(source, str) and text.lower() in tracker_names():
+            return config_class(text)()
+        if isinstance(source, str) and text.lower() in NAMED_CONFIGS:
+            return load_yaml(named_config_path(text))
+        if text.lower().endswith((".yaml", ".yml")) or os.path.isfile(text):
+            return load_yaml(text)
+        raise ConfigError(f"unknown tracker {source!r}: not a name in {config_names()} "
+                          "and not a YAML file")
+    raise ConfigError(f"cannot build a tracker config from {type(source).__name__}")
