@@ -8,6 +8,20 @@ stereo keypoints) is recorded once (:func:`record_sequence`) and replayed to eve
 uses seed ``seed + i``; the trajectory and the tracker draw from generators derived from it
 (``[seed, 7]`` and ``[seed, 11]``), never from the environment's stream.
 
+Rows (:attr:`TrackingConfig.trackers`) name a method (``"cpfrp"``) or a named configuration
+(``"cpfrp_tuned"``, any of :data:`trackers.TRACKER_CONFIGS`), optionally with a suffix
+``":told"`` or ``":untold"`` (:func:`tracker_spec`). A tracker that is *told* the noise is built
+with the recording's noise levels (:func:`build_tracker`: ``keypoint_noise_px`` = sigma_n,
+``ee_pos_noise_m`` = sigma_ep, ``ee_rot_noise_rad`` = sigma_eo); named configurations are told
+unless ``":untold"`` (then e.g. ``cpfrp_tuned`` estimates ``sigma_o`` online and takes the EE
+detections as exact), the paper's methods are not unless ``":told"``. With
+:attr:`TrackingConfig.reference`, the ``reference`` row is the batch posterior of the static
+grasp on the same detections (:func:`run_reference`, :mod:`trackers.reference`): the data's
+limit, summarised like the trackers; it is only that for a static grasp seen through exact EE
+detections, so it is refused with EE noise or a slip. :attr:`TrackingConfig.camera_fov_deg`
+replaces the default camera (31.8 deg) by ``StereoCamera.from_fov``, in the recording
+environment and so in every tracker and the reference.
+
 Per step and tracker a *row* holds the step, the four tracking errors
 (:func:`regrasp_env.perception.tracking_errors` in display units,
 :data:`experiments.metrics.DISPLAY_ERROR_KEYS`: camera-frame position (mm) and orientation (deg)
@@ -29,7 +43,7 @@ import pathlib
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -50,16 +64,67 @@ from regrasp_env.camera import StereoCamera
 from regrasp_env.geometry import GraspBox
 from regrasp_env.noise import PAPER_EE_NOISE_MM_DEG, PAPER_KEYPOINT_NOISE_PX
 
+if TYPE_CHECKING:  # pragma: no cover
+    from trackers.base import Tracker
+
 TRACKER_ORDER: tuple[str, ...] = ("pf", "chfrj", "cpfrj", "chfrp", "cpfrp")
 """The trackers of the experiment, in the order of the paper's Fig. 4."""
 EE_LEVELS: tuple[tuple[float, float], ...] = PAPER_EE_NOISE_MM_DEG
 """The paper's end-effector noise levels ``(sigma_ep [mm], sigma_eo [deg])``."""
 KEYPOINT_LEVELS: tuple[float, ...] = PAPER_KEYPOINT_NOISE_PX
 """The paper's keypoint noise levels ``sigma_n`` (px)."""
+REFERENCE = "reference"
+"""The label of the batch-posterior row (:func:`run_reference`)."""
+TOLD, UNTOLD = "told", "untold"
+"""Suffixes of a row label (``"cpfrp_tuned:untold"``): the tracker is told the recording's noise
+or not (:func:`tracker_spec`)."""
 
 Row = dict[str, Any]
 Level = tuple[float, float, float]
 """``(sigma_ep [mm], sigma_eo [deg], sigma_n [px])``."""
+
+
+def _fov(where: str, value: Any) -> float:
+    """A field of view (deg) in the open interval (0, 180)."""
+    v = C.number(where, value)
+    if not 0.0 < v < 180.0:
+        raise C.ConfigError(f"{where} must lie strictly between 0 and 180 deg, got {v:g}")
+    return v
+
+
+def tracker_spec(label: str, where: str = "tracker") -> tuple[str, bool]:
+    """The tracker configuration a row label names, and whether it is told the noise.
+
+    :param label: ``NAME`` (any of :data:`trackers.TRACKER_CONFIGS`) or
+        ``NAME:told`` / ``NAME:untold``. Without a suffix, named configurations
+        (:data:`trackers.NAMED_CONFIGS`, e.g. ``cpfrp_tuned``, whose ``sigma_o`` and
+        EE-noise model read the told noise) are told and the paper's methods are not.
+    :param where: what the label came from, for the error.
+    :return: ``(name, told)``.
+    :raises ConfigError: an unknown name or suffix.
+    """
+    from trackers import NAMED_CONFIGS, TRACKER_CONFIGS
+
+    name, sep, suffix = str(label).partition(":")
+    if name not in TRACKER_CONFIGS or (sep and suffix not in (TOLD, UNTOLD)):
+        raise C.ConfigError(f"{where}: unknown tracker {label!r}; choose from "
+                            f"{list(TRACKER_CONFIGS)}, optionally with ':{TOLD}' or ':{UNTOLD}'")
+    return name, (suffix == TOLD if sep else name in NAMED_CONFIGS)
+
+
+def reference_problem(ee_noise: Sequence[tuple[float, float]], slip_step: int | None,
+                      keypoint_noise_px: Sequence[float]) -> str | None:
+    """Why the batch posterior (:func:`run_reference`) is no limit for these recordings, or
+    ``None``: it assumes a static grasp (no slip), exact EE detections (with EE noise the
+    detections alone do not fix the relative pose) and ``sigma_o`` = sigma_n > 0."""
+    if any(ep > 0 or eo > 0 for ep, eo in ee_noise):
+        return ("the batch posterior is the data's limit only with exact EE detections; "
+                "with EE noise the detections do not fix the grasp (run it without EE noise)")
+    if slip_step is not None:
+        return "the batch posterior assumes a static grasp; it has no meaning with a slip"
+    if any(kp <= 0 for kp in keypoint_noise_px):
+        return "the batch posterior's sigma_o is the keypoint noise, which must be > 0 px"
+    return None
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -67,7 +132,8 @@ class TrackingConfig(C.Config):
     """What the tracking experiment runs (defaults: the paper's keypoint-noise sweep)."""
 
     trackers: tuple[str, ...] = C.param(TRACKER_ORDER, C.sequence(C.string, min_length=1),
-                                        "tracker names")
+                                        "tracker rows: names of trackers.TRACKER_CONFIGS, "
+                                        "optionally ':told' or ':untold' (the noise)")
     trials: int = C.param(20, C.integer(min=1), "trials per noise level")
     steps: int = C.param(100, C.integer(min=2), "steps per trial")
     keypoint_noise_px: tuple[float, ...] = keypoint_noise_field(KEYPOINT_LEVELS)
@@ -79,18 +145,34 @@ class TrackingConfig(C.Config):
     keypoints: str = keypoints_field()
     ee_filter: str = ee_filter_field()
     needle_radius_mm: float = needle_radius_field()
+    reference: bool = C.param(False, C.boolean,
+                              "add the batch posterior of the static grasp (the data's limit; "
+                              "not with EE noise or a slip)")
+    camera_fov_deg: float | None = C.param(None, C.optional(_fov), "horizontal field of view "
+                                           "(deg) of the camera (null: the default, 31.8 deg)")
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        from trackers import TRACKERS
-
-        bad = [t for t in self.trackers if t not in TRACKERS]
-        if bad:
-            raise C.ConfigError(f"TrackingConfig.trackers ('trackers'): unknown tracker(s) {bad}; "
-                              f"choose from {list(TRACKERS)}")
+        for label in self.trackers:
+            tracker_spec(label, "TrackingConfig.trackers ('trackers')")
+        if len(set(self.trackers)) != len(self.trackers):
+            raise C.ConfigError(f"TrackingConfig.trackers ('trackers'): a row twice in "
+                                f"{list(self.trackers)}")
         if self.slip_step is not None and self.slip_step >= self.steps:
             raise C.ConfigError(f"TrackingConfig.slip_step ('slip_step') must be a step between 1 "
                               f"and steps - 1 = {self.steps - 1}, got {self.slip_step}")
+        if self.reference:
+            problem = reference_problem(self.ee_noise, self.slip_step, self.keypoint_noise_px)
+            if problem:
+                raise C.ConfigError(f"TrackingConfig.reference ('reference'): {problem}")
+
+    def rows(self) -> tuple[str, ...]:
+        """The row labels of the reports: the trackers, then ``reference`` if asked for."""
+        return self.trackers + ((REFERENCE,) if self.reference else ())
+
+    def camera(self) -> StereoCamera | None:
+        """The camera of the recordings (``None``: the environment's default)."""
+        return None if self.camera_fov_deg is None else StereoCamera.from_fov(self.camera_fov_deg)
 
     def levels(self) -> list[Level]:
         """Every noise level ``(sigma_ep, sigma_eo, sigma_n)``, EE noise outermost."""
@@ -108,6 +190,8 @@ class Recording:
     :param camera: the environment's stereo camera.
     :param needle_radius: the needle radius (m).
     :param box: the environment's feasible grasp box G.
+    :param level: the recording's noise ``(sigma_ep [mm], sigma_eo [deg], sigma_n [px])``, what a
+        tracker that is told the noise is told (:func:`build_tracker`).
     """
 
     frames: list[Any]
@@ -115,6 +199,7 @@ class Recording:
     camera: StereoCamera
     needle_radius: float
     box: GraspBox
+    level: Level
 
 
 def smooth_trajectory(rng: np.random.Generator, n_steps: int, pos_amp: float = 3e-3,
@@ -151,7 +236,8 @@ def smooth_trajectory(rng: np.random.Generator, n_steps: int, pos_amp: float = 3
 def record_sequence(seed: int, n_steps: int, keypoint_noise_px: float, ee_pos_noise_mm: float,
                     ee_rot_noise_deg: float, slip_step: int | None = None,
                     keypoints: str = "projected", ee_filter: str = "none",
-                    needle_radius_mm: float = DEFAULT_NEEDLE_RADIUS_MM) -> Recording:
+                    needle_radius_mm: float = DEFAULT_NEEDLE_RADIUS_MM,
+                    camera: StereoCamera | None = None) -> Recording:
     """Run PSM1 along a :func:`smooth_trajectory` (PSM2 idle, open) and record every step.
 
     The recording stops early if the episode terminates.
@@ -165,6 +251,7 @@ def record_sequence(seed: int, n_steps: int, keypoint_noise_px: float, ee_pos_no
     :param keypoints: ``"projected"`` or ``"rendered"``.
     :param ee_filter: ``"none"`` or ``"kinematic"``.
     :param needle_radius_mm: needle radius (mm).
+    :param camera: the environment's stereo camera (``None``: its default).
     """
     from regrasp_env import actions as act
     from regrasp_env import geometry as geo
@@ -177,7 +264,7 @@ def record_sequence(seed: int, n_steps: int, keypoint_noise_px: float, ee_pos_no
                            ee_pos_noise_m=ee_pos_noise_mm * 1e-3,
                            ee_rot_noise_rad=math.radians(ee_rot_noise_deg),
                            max_episode_steps=n_steps + 1, slip_step=slip_step,
-                           needle_radius=needle_radius_mm * 1e-3, **kw)
+                           needle_radius=needle_radius_mm * 1e-3, camera=camera, **kw)
     _, info = env.reset(seed=seed)
     traj = smooth_trajectory(np.random.default_rng([seed, 7]), n_steps)
     H0 = env.psms[0].H_c_e.copy()
@@ -197,23 +284,66 @@ def record_sequence(seed: int, n_steps: int, keypoint_noise_px: float, ee_pos_no
         if term:
             break
     env.close()
-    return Recording(frames, truth, env.camera, env.needle_radius, env.box)
+    return Recording(frames, truth, env.camera, env.needle_radius, env.box,
+                     (float(ee_pos_noise_mm), float(ee_rot_noise_deg), float(keypoint_noise_px)))
+
+
+def check_camera(cfg: TrackingConfig) -> None:
+    """Check that the environment can lay its scene out in view of the experiment's camera
+    (a reset at the first trial's seed; nothing to check for the default camera).
+
+    :raises ValueError: it cannot (e.g. a field of view of a few degrees).
+    """
+    camera = cfg.camera()
+    if camera is None:
+        return
+    from regrasp_env.env import NeedleRegraspEnv
+
+    env = NeedleRegraspEnv(tracker=None, camera=camera, needle_radius=cfg.needle_radius_mm * 1e-3)
+    try:
+        env.reset(seed=cfg.seed)
+    except RuntimeError as exc:
+        raise ValueError(f"camera field of view {cfg.camera_fov_deg:g} deg: the environment "
+                         f"cannot lay out its scene in view ({exc})") from None
+    finally:
+        env.close()
+
+
+def build_tracker(label: str, recording: Recording, n_particles: int | None) -> Tracker:
+    """A fresh tracker for a row label (:func:`tracker_spec`) on the recording's camera, needle
+    and box; told the recording's noise if the label says so.
+
+    Told: ``keypoint_noise_px`` = sigma_n (at 0 px the config's ``sigma_o_min``, the smallest
+    value a told ``sigma_o`` takes anyway), ``ee_pos_noise_m`` = sigma_ep, ``ee_rot_noise_rad``
+    = sigma_eo.
+
+    :param label: row label (``"pf"``, ``"cpfrp_tuned"``, ``"cpfrp_tuned:untold"``, ...).
+    :param recording: the trial's :func:`record_sequence`.
+    :param n_particles: particles (``None``: the config's own).
+    """
+    from trackers import load_config, make_tracker
+
+    name, told = tracker_spec(label)
+    overrides: dict[str, Any] = {} if n_particles is None else {"n_particles": n_particles}
+    if told:
+        ep, eo, kp = recording.level
+        overrides.update(keypoint_noise_px=max(kp, load_config(name).sigma_o_min),
+                         ee_pos_noise_m=ep * 1e-3, ee_rot_noise_rad=math.radians(eo))
+    return make_tracker(name, camera=recording.camera, radius=recording.needle_radius,
+                        box=recording.box, **overrides)
 
 
 def run_tracker(name: str, recording: Recording, seed: int, n_particles: int | None) -> list[Row]:
     """Replay a recording to a fresh tracker; one row per frame (see the module docstring).
 
-    :param name: tracker name (``"pf"``, ``"cpfrp"``, ...).
+    :param name: row label (``"pf"``, ``"cpfrp"``, ``"cpfrp_tuned"``, ...; :func:`build_tracker`).
     :param recording: the trial's :func:`record_sequence`.
     :param seed: the trial's seed; the tracker's generator is ``[seed, 11]``.
     :param n_particles: particles (``None``: the config's own).
     """
     from regrasp_env.perception import tracking_errors
-    from trackers import make_tracker
 
-    overrides = {} if n_particles is None else {"n_particles": n_particles}
-    tracker = make_tracker(name, camera=recording.camera, radius=recording.needle_radius,
-                           box=recording.box, **overrides)
+    tracker = build_tracker(name, recording, n_particles)
     rng = np.random.default_rng([seed, 11])
     rows = []
     for k, (frame, (H_true, H_rel_true)) in enumerate(
@@ -225,6 +355,29 @@ def run_tracker(name: str, recording: Recording, seed: int, n_particles: int | N
         rows.append({"step": k, **to_display_units(errors), "feasible": bool(est.feasible),
                      "recovered": bool(est.recovered), "ms": ms})
     return rows
+
+
+def run_reference(recording: Recording) -> list[Row]:
+    """The ``reference`` row of a recording: per frame, the errors of the batch posterior of the
+    static grasp given every frame so far (:func:`trackers.reference.reference_errors`, posterior
+    mean, ``sigma_o`` = the recording's sigma_n), in the rows of :func:`run_tracker`.
+
+    ``feasible`` is true (the posterior mean is a state of G, a contact grasp), ``recovered``
+    false, and ``ms`` the batch computation's time divided by the frames. Meaningful for a
+    recording without EE noise and without a slip (:func:`reference_problem`).
+
+    :param recording: the trial's :func:`record_sequence`.
+    """
+    from trackers.reference import reference_errors
+
+    t0 = time.perf_counter()
+    errors = reference_errors(recording.frames, recording.truth, sigma_o=recording.level[2],
+                              camera=recording.camera, radius=recording.needle_radius,
+                              box=recording.box)
+    ms = 1e3 * (time.perf_counter() - t0) / len(recording.frames)
+    return [{"step": k, **to_display_units({key: float(v[k]) for key, v in errors.items()}),
+             "feasible": True, "recovered": False, "ms": ms}
+            for k in range(len(recording.frames))]
 
 
 # ------------------------------------------------------------------------------------- slips
@@ -277,20 +430,24 @@ class TrackingResult:
 
 def run_experiment(cfg: TrackingConfig,
                    on_run: Callable[[], None] | None = None) -> TrackingResult:
-    """Record every trial of every level once and replay it to every tracker.
+    """Record every trial of every level once and replay it to every tracker (and the
+    reference).
 
     :param cfg: the experiment.
     :param on_run: called after each tracker run (progress).
     """
     rows_all: list[Row] = []
     slips: list[dict[str, Any]] = []
+    camera = cfg.camera()
     for ep, eo, kp in cfg.levels():
         for trial in range(cfg.trials):
             seed = cfg.seed + trial
             recording = record_sequence(seed, cfg.steps, kp, ep, eo, cfg.slip_step,
-                                        cfg.keypoints, cfg.ee_filter, cfg.needle_radius_mm)
-            for name in cfg.trackers:
-                rows = run_tracker(name, recording, seed, cfg.n_particles)
+                                        cfg.keypoints, cfg.ee_filter, cfg.needle_radius_mm,
+                                        camera)
+            for name in cfg.rows():
+                rows = (run_reference(recording) if name == REFERENCE
+                        else run_tracker(name, recording, seed, cfg.n_particles))
                 for r in rows:
                     r.update({"tracker": name, "trial": trial, "seed": seed,
                               "keypoint_noise_px": kp, "ee_pos_noise_mm": ep,
@@ -341,6 +498,25 @@ def summarize(rows: Sequence[Row], trackers: Sequence[str], levels: Sequence[Lev
     return out
 
 
+def noise_note(cfg: TrackingConfig) -> str:
+    """The sentence of ``summary.md`` that says which rows were told the noise (and what the
+    ``reference`` row is)."""
+    told = [t for t in cfg.trackers if tracker_spec(t)[1]]
+    untold = [t for t in cfg.trackers if not tracker_spec(t)[1]]
+    parts = []
+    if told:
+        parts.append("Told the recording's noise (keypoint_noise_px = sigma_n, ee_pos_noise_m = "
+                     "sigma_ep, ee_rot_noise_rad = sigma_eo): " + ", ".join(told) + ".")
+    if untold:
+        parts.append(("Not told the noise: " if told else "No tracker was told the noise: ")
+                     + ", ".join(untold) + ".")
+    if cfg.reference:
+        parts.append("reference: the batch posterior of the static grasp on the same detections "
+                     "(trackers.reference, posterior mean, sigma_o = sigma_n), the data's limit; "
+                     "its ms/frame is the batch computation's time per frame.")
+    return " ".join(parts)
+
+
 def markdown(summary: Summary, cfg: TrackingConfig) -> str:
     """``summary.md``: per EE-noise level and error, a table of trackers x keypoint noise, and
     the update time and feasible share per tracker.
@@ -350,9 +526,12 @@ def markdown(summary: Summary, cfg: TrackingConfig) -> str:
     """
     radius = ("" if cfg.needle_radius_mm == DEFAULT_NEEDLE_RADIUS_MM
               else f", needle radius {cfg.needle_radius_mm:g} mm")
+    camera = cfg.camera()
+    if camera is not None:
+        radius += f", camera field of view {camera.fov_deg:g} deg (f = {camera.focal_px:.0f} px)"
     lines = [f"# Tracking errors ({cfg.trials} trials x {cfg.steps} steps, "
              f"{cfg.n_particles or 2000} particles{radius}; mean +- std over trials of the "
-             f"per-trial mean error, first frame excluded)", ""]
+             f"per-trial mean error, first frame excluded)", "", noise_note(cfg), ""]
     levels = cfg.levels()
     ee_levels = sorted({lvl[:2] for lvl in levels})
     kps = sorted({lvl[2] for lvl in levels})
@@ -361,7 +540,7 @@ def markdown(summary: Summary, cfg: TrackingConfig) -> str:
             lines += [f"**{ERROR_TITLES[key]}; EE noise {ep:g} mm, {eo:g} deg**", "",
                       "| tracker | " + " | ".join(f"sigma_n {k:g} px" for k in kps) + " |",
                       "|---|" + "---|" * len(kps)]
-            for name in cfg.trackers:
+            for name in cfg.rows():
                 cells = []
                 for kp in kps:
                     s = summary.get((name, ep, eo, kp))
@@ -370,7 +549,7 @@ def markdown(summary: Summary, cfg: TrackingConfig) -> str:
             lines.append("")
     lines += ["**update time per stereo frame (ms, median) and share of feasible estimates**", "",
               "| tracker | ms/frame | feasible |", "|---|---|---|"]
-    for name in cfg.trackers:
+    for name in cfg.rows():
         ss = [v for k, v in summary.items() if k[0] == name]
         if ss:
             lines.append(f"| {name} | {np.median([s['ms'][0] for s in ss]):.2f} | "
@@ -403,7 +582,7 @@ def plot(path: pathlib.Path, summary: Summary, cfg: TrackingConfig) -> None:
     for i, (ep, eo) in enumerate(ee_levels):
         for j, key in enumerate(DISPLAY_ERROR_KEYS):
             ax = axes[i][j]
-            for name in cfg.trackers:
+            for name in cfg.rows():
                 ys = [summary.get((name, ep, eo, k)) for k in kps]
                 x = [k for k, s in zip(kps, ys, strict=True) if s]
                 m = np.array([s[key][0] for s in ys if s])
@@ -464,7 +643,7 @@ def write_reports(out: pathlib.Path, cfg: TrackingConfig,
     :return: the texts of ``summary.md`` and ``slip.md`` (``None`` without a slip).
     """
     write_steps_csv(out / "steps.csv", result.rows)
-    summary = summarize(result.rows, cfg.trackers, cfg.levels())
+    summary = summarize(result.rows, cfg.rows(), cfg.levels())
     text = markdown(summary, cfg)
     (out / "summary.md").write_text(text, encoding="utf-8")
     plot(out / "errors.png", summary, cfg)

@@ -2,23 +2,33 @@
 end to end on a tiny run, its helpers, and bad input."""
 
 import csv
+import math
 
 import numpy as np
 import pytest
 
+from experiments import tracking
 from experiments.cli.track import main, parse_args
 from experiments.metrics import DISPLAY_ERROR_KEYS
 from experiments.tracking import (
     EE_LEVELS,
     KEYPOINT_LEVELS,
     TrackingConfig,
+    build_tracker,
     reacquisition_steps,
     record_sequence,
+    run_experiment,
+    run_reference,
     run_tracker,
     smooth_trajectory,
+    summarize,
+    tracker_spec,
 )
 from regrasp_env import geometry as geo
 from regrasp_env.camera import StereoCamera
+from regrasp_env.config import ConfigError
+from trackers import load_config, make_tracker
+from trackers.reference import reference_errors
 
 
 def test_smooth_trajectory_is_bounded_and_smooth():
@@ -101,6 +111,17 @@ def test_track_quick_end_to_end(tmp_path, capsys):
     (["--keypoint-noise-px", "1,-2"], ["--keypoint-noise-px"]),
     (["--needle-radius", "0"], ["--needle-radius"]),
     (["--needle-radius", "0.5"], ["--needle-radius", "0.5 mm"]),
+    (["--trackers", "cpfrp_tunned"], ["--trackers", "unknown tracker", "cpfrp_tuned"]),
+    (["--trackers", "cpfrp_tuned:maybe"], ["--trackers", ":untold"]),
+    (["--trackers", "cpfrp,reference"], ["--trackers", "--reference"]),
+    (["--trackers", "cpfrp,CPFrp"], ["--trackers", "twice"]),
+    (["--reference", "--ee-noise"], ["--reference", "--ee-noise", "EE noise"]),
+    (["--reference", "--slip", "5"], ["--reference", "--slip", "static grasp"]),
+    (["--reference", "--keypoint-noise-px", "0,1"], ["--reference", "--keypoint-noise-px"]),
+    (["--camera-fov-deg", "0"], ["--camera-fov-deg", "between 0 and 180"]),
+    (["--camera-fov-deg", "180"], ["--camera-fov-deg", "between 0 and 180"]),
+    (["--camera-fov-deg", "wide"], ["--camera-fov-deg"]),
+    (["--camera-fov-deg", "3"], ["--camera-fov-deg", "in view"]),
 ])
 def test_bad_input_is_one_line_and_writes_nothing(tmp_path, cli_fails, argv, words):
     out = tmp_path / "t"
@@ -112,3 +133,128 @@ def test_unwritable_out(tmp_path, cli_fails):
     (tmp_path / "f").write_text("")
     cli_fails(main, ["--quick", "--out", str(tmp_path / "f" / "t"), "--no-progress"],
               "not a directory")
+
+
+# --------------------------------------------------- named configurations, reference, camera
+def test_row_labels_say_what_is_told():
+    assert tracker_spec("cpfrp") == ("cpfrp", False)
+    assert tracker_spec("cpfrp_tuned") == ("cpfrp_tuned", True)
+    assert tracker_spec("cpfrp_tuned:untold") == ("cpfrp_tuned", False)
+    assert tracker_spec("chfrp:told") == ("chfrp", True)
+    for bad in ("kalman", "cpfrp_tuned:", "cpfrp:maybe", "reference"):
+        with pytest.raises(ConfigError, match="unknown tracker"):
+            tracker_spec(bad)
+
+
+def test_tuned_row_is_built_with_the_recordings_noise():
+    rec = record_sequence(1, 3, 2.0, 1.0, 5.0)
+    assert rec.level == (1.0, 5.0, 2.0)
+    tuned = load_config("cpfrp_tuned")
+    told = build_tracker("cpfrp_tuned", rec, 100).config
+    assert told == tuned.replace(n_particles=100, keypoint_noise_px=2.0, ee_pos_noise_m=1e-3,
+                                 ee_rot_noise_rad=math.radians(5.0))
+    untold = build_tracker("cpfrp_tuned:untold", rec, None).config
+    assert untold == tuned and untold.keypoint_noise_px is None and untold.ee_pos_noise_m == 0
+    # the paper's methods are not told unless asked
+    assert build_tracker("cpfrp", rec, None).config == load_config("cpfrp")
+    assert build_tracker("chfrp:told", rec, None).config.ee_rot_noise_rad == math.radians(5.0)
+    # at 0 px the told noise is the config's floor (what a told sigma_o is clipped to anyway)
+    rec0 = record_sequence(1, 2, 0.0, 0.0, 0.0)
+    assert build_tracker("cpfrp_tuned", rec0, None).config.keypoint_noise_px == tuned.sigma_o_min
+
+
+def test_tuned_rows_replay_the_told_tracker():
+    rec = record_sequence(4, 5, 2.0, 1.0, 5.0)
+    rows = run_tracker("cpfrp_tuned", rec, 4, 200)
+    t = make_tracker("cpfrp_tuned", camera=rec.camera, radius=rec.needle_radius, box=rec.box,
+                     n_particles=200, keypoint_noise_px=2.0, ee_pos_noise_m=1e-3,
+                     ee_rot_noise_rad=math.radians(5.0))
+    rng = np.random.default_rng([4, 11])
+    ests = [t.reset(f, rng) if k == 0 else t.update(f) for k, f in enumerate(rec.frames)]
+    np.testing.assert_allclose([r["rel_rot_deg"] for r in rows],
+                               [np.degrees(geo.rotation_angle(e.H_e_n[:3, :3], te[:3, :3]))
+                                for e, (_, te) in zip(ests, rec.truth, strict=True)], atol=1e-9)
+    untold = run_tracker("cpfrp_tuned:untold", rec, 4, 200)
+    assert [r["rel_rot_deg"] for r in untold] != [r["rel_rot_deg"] for r in rows]
+
+
+def test_reference_row_is_the_batch_posterior_summarised_like_the_trackers():
+    cfg = TrackingConfig(trackers=("cpfrp",), trials=2, steps=4, keypoint_noise_px=(2.0,),
+                         n_particles=50, seed=5, reference=True)
+    assert cfg.rows() == ("cpfrp", "reference")
+    result = run_experiment(cfg)
+    ref = [r for r in result.rows if r["tracker"] == "reference"]
+    assert len(ref) == 2 * 5 and all(r["feasible"] and not r["recovered"] for r in ref)
+    summary = summarize(result.rows, cfg.rows(), cfg.levels())[("reference", 0.0, 0.0, 2.0)]
+    direct = []
+    for trial in range(2):
+        rec = record_sequence(5 + trial, 4, 2.0, 0.0, 0.0)
+        direct.append(reference_errors(rec.frames, rec.truth, sigma_o=2.0, camera=rec.camera))
+    for key, si, scale in (("pos_mm", "pos_m", 1e3), ("rot_deg", "rot_rad", 180 / np.pi),
+                           ("rel_pos_mm", "rel_pos_m", 1e3),
+                           ("rel_rot_deg", "rel_rot_rad", 180 / np.pi)):
+        per_trial = [scale * np.mean(d[si][1:]) for d in direct]  # frames 1 onwards
+        assert summary[key][0] == pytest.approx(np.mean(per_trial), rel=1e-9)
+        assert summary[key][1] == pytest.approx(np.std(per_trial), rel=1e-9, abs=1e-12)
+    rows = run_reference(rec)
+    assert [r["rot_deg"] for r in rows] == pytest.approx(np.degrees(direct[1]["rot_rad"]))
+
+
+def test_reference_is_refused_where_it_is_no_limit():
+    with pytest.raises(ConfigError, match="reference.*EE noise"):
+        TrackingConfig(reference=True, ee_noise=EE_LEVELS)
+    with pytest.raises(ConfigError, match="reference.*static grasp"):
+        TrackingConfig(reference=True, slip_step=10)
+    with pytest.raises(ConfigError, match="camera_fov_deg"):
+        TrackingConfig(camera_fov_deg=180)
+    with pytest.raises(ConfigError, match="trackers.*unknown tracker"):
+        TrackingConfig(trackers=("cpfrp", "kalman"))
+
+
+def test_camera_fov_reaches_the_recording_every_tracker_and_the_reference(monkeypatch):
+    wide = StereoCamera.from_fov(65.0)
+    rec = record_sequence(2, 3, 0.0, 0.0, 0.0, camera=wide)
+    assert rec.camera.focal_px == pytest.approx(wide.focal_px) and wide.focal_px < 250
+    # the environment projected the needle with the wide camera
+    H = rec.truth[2][0]
+    kp = geo.Needle().keypoints(5) @ H[:3, :3].T + H[:3, 3]
+    np.testing.assert_allclose(np.swapaxes(wide.project(kp), 0, 1), rec.frames[2].keypoints,
+                               atol=1e-9)
+    seen = []
+    real_build, real_reference = tracking.build_tracker, reference_errors
+
+    def spy_build(label, recording, n_particles):
+        tracker = real_build(label, recording, n_particles)
+        seen.append((label, tracker.camera.focal_px))
+        return tracker
+
+    def spy_reference(*args, **kwargs):
+        seen.append(("reference", kwargs["camera"].focal_px))
+        return real_reference(*args, **kwargs)
+
+    monkeypatch.setattr(tracking, "build_tracker", spy_build)
+    monkeypatch.setattr("trackers.reference.reference_errors", spy_reference)
+    cfg = TrackingConfig(trackers=("pf", "cpfrp_tuned"), trials=1, steps=2, n_particles=30,
+                         keypoint_noise_px=(1.0,), reference=True, camera_fov_deg=65.0)
+    run_experiment(cfg)
+    assert [name for name, _ in seen] == ["pf", "cpfrp_tuned", "reference"]
+    assert [f for _, f in seen] == pytest.approx([wide.focal_px] * 3)
+
+
+def test_track_with_the_new_rows_end_to_end(tmp_path, capsys):
+    out = tmp_path / "t"
+    assert main(["--quick", "--trials", "1", "--steps", "4", "--keypoint-noise-px", "2",
+                 "--trackers", "cpfrp_tuned,cpfrp_tuned:untold,pf", "--reference",
+                 "--camera-fov-deg", "65", "--out", str(out), "--no-progress"]) == 0
+    capsys.readouterr()
+    text = (out / "summary.md").read_text()
+    assert "camera field of view 65 deg (f = 201 px)" in text
+    assert "told the recording's noise" in text.lower()
+    told_line = next(line for line in text.splitlines() if line.startswith("Told"))
+    assert "): cpfrp_tuned." in told_line and "Not told the noise: cpfrp_tuned:untold, pf" in \
+        told_line
+    assert all(f"| {r} |" in text for r in ("cpfrp_tuned", "cpfrp_tuned:untold", "pf",
+                                            "reference"))
+    with open(out / "steps.csv") as fh:
+        trackers = [r["tracker"] for r in csv.DictReader(fh)]
+    assert trackers.count("reference") == trackers.count("cpfrp_tuned:untold") == 5

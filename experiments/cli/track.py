@@ -4,6 +4,15 @@
     python scripts/track.py --out runs/track         # 20 trials x 100 steps x sigma_n 1..5
     python scripts/track.py --ee-noise --out runs/track_ee   # and the three EE-noise levels
     python scripts/track.py --slip 50 --out runs/slip        # needle slips at step 50
+    python scripts/track.py --trackers cpfrp,cpfrp_tuned,cpfrp_tuned:untold --reference
+    python scripts/track.py --camera-fov-deg 65 --trackers pf,cpfrp,cpfrp_tuned
+
+``--trackers`` takes methods and named configurations (``trackers.TRACKER_CONFIGS``); a named
+configuration (``cpfrp_tuned``) is told the recording's noise unless written ``NAME:untold``, a
+method is not unless written ``NAME:told`` (:func:`experiments.tracking.tracker_spec`).
+``--reference`` adds the batch posterior of the static grasp (the data's limit; refused with
+``--ee-noise`` or ``--slip``, where it is none). ``--camera-fov-deg`` records with a camera of that
+horizontal field of view (the default camera's is 31.8 deg), which every tracker then uses.
 
 Outputs in ``--out``: ``steps.csv`` (one row per tracker and step; errors in the columns
 ``pos_mm``, ``rot_deg``, ``rel_pos_mm``, ``rel_rot_deg``), ``summary.md`` (per tracker and noise
@@ -26,11 +35,18 @@ from experiments.tracking import (
     EE_LEVELS,
     KEYPOINT_LEVELS,
     OUTPUT_FILES,
+    REFERENCE,
     TRACKER_ORDER,
     TrackingConfig,
+    check_camera,
+    reference_problem,
     run_experiment,
+    tracker_spec,
     write_reports,
 )
+
+field_of_view = cli.flag_type(float, lambda v: 0.0 < v < 180.0,
+                              "a field of view strictly between 0 and 180 deg")
 
 QUICK_TRIALS, QUICK_STEPS, QUICK_PARTICLES = 2, 30, 500
 QUICK_KEYPOINT_LEVELS = KEYPOINT_LEVELS[::2]
@@ -53,7 +69,15 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     experiment's :class:`~experiments.tracking.TrackingConfig`."""
     ap = cli.Parser(description="Tracking experiment (the paper's Fig. 4).")
     ap.add_argument("--trackers", default=",".join(TRACKER_ORDER),
-                    help="comma-separated tracker names (default: all five)")
+                    help="comma-separated tracker names (default: the five methods): methods "
+                         "and named configurations (cpfrp_tuned: told the recording's noise; "
+                         "NAME:untold / NAME:told to choose)")
+    ap.add_argument("--reference", action="store_true",
+                    help="add the batch posterior of the static grasp on the same detections "
+                         "(the data's limit; ~7 s per trial; not with --ee-noise or --slip)")
+    ap.add_argument("--camera-fov-deg", type=field_of_view, default=None, metavar="DEG",
+                    help="camera horizontal field of view (default: the environment's camera, "
+                         "31.8 deg)")
     ap.add_argument("--trials", type=cli.positive_int, default=20)
     ap.add_argument("--steps", type=int, default=100, help="steps per trial (>= 2)")
     ap.add_argument("--keypoint-noise-px", type=_levels, default=None,
@@ -78,26 +102,40 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         args.trials, args.steps = min(args.trials, QUICK_TRIALS), min(args.steps, QUICK_STEPS)
         kps = QUICK_KEYPOINT_LEVELS if kps is None else kps
         args.n_particles = QUICK_PARTICLES if args.n_particles is None else args.n_particles
-    from trackers import TRACKERS
-
     names = [t.strip().lower() for t in args.trackers.split(",") if t.strip()]
-    bad = [t for t in names if t not in TRACKERS]
-    if bad or not names:
-        ap.error(f"argument --trackers: unknown tracker(s) {bad}; choose from {list(TRACKERS)}")
+    if not names:
+        ap.error("argument --trackers: no tracker named")
+    for name in names:
+        if name == REFERENCE:
+            ap.error("argument --trackers: 'reference' is not a tracker; add the row with "
+                     "--reference")
+        try:
+            tracker_spec(name, "argument --trackers")
+        except ValueError as exc:
+            ap.error(str(exc))
+    if len(set(names)) != len(names):
+        ap.error(f"argument --trackers: a tracker named twice in {args.trackers!r}")
     if args.steps < 2:
         ap.error(f"argument --steps: must be >= 2, got {args.steps}")
     if args.slip is not None and not 1 <= args.slip < args.steps:
         ap.error(f"argument --slip: must be a step between 1 and --steps - 1 = "
                  f"{args.steps - 1}, got {args.slip}")
+    ee_levels = EE_LEVELS if args.ee_noise else EE_LEVELS[:1]
+    kps = KEYPOINT_LEVELS if kps is None else kps
+    problem = reference_problem(ee_levels, args.slip, kps) if args.reference else None
+    if problem:
+        flag = ("--ee-noise" if args.ee_noise else "--slip" if args.slip is not None
+                else "--keypoint-noise-px")
+        ap.error(f"argument --reference: not with {flag}: {problem}")
     try:
         args.config = TrackingConfig(
             trackers=tuple(names), trials=args.trials, steps=args.steps,
-            keypoint_noise_px=KEYPOINT_LEVELS if kps is None else kps,
-            ee_noise=EE_LEVELS if args.ee_noise else EE_LEVELS[:1],
+            keypoint_noise_px=kps, ee_noise=ee_levels,
             n_particles=args.n_particles, seed=args.seed, slip_step=args.slip,
             keypoints=args.keypoints, ee_filter=args.ee_filter,
             needle_radius_mm=(DEFAULT_NEEDLE_RADIUS_MM if args.needle_radius is None
-                              else args.needle_radius))
+                              else args.needle_radius),
+            reference=args.reference, camera_fov_deg=args.camera_fov_deg)
     except ValueError as exc:
         ap.error(str(exc))
     return args
@@ -112,6 +150,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         check_writable(out, OUTPUT_FILES)
         check_needle_radius(cfg.needle_radius_mm, "--needle-radius")
+        try:
+            check_camera(cfg)
+        except ValueError as exc:
+            raise ValueError(f"--camera-fov-deg: {exc}") from None
         out.mkdir(parents=True, exist_ok=True)
     except cli.USAGE_ERRORS as exc:
         return cli.fail(exc)
@@ -119,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=len(cfg.levels()) * cfg.trials * len(cfg.trackers),
+        bar = tqdm(total=len(cfg.levels()) * cfg.trials * len(cfg.rows()),
                    desc="tracker runs", unit="run", file=sys.stderr)
     result = run_experiment(cfg, on_run=None if bar is None else lambda: bar.update(1))
     if bar is not None:
