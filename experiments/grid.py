@@ -123,6 +123,8 @@ class Grid(C.Config):
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        for t in self.trackers:
+            tracker_name(t)     # an unknown name or suffix is refused here, naming it
         labels = [tracker_label(t) for t in self.trackers]
         if len(set(labels)) != len(labels):
             raise C.ConfigError(f"Grid.trackers ('trackers') must have unique labels (a config "
@@ -149,6 +151,9 @@ class Grid(C.Config):
                 for label, spec, ep, eo, kp in self.cells() for trial in range(self.trials)]
 
 
+CONFIG_SUFFIXES = (".yaml", ".yml", ".toml", ".json")
+"""A grid's tracker entry ending in one of these is a config path, else a name."""
+
 ORACLE_LABEL = "oracle"
 """The label (and tracker) of the oracle row."""
 
@@ -159,9 +164,26 @@ def tracker_label(spec: str) -> str:
     :param spec: a tracker name (``"cPFrp"``) or a config path (``"configs/trackers/a.yaml"``).
     """
     s = str(spec)
-    if s.endswith((".yaml", ".yml", ".toml", ".json")):
+    if s.endswith(CONFIG_SUFFIXES):
         return pathlib.Path(s).stem
     return s.lower()
+
+
+def tracker_name(spec: Any) -> tuple[str | None, bool]:
+    """The tracker configuration a grid's tracker entry names, and whether it is told the noise
+    (:func:`experiments.tracking.tracker_spec`: named configurations such as ``cpfrp_tuned`` are
+    told unless written ``NAME:untold``, the paper's methods are not unless ``NAME:told``).
+
+    :return: ``(name, told)``; ``(None, False)`` for ``None``, ``"none"``, ``"oracle"`` and
+        config paths (passed to the environment as they are).
+    :raises ConfigError: an unknown name or suffix.
+    """
+    s = None if spec is None else str(spec)
+    if s is None or s.lower() in ("none", "oracle") or s.endswith(CONFIG_SUFFIXES):
+        return None, False
+    from experiments.tracking import tracker_spec
+
+    return tracker_spec(s.lower(), "grid tracker")
 
 
 def task_key(task: dict[str, Any]) -> TaskKey:

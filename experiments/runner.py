@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from experiments.grid import TASK_FIELDS, Grid, Task
+from experiments.grid import TASK_FIELDS, Grid, Task, tracker_name
 from experiments.metrics import to_display_units
 from regrasp_env.config import ConfigError
 
@@ -63,8 +63,25 @@ def env_kwargs(task: Task) -> dict[str, Any]:
         "end_on_failure": True,       # a failed episode is over for the table
         "info_level": "full",         # the truth and the tracking errors for the record
     }
+    overrides: dict[str, Any] = {}
     if task.get("n_particles") and spec is not None and str(spec).lower() != "oracle":
-        kwargs["tracker_overrides"] = {"n_particles": int(task["n_particles"])}
+        overrides["n_particles"] = int(task["n_particles"])
+    name, told = tracker_name(spec)
+    if told:
+        # a tracker told the noise it will see, as in the tracking experiment
+        # (experiments.tracking.build_tracker): sigma_o from the keypoint noise, the EE noise
+        # marginalised in the likelihood
+        from trackers import load_config
+
+        kwargs["tracker"] = name
+        overrides.update(keypoint_noise_px=max(task["keypoint_noise_px"],
+                                               load_config(name).sigma_o_min),
+                         ee_pos_noise_m=kwargs["ee_pos_noise_m"],
+                         ee_rot_noise_rad=kwargs["ee_rot_noise_rad"])
+    elif name is not None:
+        kwargs["tracker"] = name
+    if overrides:
+        kwargs["tracker_overrides"] = overrides
     if task.get("keypoints", "projected") != "projected":
         kwargs["keypoints"] = task["keypoints"]
     if task.get("ee_filter", "none") != "none":

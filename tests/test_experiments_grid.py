@@ -96,3 +96,44 @@ def test_grid_yaml_is_strict(tmp_path):
     assert load_grid(str(_write(tmp_path, ""))) == Grid()
     with pytest.raises(ConfigError, match="not found.*built-in grids"):
         load_grid("no_such_grid")
+
+
+# ------------------------------------------------------------------ told trackers in a grid
+def _kwargs(tracker, **grid):
+    from experiments.runner import env_kwargs
+
+    g = Grid(trackers=(tracker,), ee_noise=((2.0, 10.0),), keypoint_noise_px=(3.0,), trials=1,
+             oracle_row=False, **grid)
+    return env_kwargs(g.tasks()[0])
+
+
+def test_a_named_configuration_is_told_the_cells_noise():
+    import math
+
+    kw = _kwargs("cpfrp_tuned")
+    assert kw["tracker"] == "cpfrp_tuned"
+    o = kw["tracker_overrides"]
+    assert o["keypoint_noise_px"] == 3.0 and o["n_particles"] == 2000
+    assert o["ee_pos_noise_m"] == pytest.approx(2e-3)
+    assert o["ee_rot_noise_rad"] == pytest.approx(math.radians(10.0))
+    # the environment is built with the same noise it is told
+    assert kw["ee_pos_noise_m"] == o["ee_pos_noise_m"] and kw["keypoint_noise_px"] == 3.0
+
+
+def test_untold_and_the_papers_methods_get_no_noise():
+    for spec, name in (("cpfrp_tuned:untold", "cpfrp_tuned"), ("cpfrp", "cpfrp"), ("PF", "pf")):
+        kw = _kwargs(spec)
+        assert kw["tracker"] == name
+        assert kw["tracker_overrides"] == {"n_particles": 2000}
+    told = _kwargs("cpfrp:told")["tracker_overrides"]
+    assert told["keypoint_noise_px"] == 3.0 and told["ee_pos_noise_m"] == pytest.approx(2e-3)
+
+
+def test_an_unknown_tracker_name_is_refused_with_the_grid():
+    from regrasp_env.config import ConfigError
+
+    with pytest.raises(ConfigError, match="unknown tracker 'cpfrp_tunde'"):
+        Grid(trackers=("cpfrp_tunde",))
+    with pytest.raises(ConfigError, match="unknown tracker 'cpfrp:maybe'"):
+        Grid(trackers=("cpfrp:maybe",))
+    Grid(trackers=("oracle", "none", "configs/trackers/cpfrp.yaml"))     # passed through
