@@ -67,7 +67,7 @@ def env_kwargs(task: Task) -> dict[str, Any]:
     if task.get("n_particles") and spec is not None and str(spec).lower() != "oracle":
         overrides["n_particles"] = int(task["n_particles"])
     name, told = tracker_name(spec)
-    if told:
+    if told and name is not None:
         # a tracker told the noise it will see, as in the tracking experiment
         # (experiments.tracking.build_tracker): sigma_o from the keypoint noise, the EE noise
         # marginalised in the likelihood
