@@ -1,11 +1,12 @@
 """Grasp planning for PSM2 from what a policy may know: the public component that the scripted
-planner, the learned policy's inputs and the training teacher compose.
+planner and the learned policy's inputs compose.
 
 Everything here reads the policy-facing observation only (decoded with
-:func:`regrasp_env.observation.decode`): exact joints, detected end-effector poses, the tracker's
-needle estimate relative to PSM1 and the goal angle; never the true needle pose.
+:func:`regrasp_env.observation.decode_dict`): exact joints, detected end-effector poses, the
+tracker's needle estimate relative to PSM1 and the desired goal; never the true needle pose.
 
-* :meth:`GraspPlanner.goal_angle`: the goal needle angle ``alpha_goal``;
+* :meth:`GraspPlanner.goal_angle`: the goal needle angle ``alpha_goal``, from the desired goal
+  point and the estimate (so that a relabelled goal is planned for consistently);
 * :meth:`GraspPlanner.needle_estimate`: the estimated needle pose relative to PSM1, or the prior
   (the grasp at the centre of G) when no tracker filled the estimate;
 * :meth:`GraspPlanner.arms_relative`: PSM2's pose in PSM1's end-effector frame, from this
@@ -25,7 +26,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from policies.base import ArmsRelativeFilter, check_smoothing
 from regrasp_env import actions as act
@@ -33,10 +33,11 @@ from regrasp_env import geometry as geo
 from regrasp_env import kinematics as kin
 from regrasp_env import observation as ob
 from regrasp_env.psm import Psm
-from regrasp_env.task import GraspCandidates, feasible_psm2_grasps
+from regrasp_env.scene import ToolModel
+from regrasp_env.task import GraspCandidates, converged, feasible_psm2_grasps
 
 Decoded = dict[str, np.ndarray]
-"""An observation vector split into named entries (:func:`regrasp_env.observation.decode`)."""
+"""An observation dict split into named entries (:func:`regrasp_env.observation.decode_dict`)."""
 
 
 class GraspPlanner:
@@ -49,12 +50,14 @@ class GraspPlanner:
     :param pos_tol: servo convergence tolerance (m).
     :param rot_tol: servo convergence tolerance (rad).
     :param smoothing: ``"none"`` (raw detections each step) or ``"kinematic"``.
+    :param tool_clearance: check PSM2's approach against PSM1's tool (its collision shapes).
     """
 
     def __init__(self, needle_radius: float = geo.DEFAULT_NEEDLE_RADIUS,
                  wire_radius: float = geo.WIRE_RADIUS, box: geo.GraspBox | None = None,
                  candidates: GraspCandidates | None = None, pos_tol: float = 0.15e-3,
-                 rot_tol: float = 0.01, smoothing: str = "none") -> None:
+                 rot_tol: float = 0.01, smoothing: str = "none",
+                 tool_clearance: bool = True) -> None:
         self.needle_radius = float(needle_radius)
         self.wire_radius = float(wire_radius)
         self.box = box or geo.DEFAULT_BOX
@@ -64,17 +67,18 @@ class GraspPlanner:
         self.smoothing = check_smoothing(smoothing)
         self._prior = self.box.centre_needle_pose(self.needle_radius)
         self._filter = ArmsRelativeFilter()
+        self.tool_clearance = bool(tool_clearance)
+        self._tools: ToolModel | None = None
 
     def reset(self) -> None:
         """Start a new episode (forgets the kinematic filter's history)."""
         self._filter.reset()
 
     # ------------------------------------------------------------------------ reading
-    @staticmethod
-    def goal_angle(o: Decoded) -> float:
-        """The goal needle angle ``alpha_goal`` (rad, in ``[0, 2 pi)`` around pi)."""
-        c, s = o["goal_cos_sin"]
-        return float(geo.wrap_to_window(math.atan2(s, c), math.pi))
+    def goal_angle(self, o: Decoded) -> float:
+        """The goal needle angle ``alpha_goal`` (rad, in the window around pi): where the
+        desired goal point lies on the needle as estimated."""
+        return ob.goal_angle(o["desired_goal"], self.needle_estimate(o))
 
     def needle_estimate(self, o: Decoded) -> np.ndarray:
         """The estimated needle pose relative to PSM1 ``H_e1_n``, or the prior pose (the grasp at
@@ -91,36 +95,53 @@ class GraspPlanner:
         return self._filter(o)
 
     # ------------------------------------------------------------------------ planning
-    def plan(self, o: Decoded) -> np.ndarray | None:
-        """A feasible PSM2 grasp ``H_n_e`` at the goal point from the estimate, or ``None``."""
-        H_e1_n = self.needle_estimate(o)
+    def plan(self, o: Decoded, H_e1_n: np.ndarray | None = None, wire_margin: float = 0.0,
+             tool_margin: float = 0.0) -> np.ndarray | None:
+        """A feasible PSM2 grasp ``H_n_e`` at the goal point from the estimate (or ``H_e1_n``),
+        or ``None``: reachable, its approach clear of the wire (grown by ``wire_margin``) and
+        (with ``tool_clearance``) of PSM1's tool by the candidates' ``min_tool_clearance`` plus
+        ``tool_margin``, checked on the robot's own collision model at the arms' bases as
+        detected."""
+        if H_e1_n is None:
+            H_e1_n = self.needle_estimate(o)
         H_c_e1 = ob.pose_from(o["ee1_pos"], o["ee1_rot"])
         H_c_e2 = ob.pose_from(o["ee2_pos"], o["ee2_rot"])
+        q1 = np.asarray(o["q1"], dtype=float)
         q2 = np.asarray(o["q2"], dtype=float)
-        psm2 = Psm("psm2", H_c_e2 @ geo.invert_transform(kin.fk(q2)))  # base as detected
+        H_c_b2 = H_c_e2 @ geo.invert_transform(kin.fk(q2))  # bases as detected
+        psm2 = Psm("psm2", H_c_b2)
         psm2.set_state(q2, float(o["jaw2"][0]))
-        found = feasible_psm2_grasps(H_c_e1 @ H_e1_n, self.goal_angle(o), self.needle_radius,
-                                     self.wire_radius, psm2, H_c_e1, self.candidates,
-                                     max_results=1)
+        tools = None
+        if self.tool_clearance:
+            if self._tools is None:
+                self._tools = ToolModel((np.eye(4), np.eye(4)))
+            self._tools.set_bases(H_c_e1 @ geo.invert_transform(kin.fk(q1)), H_c_b2)
+            tools = self._tools
+        cands = self.candidates
+        if tool_margin:
+            cands = cands.replace(min_tool_clearance=cands.min_tool_clearance + tool_margin)
+        found = feasible_psm2_grasps(H_c_e1 @ H_e1_n, self.goal_angle(o),
+                                     self.needle_radius, self.wire_radius, psm2, H_c_e1, cands,
+                                     max_results=1, tools=tools, q1=q1,
+                                     jaw1=float(o["jaw1"][0]), wire_margin=wire_margin)
         return found[0].H_n_e if found else None
 
     def servo(self, o: Decoded, grasp_H_n_e: np.ndarray, back: float,
-              H_e1_e2: np.ndarray) -> tuple[np.ndarray, bool]:
+              H_e1_e2: np.ndarray, H_e1_n: np.ndarray | None = None
+              ) -> tuple[np.ndarray, bool]:
         """PSM2's 6 motion entries toward the grasp ``grasp_H_n_e`` backed off by ``back`` (m)
         along its jaw axis, saturated at one step, and whether it has converged (within
-        ``pos_tol`` / ``rot_tol``). The target is ``H_e1_n_est grasp_H_n_e`` in PSM1's detected
-        frame; the error is taken in PSM2's own frame (the action frame)."""
-        target = self.needle_estimate(o) @ grasp_H_n_e
+        ``pos_tol`` / ``rot_tol``). The target is ``H_e1_n grasp_H_n_e`` in PSM1's detected
+        frame (the estimate, unless ``H_e1_n`` is given); the error is taken in PSM2's own frame
+        (the action frame)."""
+        if H_e1_n is None:
+            H_e1_n = self.needle_estimate(o)
+        target = H_e1_n @ grasp_H_n_e
         if back:
             target = target.copy()
             target[:3, 3] -= back * target[:3, 1]
         err = geo.invert_transform(H_e1_e2) @ target
-        dp = err[:3, 3]
-        dr = Rotation.from_matrix(err[:3, :3]).as_rotvec()
-        done = np.linalg.norm(dp) < self.pos_tol and np.linalg.norm(dr) < self.rot_tol
-        u = act.motion_entries(dp, dr)
-        scale = max(1.0, np.abs(u[:3]).max(), np.abs(u[3:]).max())
-        return u / scale, bool(done)
+        return act.step_toward(err), converged(err, self.pos_tol, self.rot_tol)
 
 
 def approach_angles(grasp_H_n_e: np.ndarray, alpha: float, radius: float) -> tuple[float, float]:
@@ -129,3 +150,21 @@ def approach_angles(grasp_H_n_e: np.ndarray, alpha: float, radius: float) -> tup
     v = grasp_H_n_e[:3, 3] - geo.needle_points(alpha, radius)
     v = v / np.linalg.norm(v)
     return math.atan2(v[1], v[0]), math.acos(float(np.clip(v[2], -1.0, 1.0)))
+
+
+def clamped_angle(H_e1_n: np.ndarray, H_e1_e2: np.ndarray, radius: float,
+                  jaw_length: float) -> tuple[float, float]:
+    """Where the (estimated) needle meets PSM2's jaw: the needle angle of the needle point
+    nearest PSM2's jaw axis within the jaw (``0 < y <= jaw_length``), and that point's distance
+    from the axis (m; ``inf`` if no part of the needle is alongside the jaw). This is the point
+    closing fingers clamp (:func:`regrasp_env.task.wire_in_jaws`)."""
+    g = np.linspace(0.5 * math.pi, 1.5 * math.pi, 721)
+    H = geo.invert_transform(H_e1_e2) @ H_e1_n
+    p = geo.needle_points(g, radius) @ H[:3, :3].T + H[:3, 3]
+    inside = (p[:, 1] > 0.0) & (p[:, 1] <= jaw_length)
+    if not inside.any():
+        return math.nan, math.inf
+    d = np.hypot(p[:, 0], p[:, 2])
+    d[~inside] = np.inf
+    k = int(np.argmin(d))
+    return float(g[k]), float(d[k])
