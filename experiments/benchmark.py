@@ -7,6 +7,10 @@
 * :func:`bench_render`: median time of one ``env.render()`` (ms; the stereo pair, PyBullet's CPU
   renderer, no overlay); :func:`bench_rendered_steps`: steps/s with ``keypoints="rendered"`` (two
   rendered images with segmentation per step; tracker None), PSM1's jaw kept closed.
+* :func:`bench_detector`: median time (ms) of the committed keypoint detector on one rendered
+  stereo pair (``regrasp_env.detector``, batch 2, after the first calls);
+  :func:`bench_detector_steps`: steps/s with ``keypoints="detector"`` (a stereo render and the
+  detector per step; tracker None), PSM1's jaw kept closed.
 * :func:`bench_full_grid`: wall time (s) of the paper grid with two worker processes.
 * :func:`run_benchmarks`: all of them as one flat mapping (what ``scripts/bench.py`` prints).
 
@@ -108,6 +112,42 @@ def bench_rendered_steps(n: int) -> float:
     return bench_steps(None, n, True, keypoints="rendered")[0]
 
 
+def bench_detector(n: int) -> float:
+    """Median time (ms) of ``Detector.detect`` on a rendered stereo pair (a new frame each
+    time; the first calls, which trace the network, are not timed).
+
+    :param n: number of timed detections.
+    """
+    from regrasp_env.detector import load_detector
+
+    detector = load_detector()
+    env = _make(render_mode="rgb_array")
+    env.reset(seed=0)
+    a = act.make()
+    pairs = []
+    for _ in range(min(n, 10)):
+        env.step(a)
+        img = env.render()
+        pairs.append(np.stack(np.split(img, 2, axis=1)))
+    env.close()
+    for pair in pairs[:3]:
+        detector.detect(pair)
+    times = []
+    for i in range(n):
+        t0 = time.perf_counter()
+        detector.detect(pairs[i % len(pairs)])
+        times.append(time.perf_counter() - t0)
+    return 1e3 * statistics.median(times)
+
+
+def bench_detector_steps(n: int) -> float:
+    """Steps/s with detector keypoints (no tracker, PSM1's jaw closed).
+
+    :param n: number of steps.
+    """
+    return bench_steps(None, n, True, keypoints="detector")[0]
+
+
 def bench_full_grid(policy: str | None) -> float:
     """Wall time (s) of ``scripts/evaluate.py --grid paper --jobs 2`` into a fresh directory.
 
@@ -125,7 +165,8 @@ def bench_full_grid(policy: str | None) -> float:
 
 def run_benchmarks(steps: int = 5000, resets: int = 200, tracker_frames: int = 50,
                    renders: int | None = None, rendered_steps: int | None = None,
-                   full_grid: bool = False, grid_policy: str | None = None) -> dict[str, Any]:
+                   full_grid: bool = False, grid_policy: str | None = None,
+                   detector_frames: int | None = None) -> dict[str, Any]:
     """Every figure of the module docstring, keyed by name (plus the machine).
 
     :param steps: steps per throughput figure.
@@ -134,6 +175,8 @@ def run_benchmarks(steps: int = 5000, resets: int = 200, tracker_frames: int = 5
         (:func:`trackers.benchmark.benchmark_trackers`).
     :param renders: ``render()`` calls (default: ``steps / 50``, at least 10).
     :param rendered_steps: steps with rendered keypoints (default: ``steps / 10``, at least 20).
+    :param detector_frames: detections for ``detector_ms`` (default: ``steps / 50``, at least
+        10); steps with detector keypoints: as ``rendered_steps``.
     :param full_grid: also time the full paper grid (minutes).
     :param grid_policy: the policy of the full grid (``None``: the grid's own).
     """
@@ -147,6 +190,9 @@ def run_benchmarks(steps: int = 5000, resets: int = 200, tracker_frames: int = 5
     n_rendered = rendered_steps if rendered_steps is not None else max(20, steps // 10)
     out["render_ms"] = bench_render(n_render)
     out["env_steps_per_s_rendered"] = bench_rendered_steps(n_rendered)
+    n_detect = detector_frames if detector_frames is not None else max(10, steps // 50)
+    out["detector_ms"] = bench_detector(n_detect)
+    out["env_steps_per_s_detector"] = bench_detector_steps(n_rendered)
     from trackers.benchmark import benchmark_trackers
 
     out["tracker_ms"] = benchmark_trackers(n_frames=tracker_frames)

@@ -99,8 +99,9 @@ class NeedleRegraspEnv(gym.Env):
     :param layout: the scene layout (:class:`regrasp_env.task.SceneLayout`).
     :param judge: the judge's thresholds (:class:`regrasp_env.task.JudgeConfig`).
     :param render_mode: ``None`` or ``"rgb_array"`` (:meth:`render` returns the stereo pair).
-    :param keypoints: ``"projected"`` (analytic, default) or ``"rendered"`` (from the rendered
-        images' segmentation; see :mod:`regrasp_env.sensor`).
+    :param keypoints: ``"projected"`` (analytic, default), ``"rendered"`` (from the rendered
+        images' segmentation) or ``"detector"`` (the learned detector on the rendered images);
+        see :mod:`regrasp_env.sensor`.
     :param render_overlay: what :meth:`render` draws over the images: ``False``, ``True``
         (detected keypoints and the tracker's estimated needle), or layer names from
         ``("keypoints", "estimate", "truth")`` (``"all"``: all three).
@@ -110,6 +111,8 @@ class NeedleRegraspEnv(gym.Env):
         pose; the reported detection is the running estimate of the base composed with
         ``fk(q)`` (:class:`regrasp_env.ee_filter.KinematicEEFilter`). Its error shrinks with the
         episode's length; trackers and policies see it instead of the raw detection.
+    :param detector: with ``keypoints="detector"``: a detector checkpoint path or a
+        :class:`regrasp_env.detector.Detector` (``None``: the committed checkpoint).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
@@ -123,7 +126,8 @@ class NeedleRegraspEnv(gym.Env):
                  camera: StereoCamera | None = None, layout: SceneLayout | None = None,
                  judge: JudgeConfig | None = None,
                  render_mode: str | None = None, keypoints: str = "projected",
-                 render_overlay: Any = False, ee_filter: str = "none") -> None:
+                 render_overlay: Any = False, ee_filter: str = "none",
+                 detector: Any = None) -> None:
         super().__init__()
         # ------------------------------------------------------------ validated settings
         self.needle_radius = _check_nonneg("needle_radius", needle_radius, positive=True)
@@ -163,7 +167,7 @@ class NeedleRegraspEnv(gym.Env):
         self.psms = (Psm("psm1", H1), Psm("psm2", H2))
         self.scene = StereoScene(self.camera, self.psms, self.needle_radius, self.wire_radius)
         self.sensor = Sensor(self.camera, noise, self.needle_radius, keypoints, ee_filter,
-                             scene=self.scene)
+                             scene=self.scene, detector=detector)
         self.sampler = SceneSampler(self.layout, self.box, self.camera, self.needle_radius,
                                     self.wire_radius, self.candidates)
         self.judge = GraspJudge(judge_cfg, self.needle_radius, self.wire_radius)

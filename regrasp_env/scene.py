@@ -17,7 +17,8 @@ the environment's ``render()`` of the same frame reuses them.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from collections.abc import Mapping, Sequence
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -83,18 +84,41 @@ class StereoScene:
             self._gl = (views, rd.gl_list(rd.gl_projection_matrix(self.camera)))
         return self._gl
 
-    def render(self, H_c_n: np.ndarray, segmentation: bool
+    def render(self, H_c_n: np.ndarray, segmentation: bool, background: np.ndarray | None = None,
+               light_direction: Sequence[float] | None = None,
+               lighting: Mapping[str, Any] | None = None
                ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
         """Render both cameras: ``(rgb (2, H, W, 3) uint8, depth (2, H, W) m or None,
-        segmentation (2, H, W) or None)``."""
+        segmentation (2, H, W) or None)``.
+
+        The optional arguments change the look (e.g. for the detector's domain randomisation,
+        :mod:`regrasp_env.detector_data`); without them the images are the environment's:
+
+        :param background: what fills the pixels where nothing is rendered, instead of
+            :data:`regrasp_env.render.BACKGROUND_RGB`: an rgb colour, or uint8 images
+            ``(H, W, 3)`` or ``(2, H, W, 3)`` (one per camera).
+        :param light_direction: from the scene towards the light, camera frame
+            (see :meth:`regrasp_env.sim.Sim.render`).
+        :param lighting: more light settings (:data:`regrasp_env.sim.LIGHTING_KEYS`).
+        """
         sim = self.sync(H_c_n)
         views, proj = self.gl_matrices()
         cam = self.camera
+        light: dict[str, Any] = {}
+        if light_direction is not None:
+            light["light_direction"] = tuple(float(x) for x in light_direction)
+        if lighting:
+            light["lighting"] = lighting
+        bg = None
+        if background is not None:
+            bg = np.broadcast_to(np.asarray(background, dtype=np.uint8),
+                                 (2, cam.height, cam.width, 3))
         rgbs, depths, segs = [], [], []
-        for view in views:
+        for i, view in enumerate(views):
             rgb, buf, seg = sim.render(view, proj, cam.width, cam.height,
-                                       segmentation=segmentation)
-            rgb[buf >= 1.0] = rd.BACKGROUND_RGB  # nothing rendered there (far plane)
+                                       segmentation=segmentation, **light)
+            empty = buf >= 1.0  # nothing rendered there (far plane)
+            rgb[empty] = rd.BACKGROUND_RGB if bg is None else bg[i][empty]
             rgbs.append(rgb)
             if segmentation:
                 depths.append(rd.linear_depth(buf, cam.near, rd.DEFAULT_FAR))

@@ -14,7 +14,13 @@ Each step :meth:`Sensor.sense` produces
     front of the camera and inside the image;
   - ``keypoints="rendered"``: read off the stereo pair that PyBullet renders
     (:meth:`regrasp_env.scene.StereoScene.rendered_keypoints`): hidden by a jaw or a tool, or
-    outside the image, means invisible (and NaN).
+    outside the image, means invisible (and NaN);
+  - ``keypoints="detector"``: found in the rendered stereo pair (the environment's look, as
+    ``env.render()`` shows it) by the learned heatmap detector :class:`regrasp_env.detector.
+    Detector`, as on the real robot: a point whose confidence is under the detector's threshold
+    is invisible (and NaN); its errors are a detector's (misses, tip/tail swaps, points on a jaw),
+    not white noise, so ``keypoint_noise_px`` is usually left at zero in this mode. The last
+    detection with its confidences is :attr:`Sensor.last_detection`.
 
 The draws happen in a fixed order (EE noise, then keypoint noise), so the noise stream is the same
 for every tracker and keypoint mode (paired trials).
@@ -22,7 +28,8 @@ for every tracker and keypoint mode (paired trials).
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+import os
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -36,7 +43,7 @@ if TYPE_CHECKING:  # pragma: no cover
     from regrasp_env.psm import Psm
     from regrasp_env.scene import StereoScene
 
-KEYPOINT_MODES: tuple[str, ...] = ("projected", "rendered")
+KEYPOINT_MODES: tuple[str, ...] = ("projected", "rendered", "detector")
 EE_FILTERS: tuple[str, ...] = ("none", "kinematic")
 N_KEYPOINTS = 5
 
@@ -47,20 +54,32 @@ class Sensor:
     :param camera: the stereo endoscope.
     :param noise: the sensor noise.
     :param needle_radius: needle radius (m).
-    :param keypoints: ``"projected"`` or ``"rendered"``.
+    :param keypoints: ``"projected"``, ``"rendered"`` or ``"detector"``.
     :param ee_filter: ``"none"`` (the paper's setting) or ``"kinematic"``.
-    :param scene: the rendered scene (needed for ``keypoints="rendered"``).
+    :param scene: the rendered scene (needed for ``keypoints="rendered"`` and ``"detector"``).
+    :param detector: with ``keypoints="detector"``: a :class:`regrasp_env.detector.Detector` or
+        the path of a detector checkpoint (``None``: the committed one,
+        :data:`regrasp_env.detector.DEFAULT_CHECKPOINT`); loaded here, so that a missing torch or
+        a bad checkpoint fails at construction.
     """
 
     def __init__(self, camera: StereoCamera, noise: NoiseModel, needle_radius: float,
                  keypoints: str = "projected", ee_filter: str = "none",
-                 scene: StereoScene | None = None, n_arms: int = 2) -> None:
+                 scene: StereoScene | None = None, n_arms: int = 2, detector: Any = None
+                 ) -> None:
         if not isinstance(keypoints, str) or keypoints not in KEYPOINT_MODES:
             raise ValueError(f"keypoints must be one of {KEYPOINT_MODES}, got {keypoints!r}")
         if not isinstance(ee_filter, str) or ee_filter not in EE_FILTERS:
             raise ValueError(f"ee_filter must be one of {EE_FILTERS}, got {ee_filter!r}")
-        if keypoints == "rendered" and scene is None:
-            raise ValueError("keypoints='rendered' needs a scene to render")
+        if keypoints in ("rendered", "detector") and scene is None:
+            raise ValueError(f"keypoints={keypoints!r} needs a scene to render")
+        if detector is not None and keypoints != "detector":
+            raise ValueError(f"detector= is used only with keypoints='detector', not with "
+                             f"keypoints={keypoints!r}")
+        self.detector = _load_detector(detector) if keypoints == "detector" else None
+        self.last_detection: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        """With ``keypoints="detector"``: ``(uv, visible, confidence)`` of the last frame, as
+        :meth:`regrasp_env.detector.Detector.detect` returned them (before any pixel noise)."""
         self.camera = camera
         self.noise = noise
         self.needle_radius = float(needle_radius)
@@ -98,7 +117,29 @@ class Sensor:
             uv, vis = self.scene.rendered_keypoints(H_c_n, self.keypoint_angles,
                                                     stamp=self.frames)
             uv = self.noise.keypoints(uv, rng)
+        elif self.keypoints_mode == "detector":
+            assert self.scene is not None and self.detector is not None
+            images = self.scene.images(H_c_n, stamp=self.frames)
+            self.last_detection = self.detector.detect(images)
+            uv, vis = self.last_detection[0], self.last_detection[1]
+            uv = self.noise.keypoints(uv, rng)
         else:
             uv, vis = self.project(H_c_n)
             uv = self.noise.keypoints(uv, rng)
         return Measurement(H_det, uv, vis, holder)
+
+
+def _load_detector(detector: Any) -> Any:
+    """The detector of ``keypoints="detector"``: a Detector as it is, else loaded from a
+    checkpoint path (``None``: the committed one); one clear error if that is impossible."""
+    try:
+        from regrasp_env import detector as det
+    except ImportError as exc:
+        raise ImportError(f"keypoints='detector' needs torch (pip install torch): {exc}"
+                          ) from None
+    if isinstance(detector, det.Detector):
+        return detector
+    if detector is not None and not isinstance(detector, (str, os.PathLike)):
+        raise ValueError(f"detector must be None, a checkpoint path or a "
+                         f"regrasp_env.detector.Detector, got {detector!r}")
+    return det.load_detector(detector)

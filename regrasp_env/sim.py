@@ -28,8 +28,10 @@ import os
 import sys
 import tempfile
 import xml.etree.ElementTree as ET
+from collections.abc import Mapping
 from importlib import resources
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pybullet as p
@@ -39,6 +41,16 @@ from scipy.spatial.transform import Rotation
 PSM_JOINTS = ("outer_yaw", "outer_pitch", "insertion", "tool_roll", "wrist_pitch", "wrist_yaw")
 JAW_JOINTS = ("jaw_left", "jaw_right")
 NEEDLE_RGBA = (0.75, 0.75, 0.8, 1.0)
+LIGHTING_KEYS = ("lightColor", "lightDistance", "lightAmbientCoeff", "lightDiffuseCoeff",
+                 "lightSpecularCoeff")
+"""Light settings :meth:`Sim.render` passes on to PyBullet when given (its defaults otherwise)."""
+LIGHTING_DEFAULTS = {"lightColor": (1.0, 1.0, 1.0), "lightDistance": 2.0,
+                     "lightAmbientCoeff": 0.6, "lightDiffuseCoeff": 0.35,
+                     "lightSpecularCoeff": 0.05}
+"""PyBullet's own light settings: rendering with them gives the default images bit for bit
+(checked in ``tests/test_detector_training.py``). PyBullet keeps light settings once given (per
+client), so a scene that was rendered with other ones must be given these to look as by
+default again."""
 
 
 def psm_urdf_path() -> str:
@@ -258,9 +270,19 @@ class Sim:
         for link, c in zip(links, colors, strict=True):
             self.client.changeVisualShape(body, int(link), rgbaColor=c.tolist())
 
+    def colors(self, name: str) -> dict[int, tuple[float, ...]]:
+        """The current rgba colour of each visual link of body ``name`` (``-1``: the base), as
+        :meth:`set_color` takes them (e.g. to restore them after a change)."""
+        body = self.bodies[name]
+        out: dict[int, tuple[float, ...]] = {}
+        for entry in self.client.getVisualShapeData(body):
+            out.setdefault(int(entry[1]), tuple(float(c) for c in entry[7]))
+        return out
+
     # -------------------------------------------------------------------------- render
     def render(self, view_matrix, projection_matrix, width: int, height: int,
-               segmentation: bool = True, light_direction=(0.3, -0.8, -1.0)):
+               segmentation: bool = True, light_direction=(0.3, -0.8, -1.0),
+               lighting: Mapping[str, Any] | None = None):
         """One image from PyBullet's CPU renderer (``ER_TINY_RENDERER``).
 
         ``view_matrix`` / ``projection_matrix``: 16 floats each, column-major (OpenGL), e.g. from
@@ -268,13 +290,24 @@ class Sim:
         float32 in [0, 1] (non-linear, see :func:`regrasp_env.render.linear_depth`),
         segmentation (H, W) int32 or None)``; the segmentation holds ``body + ((link + 1) << 24)``
         per pixel and ``-1`` for the background. Row 0 is the top of the image.
+
+        ``light_direction`` points from the scene towards the light (camera frame). ``lighting``
+        (optional, e.g. for domain randomisation) sets more of the renderer's light:
+        any of :data:`LIGHTING_KEYS` (PyBullet's ``getCameraImage`` arguments). PyBullet keeps
+        them for later renders of this client; :data:`LIGHTING_DEFAULTS` restores its defaults.
         """
         flags = (p.ER_SEGMENTATION_MASK_OBJECT_AND_LINKINDEX if segmentation
                  else p.ER_NO_SEGMENTATION_MASK)
+        extra: dict[str, Any] = {}
+        if lighting:
+            unknown = sorted(set(lighting) - set(LIGHTING_KEYS))
+            if unknown:
+                raise ValueError(f"unknown lighting keys {unknown}; valid: {list(LIGHTING_KEYS)}")
+            extra = {k: (list(v) if k == "lightColor" else float(v)) for k, v in lighting.items()}
         _, _, rgba, depth, seg = self.client.getCameraImage(
             int(width), int(height), viewMatrix=list(view_matrix),
             projectionMatrix=list(projection_matrix), renderer=p.ER_TINY_RENDERER, flags=flags,
-            lightDirection=list(light_direction), shadow=0)
+            lightDirection=list(light_direction), shadow=0, **extra)
         rgb = np.asarray(rgba, dtype=np.uint8).reshape(int(height), int(width), 4)[..., :3]
         depth = np.asarray(depth, dtype=np.float32).reshape(int(height), int(width))
         seg = (np.asarray(seg, dtype=np.int32).reshape(int(height), int(width))

@@ -32,11 +32,14 @@ def main(argv: list[str] | None = None) -> int:
                     help="render() calls for render_ms (default: steps / 50, at least 10)")
     ap.add_argument("--rendered-steps", type=cli.positive_int, default=None,
                     help="steps for env_steps_per_s_rendered (default: steps / 10, at least 20)")
+    ap.add_argument("--detector-frames", type=cli.positive_int, default=None,
+                    help="detections for detector_ms (default: steps / 50, at least 10)")
     args = ap.parse_args(argv)
     from experiments.benchmark import run_benchmarks
 
     out = run_benchmarks(args.steps, args.resets, args.tracker_frames, args.renders,
-                         args.rendered_steps, args.full_grid, args.grid_policy)
+                         args.rendered_steps, args.full_grid, args.grid_policy,
+                         args.detector_frames)
     if args.json:
         print(json.dumps(out))
         return 0

@@ -1,0 +1,113 @@
+"""``keypoints="detector"``: the sensor mode in the environment, its errors at construction, the
+committed checkpoint (small, recorded, accurate enough) and its benchmark."""
+
+import json
+import pathlib
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from regrasp_env import detector as det
+from regrasp_env.detector_training import DetectorTrainConfig
+from regrasp_env.env import NeedleRegraspEnv
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+
+
+def test_env_fails_at_construction_on_a_bad_checkpoint_or_without_torch(tmp_path, monkeypatch):
+    with pytest.raises(FileNotFoundError, match="missing.pt"):
+        NeedleRegraspEnv(keypoints="detector", detector=tmp_path / "missing.pt")
+    with pytest.raises(ValueError, match="only with keypoints='detector'"):
+        NeedleRegraspEnv(detector=tmp_path / "missing.pt")
+    with pytest.raises(ValueError, match="detector must be"):
+        NeedleRegraspEnv(keypoints="detector", detector=3)
+    import regrasp_env
+
+    monkeypatch.setitem(sys.modules, "torch", None)  # torch not installed
+    monkeypatch.delitem(sys.modules, "regrasp_env.detector", raising=False)
+    monkeypatch.delattr(regrasp_env, "detector", raising=False)
+    with pytest.raises(ImportError, match="keypoints='detector' needs torch"):
+        NeedleRegraspEnv(keypoints="detector")
+
+
+# ------------------------------------------------------------------ the committed checkpoint
+def test_committed_checkpoint_is_small_and_recorded():
+    d = det.load_detector()
+    assert det.DEFAULT_CHECKPOINT.stat().st_size < 5_000_000
+    meta = json.loads((det.CHECKPOINT_DIR / "meta.json").read_text())
+    assert meta["command"].startswith("python scripts/train_detector.py")
+    assert {"torch", "numpy", "python"} <= set(meta["versions"])
+    assert meta["threshold"] == d.threshold
+    for name in ("config.yaml", "curve.png", "examples.png", "log.csv"):
+        assert (det.CHECKPOINT_DIR / name).is_file(), name
+
+
+@pytest.mark.slow
+def test_committed_checkpoint_meets_an_accuracy_floor():
+    """A loose floor on a few held-out frames of the environment's look (the full figures are in
+    docs/results/detector.md)."""
+    from regrasp_env.detector_data import render_frames
+    from regrasp_env.detector_eval import accuracy, detect_frames
+
+    frames = render_frames(range(900_000, 900_012))
+    m = accuracy(detect_frames(det.load_detector(), frames), frames)
+    assert m["median_px"] < 1.5
+    assert m["frac_over_5px"] < 0.1
+    assert m["miss_rate"] < 0.35
+    assert m["swap_rate"] < 0.1
+
+
+def test_detector_mode_in_the_environment():
+    env = NeedleRegraspEnv(keypoints="detector", render_mode="rgb_array", tracker="oracle")
+    obs, _ = env.reset(seed=5)
+    m = env.measurement
+    assert env.keypoints_mode == "detector"
+    assert m.keypoints.shape == (2, 5, 2) and m.visible.shape == (2, 5)
+    assert np.isnan(m.keypoints[~m.visible]).all()
+    uv, vis, conf = env.sensor.last_detection
+    np.testing.assert_array_equal(vis, m.visible)
+    assert np.all((conf >= 0) & (conf <= 1))
+    assert env.observation_space.contains(obs)
+    # the detections are near the analytic keypoints where they are found
+    truth, _ = env.sensor.project(env.H_c_n)
+    err = np.linalg.norm(m.keypoints - truth, axis=-1)[m.visible]
+    assert m.visible.sum() >= 2 and np.median(err) < 3.0
+    # render() shows the very images the detector saw (no second render)
+    img = env.render()
+    assert img.shape == (256, 512, 3)
+    np.testing.assert_array_equal(img[:, :256], env.scene.images(env.H_c_n, env.sensor.frames)[0])
+    obs, *_ = env.step(np.zeros(env.action_space.shape, dtype=np.float32))
+    assert np.all(np.isfinite(obs["observation"]))
+    env.close()
+
+
+def test_benchmark_times_the_detector():
+    from experiments.benchmark import bench_detector
+
+    assert 0.0 < bench_detector(3) < 1000.0
+
+
+def test_committed_checkpoint_config_is_its_training_config():
+    cfg = DetectorTrainConfig.from_yaml(det.CHECKPOINT_DIR / "config.yaml")
+    d = det.load_detector()
+    assert d.config == cfg.net.replace(threshold=d.threshold)
+
+
+def _run(*args):
+    return subprocess.run([sys.executable, *args], capture_output=True, text=True, cwd=ROOT,
+                          check=True, timeout=600)
+
+
+@pytest.mark.slow
+def test_eval_script_writes_the_report(tmp_path):
+    out = _run("scripts/eval_detector.py", "--frames", "3", "--episodes", "1", "--every", "20",
+               "--out", str(tmp_path), "--json")
+    res = json.loads(out.stdout)
+    assert {"tools in view", "reset frames", "scripted episodes",
+            "tools out of view"} <= set(res["results"])
+    assert res["timing"]["median_ms"] > 0
+    text = (tmp_path / "detector.md").read_text()
+    assert "| tools in view |" in text and "detector_examples.png" in text
+    assert (tmp_path / "detector_examples.png").stat().st_size > 10_000
