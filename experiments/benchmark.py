@@ -12,7 +12,16 @@
   :func:`bench_detector_steps`: steps/s with ``keypoints="detector"`` (a stereo render and the
   detector per step; tracker None), PSM1's jaw kept closed.
 * :func:`bench_full_grid`: wall time (s) of the paper grid with two worker processes.
-* :func:`run_benchmarks`: all of them as one flat mapping (what ``scripts/bench.py`` prints).
+* :func:`bench_trackers`: the median ``update`` time per stereo frame of every tracker and named
+  configuration at 2000 particles (:func:`trackers.benchmark.benchmark_trackers`, interleaved in
+  blocks so that ratios from one run hold under a changing load), their ratios to PF's, with the
+  compiled kernels off too on request (``<name>/numpy``), and another implementation timed in the
+  same blocks (``reference_pf``: ``--reference MODULE:FUNC``, where ``FUNC()`` returns a callable
+  that runs one frame given a :class:`regrasp_env.perception.Measurement`; the module is yours,
+  on ``PYTHONPATH``), with the ratios also to it; wall time, or the thread's CPU time (closer to an
+  idle machine's figure when the machine is shared).
+* :func:`run_benchmarks`: all of them as one mapping (what ``scripts/bench.py`` prints), with the
+  machine's load average before and after the tracker timings.
 
 Figures only: nothing is asserted. Run on an otherwise idle machine.
 """
@@ -163,9 +172,48 @@ def bench_full_grid(policy: str | None) -> float:
         return time.perf_counter() - t0
 
 
+def load_average() -> list[float]:
+    """The machine's 1, 5 and 15 minute load averages (empty where the platform has none)."""
+    import os
+
+    try:
+        return [round(x, 2) for x in os.getloadavg()]
+    except OSError:  # pragma: no cover - not on every platform
+        return []
+
+
+def bench_trackers(tracker_frames: int = 50, numpy: bool = False, reference: str | None = None,
+                   clock: str = "wall") -> dict[str, Any]:
+    """Tracker timings (see the module docstring): ``tracker_ms``, ``tracker_ratio_to_pf``,
+    ``tracker_ratio_to_reference`` (with ``reference``), ``tracker_table`` (markdown).
+
+    :param tracker_frames: frames per tracker timing.
+    :param numpy: also time every tracker with the compiled kernels off.
+    :param reference: ``"MODULE:FUNC"`` of another implementation to time alongside.
+    :param clock: ``"wall"`` or ``"cpu"`` (the thread's CPU time).
+    """
+    from trackers.benchmark import benchmark_trackers, timing_table
+
+    extra = {}
+    if reference:
+        import importlib
+
+        module, _, func = reference.partition(":")
+        extra["reference_pf"] = getattr(importlib.import_module(module), func or "make_step")()
+    ms = benchmark_trackers(n_frames=tracker_frames, numpy=numpy, extra=extra, clock=clock)
+    out: dict[str, Any] = {"tracker_clock": clock, "tracker_ms": ms,
+                           "tracker_ratio_to_pf": {k: v / ms["pf"] for k, v in ms.items()}}
+    if "reference_pf" in ms:
+        out["tracker_ratio_to_reference"] = {k: v / ms["reference_pf"] for k, v in ms.items()}
+    out["tracker_table"] = timing_table(ms)
+    return out
+
+
 def run_benchmarks(steps: int = 5000, resets: int = 200, tracker_frames: int = 50,
                    renders: int | None = None, rendered_steps: int | None = None,
                    full_grid: bool = False, grid_policy: str | None = None,
+                   trackers_only: bool = False, tracker_numpy: bool = False,
+                   reference: str | None = None, tracker_clock: str = "wall",
                    detector_frames: int | None = None) -> dict[str, Any]:
     """Every figure of the module docstring, keyed by name (plus the machine).
 
@@ -179,9 +227,20 @@ def run_benchmarks(steps: int = 5000, resets: int = 200, tracker_frames: int = 5
         10); steps with detector keypoints: as ``rendered_steps``.
     :param full_grid: also time the full paper grid (minutes).
     :param grid_policy: the policy of the full grid (``None``: the grid's own).
+    :param trackers_only: only the tracker timings.
+    :param tracker_numpy, reference, tracker_clock: see :func:`bench_trackers`.
     """
     out: dict[str, Any] = {"machine": {"python": platform.python_version(),
-                                       "platform": platform.platform()}}
+                                       "platform": platform.platform(),
+                                       "load_average": load_average()}}
+
+    def trackers() -> None:
+        out.update(bench_trackers(tracker_frames, tracker_numpy, reference, tracker_clock))
+        out["load_average_after_trackers"] = load_average()
+
+    if trackers_only:
+        trackers()
+        return out
     out["env_reset_ms"] = bench_reset(None, resets)
     out["env_steps_per_s"], out["env_steps_per_s_with_resets"] = bench_steps(None, steps)
     out["env_steps_per_s_oracle"], _ = bench_steps("oracle", steps)
@@ -193,9 +252,7 @@ def run_benchmarks(steps: int = 5000, resets: int = 200, tracker_frames: int = 5
     n_detect = detector_frames if detector_frames is not None else max(10, steps // 50)
     out["detector_ms"] = bench_detector(n_detect)
     out["env_steps_per_s_detector"] = bench_detector_steps(n_rendered)
-    from trackers.benchmark import benchmark_trackers
-
-    out["tracker_ms"] = benchmark_trackers(n_frames=tracker_frames)
+    trackers()
     out["env_steps_per_s_cpfrp"], _ = bench_steps("cpfrp", max(200, steps // 10), True)
     if full_grid:
         out["eval_full_grid_s"] = bench_full_grid(grid_policy)

@@ -14,20 +14,44 @@ Particle filters (:class:`ParticleFilterConfig`)
     ``resample_threshold`` (resample when ``N_eff < threshold * N``) and ``resampling``
     (``'stratified'``, the paper's choice, ``'systematic'`` or ``'multinomial'``).
 
+Observation noise (:class:`TrackerConfig`, all methods)
+    ``sigma_o_mode`` chooses the likelihood's std: ``'fixed'`` (``sigma_o``, the paper's 3 px
+    whatever the keypoint noise), ``'keypoint_noise'`` (``max(keypoint_noise_px, sigma_o_min)``:
+    the keypoint noise the tracker is told about, e.g. by ``tracker_overrides``) or ``'online'``
+    (estimated from the residuals of the tracker's own estimates, see
+    :mod:`trackers.filtering`: it also absorbs what the keypoints do not explain, such as the
+    EE-detection noise) or ``'auto'`` (``'keypoint_noise'`` when ``keypoint_noise_px`` is given,
+    else ``'online'``). The lost detector's thresholds are in units of the ``sigma_o`` in use.
+
+EE-detection noise (``ee_pos_noise_m``, ``ee_rot_noise_rad``; cPFrp and cHFrp)
+    When the tracker is told the EE-detection noise (both 0 by default: the paper's model, which
+    takes the detected EE pose as exact), the likelihood marginalises it: the detection error
+    moves all keypoints of a frame together, so the residuals are correlated; linearised at the
+    current estimate, they are ``N(0, sigma_o^2 I + J P J^T)``
+    (:func:`trackers.likelihood.log_likelihood_ee_noise`). A static grasp is then averaged over
+    frames instead of following each frame's detection error. The linearisation is crude (the
+    keypoints sit several pixels off the predicted ellipse at the detected EE pose, where the
+    first-order distance bends: a point ``s`` pixels off an ellipse of image radius ``R`` is
+    misjudged by ~``s^2 / 2R``), so ``sigma_o`` is kept at least ``ee_noise_floor * s^2 / R`` with
+    ``s = f ee_pos_noise_m / z`` and ``R = f r / z`` (``z`` the EE's depth): 2.5 px at 1 mm and 10
+    px at 2 mm with the default camera and needle.
+
 Recovery
     If, after a likelihood update, the best posterior log-weight ``max_i(log w_i + log L_i)``
     (log-weights normalised, ``log L`` = 0 for a perfect match) is below ``recovery_loglik``, the
     weights of a linear-domain filter would all have underflowed (``log`` of the smallest normal
     float64 is -708.4): the tracker re-initialises and flags ``recovered``.
 
-Load with :func:`load_config` from a method name, a dict, a config object or a YAML path.
-Unknown keys and invalid values raise ``ValueError`` naming the key.
+Load with :func:`trackers.registry.load_config` from a method name, a named configuration
+(``'cpfrp_tuned'``, :data:`trackers.registry.NAMED_CONFIGS`), a dict, a config object or a YAML
+path (the registry knows which config class a ``method`` names; this module imports no other
+module of the package but :mod:`trackers.resampling`). Unknown keys and invalid values raise
+``ValueError`` naming the key.
 """
 
 from __future__ import annotations
 
 import os
-from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -39,10 +63,11 @@ from regrasp_env.config import (
     integer,
     negative,
     nonneg,
+    optional,
     param,
     positive,
-    read_yaml,
     sequence,
+    unit_interval,
 )
 from trackers.resampling import RESAMPLERS
 
@@ -50,6 +75,11 @@ RESAMPLING_SCHEMES: tuple[str, ...] = tuple(RESAMPLERS)
 """Names of the resampling schemes (the keys of :data:`trackers.resampling.RESAMPLERS`)."""
 
 _f = param
+
+SIGMA_O_MODES: tuple[str, ...] = ("fixed", "keypoint_noise", "online", "auto")
+MOVES: tuple[str, ...] = ("gaussian", "resample_move")
+NOISE_SPACES: tuple[str, ...] = ("state", "physical")
+BOUNDARIES: tuple[str, ...] = ("clip", "reflect")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -75,6 +105,31 @@ class TrackerConfig(Config):
                                  "contact tolerance (m): EE pivot vs. its grasp projection")
     feasible_rot_tol: float = _f(0.0873, positive,
                                  "contact tolerance (rad, 5 deg): EE rotation vs. projection")
+    sigma_o_mode: str = _f("fixed", choice(*SIGMA_O_MODES),
+                           "observation std: 'fixed' (sigma_o, the paper), 'keypoint_noise' "
+                           "(the keypoint noise the tracker is told), 'online' (residuals) or "
+                           "'auto' (told if keypoint_noise_px is given, else online)")
+    keypoint_noise_px: float | None = _f(None, optional(positive),
+                                         "keypoint noise (px) the tracker is told about "
+                                         "(sigma_o_mode 'keypoint_noise'); null: unknown")
+    sigma_o_min: float = _f(0.5, positive, "lower bound (px) of a told or estimated sigma_o")
+    sigma_o_window: int = _f(20, integer(min=1),
+                             "frames averaged by the online sigma_o estimate")
+    ee_pos_noise_m: float = _f(0.0, nonneg,
+                               "EE-detection position noise std (m) the tracker is told about; "
+                               "> 0: marginalised in the likelihood (cPFrp, cHFrp)")
+    ee_rot_noise_rad: float = _f(0.0, nonneg,
+                                 "EE-detection rotation noise std (rad, about the jaw axis) the "
+                                 "tracker is told about; > 0: marginalised (cPFrp, cHFrp)")
+    ee_noise_floor: float = _f(3.0, nonneg,
+                               "with told EE noise, sigma_o at least this times s^2 / R (px): s "
+                               "the image size of ee_pos_noise_m, R the needle's image radius")
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.sigma_o_mode == "keypoint_noise" and self.keypoint_noise_px is None:
+            raise ConfigError(f"{type(self).__name__}.sigma_o_mode 'keypoint_noise' needs "
+                              "keypoint_noise_px ('keypoint_noise_px')")
 
     def to_dict(self) -> dict[str, Any]:
         """Plain dict with the ``method`` key (YAML-serialisable; tuples become lists)."""
@@ -113,12 +168,58 @@ class CPFrpConfig(ParticleFilterConfig):
     ``motion_std`` is in state units of ``(alpha [rad], w [m^3], u [1], v [1])``. The defaults
     are 1% of the default box's ranges (pi, 7.21e-7 m^3, 0.5, 0.233): the grasped needle does not
     move in the jaw, the noise only keeps the particle set diverse.
+
+    Options beyond the paper (the defaults are the paper's cPFrp; ``cpfrp_tuned.yaml`` sets them;
+    :mod:`trackers.constrained` explains each):
+
+    ``move``
+        ``'gaussian'``: every particle gets the motion noise every frame (the paper; a static
+        grasp keeps forgetting). ``'resample_move'``: no motion noise; after each resampling only
+        the duplicates (every copy of an ancestor after the first) are jittered, with a std of
+        ``move_scale`` times the set's std per parameter (at least ``move_min_std`` of the
+        parameter's range): the set keeps what it has learnt and its spread follows the posterior.
+    ``noise_space``
+        ``'state'``: noise on ``(alpha, w, u, v)`` (the paper; a fixed step in ``w = d^3`` moves
+        ``d`` 20x more at 2 mm than at 9 mm, and one in ``v`` moves ``phi`` 3x more at 15 deg than
+        at 60 deg). ``'physical'``: noise on ``(alpha, d, theta, phi)``, even steps across G
+        (``motion_std_params`` is then the Gaussian move's std).
+    ``boundary``
+        ``'clip'`` (the paper; piles particles on the faces of G) or ``'reflect'`` (folds a step
+        that leaves G back into it).
+    ``reseed_fraction``
+        share of the particles replaced by draws from U(G) every frame, keeping their weights
+        (the motion model becomes a mixture with a jump anywhere in G: a slip), so that a wrong
+        mode can be left.
+    ``init_particles``
+        particles drawn from U(G) at (re-)initialisation, weighed with that frame and resampled
+        down to ``n_particles`` (0: ``n_particles``, the paper): the first frame finds the right
+        mode far more often.
     """
 
     method: ClassVar[str] = "cpfrp"
     motion_std: tuple[float, float, float, float] = _f(
         (0.0314, 7.21e-9, 0.005, 0.00233), sequence(nonneg, length=4),
         "per-step std of (alpha, w, u, v)")
+    move: str = _f("gaussian", choice(*MOVES),
+                   "'gaussian' (every particle, every frame: the paper) or 'resample_move' "
+                   "(jitter only the resampled duplicates, scaled to the spread)")
+    move_scale: float = _f(0.5, positive, "resample_move: jitter std / the set's std")
+    move_min_std: float = _f(0.001, nonneg,
+                             "resample_move: smallest jitter std (share of each range)")
+    noise_space: str = _f("state", choice(*NOISE_SPACES),
+                          "noise on the state (alpha, w, u, v) (paper) or on the physical "
+                          "parameters (alpha, d, theta, phi)")
+    motion_std_params: tuple[float, float, float, float] = _f(
+        (0.0314, 7.0e-5, 0.0314, 0.00785), sequence(nonneg, length=4),
+        "per-step std of (alpha [rad], d [m], theta [rad], phi [rad]) when noise_space is "
+        "'physical' and move 'gaussian' (1% of the default ranges)")
+    boundary: str = _f("clip", choice(*BOUNDARIES),
+                       "keep noisy states in G by clipping (paper) or by reflection")
+    reseed_fraction: float = _f(0.0, unit_interval,
+                                "share of particles redrawn from U(G) every frame")
+    init_particles: int = _f(0, integer(min=0),
+                             "particles drawn from U(G) at (re)initialisation, resampled down "
+                             "to n_particles (0: n_particles)")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -177,54 +278,6 @@ class CHFrjConfig(TrackerConfig):
     kernel_pos_std: float = _f(1.0e-3, positive, "transition-kernel position std (m)")
     kernel_rot_std: float = _f(0.1, positive, "transition-kernel rotation std (rad)")
     kernel_cutoff: float = _f(3.0, positive, "kernel truncation radius (in kernel stds)")
-
-
-def config_from_dict(data: Mapping[str, Any], source: str | None = None) -> TrackerConfig:
-    """Build a config from a mapping with a ``method`` key and any subset of the fields
-    (``source``, a file name, prefixes every error)."""
-    from trackers.registry import config_class
-
-    where = f"{source}: " if source else ""
-    if not isinstance(data, Mapping):
-        raise ConfigError(f"{where}a tracker config must be a mapping, got {type(data).__name__}")
-    data = dict(data)
-    if "method" not in data:
-        from trackers.registry import tracker_names
-
-        raise ConfigError(f"{where}a tracker config needs a 'method' key, one of "
-                          + ", ".join(tracker_names()))
-    try:
-        cls = config_class(data.pop("method"))
-    except ValueError as exc:
-        raise ConfigError(f"{where}{exc}") from None
-    return cls.from_dict(data, source=source)
-
-
-def load_yaml(path: str | os.PathLike) -> TrackerConfig:
-    """Load a tracker config from a YAML file (errors name the file)."""
-    data = read_yaml(path)
-    if data is None:
-        raise ConfigError(f"{os.fspath(path)}: empty tracker config")
-    return config_from_dict(data, source=os.fspath(path))
-
-
-def load_config(source: str | os.PathLike | Mapping[str, Any] | TrackerConfig) -> TrackerConfig:
-    """A config from a method name, a mapping, a config object or a YAML path."""
-    from trackers.registry import config_class, tracker_names
-
-    if isinstance(source, TrackerConfig):
-        return source
-    if isinstance(source, Mapping):
-        return config_from_dict(source)
-    if isinstance(source, (str, os.PathLike)):
-        text = os.fspath(source)
-        if isinstance(source, str) and text.lower() in tracker_names():
-            return config_class(text)()
-        if text.lower().endswith((".yaml", ".yml")) or os.path.isfile(text):
-            return load_yaml(text)
-        raise ConfigError(f"unknown tracker {source!r}: not a method name in {tracker_names()} "
-                          "and not a YAML file")
-    raise ConfigError(f"cannot build a tracker config from {type(source).__name__}")
 
 
 def save_yaml(config: TrackerConfig, path: str | os.PathLike) -> None:

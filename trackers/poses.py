@@ -30,6 +30,7 @@ import numpy as np
 
 from regrasp_env.geometry import project_to_so3
 from regrasp_env.observation import rot_from6
+from trackers import kernels
 
 TWO_PI = 2.0 * np.pi
 
@@ -93,11 +94,20 @@ def grasp_axes(states: np.ndarray, radius: float, out: np.ndarray | None = None)
     :param states: ``(N, 4)`` states ``(alpha, w, u, v)`` (not validated: keep them in G).
     :param radius: needle radius (m).
     :param out: optional preallocated ``(3, 4, N)`` output.
+
+    With :data:`trackers.kernels.ENABLED` the compiled kernel computes the same, to the bit.
     """
     s = np.asarray(states, dtype=float)
     n = s.shape[0]
     if out is None:
         out = np.empty((3, 4, n))
+    if kernels.ENABLED and out.flags.c_contiguous:
+        return kernels.grasp_axes_kernel(s, radius, out)
+    return grasp_axes_numpy(s, radius, out)
+
+
+def grasp_axes_numpy(s: np.ndarray, radius: float, out: np.ndarray) -> np.ndarray:
+    """The numpy form of :func:`grasp_axes` (the reference of the compiled kernel)."""
     mul = np.multiply
     alpha = s[:, 0]
     ca, sa = np.cos(alpha), np.sin(alpha)
@@ -149,6 +159,8 @@ def _series(first: int) -> tuple[float, ...]:
 
 _SINC_SERIES = _series(1)   # sin(th) / th         = sum (-1)^k th^2k / (2k + 1)!
 _COSC_SERIES = _series(2)   # (1 - cos th) / th^2  = sum (-1)^k th^2k / (2k + 2)!
+_SINC_ARRAY = np.array(_SINC_SERIES)
+_COSC_ARRAY = np.array(_COSC_SERIES)
 
 
 def _horner(x: np.ndarray, coeffs: tuple[float, ...]) -> np.ndarray:
@@ -193,8 +205,14 @@ def rotate_body(F: np.ndarray, omega: np.ndarray) -> np.ndarray:
     :param F: ``(3, 4, N)`` poses; only the rotation blocks ``F[:, :3]`` change.
     :param omega: ``(3, N)`` rotation vectors in the body (needle) frame (rad).
 
-    The new column ``k`` is ``sum_j r_j E[j, k]`` (:func:`rodrigues`).
+    The new column ``k`` is ``sum_j r_j E[j, k]`` (:func:`rodrigues`); compiled with
+    :data:`trackers.kernels.ENABLED` (the same operations, to the bit).
     """
+    if kernels.ENABLED and F.flags.c_contiguous and F.dtype == np.float64:
+        wx, wy, wz = omega
+        th2 = wx * wx + wy * wy + wz * wz
+        series = bool(th2.size and float(th2.max()) < 0.25)
+        return kernels.rotate_body_kernel(F, omega, series, _SINC_ARRAY, _COSC_ARRAY)
     e00, e01, e02, e10, e11, e12, e20, e21, e22 = rodrigues(omega)
     r1, r2, r3 = F[:, 0].copy(), F[:, 1].copy(), F[:, 2].copy()
     F[:, 0] = r1 * e00 + r2 * e10 + r3 * e20
@@ -223,7 +241,12 @@ def weighted_mean_pose(F: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.nda
 
 def pose_spread(F: np.ndarray, w: np.ndarray, R_ref: np.ndarray,
                 t_ref: np.ndarray) -> tuple[float, float]:
-    """Weighted RMS position (m) and rotation (rad) deviation of the poses from a reference."""
+    """Weighted RMS position (m) and rotation (rad) deviation of the poses from a reference.
+
+    Numpy even with the compiled kernels: the trace's (1, 9) @ (9, N) product does not always
+    round as an FMA chain, and where a histogram filter's weight sits on one grid pose equal to
+    the reference, the angle of a rotation to itself is that rounding (~1e-8 rad), which the
+    regression runs compare."""
     dt = F[:, 3] - t_ref[:, None]
     pos = float(np.sqrt(max(np.dot(w, (dt * dt).sum(axis=0)), 0.0)))
     trace = R_ref.reshape(1, 9) @ np.ascontiguousarray(F[:, :3]).reshape(9, -1)

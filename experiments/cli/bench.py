@@ -34,17 +34,28 @@ def main(argv: list[str] | None = None) -> int:
                     help="steps for env_steps_per_s_rendered (default: steps / 10, at least 20)")
     ap.add_argument("--detector-frames", type=cli.positive_int, default=None,
                     help="detections for detector_ms (default: steps / 50, at least 10)")
+    ap.add_argument("--tracker-numpy", action="store_true",
+                    help="also time every tracker with the compiled kernels off")
+    ap.add_argument("--reference", default=None, metavar="MODULE:FUNC",
+                    help="time another tracker implementation in the same run (reference_pf)")
+    ap.add_argument("--trackers-only", action="store_true", help="skip the environment figures")
+    ap.add_argument("--tracker-clock", choices=("wall", "cpu"), default="wall",
+                    help="tracker timings in wall time (default) or the thread's CPU time")
     args = ap.parse_args(argv)
     from experiments.benchmark import run_benchmarks
 
     out = run_benchmarks(args.steps, args.resets, args.tracker_frames, args.renders,
                          args.rendered_steps, args.full_grid, args.grid_policy,
-                         args.detector_frames)
+                         args.trackers_only, args.tracker_numpy, args.reference,
+                         args.tracker_clock, detector_frames=args.detector_frames)
     if args.json:
         print(json.dumps(out))
         return 0
     for k, v in out.items():
-        print(f"{k:36s} {v:10.3f}" if isinstance(v, float) else f"{k:36s} {v}")
+        if k == "tracker_table":
+            print(v)
+        else:
+            print(f"{k:36s} {v:10.3f}" if isinstance(v, float) else f"{k:36s} {v}")
     return 0
 
 
