@@ -197,7 +197,9 @@ TABLE_COLUMNS = (("frames", "frames", "{:d}"), ("detected", "points detected", "
                  ("frac_over_5px", "> 5 px", "{:.3f}"), ("swap_rate", "tip/tail swaps",
                                                           "{:.3f}"),
                  ("miss_rate", "miss rate", "{:.3f}"), ("false_rate", "hidden but detected",
-                                                        "{:.3f}"))
+                                                        "{:.3f}"),
+                 ("median_px_ends", "median px tail/tip", "{:.2f}"),
+                 ("median_px_body_to_arc", "median px body to wire", "{:.2f}"))
 
 
 def markdown_table(results: Mapping[str, Mapping[str, Any]]) -> str:
@@ -243,7 +245,10 @@ def report(results: Mapping[str, Mapping[str, Any]], timing: Mapping[str, float]
               "px against the analytic projection of the true keypoint, over the detected "
               "points (also where a jaw hides the point); *> 5 px*: share of detections off by "
               "more; *tip/tail swaps*: detected ends nearer the other end's projection and off "
-              "by more than 5 px; *miss rate*: seen points not detected; *hidden but detected*: "
+              "by more than 5 px; *median px tail/tip*: the ends' error; *median px body to "
+              "wire*: the three body points' distance from the projected needle (their error "
+              "across the wire, what the likelihood uses; along the wire nothing marks them); "
+              "*miss rate*: seen points not detected; *hidden but detected*: "
               "detections of points the label calls hidden (a pixel within 1.5 px of the "
               "projection must show the needle next to the point). *tools in view*: the arms "
               "moved as in an episode (PSM1 carrying the needle, PSM2 approaching or grasping "

@@ -9,7 +9,7 @@ frames of scripted-planner episodes, the bare needle (tools out of view), and th
 The library is :mod:`regrasp_env.detector_eval` (the figures and their definitions) and
 :mod:`regrasp_env.detector_data` (the frames and their labels); this script parses, composes the
 sets and prints. With ``--out`` it writes ``detector.md`` (the table, the definitions, the
-inference time and the command) and ``detector_examples.png``. A bad flag or checkpoint is one
+inference time and the command) and ``detector.png``. A bad flag or checkpoint is one
 line on stderr, exit code 2.
 """
 
@@ -39,7 +39,7 @@ def parse_args(argv: list[str] | None):
     ap.add_argument("--seed", type=cli.nonneg_int, default=300_000,
                     help="first held-out seed (default: %(default)s; training uses 100000+, "
                          "validation 200000+)")
-    ap.add_argument("--out", help="write detector.md and detector_examples.png here")
+    ap.add_argument("--out", help="write detector.md and detector.png here")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--no-progress", action="store_true", help="no progress bars")
     return ap.parse_args(argv)
@@ -94,7 +94,7 @@ def main(argv: list[str] | None = None) -> int:
                                                               else argv)
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
-        figure = out / "detector_examples.png"
+        figure = out / "detector.png"
         examples = sets.get("scripted episodes", sets["tools in view"])
         ev.plot_examples(detector, examples, figure, title="detector on held-out frames")
         text = ev.report(results, timing, detector, command.strip(), figure.name)

@@ -6,9 +6,11 @@ import pathlib
 import subprocess
 import sys
 
+import gymnasium as gym
 import numpy as np
 import pytest
 
+import regrasp_env  # (registers NeedleRegrasp-v0)
 from regrasp_env import detector as det
 from regrasp_env.detector_training import DetectorTrainConfig
 from regrasp_env.env import NeedleRegraspEnv
@@ -23,8 +25,13 @@ def test_env_fails_at_construction_on_a_bad_checkpoint_or_without_torch(tmp_path
         NeedleRegraspEnv(detector=tmp_path / "missing.pt")
     with pytest.raises(ValueError, match="detector must be"):
         NeedleRegraspEnv(keypoints="detector", detector=3)
-    import regrasp_env
-
+    corrupt = tmp_path / "corrupt.pt"
+    corrupt.write_bytes(b"not a checkpoint\n" * 8)
+    with pytest.raises(ValueError, match=r"corrupt\.pt: not a readable detector checkpoint") as e:
+        gym.make("NeedleRegrasp-v0", keypoints="detector", detector=str(corrupt))
+    assert "\n" not in str(e.value)
+    with pytest.raises(FileNotFoundError, match=r"detector checkpoint not found: .*missing\.pt"):
+        gym.make("NeedleRegrasp-v0", keypoints="detector", detector=str(tmp_path / "missing.pt"))
     monkeypatch.setitem(sys.modules, "torch", None)  # torch not installed
     monkeypatch.delitem(sys.modules, "regrasp_env.detector", raising=False)
     monkeypatch.delattr(regrasp_env, "detector", raising=False)
@@ -109,5 +116,5 @@ def test_eval_script_writes_the_report(tmp_path):
             "tools out of view"} <= set(res["results"])
     assert res["timing"]["median_ms"] > 0
     text = (tmp_path / "detector.md").read_text()
-    assert "| tools in view |" in text and "detector_examples.png" in text
-    assert (tmp_path / "detector_examples.png").stat().st_size > 10_000
+    assert "| tools in view |" in text and "detector.png" in text
+    assert (tmp_path / "detector.png").stat().st_size > 10_000
