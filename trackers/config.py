@@ -36,6 +36,15 @@ EE-detection noise (``ee_pos_noise_m``, ``ee_rot_noise_rad``; cPFrp and cHFrp)
     ``s = f ee_pos_noise_m / z`` and ``R = f r / z`` (``z`` the EE's depth): 2.5 px at 1 mm and 10
     px at 2 mm with the default camera and needle.
 
+Outlier-tolerant likelihood (``outlier_fraction``, all methods)
+    0 (the default): the paper's Gaussian points-to-ellipse model. > 0: each keypoint detection
+    is an outlier, uniform over the image, with this probability
+    (:func:`trackers.likelihood.log_likelihood_robust`), so a swapped or wild point (a learned
+    detector's, ``keypoints="detector"``) costs a bounded amount instead of destroying the
+    particle set. A lost track's per-point log-likelihood is then bounded too (about -8 for a
+    tail/tip, -5 for a body point), so ``lost_loglik_per_point`` must be set above that
+    (``cpfrp_robust``: -4). The online ``sigma_o`` estimate still uses the Gaussian residuals.
+
 Recovery
     If, after a likelihood update, the best posterior log-weight ``max_i(log w_i + log L_i)``
     (log-weights normalised, ``log L`` = 0 for a perfect match) is below ``recovery_loglik``, the
@@ -60,6 +69,7 @@ from regrasp_env.config import (
     ConfigError,
     choice,
     fraction,
+    in_range,
     integer,
     negative,
     nonneg,
@@ -124,6 +134,10 @@ class TrackerConfig(Config):
     ee_noise_floor: float = _f(3.0, nonneg,
                                "with told EE noise, sigma_o at least this times s^2 / R (px): s "
                                "the image size of ee_pos_noise_m, R the needle's image radius")
+    outlier_fraction: float = _f(0.0, in_range(0.0, 0.99),
+                                 "share of keypoint detections taken as outliers, uniform over "
+                                 "the image (Gaussian-plus-uniform likelihood per point); 0: the "
+                                 "paper's Gaussian model")
 
     def __post_init__(self) -> None:
         super().__post_init__()

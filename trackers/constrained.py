@@ -75,6 +75,7 @@ from trackers.likelihood import (
     ee_noise_jacobian,
     log_likelihood_ee_noise,
     log_likelihood_relative,
+    log_likelihood_robust,
     prepare_keypoints,
 )
 from trackers.poses import axes_to_matrices, grasp_axes, transform_axes
@@ -100,17 +101,21 @@ class _ReparameterisedTracker(FilterTracker):
                                    self.radius, cfg.ee_pos_noise_m, cfg.ee_rot_noise_rad)
             per_m = self.camera.focal_px / max(float(m.H_c_e[2, 3]), self.camera.near)  # px/m
             floor = cfg.ee_noise_floor * (per_m * cfg.ee_pos_noise_m) ** 2 / (per_m * self.radius)
+            if cfg.outlier_fraction > 0.0:
+                return log_likelihood_robust(transform_axes(m.H_c_e, self._F_e), obs,
+                                             self.camera, self.radius, max(self._sigma_o, floor),
+                                             cfg.outlier_fraction, JP)
             return log_likelihood_ee_noise(self._F_e, m.H_c_e, obs, self.camera, self.radius,
                                            max(self._sigma_o, floor), JP)
         return log_likelihood_relative(self._F_e, m.H_c_e, obs, self.camera, self.radius,
-                                       self._sigma_o)
+                                       self._sigma_o, cfg.outlier_fraction)
 
     def _linearisation_pose(self, m: Measurement, obs: KeypointTerms) -> np.ndarray:
         """``H_e_n`` at which the EE-noise model is linearised: the last estimate, or right after
         a (re-)initialisation the best state under the plain likelihood."""
         if self._H_lin is None:
             ll = log_likelihood_relative(self._F_e, m.H_c_e, obs, self.camera, self.radius,
-                                         self._sigma_o)
+                                         self._sigma_o, self.config.outlier_fraction)
             self._H_lin = axes_to_matrices(self._F_e[:, :, [int(np.argmax(ll))]])[0]
         return self._H_lin
 

@@ -154,7 +154,7 @@ class FilterTracker(Tracker):
 
     def _loglik(self, m: Measurement, obs: KeypointTerms) -> np.ndarray:
         return log_likelihood_axes(self._camera_axes(m), obs, self.camera, self.radius,
-                                   self._sigma_o)
+                                   self._sigma_o, self.config.outlier_fraction)
 
     # ------------------------------------------------------------------- observation std
     @property

@@ -49,12 +49,31 @@ Closed form and cost
 Poses whose needle circle reaches behind the near plane get the finite log-likelihood
 :data:`LOG_LIK_PENALTY` (never NaN or -inf).
 
+Outlier-tolerant option (``TrackerConfig.outlier_fraction`` = ``eps`` > 0; 0, the default, is the
+model above, computed by the compiled kernel)
+    A learned detector's errors are not all Gaussian: a point is swapped (tip for tail) or lands
+    on a jaw. With ``eps > 0`` each detection is an inlier (the Gaussian above) with probability
+    ``1 - eps`` or an outlier, uniform over the image, with probability ``eps``
+    (:func:`log_likelihood_robust`): per point
+
+        log L_k = log((1 - eps) exp(-q_k) + eps kappa_k) - log((1 - eps) + eps kappa_k),
+
+    ``q_k`` the point's Gaussian exponent (``|x - pi(.)|^2 / 2 sigma_o^2`` for a tail/tip,
+    ``e^2 / 2 sigma_o^2`` for a body point) and ``kappa_k`` the outlier density relative to the
+    inlier density's peak: ``2 pi sigma_o^2 / (W H)`` for a tail/tip (a pixel of the ``W x H``
+    image), ``sqrt(2 pi) sigma_o / sqrt(W H)`` for a body point (its distance to the ellipse).
+    A wild point costs at most ``-log(1 + (1 - eps) / (eps kappa_k))`` (about -8.4 for a tail/tip,
+    -4.9 for a body point at 3 px and eps = 0.2 on 256 x 256 images) instead of growing with its
+    distance, so it cannot destroy a particle set. Perfect match: 0, as above. The option is
+    numpy (:func:`residual_matrix`), about 3x the kernel's cost.
+
 Shapes: poses as ``(3, 4, N)`` axes (see :mod:`trackers.poses`) or ``(N, 4, 4)`` matrices;
 keypoints ``(2, K, 2)`` = ``[camera (0 left, 1 right), keypoint, (u, v)]``; visibility ``(2, K)``.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -156,10 +175,14 @@ def prepare_keypoints(keypoints: np.ndarray, visible: np.ndarray,
 
 
 def log_likelihood_relative(F_e: np.ndarray, H_c_e: np.ndarray, obs: KeypointTerms,
-                            camera: StereoCamera, radius: float, sigma_o: float) -> np.ndarray:
+                            camera: StereoCamera, radius: float, sigma_o: float,
+                            outlier_fraction: float = 0.0) -> np.ndarray:
     """Log-likelihood ``(N,)`` of the poses ``H_c_e @ F_e`` (``F_e`` ``(3, 4, N)`` axes relative
     to the EE, ``H_c_e`` the detected EE pose); compiled, the camera-frame poses are never
-    stored."""
+    stored. ``outlier_fraction`` > 0: :func:`log_likelihood_robust`."""
+    if outlier_fraction > 0.0:
+        return log_likelihood_robust(transform_axes(H_c_e, F_e), obs, camera, radius, sigma_o,
+                                     outlier_fraction)
     if kernels.ENABLED:
         return kernels.loglik_kernel(F_e, obs.ends_array, obs.body_rows, camera.focal_px,
                                      camera.cx, camera.cy, camera.baseline, camera.near,
@@ -168,13 +191,17 @@ def log_likelihood_relative(F_e: np.ndarray, H_c_e: np.ndarray, obs: KeypointTer
 
 
 def log_likelihood_axes(F: np.ndarray, obs: KeypointTerms, camera: StereoCamera,
-                        radius: float, sigma_o: float) -> np.ndarray:
+                        radius: float, sigma_o: float, outlier_fraction: float = 0.0
+                        ) -> np.ndarray:
     """Log-likelihood ``(N,)`` of needle poses ``F`` (``(3, 4, N)`` axes in {c}) for ``obs``.
 
     Vectorised over particles; the Python-level branches run over the (at most 2 x K)
     detections and the two cameras, never over particles. With :data:`trackers.kernels.ENABLED`
-    the compiled kernel computes the same (:mod:`trackers.kernels`).
+    the compiled kernel computes the same (:mod:`trackers.kernels`). ``outlier_fraction`` > 0:
+    the outlier-tolerant model (:func:`log_likelihood_robust`, numpy).
     """
+    if outlier_fraction > 0.0:
+        return log_likelihood_robust(F, obs, camera, radius, sigma_o, outlier_fraction)
     if kernels.ENABLED and F.flags.c_contiguous and F.dtype == np.float64:
         return kernels.loglik_kernel(F, obs.ends_array, obs.body_rows, camera.focal_px,
                                      camera.cx, camera.cy, camera.baseline, camera.near,
@@ -256,7 +283,8 @@ def log_likelihood_axes_numpy(F: np.ndarray, obs: KeypointTerms, camera: StereoC
 
 
 def log_likelihood(H_c_n: np.ndarray, keypoints: np.ndarray, visible: np.ndarray,
-                   camera: StereoCamera, radius: float, sigma_o: float) -> np.ndarray | None:
+                   camera: StereoCamera, radius: float, sigma_o: float,
+                   outlier_fraction: float = 0.0) -> np.ndarray | None:
     """Log-likelihood ``(N,)`` of camera-frame needle poses ``H_c_n`` ``(N, 4, 4)``.
 
     Returns ``None`` when fewer than :data:`MIN_POINTS` detections are usable (skip the update).
@@ -264,7 +292,55 @@ def log_likelihood(H_c_n: np.ndarray, keypoints: np.ndarray, visible: np.ndarray
     obs = prepare_keypoints(keypoints, visible, camera)
     if obs is None:
         return None
-    return log_likelihood_axes(matrices_to_axes(H_c_n), obs, camera, radius, sigma_o)
+    return log_likelihood_axes(matrices_to_axes(H_c_n), obs, camera, radius, sigma_o,
+                               outlier_fraction)
+
+
+def outlier_ratios(camera: StereoCamera, var_u: np.ndarray | float, var_v: np.ndarray | float,
+                   var_body: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
+    """``kappa`` of :func:`log_likelihood_robust`: the uniform outlier density over the inlier
+    Gaussian's peak, for tail/tip points (2-D, variances ``var_u``, ``var_v`` px^2) and for body
+    points (1-D distance to the ellipse, variance ``var_body``)."""
+    area = float(camera.width) * float(camera.height)
+    ends = 2.0 * math.pi * np.sqrt(np.asarray(var_u, dtype=float) * var_v) / area
+    body = np.sqrt(2.0 * math.pi * np.asarray(var_body, dtype=float)) / math.sqrt(area)
+    return ends, body
+
+
+def log_likelihood_robust(F: np.ndarray, obs: KeypointTerms, camera: StereoCamera,
+                          radius: float, sigma_o: float, outlier_fraction: float,
+                          JP: np.ndarray | None = None) -> np.ndarray:
+    """The outlier-tolerant log-likelihood ``(N,)`` of poses ``F`` (``(3, 4, N)`` axes in {c}):
+    per detection a Gaussian-plus-uniform mixture with outlier probability ``outlier_fraction``
+    (module docstring). 0 for a perfect match; :data:`LOG_LIK_PENALTY` behind the near plane.
+
+    :param JP: with told EE-detection noise, :func:`ee_noise_jacobian`'s ``J P^(1/2)`` ``(R, L)``:
+        each residual's variance becomes ``sigma_o^2 + |JP_r|^2`` (the EE noise's share, per
+        point; unlike :func:`log_likelihood_ee_noise` the correlation between points is not
+        modelled).
+    """
+    eps = float(outlier_fraction)
+    if not 0.0 < eps < 1.0:
+        raise ValueError(f"outlier_fraction must lie in (0, 1), got {outlier_fraction}")
+    Rm, ok = residual_matrix(F, obs, camera, radius)
+    n_rows = Rm.shape[0]
+    var = np.full(n_rows, float(sigma_o) ** 2)
+    if JP is not None and JP.size:
+        var = var + np.einsum("rl,rl->r", JP, JP)
+    n_ends = len(obs.ends)
+    iu, iv = np.arange(0, 2 * n_ends, 2), np.arange(1, 2 * n_ends, 2)
+    k_ends, k_body = outlier_ratios(camera, var[iu], var[iv], var[2 * n_ends:])
+    log_in = math.log1p(-eps)
+    with np.errstate(invalid="ignore", over="ignore"):
+        q_ends = 0.5 * (Rm[iu] ** 2 / var[iu, None] + Rm[iv] ** 2 / var[iv, None])
+        q_body = 0.5 * Rm[2 * n_ends:] ** 2 / var[2 * n_ends:, None]
+        q = np.concatenate([q_ends, q_body])
+        kappa = np.concatenate([k_ends, k_body])[:, None]
+        log_out = np.log(eps * kappa)
+        terms = np.logaddexp(log_in - q, log_out) - np.logaddexp(log_in, log_out)
+        ll = terms.sum(axis=0)
+        ok = ok & np.isfinite(ll)
+    return np.where(ok, ll, LOG_LIK_PENALTY)
 
 
 # --------------------------------------------------------------------------------------------

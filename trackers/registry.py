@@ -13,7 +13,8 @@ touches one place: its own module (imported by ``trackers/__init__.py``)::
 
 Named configurations: a name that is not a method but resolves to a committed YAML file under
 ``configs/trackers/`` (:data:`NAMED_CONFIGS`, e.g. ``'cpfrp_tuned'``: cPFrp with the options
-beyond the paper), accepted wherever a method name is (``make_tracker('cpfrp_tuned')``,
+beyond the paper; ``'cpfrp_robust'``: cPFrp with the outlier-tolerant likelihood), accepted
+wherever a method name is (``make_tracker('cpfrp_tuned')``,
 ``gym.make('NeedleRegrasp-v0', tracker='cpfrp_tuned')``). :func:`config_names` lists both.
 
 Loading a config (:func:`load_config`, :func:`config_from_dict`, :func:`load_yaml`) lives here,
@@ -41,6 +42,7 @@ _REGISTRY: dict[str, type[Tracker]] = {}
 
 NAMED_CONFIGS: dict[str, str] = {
     "cpfrp_tuned": "cpfrp_tuned.yaml",
+    "cpfrp_robust": "cpfrp_robust.yaml",
 }
 """Named configurations: name -> YAML file in ``configs/trackers/`` (see the module docstring)."""
 

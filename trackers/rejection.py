@@ -383,7 +383,7 @@ class CHFrj(FilterTracker):
 
     def _loglik(self, m: Measurement, obs: KeypointTerms) -> np.ndarray:
         return log_likelihood_relative(self.grid.F_e, m.H_c_e, obs, self.camera, self.radius,
-                                       self._sigma_o)
+                                       self._sigma_o, self.config.outlier_fraction)
 
     def _apply_resample(self, idx: np.ndarray) -> None:  # pragma: no cover - never resamples
         raise RuntimeError("histogram filters do not resample")

@@ -19,6 +19,7 @@ sigma_o_window: 20          # frames in the online sigma_o estimate (median of m
 ee_pos_noise_m: 0.0         # EE-detection position noise (m) the tracker is told about (> 0: marginalised; cPFrp, cHFrp)
 ee_rot_noise_rad: 0.0       # EE-detection rotation noise (rad, about the jaw axis) the tracker is told about
 ee_noise_floor: 3.0         # with told EE noise: sigma_o >= this x s^2 / R (s, R: image sizes of the told position noise and the needle radius)
+outlier_fraction: 0.0       # share of keypoint detections taken as outliers (Gaussian-plus-uniform likelihood per point; 0: the paper's Gaussian)
 
 motion_pos_std: 0.0005      # per-step position noise (m)
 motion_rot_std: 0.03        # per-step rotation noise (rad)

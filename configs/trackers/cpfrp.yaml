@@ -21,6 +21,7 @@ sigma_o_window: 20          # frames in the online sigma_o estimate (median of m
 ee_pos_noise_m: 0.0         # EE-detection position noise (m) the tracker is told about (> 0: marginalised; cPFrp, cHFrp)
 ee_rot_noise_rad: 0.0       # EE-detection rotation noise (rad, about the jaw axis) the tracker is told about
 ee_noise_floor: 3.0         # with told EE noise: sigma_o >= this x s^2 / R (s, R: image sizes of the told position noise and the needle radius)
+outlier_fraction: 0.0       # share of keypoint detections taken as outliers (Gaussian-plus-uniform likelihood per point; 0: the paper's Gaussian)
 
 # per-step std of (alpha, w, u, v): 1% of the default box ranges (pi, 7.21e-7 m^3, 0.5, 0.233).
 # Scale these with the box if you change GraspBox.
