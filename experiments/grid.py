@@ -81,9 +81,11 @@ def seed_field() -> Any:
 
 
 def keypoints_field(default: str = "projected") -> Any:
-    """Config field: keypoints from the analytic projection or the rendered images."""
-    return C.param(default, C.choice("projected", "rendered"),
-                   "keypoints from the analytic projection or the rendered images")
+    """Config field: keypoints from the analytic projection, the rendered images' segmentation
+    or the learned detector on the rendered images."""
+    return C.param(default, C.choice("projected", "rendered", "detector"),
+                   "keypoints: projected (analytic), rendered (segmentation) or detector "
+                   "(learned detector on the rendered images)")
 
 
 def ee_filter_field() -> Any:

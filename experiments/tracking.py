@@ -248,7 +248,7 @@ def record_sequence(seed: int, n_steps: int, keypoint_noise_px: float, ee_pos_no
     :param ee_pos_noise_mm: ``sigma_ep`` (mm).
     :param ee_rot_noise_deg: ``sigma_eo`` (deg).
     :param slip_step: the needle slips in PSM1's jaws at this step (``None``: never).
-    :param keypoints: ``"projected"`` or ``"rendered"``.
+    :param keypoints: ``"projected"``, ``"rendered"`` or ``"detector"``.
     :param ee_filter: ``"none"`` or ``"kinematic"``.
     :param needle_radius_mm: needle radius (mm).
     :param camera: the environment's stereo camera (``None``: its default).

@@ -81,7 +81,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--trials", type=cli.positive_int, default=20)
     ap.add_argument("--steps", type=int, default=100, help="steps per trial (>= 2)")
     ap.add_argument("--keypoint-noise-px", type=_levels, default=None,
-                    help="comma-separated sigma_n values (px; default 1,2,3,4,5)")
+                    help="comma-separated sigma_n values (px; default 1,2,3,4,5, with "
+                         "--keypoints detector 0: the detector's own errors)")
     ap.add_argument("--ee-noise", action="store_true",
                     help="also the paper's EE-noise levels (1 mm, 5 deg) and (2 mm, 10 deg)")
     ap.add_argument("--n-particles", type=cli.positive_int, default=None,
@@ -89,7 +90,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--seed", type=cli.nonneg_int, default=0)
     ap.add_argument("--slip", type=int, default=None, metavar="STEP",
                     help="the needle slips in PSM1's jaws to a new grasp at this step")
-    ap.add_argument("--keypoints", choices=("projected", "rendered"), default="projected")
+    ap.add_argument("--keypoints", choices=("projected", "rendered", "detector"),
+                    default="projected",
+                    help="keypoints: analytic projection + noise, the rendered segmentation, or "
+                         "the learned detector on the rendered images (default: projected)")
     ap.add_argument("--ee-filter", choices=("none", "kinematic"), default="none",
                     help="EE detections raw (default) or filtered through the kinematics")
     cli.add_needle_radius(ap)
@@ -121,7 +125,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         ap.error(f"argument --slip: must be a step between 1 and --steps - 1 = "
                  f"{args.steps - 1}, got {args.slip}")
     ee_levels = EE_LEVELS if args.ee_noise else EE_LEVELS[:1]
-    kps = KEYPOINT_LEVELS if kps is None else kps
+    if kps is None:  # the detector's own errors, no added noise, unless asked for
+        kps = (0.0,) if args.keypoints == "detector" else KEYPOINT_LEVELS
     problem = reference_problem(ee_levels, args.slip, kps) if args.reference else None
     if problem:
         flag = ("--ee-noise" if args.ee_noise else "--slip" if args.slip is not None
