@@ -82,12 +82,12 @@ def _sub(cls: type[Config]) -> Check:
 class DetectorTrainConfig(Config):
     """Everything :func:`train` does (see the module docstring)."""
 
-    n_train: int = param(2400, integer(min=1), "training frames (stereo pairs)")
+    n_train: int = param(4000, integer(min=1), "training frames (stereo pairs)")
     n_val: int = param(200, integer(min=1), "validation frames")
     train_seed: int = param(100_000, integer(min=0), "first reset seed of the training frames")
     val_seed: int = param(200_000, integer(min=0), "first reset seed of the validation frames")
     seed: int = param(0, integer(min=0), "seed of the weights, batches and augmentation")
-    epochs: int = param(14, integer(min=1), "passes over the training images")
+    epochs: int = param(20, integer(min=1), "passes over the training images")
     batch_size: int = param(16, integer(min=1), "images per batch")
     crop: int = param(128, integer(min=det.INPUT_MULTIPLE),
                       "training crop side (px; a multiple of 16)")

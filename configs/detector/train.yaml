@@ -2,12 +2,12 @@
 # regrasp_env.detector_training.DetectorTrainConfig, equal to its defaults (a test checks this).
 # The committed checkpoint regrasp_env/checkpoints/detector/ was trained with them:
 #   python scripts/train_detector.py --out regrasp_env/checkpoints/detector
-n_train: 2400
+n_train: 4000
 n_val: 200
 train_seed: 100000
 val_seed: 200000
 seed: 0
-epochs: 14
+epochs: 20
 batch_size: 16
 crop: 128
 random_crop_prob: 0.15

@@ -1,9 +1,9 @@
-n_train: 2400
+n_train: 4000
 n_val: 200
 train_seed: 100000
 val_seed: 200000
 seed: 0
-epochs: 14
+epochs: 20
 batch_size: 16
 crop: 128
 random_crop_prob: 0.15
