@@ -237,8 +237,9 @@ def report(results: Mapping[str, Mapping[str, Any]], timing: Mapping[str, float]
              f"Checkpoint `{pathlib.Path(detector.source).name if detector.source else '?'}` "
              f"(channels {list(cfg.channels)}, stride {STRIDE}, confidence threshold "
              f"{cfg.threshold:g}), on held-out seeds, the environment's look unless stated.",
-             "", markdown_table(results), "",
-             "Error model (what a tracker's likelihood must tolerate):", ""]
+             "", markdown_table(results), ""]
+    lines += target_lines(results) + ["Error model (what a tracker's likelihood must tolerate):",
+                                      ""]
     for name, m in results.items():
         lines.append(f"* {name}: {error_model(m)}")
     lines += ["", "Definitions (`regrasp_env/detector_eval.py`): per point and image; errors in "
@@ -271,6 +272,26 @@ def report(results: Mapping[str, Mapping[str, Any]], timing: Mapping[str, float]
     return "\n".join(lines)
 
 
+TARGET_MEDIAN_PX, TARGET_P95_PX = 1.0, 3.0
+"""The issue's accuracy targets (median and 95th percentile, px)."""
+
+
+def target_lines(results: Mapping[str, Mapping[str, Any]]) -> list[str]:
+    """Whether each set meets the targets (a markdown paragraph)."""
+    out = [f"Targets: median <= {TARGET_MEDIAN_PX:g} px and 95th percentile <= "
+           f"{TARGET_P95_PX:g} px."]
+    for name, m in results.items():
+        med, p95 = m["median_px"], m["p95_px"]
+        verdict = ("both met" if med <= TARGET_MEDIAN_PX and p95 <= TARGET_P95_PX else
+                   "median met, 95th percentile not" if med <= TARGET_MEDIAN_PX else
+                   "95th percentile met, median not" if p95 <= TARGET_P95_PX else "neither met")
+        out.append(f"*{name}*: {verdict} ({med:.2f} / {p95:.2f} px).")
+    out[-1] += (" The 95th percentile is mostly the body points' position along the wire "
+                "(nothing marks them there; the likelihood uses only their distance to the "
+                "wire, see the last column) and points next to a closing jaw.")
+    return [" ".join(out), ""]
+
+
 def _draw(img: np.ndarray, d: Detections, frames: Frames, n: int, cam: int) -> np.ndarray:
     import cv2
 
@@ -296,9 +317,9 @@ def _draw(img: np.ndarray, d: Detections, frames: Frames, n: int, cam: int) -> n
 def plot_examples(detector: Any, frames: Frames, path: str | pathlib.Path, n_good: int = 4,
                   n_bad: int = 4, title: str = "") -> None:
     """A figure of example detections (left images): the ``n_good`` frames with the smallest
-    and the ``n_bad`` with the largest worst error or most misses. Green circles: detections
-    within 5 px (with the keypoint index, 0 tail .. 4 tip); red: off by more; magenta: a seen
-    point that was missed; amber crosses: the truth."""
+    and the ``n_bad`` with the largest worst error or most misses (one frame per seed). Green
+    circles: detections within 5 px (with the keypoint index, 0 tail .. 4 tip); red: off by
+    more; magenta: a seen point that was missed; amber crosses: the truth."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -310,8 +331,21 @@ def plot_examples(detector: Any, frames: Frames, path: str | pathlib.Path, n_goo
     misses = (frames.visible & ~d.visible).sum(axis=(1, 2))
     badness = worst + 3.0 * misses
     order = np.argsort(badness, kind="stable")
-    pick = [(int(i), "good") for i in order[:n_good]]
-    pick += [(int(i), "bad") for i in order[::-1][:n_bad]]
+
+    def distinct(idx: np.ndarray, n: int) -> list[int]:
+        """The first ``n`` frames of ``idx`` with distinct seeds (episode frames share one)."""
+        out: list[int] = []
+        used: set[int] = set()
+        for i in idx.tolist():
+            if int(frames.seeds[i]) not in used:
+                used.add(int(frames.seeds[i]))
+                out.append(int(i))
+            if len(out) == n:
+                break
+        return out
+
+    pick = [(i, "good") for i in distinct(order, n_good)]
+    pick += [(i, "bad") for i in distinct(order[::-1], n_bad)]
     cols = 4
     rows = math.ceil(len(pick) / cols)
     fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 3.4 * rows), squeeze=False)
@@ -328,6 +362,7 @@ def plot_examples(detector: Any, frames: Frames, path: str | pathlib.Path, n_goo
     plt.close(fig)
 
 
-__all__ = ["Detections", "WILD_PX", "accuracy", "arc_distance", "apply_threshold", "detect_frames",
-           "error_model", "evaluate_sets", "markdown_table", "plot_examples", "report", "score",
+__all__ = ["TARGET_MEDIAN_PX", "TARGET_P95_PX", "Detections", "WILD_PX", "accuracy",
+           "arc_distance", "apply_threshold", "detect_frames", "error_model", "evaluate_sets",
+           "markdown_table", "plot_examples", "report", "score", "target_lines",
            "time_detector"]
