@@ -51,7 +51,6 @@ def test_committed_checkpoint_is_small_and_recorded():
         assert (det.CHECKPOINT_DIR / name).is_file(), name
 
 
-@pytest.mark.slow
 def test_committed_checkpoint_meets_an_accuracy_floor():
     """A loose floor on a few held-out frames of the environment's look (the full figures are in
     docs/results/detector.md)."""
@@ -118,3 +117,37 @@ def test_eval_script_writes_the_report(tmp_path):
     text = (tmp_path / "detector.md").read_text()
     assert "| tools in view |" in text and "detector.png" in text
     assert (tmp_path / "detector.png").stat().st_size > 10_000
+
+
+def test_keypoint_noise_adds_on_top_of_the_detections():
+    env = NeedleRegraspEnv(keypoints="detector", keypoint_noise_px=2.0)
+    env.reset(seed=5)
+    m = env.measurement
+    uv, vis, _ = env.sensor.last_detection
+    np.testing.assert_array_equal(m.visible, vis)
+    diff = np.linalg.norm(m.keypoints[vis] - uv[vis], axis=-1)
+    assert vis.sum() >= 2 and 0.0 < np.median(diff) < 8.0
+    env.close()
+    env = NeedleRegraspEnv(keypoints="detector")  # default: no noise added in this mode
+    env.reset(seed=5)
+    uv, vis, _ = env.sensor.last_detection
+    np.testing.assert_array_equal(env.measurement.keypoints[vis], uv[vis])
+    env.close()
+
+
+def test_middle_detector_grid_and_tracking_cli_take_detector_keypoints(tmp_path):
+    from experiments.cli.track import main, parse_args
+    from experiments.grid import load_grid
+    from experiments.runner import env_kwargs
+
+    grid = load_grid(str(ROOT / "configs" / "experiments" / "middle_detector.yaml"))
+    assert grid.keypoints == "detector" and grid.ee_noise == ((1.0, 5.0),)
+    assert {"pf", "cpfrp", "cpfrp_robust"} == set(grid.trackers)
+    assert env_kwargs(grid.tasks()[0])["keypoints"] == "detector"
+    assert parse_args(["--keypoints", "detector"]).config.keypoint_noise_px == (0.0,)
+    out = tmp_path / "track"
+    assert main(["--keypoints", "detector", "--trackers", "cpfrp,cpfrp_robust", "--trials", "1",
+                 "--steps", "4", "--n-particles", "200", "--out", str(out),
+                 "--no-progress"]) == 0
+    text = (out / "summary.md").read_text()
+    assert "cpfrp_robust" in text

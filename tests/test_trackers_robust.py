@@ -127,3 +127,22 @@ def test_robust_cpfrp_keeps_its_accuracy_with_one_wild_point_in_five():
     print("mean position error (mm):", {k: round(v, 3) for k, v in mean.items()})
     assert mean["wild"] <= 1.5 * mean["clean"]
     assert mean["plain wild"] > 2.0 * mean["wild"]  # the paper's model is hurt by them
+
+
+@pytest.mark.parametrize("name", ["pf", "chfrj", "cpfrj", "chfrp", "cpfrp"])
+def test_every_tracker_takes_the_robust_option(name):
+    rec = record_sequence(4, 5, 1.0, 0.0, 0.0)
+    wild = _corrupt(rec, 4)
+    tr = make_tracker(name, camera=CAM, n_particles=300, outlier_fraction=0.2,
+                      lost_loglik_per_point=-4.0)
+    rng = np.random.default_rng(0)
+    for k, m in enumerate(wild.frames):
+        est = tr.reset(m, rng) if k == 0 else tr.update(m)
+    assert np.all(np.isfinite(est.H_e_n))
+
+
+def test_robust_option_with_told_ee_noise():
+    rec = record_sequence(2, 10, 1.0, 1.0, 5.0)
+    wild = _corrupt(rec, 2)
+    rows = run_tracker("cpfrp_robust:told", wild, 2, 500)
+    assert np.isfinite(_mean_pos_error(rows))

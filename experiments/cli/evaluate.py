@@ -56,8 +56,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--n-particles", type=cli.positive_int, default=None,
                     help="particles per tracker")
     cli.add_needle_radius(ap)
-    ap.add_argument("--keypoints", choices=("projected", "rendered"), default=None,
-                    help="keypoints from the analytic projection (default) or rendered images")
+    ap.add_argument("--keypoints", choices=("projected", "rendered", "detector"), default=None,
+                    help="keypoints from the analytic projection (default), the rendered "
+                         "images' segmentation, or the learned detector on the rendered images")
     ap.add_argument("--ee-filter", choices=("none", "kinematic"), default=None,
                     help="EE detections raw each step (default, the paper's) or filtered "
                          "through the exact kinematics")

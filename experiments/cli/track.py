@@ -102,6 +102,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
     kps = args.keypoint_noise_px
+    if kps is None and args.keypoints == "detector":  # the detector's own errors, no added noise
+        kps = (0.0,)
     if args.quick:
         args.trials, args.steps = min(args.trials, QUICK_TRIALS), min(args.steps, QUICK_STEPS)
         kps = QUICK_KEYPOINT_LEVELS if kps is None else kps
@@ -125,8 +127,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         ap.error(f"argument --slip: must be a step between 1 and --steps - 1 = "
                  f"{args.steps - 1}, got {args.slip}")
     ee_levels = EE_LEVELS if args.ee_noise else EE_LEVELS[:1]
-    if kps is None:  # the detector's own errors, no added noise, unless asked for
-        kps = (0.0,) if args.keypoints == "detector" else KEYPOINT_LEVELS
+    kps = KEYPOINT_LEVELS if kps is None else kps
     problem = reference_problem(ee_levels, args.slip, kps) if args.reference else None
     if problem:
         flag = ("--ee-noise" if args.ee_noise else "--slip" if args.slip is not None
