@@ -18,6 +18,7 @@ they run lives here, documented and tested:
   tracker, error summaries, slip re-acquisition).
 * :mod:`experiments.reconstruction`: the reconstruction figure.
 * :mod:`experiments.benchmark`: environment speed figures.
+* :mod:`experiments.tolerance`: the tolerance curve (success against a fixed estimate error).
 
 Units follow the paper's tables at this edge: noise in px, mm and deg, the needle radius in mm;
 everything handed to the environment is converted to SI (m, rad) in one place per module.

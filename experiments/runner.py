@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from experiments.grid import TASK_FIELDS, Grid, Task
+from experiments.grid import TASK_FIELDS, Grid, Task, tracker_name
 from experiments.metrics import to_display_units
 from regrasp_env.config import ConfigError
 
@@ -60,9 +60,28 @@ def env_kwargs(task: Task) -> dict[str, Any]:
         "ee_rot_noise_rad": math.radians(task["ee_rot_noise_deg"]),
         "max_episode_steps": task["max_steps"],
         "needle_radius": task["needle_radius_mm"] * 1e-3,
+        "end_on_failure": True,       # a failed episode is over for the table
+        "info_level": "full",         # the truth and the tracking errors for the record
     }
+    overrides: dict[str, Any] = {}
     if task.get("n_particles") and spec is not None and str(spec).lower() != "oracle":
-        kwargs["tracker_overrides"] = {"n_particles": int(task["n_particles"])}
+        overrides["n_particles"] = int(task["n_particles"])
+    name, told = tracker_name(spec)
+    if told and name is not None:
+        # a tracker told the noise it will see, as in the tracking experiment
+        # (experiments.tracking.build_tracker): sigma_o from the keypoint noise, the EE noise
+        # marginalised in the likelihood
+        from trackers import load_config
+
+        kwargs["tracker"] = name
+        overrides.update(keypoint_noise_px=max(task["keypoint_noise_px"],
+                                               load_config(name).sigma_o_min),
+                         ee_pos_noise_m=kwargs["ee_pos_noise_m"],
+                         ee_rot_noise_rad=kwargs["ee_rot_noise_rad"])
+    elif name is not None:
+        kwargs["tracker"] = name
+    if overrides:
+        kwargs["tracker_overrides"] = overrides
     if task.get("keypoints", "projected") != "projected":
         kwargs["keypoints"] = task["keypoints"]
     if task.get("ee_filter", "none") != "none":
@@ -131,19 +150,20 @@ def run_task(task: Task) -> Record:
 
 
 def check_needle_radius(radius_mm: float, where: str) -> None:
-    """Ask the environment (the one owner of the valid range) whether it accepts a radius.
+    """Check a needle radius against the environment's range
+    (:data:`regrasp_env.env.NEEDLE_RADIUS_RANGE`, the one place it is defined).
 
     :param radius_mm: needle radius (mm).
     :param where: what the message names as the source of the value (a flag or a file).
     :raises ConfigError: the environment refuses the radius.
     """
-    from regrasp_env.env import NeedleRegraspEnv
+    from regrasp_env.env import NEEDLE_RADIUS_RANGE
 
-    try:
-        NeedleRegraspEnv(needle_radius=radius_mm * 1e-3).close()
-    except ValueError as exc:
-        raise ConfigError(f"{where}: the environment refuses a needle radius of "
-                          f"{radius_mm:g} mm ({exc})") from None
+    lo, hi = (1e3 * r for r in NEEDLE_RADIUS_RANGE)
+    if not lo <= radius_mm <= hi:
+        raise ConfigError(f"{where}: the needle radius must be between {lo:g} mm and {hi:g} mm "
+                          f"(the range in which the environment finds scenes), "
+                          f"got {radius_mm:g} mm")
 
 
 def check_setup(grid: Grid, radius_source: str = "needle_radius_mm") -> None:

@@ -32,12 +32,16 @@ def test_paper_grid_is_the_default_and_the_papers_table():
     assert paper.ee_noise == ((0.0, 0.0), (1.0, 5.0), (2.0, 10.0))
     assert paper.trackers == ("pf", "cpfrp") and paper.n_particles == 2000
     assert paper.needle_radius_mm == 5.4
-    assert len(paper.tasks()) == 2 * 3 * 5 * 30
+    assert len(paper.tasks()) == 2 * 3 * 5 * 30 + 3 * 30        # + the oracle row
+    oracle = [t for t in paper.tasks() if t["tracker"] == "oracle"]
+    assert {(t["ee_pos_noise_mm"], t["keypoint_noise_px"]) for t in oracle} == {
+        (0.0, 0.0), (1.0, 0.0), (2.0, 0.0)}
+    assert paper.replace(oracle_row=False).tasks() == paper.tasks()[:900]
 
 
 def test_tasks_are_paired_and_keyed():
     grid = Grid(trackers=("pf", "configs/trackers/cpfrp.yaml"), ee_noise=[[0, 0], [2, 10]],
-                keypoint_noise_px=[1], trials=3, seed=7)
+                keypoint_noise_px=[1], trials=3, seed=7, oracle_row=False)
     tasks = grid.tasks()
     assert len(tasks) == 2 * 2 * 1 * 3
     assert {t["tracker"] for t in tasks} == {"pf", "cpfrp"}
@@ -92,3 +96,44 @@ def test_grid_yaml_is_strict(tmp_path):
     assert load_grid(str(_write(tmp_path, ""))) == Grid()
     with pytest.raises(ConfigError, match="not found.*built-in grids"):
         load_grid("no_such_grid")
+
+
+# ------------------------------------------------------------------ told trackers in a grid
+def _kwargs(tracker, **grid):
+    from experiments.runner import env_kwargs
+
+    g = Grid(trackers=(tracker,), ee_noise=((2.0, 10.0),), keypoint_noise_px=(3.0,), trials=1,
+             oracle_row=False, **grid)
+    return env_kwargs(g.tasks()[0])
+
+
+def test_a_named_configuration_is_told_the_cells_noise():
+    import math
+
+    kw = _kwargs("cpfrp_tuned")
+    assert kw["tracker"] == "cpfrp_tuned"
+    o = kw["tracker_overrides"]
+    assert o["keypoint_noise_px"] == 3.0 and o["n_particles"] == 2000
+    assert o["ee_pos_noise_m"] == pytest.approx(2e-3)
+    assert o["ee_rot_noise_rad"] == pytest.approx(math.radians(10.0))
+    # the environment is built with the same noise it is told
+    assert kw["ee_pos_noise_m"] == o["ee_pos_noise_m"] and kw["keypoint_noise_px"] == 3.0
+
+
+def test_untold_and_the_papers_methods_get_no_noise():
+    for spec, name in (("cpfrp_tuned:untold", "cpfrp_tuned"), ("cpfrp", "cpfrp"), ("PF", "pf")):
+        kw = _kwargs(spec)
+        assert kw["tracker"] == name
+        assert kw["tracker_overrides"] == {"n_particles": 2000}
+    told = _kwargs("cpfrp:told")["tracker_overrides"]
+    assert told["keypoint_noise_px"] == 3.0 and told["ee_pos_noise_m"] == pytest.approx(2e-3)
+
+
+def test_an_unknown_tracker_name_is_refused_with_the_grid():
+    from regrasp_env.config import ConfigError
+
+    with pytest.raises(ConfigError, match="unknown tracker 'cpfrp_tunde'"):
+        Grid(trackers=("cpfrp_tunde",))
+    with pytest.raises(ConfigError, match="unknown tracker 'cpfrp:maybe'"):
+        Grid(trackers=("cpfrp:maybe",))
+    Grid(trackers=("oracle", "none", "configs/trackers/cpfrp.yaml"))     # passed through

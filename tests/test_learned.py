@@ -21,11 +21,11 @@ from policies import load_policy
 from policies.learned import (
     AUGMENTED_SIZE,
     DEFAULT_CHECKPOINT,
-    ORACLE_CHECKPOINT,
-    LearnedObservation,
+    LearnedEnv,
     LearnedPolicy,
     PolicyInputs,
     RegraspFeatures,
+    compose,
     trained_needle_radii,
 )
 from regrasp_env import observation as ob
@@ -54,8 +54,8 @@ def _episode_actions(env, policy, seed, steps=30):
 
 
 # ------------------------------------------------------------------ committed checkpoint
-@pytest.mark.parametrize("checkpoint", [DEFAULT_CHECKPOINT, ORACLE_CHECKPOINT])
-def test_committed_checkpoint_and_its_records_exist(checkpoint):
+def test_committed_checkpoint_and_its_records_exist():
+    checkpoint = DEFAULT_CHECKPOINT
     run = checkpoint.parent
     assert checkpoint.is_file()
     assert checkpoint.stat().st_size < 5e6, "the committed checkpoint must stay small"
@@ -82,9 +82,8 @@ def test_committed_checkpoint_acts_finite_in_range(env):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("checkpoint", [DEFAULT_CHECKPOINT, ORACLE_CHECKPOINT])
-def test_committed_checkpoint_succeeds_on_a_few_episodes(env, checkpoint):
-    policy = load_policy(str(checkpoint), env)
+def test_committed_checkpoint_succeeds_on_a_few_episodes(env):
+    policy = load_policy(str(DEFAULT_CHECKPOINT), env)
     wins = 0
     for seed in range(2000, 2004):
         obs, _ = env.reset(seed=seed)
@@ -184,7 +183,7 @@ def test_bad_checkpoint_is_one_clear_line_naming_the_file(tmp_path, kind):
 
 
 def test_directory_of_run_directories_names_them():
-    with pytest.raises(ValueError, match="td3_her_noisy, td3_her_oracle"):
+    with pytest.raises(ValueError, match="residual_noisy"):
         LearnedPolicy(DEFAULT_CHECKPOINT.parent.parent)
 
 
@@ -217,24 +216,46 @@ def test_checkpoint_for_another_env_layout_is_refused(env):
 
 # ------------------------------------------------------------------- inputs and features
 def test_wrapper_and_policy_inputs_agree(env):
-    wrapped = LearnedObservation(gym.make("NeedleRegrasp-v0", tracker="oracle"))
+    """LearnedEnv (training) sees what LearnedPolicy's inputs see, and steps the environment
+    with the planner's action plus the scaled residual."""
+    wrapped = LearnedEnv(gym.make("NeedleRegrasp-v0", tracker="oracle"))
     inputs = PolicyInputs.for_env(env)
     obs_w, _ = wrapped.reset(seed=5)
     obs, _ = env.reset(seed=5)
     inputs.reset()
     rng = np.random.default_rng(0)
-    for _ in range(6):
+    planned = []
+    for _ in range(8):
         mine = inputs(obs)
         assert mine["observation"].shape == (AUGMENTED_SIZE,)
+        assert wrapped.observation_space["observation"].contains(mine["observation"])
         np.testing.assert_array_equal(mine["observation"], obs_w["observation"])
-        a = rng.uniform(-1, 1, 14).astype(np.float32)
-        a[6] = -1.0
-        obs_w, *_ = wrapped.step(a)
-        obs, *_ = env.step(a)
+        planned.append(mine["observation"][ob.OBS_SIZE + 2])
+        residual = rng.uniform(-1, 1, 14).astype(np.float32)
+        obs_w, *_ = wrapped.step(residual)
+        obs, *_ = env.step(compose(inputs.planner_action, residual))
     extra = mine["observation"][ob.OBS_SIZE:]
-    assert extra[2] == 1.0, "the oracle's estimate has settled: a grasp is planned at once"
+    assert planned[-1] == 1.0, "the oracle's estimate is exact: a grasp is planned"
     assert np.hypot(extra[3], extra[4]) == pytest.approx(1.0, abs=1e-5)
+    # the planner's action and phase ride along: its action is the one composed with the residual
+    np.testing.assert_array_equal(extra[7:21], inputs.planner_action)
+    assert extra[21:].sum() == 1.0
     wrapped.close()
+
+
+def test_policy_action_is_the_planner_action_plus_the_residual(env):
+    policy = LearnedPolicy(DEFAULT_CHECKPOINT, env)
+    obs, _ = env.reset(seed=8)
+    policy.reset()
+    shadow = PolicyInputs.for_env(env)
+    for _ in range(20):
+        a = policy.act(obs)
+        aug = shadow(obs)
+        np.testing.assert_array_equal(a, compose(shadow.planner_action,
+                                                 policy.act_augmented(aug)))
+        obs, _, term, trunc, _ = env.step(a)
+        if term or trunc:
+            break
 
 
 def test_jaw_history_is_the_previous_step(env):
@@ -253,22 +274,30 @@ def test_jaw_history_is_the_previous_step(env):
 
 
 def test_features_reproduce_the_environment_geometry(env):
-    """Goal point and tangent computed from desired_goal equal the env's own goal_in_ee2 and
-    tangent_in_ee2; the planned target lies where the planner would put the grasp."""
-    wrapped = LearnedObservation(gym.make("NeedleRegrasp-v0", tracker="oracle"))
+    """The goal point and tangent in PSM2's frame that the features compute (torch, from
+    desired_goal) equal the numpy geometry of the observation; the planned target lies where the
+    planner would put the grasp."""
+    from regrasp_env import geometry as geo
+
+    wrapped = LearnedEnv(gym.make("NeedleRegrasp-v0", tracker="oracle"))
     feats = RegraspFeatures(wrapped.observation_space)
     obs, _ = wrapped.reset(seed=7)
     for _ in range(3):
-        obs, *_ = wrapped.step(np.r_[np.zeros(6), -1.0, np.zeros(6), 1.0].astype(np.float32))
+        obs, *_ = wrapped.step(np.zeros(14, dtype=np.float32))
     batch = {k: th.as_tensor(v[None]) for k, v in obs.items()}
     f = feats(batch)[0].numpy()
     assert f.shape == (feats.features_dim,) and np.all(np.isfinite(f))
-    o = ob.decode(obs["observation"][:ob.OBS_SIZE])
-    np.testing.assert_allclose(f[12:15], o["goal_in_ee2"] * 100, atol=1e-4)
-    np.testing.assert_allclose(f[18:21], o["tangent_in_ee2"], atol=1e-4)
+    o = ob.decode_dict({**obs, "observation": obs["observation"][:ob.OBS_SIZE]})
+    H12 = ob.pose_from(o["ee2_in_ee1_pos"], o["ee2_in_ee1_rot"])
+    H1n = ob.pose_from(o["est_pos"], o["est_rot"])
+    goal_e2 = H12[:3, :3].T @ (o["desired_goal"][:3] - H12[:3, 3])
+    alpha = ob.goal_angle(o["desired_goal"], H1n)
+    tangent_e2 = H12[:3, :3].T @ H1n[:3, :3] @ geo.needle_tangents(alpha)
+    np.testing.assert_allclose(f[12:15], goal_e2 * 100, atol=1e-4)
+    np.testing.assert_allclose(f[18:21], tangent_e2, atol=1e-4)
     # target: the planned grasp's pivot sits d = 5 mm from the goal point
     target = f[23:26] / 100
-    assert np.linalg.norm(target - o["goal_in_ee2"]) == pytest.approx(5e-3, abs=1e-5)
+    assert np.linalg.norm(target - goal_e2) == pytest.approx(5e-3, abs=1e-5)
     R = f[29:38].reshape(3, 3)
     np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-4)
     wrapped.close()
@@ -309,14 +338,14 @@ def test_smoothed_relative_pose_converges_to_the_truth_under_ee_noise():
                                   seed=4, steps=40):
         true12 = geo.invert_transform(H1) @ H2
         o_raw = ob.decode(obs["observation"].astype(float))
-        o_s = ob.decode(inputs(obs)["observation"][:ob.OBS_SIZE].astype(float))
+        out = inputs(obs)
+        o_s = ob.decode(out["observation"][:ob.OBS_SIZE].astype(float))
         for o, errs in ((o_raw, raw_err), (o_s, smooth_err)):
             errs.append(np.linalg.norm(o["ee2_in_ee1_pos"] - true12[:3, 3]))
-        # the goal point moves with the relative pose: raw frame -> filtered frame
+        # PSM2's grasp point (the achieved goal) moves with the filtered relative pose
         H12 = ob.pose_from(o_s["ee2_in_ee1_pos"], o_s["ee2_in_ee1_rot"])
-        goal_e1 = ob.pose_from(o_raw["ee2_in_ee1_pos"], o_raw["ee2_in_ee1_rot"]) @ np.r_[
-            o_raw["goal_in_ee2"], 1.0]
-        np.testing.assert_allclose(H12 @ np.r_[o_s["goal_in_ee2"], 1.0], goal_e1, atol=1e-5)
+        np.testing.assert_allclose(out["achieved_goal"][:3],
+                                   H12[:3, 3] + 5e-3 * H12[:3, 1], atol=1e-6)
     raw_late, smooth_late = np.mean(raw_err[20:]), np.mean(smooth_err[20:])
     assert raw_late > 1.0e-3                # two independent 1 mm / 5 deg detections
     assert smooth_late < 0.35 * raw_late    # a mean of 20-40 samples: ~1/sqrt(30) of it
@@ -346,8 +375,8 @@ def test_estimate_smoothing_is_an_exponential_moving_average():
         np.testing.assert_allclose(s_["est_pos"], ema, atol=1e-6)
         # the desired goal is the goal point on the smoothed needle
         H = ob.pose_from(s_["est_pos"], s_["est_rot"])
-        c, sn = o["goal_cos_sin"]
-        g = H[:3, :3] @ geo.needle_points(np.arctan2(sn, c), 5.4e-3) + H[:3, 3]
+        alpha = ob.goal_angle(obs["desired_goal"], ob.pose_from(o["est_pos"], o["est_rot"]))
+        g = H[:3, :3] @ geo.needle_points(alpha, 5.4e-3) + H[:3, 3]
         np.testing.assert_allclose(out["desired_goal"][:3], g, atol=1e-6)
         if prev is not None:
             raw_jit.append(np.linalg.norm(o["est_pos"] - prev[0]))
@@ -412,9 +441,8 @@ def _radius_warnings(run, radius):
 
 
 def test_committed_checkpoints_were_trained_at_the_default_radius():
-    for ckpt in (DEFAULT_CHECKPOINT, ORACLE_CHECKPOINT):
-        radii, record = trained_needle_radii(ckpt)
-        assert radii == (5.4e-3,) and record == ckpt.parent / "config.yaml"
+    radii, record = trained_needle_radii(DEFAULT_CHECKPOINT)
+    assert radii == (5.4e-3,) and record == DEFAULT_CHECKPOINT.parent / "config.yaml"
 
 
 def test_radius_mismatch_warns_once_naming_both_radii(tmp_path):
@@ -450,3 +478,22 @@ def test_unreadable_record_is_a_warning_and_the_default(tmp_path):
     run = _run_dir(tmp_path, "NeedleRegrasp-v0: {needle_radius_mm: [7\n")
     with pytest.warns(UserWarning, match="config.yaml"):
         assert trained_needle_radii(run / "model.zip") == ((5.4e-3,), None)
+
+
+def test_plain_sb3_loads_the_committed_checkpoint():
+    """``TD3.load(path, env=LearnedEnv(...))`` (plain stable-baselines3, no warning) gives the
+    committed policy: its predictions are LearnedPolicy's residuals, and stepping the wrapped
+    environment with them is acting with LearnedPolicy."""
+    from stable_baselines3 import TD3
+
+    env = LearnedEnv(gym.make("NeedleRegrasp-v0", tracker="oracle"))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        model = TD3.load(DEFAULT_CHECKPOINT, env=env)
+    policy = LearnedPolicy(DEFAULT_CHECKPOINT, env.env)     # it checks the raw environment
+    obs, _ = env.reset(seed=12)
+    for _ in range(10):
+        residual, _ = model.predict(obs, deterministic=True)
+        np.testing.assert_allclose(residual, policy.act_augmented(obs), rtol=0, atol=2.0 ** -23)
+        obs, *_ = env.step(residual)
+    env.close()

@@ -1,0 +1,12 @@
+"""Tolerance curve: success rate of a policy on the oracle's estimate with a fixed error.
+
+Usage: ``python scripts/tolerance.py --help``. This is a front end only: the command line is
+:mod:`experiments.cli.tolerance` and the work is done by :mod:`experiments.tolerance`.
+"""
+
+import sys
+
+from experiments.cli.tolerance import main
+
+if __name__ == "__main__":
+    sys.exit(main())
