@@ -142,7 +142,7 @@ def test_middle_detector_grid_and_tracking_cli_take_detector_keypoints(tmp_path)
 
     grid = load_grid(str(ROOT / "configs" / "experiments" / "middle_detector.yaml"))
     assert grid.keypoints == "detector" and grid.ee_noise == ((1.0, 5.0),)
-    assert {"pf", "cpfrp", "cpfrp_robust"} == set(grid.trackers)
+    assert {"pf", "cpfrp", "cpfrp_robust:untold"} == set(grid.trackers)
     assert env_kwargs(grid.tasks()[0])["keypoints"] == "detector"
     assert parse_args(["--keypoints", "detector"]).config.keypoint_noise_px == (0.0,)
     out = tmp_path / "track"
