@@ -125,8 +125,9 @@ class NeedleRegraspEnv(gym.Env):
     :param layout: the scene layout (:class:`regrasp_env.task.SceneLayout`).
     :param judge: the judge's thresholds (:class:`regrasp_env.task.JudgeConfig`).
     :param render_mode: ``None`` or ``"rgb_array"`` (:meth:`render` returns the stereo pair).
-    :param keypoints: ``"projected"`` (analytic, default) or ``"rendered"`` (from the rendered
-        images' segmentation; see :mod:`regrasp_env.sensor`).
+    :param keypoints: ``"projected"`` (analytic, default), ``"rendered"`` (from the rendered
+        images' segmentation) or ``"detector"`` (the learned detector on the rendered images);
+        see :mod:`regrasp_env.sensor`.
     :param render_overlay: what :meth:`render` draws over the images: ``False``, ``True``
         (detected keypoints and the tracker's estimated needle), or layer names from
         ``("keypoints", "estimate", "truth")`` (``"all"``: all three).
@@ -136,6 +137,8 @@ class NeedleRegraspEnv(gym.Env):
         pose; the reported detection is the running estimate of the base composed with
         ``fk(q)`` (:class:`regrasp_env.ee_filter.KinematicEEFilter`). Its error shrinks with the
         episode's length; trackers and policies see it instead of the raw detection.
+    :param detector: with ``keypoints="detector"``: a detector checkpoint path or a
+        :class:`regrasp_env.detector.Detector` (``None``: the committed checkpoint).
     :param reward_type: ``"sparse"`` (default: 0 when the achieved goal meets the desired one,
         else -1) or ``"dense"`` (minus the distance between the goal points, minus the reward
         tolerance while the handover flag is missing).
@@ -165,7 +168,7 @@ class NeedleRegraspEnv(gym.Env):
                  render_overlay: Any = False, ee_filter: str = "none",
                  reward_type: str = "sparse", end_on_failure: bool = False,
                  info_level: str = "lean", goal_in_observation: bool = False,
-                 tool_collisions: bool = True) -> None:
+                 tool_collisions: bool = True, detector: Any = None) -> None:
         super().__init__()
         # ------------------------------------------------------------ validated settings
         self.needle_radius = _check_nonneg("needle_radius", needle_radius, positive=True)
@@ -212,7 +215,7 @@ class NeedleRegraspEnv(gym.Env):
         self.scene = StereoScene(self.camera, self.psms, self.needle_radius, self.wire_radius)
         self.tools = ToolModel((H1, H2))
         self.sensor = Sensor(self.camera, noise, self.needle_radius, keypoints, ee_filter,
-                             scene=self.scene)
+                             scene=self.scene, detector=detector)
         self.sampler = SceneSampler(self.layout, self.box, self.camera, self.needle_radius,
                                     self.wire_radius, self.candidates,
                                     tools=self.tools if self.tool_collisions else None)

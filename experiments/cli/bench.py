@@ -32,6 +32,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="render() calls for render_ms (default: steps / 50, at least 10)")
     ap.add_argument("--rendered-steps", type=cli.positive_int, default=None,
                     help="steps for env_steps_per_s_rendered (default: steps / 10, at least 20)")
+    ap.add_argument("--detector-frames", type=cli.positive_int, default=None,
+                    help="detections for detector_ms (default: steps / 50, at least 10)")
     ap.add_argument("--tracker-numpy", action="store_true",
                     help="also time every tracker with the compiled kernels off")
     ap.add_argument("--reference", default=None, metavar="MODULE:FUNC",
@@ -45,7 +47,7 @@ def main(argv: list[str] | None = None) -> int:
     out = run_benchmarks(args.steps, args.resets, args.tracker_frames, args.renders,
                          args.rendered_steps, args.full_grid, args.grid_policy,
                          args.trackers_only, args.tracker_numpy, args.reference,
-                         args.tracker_clock)
+                         args.tracker_clock, detector_frames=args.detector_frames)
     if args.json:
         print(json.dumps(out))
         return 0
