@@ -67,19 +67,13 @@ def env_kwargs(task: Task) -> dict[str, Any]:
     if task.get("n_particles") and spec is not None and str(spec).lower() != "oracle":
         overrides["n_particles"] = int(task["n_particles"])
     name, told = tracker_name(spec)
-    if told and name is not None:
-        # a tracker told the noise it will see, as in the tracking experiment
-        # (experiments.tracking.build_tracker): sigma_o from the keypoint noise, the EE noise
-        # marginalised in the likelihood
-        from trackers import load_config
+    if name is not None:
+        kwargs["tracker"] = name
+        if told:      # told the cell's noise, as in the tracking experiment
+            from experiments.tracking import told_noise
 
-        kwargs["tracker"] = name
-        overrides.update(keypoint_noise_px=max(task["keypoint_noise_px"],
-                                               load_config(name).sigma_o_min),
-                         ee_pos_noise_m=kwargs["ee_pos_noise_m"],
-                         ee_rot_noise_rad=kwargs["ee_rot_noise_rad"])
-    elif name is not None:
-        kwargs["tracker"] = name
+            overrides.update(told_noise(name, task["ee_pos_noise_mm"], task["ee_rot_noise_deg"],
+                                        task["keypoint_noise_px"]))
     if overrides:
         kwargs["tracker_overrides"] = overrides
     if task.get("keypoints", "projected") != "projected":

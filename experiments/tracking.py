@@ -112,6 +112,20 @@ def tracker_spec(label: str, where: str = "tracker") -> tuple[str, bool]:
     return name, (suffix == TOLD if sep else name in NAMED_CONFIGS)
 
 
+def told_noise(name: str, ee_pos_noise_mm: float, ee_rot_noise_deg: float,
+               keypoint_noise_px: float) -> dict[str, float]:
+    """The overrides that tell tracker configuration ``name`` the noise it will see:
+    ``keypoint_noise_px`` = sigma_n (at 0 px the config's ``sigma_o_min``, the smallest value a
+    told ``sigma_o`` takes anyway), ``ee_pos_noise_m`` = sigma_ep, ``ee_rot_noise_rad`` =
+    sigma_eo. The tracking experiment (:func:`build_tracker`) and the evaluation grids
+    (:func:`experiments.runner.env_kwargs`) both use it."""
+    from trackers import load_config
+
+    return {"keypoint_noise_px": max(keypoint_noise_px, load_config(name).sigma_o_min),
+            "ee_pos_noise_m": ee_pos_noise_mm * 1e-3,
+            "ee_rot_noise_rad": math.radians(ee_rot_noise_deg)}
+
+
 def reference_problem(ee_noise: Sequence[tuple[float, float]], slip_step: int | None,
                       keypoint_noise_px: Sequence[float]) -> str | None:
     """Why the batch posterior (:func:`run_reference`) is no limit for these recordings, or
@@ -316,22 +330,18 @@ def build_tracker(label: str, recording: Recording, n_particles: int | None) -> 
     """A fresh tracker for a row label (:func:`tracker_spec`) on the recording's camera, needle
     and box; told the recording's noise if the label says so.
 
-    Told: ``keypoint_noise_px`` = sigma_n (at 0 px the config's ``sigma_o_min``, the smallest
-    value a told ``sigma_o`` takes anyway), ``ee_pos_noise_m`` = sigma_ep, ``ee_rot_noise_rad``
-    = sigma_eo.
+    Told: the overrides of :func:`told_noise`.
 
     :param label: row label (``"pf"``, ``"cpfrp_tuned"``, ``"cpfrp_tuned:untold"``, ...).
     :param recording: the trial's :func:`record_sequence`.
     :param n_particles: particles (``None``: the config's own).
     """
-    from trackers import load_config, make_tracker
+    from trackers import make_tracker
 
     name, told = tracker_spec(label)
     overrides: dict[str, Any] = {} if n_particles is None else {"n_particles": n_particles}
     if told:
-        ep, eo, kp = recording.level
-        overrides.update(keypoint_noise_px=max(kp, load_config(name).sigma_o_min),
-                         ee_pos_noise_m=ep * 1e-3, ee_rot_noise_rad=math.radians(eo))
+        overrides.update(told_noise(name, *recording.level))
     return make_tracker(name, camera=recording.camera, radius=recording.needle_radius,
                         box=recording.box, **overrides)
 
