@@ -90,6 +90,47 @@ def test_motion_kernels_equal_numpy_to_the_bit():
     assert (fast == box.s_min).any() and (fast == box.s_max).any()
 
 
+@needs_numba
+def test_kernels_that_draw_consume_the_generator_as_numpy_does():
+    """The kernels that draw from the tracker's generator (cPFrp's motion, stratified
+    resampling, the PF's pose noise) take the same numbers from it as the numpy code and leave
+    it in the same state."""
+    from trackers import pf
+    from trackers.resampling import stratified
+
+    box = G.DEFAULT_BOX
+    std = np.array([0.0314, 7.21e-9, 0.005, 0.00233]) * 30.0  # many leave G and are clipped
+    for seed in range(5):
+        S = box.sample(np.random.default_rng(seed), 700)
+        r_fast, r_ref = np.random.default_rng(seed + 50), np.random.default_rng(seed + 50)
+        fast = S.copy()
+        kernels.gaussian_move_and_clip(r_fast, fast, std, box.s_min, box.s_max)
+        ref = np.minimum(np.maximum(S + r_ref.standard_normal(S.shape) * std, box.s_min),
+                         box.s_max)
+        np.testing.assert_array_equal(fast, ref)
+        assert (fast == box.s_min).any() and (fast == box.s_max).any()
+        assert r_fast.random() == r_ref.random()
+
+        w = np.random.default_rng(seed).random(700) ** 8
+        w[::7] = 0.0  # ties in the cumulative sum
+        w /= w.sum()
+        for n in (700, 250):
+            fast_idx = _with_kernels(True, lambda w=w, n=n, r=r_fast: stratified(w, r, n))
+            ref_idx = _with_kernels(False, lambda w=w, n=n, r=r_ref: stratified(w, r, n))
+            np.testing.assert_array_equal(fast_idx, ref_idx)
+            assert r_fast.random() == r_ref.random()
+
+        F = matrices_to_axes(G.state_to_pose(box.sample(np.random.default_rng(seed), 700),
+                                             RADIUS))
+        for rot_std in (0.05, 0.9):  # Rodrigues' series and its closed form
+            fast_F = _with_kernels(True, lambda F=F, s=rot_std, r=r_fast: pf.perturb_poses(
+                F.copy(), 1e-3, s, r))
+            ref_F = _with_kernels(False, lambda F=F, s=rot_std, r=r_ref: pf.perturb_poses(
+                F.copy(), 1e-3, s, r))
+            np.testing.assert_array_equal(fast_F, ref_F)
+            assert r_fast.random() == r_ref.random()
+
+
 def test_penalty_constant_is_shared():
     assert kernels.LOG_LIK_PENALTY == LOG_LIK_PENALTY
 

@@ -201,11 +201,11 @@ class CPFrp(_ReparameterisedTracker):
         if cfg.move == "gaussian":
             if cfg.noise_space == "state" and cfg.boundary == "clip":  # the paper's model
                 S, noise = self._S, self._noise
-                self.rng.standard_normal(out=noise)
                 if kernels.ENABLED and S.flags.c_contiguous:
-                    kernels.add_scaled_noise_and_clip(S, noise, self._std, self.box.s_min,
-                                                      self.box.s_max)
+                    kernels.gaussian_move_and_clip(self.rng, S, self._std, self.box.s_min,
+                                                   self.box.s_max)
                 else:
+                    self.rng.standard_normal(out=noise)
                     noise *= self._std
                     S += noise
                     np.minimum(np.maximum(S, self.box.s_min, out=S), self.box.s_max, out=S)
@@ -237,7 +237,7 @@ class CPFrp(_ReparameterisedTracker):
         if self.config.move == "resample_move":
             self._move_after_resample(idx)
         else:
-            self._S = self._S[idx]
+            self._S = np.take(self._S, idx, axis=0)  # = self._S[idx], without fancy indexing
         self._axes_fresh = False  # the next prediction recomputes the poses anyway
 
     def _move_after_resample(self, idx: np.ndarray) -> None:

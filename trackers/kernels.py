@@ -488,3 +488,88 @@ def add_scaled_noise_and_clip(S: np.ndarray, noise: np.ndarray, std: np.ndarray,
     """``S <- clip(S + noise * std, lo, hi)`` in place (the paper's cPFrp motion), with numpy's
     operations in numpy's order: the same bits."""
     _add_scaled_clip(S, noise, std, np.ascontiguousarray(lo), np.ascontiguousarray(hi))
+
+
+# ---------------------------------------------------------------------------------------------
+# kernels that draw from the tracker's generator: numba's np.random.Generator support runs
+# numpy's own algorithms (ziggurat normals, 53-bit doubles) on the same bit generator, so a
+# kernel that draws in numpy's order consumes the same stream and gets the same numbers
+# ---------------------------------------------------------------------------------------------
+@_jit
+def _gaussian_clip(rng, S, std, lo, hi):  # pragma: no cover - compiled
+    for j in range(S.shape[0]):
+        for k in range(S.shape[1]):
+            x = S[j, k] + rng.standard_normal() * std[k]
+            S[j, k] = min(max(x, lo[k]), hi[k])
+
+
+def gaussian_move_and_clip(rng: np.random.Generator, S: np.ndarray, std: np.ndarray,
+                           lo: np.ndarray, hi: np.ndarray) -> None:
+    """``S <- clip(S + N(0, 1) * std, lo, hi)`` in place, the normals drawn from ``rng`` in
+    ``rng.standard_normal(S.shape)``'s order (the paper's cPFrp motion): the same draws and the
+    same bits as the numpy code, without the noise array."""
+    _gaussian_clip(rng, S, std, np.ascontiguousarray(lo), np.ascontiguousarray(hi))
+
+
+@_jit
+def _stratified(rng, w, out):  # pragma: no cover - compiled
+    # numpy: u = (arange(n) + rng.random(n)) / n; cum = cumsum(w); cum /= cum[-1];
+    # minimum(searchsorted(cum, u, "right"), N - 1); the same operations in the same order
+    n_w = w.shape[0]
+    cum = np.empty(n_w)
+    acc = 0.0
+    for i in range(n_w):
+        acc += w[i]
+        cum[i] = acc
+    last = cum[n_w - 1]
+    for i in range(n_w):
+        cum[i] = cum[i] / last
+    n = out.shape[0]
+    u = np.empty(n)
+    for k in range(n):
+        u[k] = rng.random()
+    i = 0
+    for k in range(n):
+        x = (k + u[k]) / n
+        while i < n_w and cum[i] <= x:
+            i += 1
+        out[k] = min(i, n_w - 1)
+
+
+def stratified_kernel(w: np.ndarray, rng: np.random.Generator, n: int) -> np.ndarray:
+    """:func:`trackers.resampling.stratified` compiled: the same uniforms from ``rng`` and the
+    same indices."""
+    out = np.empty(n, dtype=np.int64)
+    _stratified(rng, np.ascontiguousarray(w, dtype=float), out)
+    return out
+
+
+@_jit
+def _perturb_poses(rng, F, pos_std, rot_std, omega, sinc, cosc):  # pragma: no cover
+    # trackers.pf.perturb_poses: F[:, 3] += rng.normal(0, pos_std, (3, n)), then
+    # rotate_body(F, rng.normal(0, rot_std, (3, n))), drawn in that order
+    n = F.shape[2]
+    if pos_std > 0.0:
+        for i in range(3):
+            for j in range(n):
+                F[i, 3, j] = F[i, 3, j] + rng.normal(0.0, pos_std)
+    if rot_std > 0.0:
+        for i in range(3):
+            for j in range(n):
+                omega[i, j] = rng.normal(0.0, rot_std)
+        th2_max = 0.0
+        for j in range(n):
+            th2 = omega[0, j] * omega[0, j] + omega[1, j] * omega[1, j] \
+                + omega[2, j] * omega[2, j]
+            th2_max = max(th2_max, th2)
+        _rotate_body(F, omega, n > 0 and th2_max < 0.25, sinc, cosc)
+
+
+def perturb_poses_kernel(F: np.ndarray, pos_std: float, rot_std: float,
+                         rng: np.random.Generator, sinc: np.ndarray,
+                         cosc: np.ndarray) -> np.ndarray:
+    """:func:`trackers.pf.perturb_poses` compiled (in place on C-contiguous ``F``): the same
+    draws from ``rng`` and the same bits."""
+    _perturb_poses(rng, F, float(pos_std), float(rot_std), np.empty((3, F.shape[2])), sinc,
+                   cosc)
+    return F

@@ -41,9 +41,12 @@ import numpy as np
 from regrasp_env import geometry as geo
 from regrasp_env.camera import StereoCamera
 from regrasp_env.perception import Measurement, NeedleEstimate
+from trackers import kernels
 from trackers.config import PFConfig
 from trackers.filtering import FilterTracker
 from trackers.poses import (
+    _COSC_ARRAY,
+    _SINC_ARRAY,
     kabsch,
     matrices_to_axes,
     rotate_body,
@@ -87,6 +90,8 @@ def perturb_poses(F: np.ndarray, pos_std: float, rot_std: float,
                   rng: np.random.Generator) -> np.ndarray:
     """Add position and body-frame rotation noise to ``(3, 4, N)`` poses in place."""
     n = F.shape[-1]
+    if kernels.ENABLED and F.flags.c_contiguous and F.dtype == np.float64:
+        return kernels.perturb_poses_kernel(F, pos_std, rot_std, rng, _SINC_ARRAY, _COSC_ARRAY)
     if pos_std > 0.0:
         F[:, 3] += rng.normal(0.0, pos_std, size=(3, n))
     if rot_std > 0.0:

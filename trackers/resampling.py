@@ -82,6 +82,8 @@ def multinomial(weights: np.ndarray, rng: np.random.Generator, n: int | None = N
 def stratified(weights: np.ndarray, rng: np.random.Generator, n: int | None = None) -> np.ndarray:
     """Stratified resampling: one uniform per stratum ``[j/n, (j+1)/n)``."""
     n = weights.size if n is None else int(n)
+    if kernels.ENABLED and weights.size:
+        return kernels.stratified_kernel(weights, rng, n)  # the same uniforms and indices
     u = (np.arange(n) + rng.random(n)) / n
     return _inverse_cdf(weights, u, u_sorted=True)
 
