@@ -79,15 +79,6 @@ def test_motion_kernels_equal_numpy_to_the_bit():
         fast = _with_kernels(True, lambda omega=omega: rotate_body(F.copy(), omega))
         ref = _with_kernels(False, lambda omega=omega: rotate_body(F.copy(), omega))
         np.testing.assert_array_equal(fast, ref)
-    box = G.DEFAULT_BOX
-    S = box.sample(rng, 500)
-    noise = rng.normal(size=S.shape) * 40.0  # many land outside G and are clipped
-    std = np.array([0.0314, 7.21e-9, 0.005, 0.00233])
-    fast = S.copy()
-    kernels.add_scaled_noise_and_clip(fast, noise, std, box.s_min, box.s_max)
-    ref = np.minimum(np.maximum(S + noise * std, box.s_min), box.s_max)
-    np.testing.assert_array_equal(fast, ref)
-    assert (fast == box.s_min).any() and (fast == box.s_max).any()
 
 
 @needs_numba
@@ -136,11 +127,26 @@ def test_penalty_constant_is_shared():
 
 
 @needs_numba
-def test_grasp_axes_kernel_equals_numpy_to_the_bit():
+def test_kernel_sincos_is_within_an_ulp_of_the_library():
+    x = np.random.default_rng(4).uniform(-40.0, 40.0, 200_000)
+    x[:8] = [np.pi, np.pi / 2, 1.5 * np.pi, np.pi + 1e-9, 0.0, -np.pi, 2 * np.pi, 1e-300]
+    s, c = kernels.sincos(x)
+    for ours, ref in ((s, np.sin(x)), (c, np.cos(x))):
+        err = np.abs(ours - ref)
+        assert err.max() <= 2.3e-16  # one unit in the last place of values up to 1
+        assert (err <= np.spacing(np.abs(ref))).mean() > 0.999  # within an ulp, relatively
+        assert (ours == ref).mean() > 0.6
+
+
+@needs_numba
+def test_grasp_axes_kernel_equals_numpy_to_rounding():
     S = G.DEFAULT_BOX.sample(np.random.default_rng(0), 3000)
     fast = _with_kernels(True, lambda: grasp_axes(S, RADIUS))
     ref = grasp_axes_numpy(S, RADIUS, np.empty((3, 4, 3000)))
-    assert np.array_equal(fast, ref)
+    # the kernel's sin and cos are within an ulp of the library's (numpy's): the poses agree to
+    # a few ulps (rotations are unit vectors, translations centimetres)
+    np.testing.assert_allclose(fast[:, :3], ref[:, :3], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(fast[:, 3], ref[:, 3], rtol=0, atol=1e-17)
     # and both are the geometry module's pose (an independent formula)
     H = G.invert_transform(G.state_to_pose(S[:50], RADIUS))
     np.testing.assert_allclose(np.moveaxis(fast[:, :, :50], -1, 0), H[:, :3, :], atol=1e-12)
@@ -269,3 +275,114 @@ def test_merge_search_equals_searchsorted_for_sorted_uniforms():
         u = np.sort(np.concatenate([rng.random(300), cum[:5], [0.0, 1.0 - 1e-17]]))
         np.testing.assert_array_equal(kernels.sorted_search(cum, u),
                                       np.searchsorted(cum, u, side="right"))
+
+
+@needs_numba
+def test_bookkeeping_kernels_equal_the_numpy_forms():
+    """Keypoint terms exactly; log-sum-exp, weights and ESS to rounding (the C library's exp and
+    log instead of numpy's)."""
+    from trackers.resampling import normalize_log_weights, weights_from_log
+
+    rng = np.random.default_rng(12)
+    for trial in range(400):
+        K = int(rng.integers(2, 8))
+        kp = rng.uniform(-10.0, 300.0, (2, K, 2))
+        vis = rng.random((2, K)) < 0.7
+        if trial % 3 == 0:
+            kp[rng.integers(2), rng.integers(K), rng.integers(2)] = np.nan
+        fast = _with_kernels(True, lambda kp=kp, vis=vis: prepare_keypoints(kp, vis, CAM))
+        ref = _with_kernels(False, lambda kp=kp, vis=vis: prepare_keypoints(kp, vis, CAM))
+        assert (fast is None) == (ref is None)
+        if ref is not None:
+            assert fast.n_points == ref.n_points and fast.ends == ref.ends
+            np.testing.assert_array_equal(fast.ends_array, ref.ends_array)
+            for a, b in zip(fast.body_rows, ref.body_rows, strict=True):
+                assert a.shape == b.shape
+                np.testing.assert_array_equal(a, b)
+    for post in (rng.normal(-50.0, 30.0, 1000), np.r_[rng.normal(0, 1, 99), -np.inf],
+                 np.full(10, -np.inf), np.r_[np.ones(5), np.nan]):
+        log_w = np.log(rng.random(post.size))
+        summed, ll_max, post_max = kernels.add_log_weights(log_w, post)
+        np.testing.assert_array_equal(summed, log_w + post)
+        assert ll_max == pytest.approx(np.max(post), nan_ok=True)
+        assert post_max == pytest.approx(np.max(log_w + post), nan_ok=True)
+        lw, w, ess = kernels.normalize_weights(post)
+        ref_lw, _ = normalize_log_weights(post)
+        ref_w = weights_from_log(ref_lw)
+        np.testing.assert_allclose(lw, ref_lw, rtol=1e-13, atol=1e-13)
+        np.testing.assert_allclose(w, ref_w, rtol=1e-12, atol=1e-300)
+        assert ess == pytest.approx(1.0 / np.dot(ref_w, ref_w), rel=1e-12)
+
+
+@needs_numba
+def test_output_kernels_equal_the_numpy_forms_to_rounding():
+    from scipy.spatial.transform import Rotation
+
+    from trackers.feasibility import pose_feasibility
+    from trackers.filtering import weighted_state_mean
+    from trackers.poses import pose_spread, weighted_mean_pose
+
+    rng = np.random.default_rng(13)
+    box = G.DEFAULT_BOX
+    H = G.state_to_pose(box.sample(rng, 600), RADIUS)
+    H[200:, :3, 3] += rng.normal(0.0, 3e-4, (400, 3))  # off the grasp manifold
+    H[400:, :3, :3] = H[400:, :3, :3] @ Rotation.from_rotvec(
+        rng.normal(0.0, 0.1, (200, 3))).as_matrix()
+    H[580:, :3, :3] = Rotation.random(20, random_state=8).as_matrix()  # undefined, outside G
+    H[590, 2, 3] = 0.0
+    H[591, 0, 0] = np.nan
+    for h in H:
+        ref = pose_feasibility(h, RADIUS, box, 5e-4, 0.0873)
+        state, defined, in_box, pos_err, rot_err, feasible = kernels.pose_feasibility_kernel(
+            h, RADIUS, box, 5e-4, 0.0873)
+        assert (defined, in_box, feasible) == (ref.defined[0], ref.in_box[0], ref.feasible[0])
+        np.testing.assert_allclose(state, ref.states[0], rtol=1e-14, atol=1e-20)
+        assert pos_err == pytest.approx(ref.pos_err[0], rel=1e-12, abs=1e-17)
+        assert rot_err == pytest.approx(ref.rot_err[0], rel=1e-10, abs=1e-14)  # 0 to rounding
+    # spreads and means, with particles up to half a turn away (both branches of the asin)
+    F = np.ascontiguousarray(matrices_to_axes(H[:580]))
+    w = rng.random(580)
+    w /= w.sum()
+    R, t = _with_kernels(False, lambda: weighted_mean_pose(F, w))
+    for ref_pose in ((R, t), (np.eye(3), np.zeros(3))):
+        fast = _with_kernels(True, lambda ref_pose=ref_pose: pose_spread(F, w, *ref_pose))
+        slow = _with_kernels(False, lambda ref_pose=ref_pose: pose_spread(F, w, *ref_pose))
+        np.testing.assert_allclose(fast, slow, rtol=1e-13)
+    H_c_e = G.make_transform(Rotation.random(random_state=3).as_matrix(), [0.01, 0.0, 0.1])
+    H_e_n, H_c_n, state, feasible, pos_std, rot_std, _, _ = kernels.pf_estimate_kernel(
+        F, w, H_c_e, RADIUS, box, 5e-4, 0.0873)
+    np.testing.assert_allclose(H_c_n[:3, :3], R, atol=1e-14)
+    np.testing.assert_allclose(H_c_n[:3, 3], t, atol=1e-17)
+    np.testing.assert_allclose(H_e_n, G.invert_transform(H_c_e) @ G.make_transform(R, t),
+                               atol=1e-14)
+    assert (pos_std, rot_std) == pytest.approx(pose_spread(F, w, R, t), rel=1e-13)
+    S = box.sample(rng, 700)
+    F_e = grasp_axes(S, RADIUS)
+    mean, std, unit, H_mean, pos, rot, finite = kernels.reparam_output_kernel(
+        S, np.full(700, 1 / 700), F_e, box.s_min, box.s_max, box.s_range, RADIUS)
+    ref_mean, ref_std = weighted_state_mean(S, np.full(700, 1 / 700), box)
+    np.testing.assert_allclose(mean, ref_mean, rtol=1e-14)
+    np.testing.assert_allclose(std, ref_std, rtol=1e-12)
+    np.testing.assert_allclose(unit, np.clip(box.normalize(ref_mean), 0, 1), rtol=1e-13)
+    np.testing.assert_allclose(H_mean, G.invert_transform(G.state_to_pose(ref_mean, RADIUS)),
+                               atol=1e-13)
+    assert finite
+
+
+def test_rotation_spread_is_exact_for_known_angles():
+    """A set of rotations all at angle a from the reference has RMS spread a, down to angles
+    where the trace formula loses everything to rounding (an independent fact)."""
+    from scipy.spatial.transform import Rotation
+
+    from trackers.poses import pose_spread
+
+    R0 = Rotation.random(random_state=2).as_matrix()
+    axes = Rotation.random(50, random_state=3).apply([1.0, 0.0, 0.0])
+    for angle in (1e-9, 1e-5, 0.3, 1.2, 2.9):
+        H = np.tile(np.eye(4), (50, 1, 1))
+        H[:, :3, :3] = R0 @ Rotation.from_rotvec(angle * axes).as_matrix()
+        F = np.ascontiguousarray(matrices_to_axes(H))
+        w = np.full(50, 1 / 50)
+        for flag in (True, False):
+            rot = _with_kernels(flag, lambda F=F, w=w: pose_spread(F, w, R0, np.zeros(3))[1])
+            assert rot == pytest.approx(angle, rel=1e-7), (angle, flag)

@@ -128,6 +128,7 @@ class _ReparameterisedTracker(FilterTracker):
 
     def _allocate(self) -> None:
         self._H_lin = None  # a new set: linearise the EE-noise model afresh
+        self._s_range = self.box.s_range
         n = self._S.shape[0]
         self._F_e = np.empty((3, 4, n))
         self._F_c = np.empty((3, 4, n))
@@ -136,6 +137,17 @@ class _ReparameterisedTracker(FilterTracker):
     def _output(self, m: Measurement, w: np.ndarray, ess: float, updated: bool,
                 recovered: bool, info: dict[str, Any]) -> NeedleEstimate:
         self._refresh_ee_axes()
+        if kernels.ENABLED and self._F_e.flags.c_contiguous:
+            box = self.box
+            state, state_std, unit, H_e_n, pos_std, rot_std, finite = \
+                kernels.reparam_output_kernel(self._S, w, self._F_e, box.s_min, box.s_max,
+                                              self._s_range, self.radius)
+            self._H_lin = H_e_n
+            return NeedleEstimate(H_e_n=H_e_n, H_c_n=m.H_c_e @ H_e_n, state=state,
+                                  state_unit=unit, feasible=finite, pos_std=pos_std,
+                                  rot_std=rot_std, state_std=state_std, ess=ess,
+                                  n_particles=int(w.size), updated=updated,
+                                  recovered=recovered, info=info)
         state, state_std = weighted_state_mean(self._S, w, self.box)
         H_e_n = axes_to_matrices(grasp_axes(state[None], self.radius))[0]  # state_to_pose^-1
         self._H_lin = H_e_n

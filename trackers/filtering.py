@@ -54,6 +54,7 @@ import numpy as np
 
 from regrasp_env import geometry as geo
 from regrasp_env.perception import Measurement, NeedleEstimate
+from trackers import kernels
 from trackers.base import Tracker
 from trackers.config import ParticleFilterConfig
 from trackers.feasibility import pose_feasibility, project_states
@@ -79,6 +80,7 @@ class FilterTracker(Tracker):
         self._rng: np.random.Generator | None = None
         self._resample_threshold = 0.0
         self._log_w = np.zeros(0)
+        self._weights: tuple[np.ndarray, float] | None = None
         self._prev_H_c_e = np.eye(4)
         self._last: NeedleEstimate | None = None
         self._sigma_o = float(self.config.sigma_o)
@@ -139,10 +141,14 @@ class FilterTracker(Tracker):
         self._prev_H_c_e = m.H_c_e
         obs = prepare_keypoints(m.keypoints, m.visible, self.camera)
         updated = recovered = False
+        self._weights = None
         if obs is not None:
             updated, recovered = self._weigh(m, obs, info)
-        w = weights_from_log(self._log_w)
-        ess = float(1.0 / np.dot(w, w))
+        if self._weights is not None:  # from the update's normalisation
+            w, ess = self._weights
+        else:
+            w = weights_from_log(self._log_w)
+            ess = float(1.0 / np.dot(w, w))
         est = self._output(m, w, ess, updated, recovered, info)
         if obs is not None and self._online_sigma_o:
             self._update_sigma_o(est, obs, info)
@@ -190,12 +196,17 @@ class FilterTracker(Tracker):
     def _weigh(self, m: Measurement, obs: KeypointTerms,
                info: dict[str, Any]) -> tuple[bool, bool]:
         ll = self._loglik(m, obs)
-        post = self._log_w + ll
+        compiled = kernels.ENABLED and ll.dtype == np.float64 and self._log_w.shape == ll.shape
+        if compiled:
+            post, ll_max, post_max = kernels.add_log_weights(self._log_w, ll)
+        else:
+            post = self._log_w + ll
+            ll_max = float(ll.max())
         recovered = False
         # lost: even the best particle explains the detections badly for several frames (e.g.
         # the needle slipped in the jaws to a grasp far from every particle)
         cfg = self.config
-        best = float(ll.max()) / max(obs.n_points, 1)
+        best = ll_max / max(obs.n_points, 1)
         history = self._fit_history
         typical = history.median() if len(history) >= 5 else 0.0
         lost_now = cfg.lost_patience > 0 and (
@@ -216,7 +227,10 @@ class FilterTracker(Tracker):
             self._reinit_frames = self._lost_frames[:-1]
             self._lost_frames = []
             post = np.full_like(post, -np.inf)  # re-initialise below
-        if not post.max() >= self.config.recovery_loglik:
+            post_max = -np.inf
+        if not compiled:
+            post_max = float(post.max())
+        if not post_max >= self.config.recovery_loglik:
             recovered = True
             self._initialise(m, recovery=True, info=info)
             self._reinit_frames = []
@@ -224,7 +238,11 @@ class FilterTracker(Tracker):
             post = self._log_w + self._loglik(m, obs)
             if not post.max() >= self.config.recovery_loglik:
                 return False, True
-        self._log_w, _ = normalize_log_weights(post)
+        if kernels.ENABLED:
+            self._log_w, w, ess = kernels.normalize_weights(post)
+            self._weights = (w, ess)
+        else:
+            self._log_w, _ = normalize_log_weights(post)
         return True, recovered
 
     # --------------------------------------------------------------------------- hooks

@@ -9,22 +9,35 @@ arithmetic once per particle, in registers:
 * :func:`loglik_kernel`: the points-to-ellipse log-likelihood of ``(3, 4, N)`` needle poses,
   optionally composed with one rigid transform first (the detected EE pose), so the
   camera-frame poses are never stored;
-* :func:`rotate_body_kernel` (the PF's rotation noise), :func:`add_scaled_noise_and_clip` (the
-  paper's cPFrp motion), :func:`sorted_search` (resampling's inverse-CDF lookup),
-  :func:`residual_stats_kernel` (the EE-noise likelihood, an option).
+* the motion models, drawing from the tracker's generator: :func:`gaussian_move_and_clip` (the
+  paper's cPFrp), :func:`move_and_perturb_poses_kernel` (the PF: EE motion, then pose noise);
+  :func:`rotate_body_kernel`;
+* the filter's bookkeeping: :func:`prepare_keypoints_kernel`, :func:`add_log_weights` and
+  :func:`normalize_weights` (log-sum-exp, weights and effective sample size in one pass),
+  :func:`stratified_kernel` / :func:`sorted_search` (resampling), and the outputs
+  (:func:`reparam_output_kernel`, :func:`pose_spread_kernel`, :func:`weighted_axes_mean_kernel`);
+* :func:`residual_stats_kernel` (the EE-noise likelihood, an option).
 
-They perform the same IEEE operations in the same order as the numpy code, so they give the same
-bits: elementwise arithmetic rounds the same in both; numpy's BLAS products (the conic's 6-term
-products, the 3x3 rotation of the poses) accumulate as chains of fused multiply-adds, which the
-kernels write out with LLVM's ``fma``; numpy's own SIMD transcendental functions, which differ
-from the C library's in the last bit (``cbrt``, ``exp``, ``log``, ``arccos``, ``arctan2``,
-``power``), stay numpy calls outside the kernels (``sin``, ``cos`` and ``sqrt`` agree). The tests
-check the bits of each kernel against its numpy form, and whole tracking runs with and without
-the kernels.
+Same decisions as the numpy code. Every kernel that changes the particles performs numpy's IEEE
+operations in numpy's order and gives its bits: elementwise arithmetic rounds the same in both;
+numpy's BLAS products (the conic's 6-term products, the 3x3 rotation of the poses) accumulate as
+chains of fused multiply-adds, which the kernels write out with LLVM's ``fma``; the draws come
+from the same generator in the same order (numba's ``np.random.Generator`` support runs numpy's
+own algorithms on the same bit generator). Where only rounding can differ, the kernels trade
+the last bit for speed: the weights' ``exp`` and ``log`` are the C library's (numpy has its own
+SIMD routines), weighted sums run in order (BLAS's order is its own), and the poses' ``sin`` and
+``cos`` are polynomials that vectorise (:func:`_sincos`, within one unit in the last place of
+the library's). Those differences are ~1e-16 relative in a weight or a pose, far below anything
+that could move a resampling index or a lost/recovery decision: the tests run whole tracking
+runs with and without the kernels on recorded sequences and require the same resampling
+history, the same flags and estimates equal to 1e-9, and the faithful configurations reproduce
+the tracking figures of the code before the kernels to 1e-9. The cbrt, arccos and arctan2
+of the poses stay numpy calls.
 
 Numba is a dependency of the package; without it (or with ``NEEDLE_REGRASP_NUMBA=0`` in the
-environment, read at import) every caller uses the numpy code, with the same results.
-:data:`ENABLED` says which path is in use; :func:`use_numba` switches it at run time (tests).
+environment, read at import) every caller uses the numpy code, with the same results to
+rounding. :data:`ENABLED` says which path is in use; :func:`use_numba` switches it at run time
+(tests).
 """
 
 from __future__ import annotations
@@ -94,16 +107,57 @@ else:  # pragma: no cover
         return a * b + c
 
 
+# sin and cos without library calls (so that a loop over particles vectorises): reduction by
+# k = round(x 2 / pi) with pi / 2 in two parts (Cody and Waite; 33 + 53 bits), then the minimax
+# polynomials on [-pi/4, pi/4] of the classic fdlibm kernels (their published coefficients).
+# Within one unit in the last place of the C library's sin and cos (1.1e-16 absolute on
+# [pi/2, 3 pi/2], where G keeps alpha and theta), not always its bits; accurate to that for
+# |x| below ~1e5 (far beyond any angle of G).
+_S1, _S2, _S3 = -1.66666666666666324348e-01, 8.33333333332248946124e-03, -1.98412698298579493134e-04
+_S4, _S5, _S6 = 2.75573137070700676789e-06, -2.50507602534068634195e-08, 1.58969099521155010221e-10
+_C1, _C2, _C3 = 4.16666666666666019037e-02, -1.38888888888741095749e-03, 2.48015872894767294178e-05
+_C4, _C5, _C6 = -2.75573143513906633035e-07, 2.08757232129817482790e-09, -1.13596475577881948265e-11
+_TWO_OVER_PI = 6.36619772367581382433e-01
+_PIO2_HI = 1.57079632673412561417e+00
+_PIO2_LO = 6.07710050650619224932e-11
+
+
+@_jit
+def _sincos(x):  # pragma: no cover - compiled
+    k = math.floor(x * _TWO_OVER_PI + 0.5)
+    r = (x - k * _PIO2_HI) - k * _PIO2_LO
+    z = r * r
+    s = r + (z * r) * (_S1 + z * (_S2 + z * (_S3 + z * (_S4 + z * (_S5 + z * _S6)))))
+    p = z * (_C1 + z * (_C2 + z * (_C3 + z * (_C4 + z * (_C5 + z * _C6)))))
+    hz = 0.5 * z
+    w = 1.0 - hz
+    c = w + (((1.0 - w) - hz) + z * p)
+    q = k - 4.0 * math.floor(k * 0.25)  # quadrant 0..3, without integer conversions
+    odd = q == 1.0 or q == 3.0
+    a = c if odd else s
+    b = s if odd else c
+    return (-a if q >= 2.0 else a), (-b if (q == 1.0 or q == 2.0) else b)
+
+
 @_jit
 def _grasp_axes(S, d, radius, out):  # pragma: no cover - compiled
     two_pi = 2.0 * np.pi
-    for j in range(S.shape[0]):
-        alpha = S[j, 0]
-        ca = math.cos(alpha)
-        sa = math.sin(alpha)
-        theta = two_pi * S[j, 2]
-        ct = math.cos(theta)
-        st = math.sin(theta)
+    n = S.shape[0]
+    # sin and cos of alpha and theta first, in one loop over a contiguous array (it vectorises,
+    # see _sincos), then the arithmetic
+    x = np.empty(2 * n)
+    for j in range(n):
+        x[j] = S[j, 0]
+        x[n + j] = two_pi * S[j, 2]
+    sin_x = np.empty(2 * n)
+    cos_x = np.empty(2 * n)
+    for j in range(2 * n):
+        sin_x[j], cos_x[j] = _sincos(x[j])
+    for j in range(n):
+        ca = cos_x[j]
+        sa = sin_x[j]
+        ct = cos_x[n + j]
+        st = sin_x[n + j]
         cp = 2.0 * S[j, 3] - 1.0
         sp = 1.0 - cp * cp
         sp = math.sqrt(max(sp, 0.0))
@@ -317,46 +371,60 @@ def loglik_kernel(F: np.ndarray, ends: np.ndarray, body_rows: tuple[np.ndarray, 
 
 @_jit
 def _rotate_body(F, omega, series, sinc, cosc):  # pragma: no cover - compiled
-    # trackers.poses.rodrigues then rotate_body, per particle, in their order of operations
+    # trackers.poses.rodrigues then rotate_body, per particle, in their order of operations;
+    # in passes over contiguous rows, so that the series and the product vectorise
     n = F.shape[2]
     n_c = sinc.shape[0]
+    th2 = np.empty(n)
+    a = np.empty(n)
+    b = np.empty(n)
     for j in range(n):
         wx = omega[0, j]
         wy = omega[1, j]
         wz = omega[2, j]
-        th2 = wx * wx + wy * wy + wz * wz
-        if series:
-            a = sinc[n_c - 1]
-            b = cosc[n_c - 1]
-            for k in range(n_c - 2, -1, -1):
-                a *= th2
-                a += sinc[k]
-                b *= th2
-                b += cosc[k]
-        else:
-            th = math.sqrt(th2)
+        th2[j] = wx * wx + wy * wy + wz * wz
+    if series:
+        for j in range(n):
+            a[j] = sinc[n_c - 1]
+            b[j] = cosc[n_c - 1]
+        for k in range(n_c - 2, -1, -1):
+            sk = sinc[k]
+            ck = cosc[k]
+            for j in range(n):
+                a[j] = a[j] * th2[j] + sk
+                b[j] = b[j] * th2[j] + ck
+    else:
+        for j in range(n):
+            t2 = th2[j]
+            th = math.sqrt(t2)
             if th < 1e-6:
-                a = 1.0 - th2 / 6.0
-                b = 0.5 - th2 / 24.0
+                a[j] = 1.0 - t2 / 6.0
+                b[j] = 0.5 - t2 / 24.0
             else:
-                a = math.sin(th) / th
-                b = (1.0 - math.cos(th)) / (th * th)
-        c = 1.0 - b * th2
-        bxy = b * wx * wy
-        bxz = b * wx * wz
-        byz = b * wy * wz
-        awx = a * wx
-        awy = a * wy
-        awz = a * wz
-        e00 = c + b * wx * wx
+                a[j] = math.sin(th) / th
+                b[j] = (1.0 - math.cos(th)) / (th * th)
+    for j in range(n):
+        wx = omega[0, j]
+        wy = omega[1, j]
+        wz = omega[2, j]
+        aj = a[j]
+        bj = b[j]
+        c = 1.0 - bj * th2[j]
+        bxy = bj * wx * wy
+        bxz = bj * wx * wz
+        byz = bj * wy * wz
+        awx = aj * wx
+        awy = aj * wy
+        awz = aj * wz
+        e00 = c + bj * wx * wx
         e01 = bxy - awz
         e02 = bxz + awy
         e10 = bxy + awz
-        e11 = c + b * wy * wy
+        e11 = c + bj * wy * wy
         e12 = byz - awx
         e20 = bxz - awy
         e21 = byz + awx
-        e22 = c + b * wz * wz
+        e22 = c + bj * wz * wz
         for i in range(3):
             r1 = F[i, 0, j]
             r2 = F[i, 1, j]
@@ -475,21 +543,6 @@ def sorted_search(cum: np.ndarray, u: np.ndarray) -> np.ndarray:
     return out
 
 
-@_jit
-def _add_scaled_clip(S, noise, std, lo, hi):  # pragma: no cover - compiled
-    for j in range(S.shape[0]):
-        for k in range(S.shape[1]):
-            x = S[j, k] + noise[j, k] * std[k]
-            S[j, k] = min(max(x, lo[k]), hi[k])
-
-
-def add_scaled_noise_and_clip(S: np.ndarray, noise: np.ndarray, std: np.ndarray,
-                              lo: np.ndarray, hi: np.ndarray) -> None:
-    """``S <- clip(S + noise * std, lo, hi)`` in place (the paper's cPFrp motion), with numpy's
-    operations in numpy's order: the same bits."""
-    _add_scaled_clip(S, noise, std, np.ascontiguousarray(lo), np.ascontiguousarray(hi))
-
-
 # ---------------------------------------------------------------------------------------------
 # kernels that draw from the tracker's generator: numba's np.random.Generator support runs
 # numpy's own algorithms (ziggurat normals, 53-bit doubles) on the same bit generator, so a
@@ -512,8 +565,8 @@ def gaussian_move_and_clip(rng: np.random.Generator, S: np.ndarray, std: np.ndar
 
 
 @_jit
-def _stratified(rng, w, out):  # pragma: no cover - compiled
-    # numpy: u = (arange(n) + rng.random(n)) / n; cum = cumsum(w); cum /= cum[-1];
+def _stratified(w, r, out):  # pragma: no cover - compiled
+    # numpy: u = (arange(n) + r) / n; cum = cumsum(w); cum /= cum[-1];
     # minimum(searchsorted(cum, u, "right"), N - 1); the same operations in the same order
     n_w = w.shape[0]
     cum = np.empty(n_w)
@@ -525,22 +578,19 @@ def _stratified(rng, w, out):  # pragma: no cover - compiled
     for i in range(n_w):
         cum[i] = cum[i] / last
     n = out.shape[0]
-    u = np.empty(n)
-    for k in range(n):
-        u[k] = rng.random()
     i = 0
     for k in range(n):
-        x = (k + u[k]) / n
+        x = (k + r[k]) / n
         while i < n_w and cum[i] <= x:
             i += 1
         out[k] = min(i, n_w - 1)
 
 
 def stratified_kernel(w: np.ndarray, rng: np.random.Generator, n: int) -> np.ndarray:
-    """:func:`trackers.resampling.stratified` compiled: the same uniforms from ``rng`` and the
-    same indices."""
+    """:func:`trackers.resampling.stratified` compiled: the same uniforms from ``rng`` (drawn
+    by numpy: cheaper than handing the generator to a kernel) and the same indices."""
     out = np.empty(n, dtype=np.int64)
-    _stratified(rng, np.ascontiguousarray(w, dtype=float), out)
+    _stratified(np.ascontiguousarray(w, dtype=float), rng.random(n), out)
     return out
 
 
@@ -573,3 +623,486 @@ def perturb_poses_kernel(F: np.ndarray, pos_std: float, rot_std: float,
     _perturb_poses(rng, F, float(pos_std), float(rot_std), np.empty((3, F.shape[2])), sinc,
                    cosc)
     return F
+
+
+# asin on [0, 0.5] without a library call (so that the spread's loop vectorises): fdlibm's
+# rational approximation (its published coefficients), within one unit in the last place of
+# the C library's asin; larger arguments use the library
+_PS0, _PS1 = 1.66666666666666657415e-01, -3.25565818622400915405e-01
+_PS2, _PS3 = 2.01212532134862925881e-01, -4.00555345006794114027e-02
+_PS4, _PS5 = 7.91534994289814532176e-04, 3.47933107596021167570e-05
+_QS1, _QS2 = -2.40339491173441421878e+00, 2.02094576023350569471e+00
+_QS3, _QS4 = -6.88283971605453293030e-01, 7.70381505559019352791e-02
+
+
+@_jit
+def _asin_small(x):  # pragma: no cover - compiled
+    t = x * x
+    p = t * (_PS0 + t * (_PS1 + t * (_PS2 + t * (_PS3 + t * (_PS4 + t * _PS5)))))
+    q = 1.0 + t * (_QS1 + t * (_QS2 + t * (_QS3 + t * _QS4)))
+    return x + x * (p / q)
+
+
+@_jit
+def _pose_spread(F, w, R, t):  # pragma: no cover - compiled
+    # trackers.poses.pose_spread: weighted RMS distance and chordal-distance angle
+    n = F.shape[2]
+    inv_chord_pi = 1.0 / (2.0 * math.sqrt(2.0))
+    d2 = np.empty(n)
+    x = np.empty(n)
+    for j in range(n):  # vectorises
+        d0 = F[0, 3, j] - t[0]
+        d1 = F[1, 3, j] - t[1]
+        e2 = F[2, 3, j] - t[2]
+        d2[j] = d0 * d0 + d1 * d1 + e2 * e2
+        chord = 0.0
+        for i in range(3):
+            for a in range(3):
+                e = F[i, a, j] - R[i, a]
+                chord += e * e
+        x[j] = min(math.sqrt(chord) * inv_chord_pi, 1.0)
+    ang = np.empty(n)
+    for j in range(n):  # vectorises
+        ang[j] = 2.0 * _asin_small(x[j])
+    pos = 0.0
+    rot = 0.0
+    for j in range(n):
+        if not x[j] <= 0.5:  # a particle more than 60 deg off (or NaN): the library's asin
+            ang[j] = 2.0 * math.asin(x[j])
+        pos += w[j] * d2[j]
+        rot += w[j] * (ang[j] * ang[j])
+    return math.sqrt(max(pos, 0.0)), math.sqrt(max(rot, 0.0))
+
+
+def pose_spread_kernel(F: np.ndarray, w: np.ndarray, R_ref: np.ndarray,
+                       t_ref: np.ndarray) -> tuple[float, float]:
+    """:func:`trackers.poses.pose_spread` compiled, in one pass. Not numpy's bits: numpy's dot
+    products accumulate in BLAS's order and its ``arcsin`` is its own SIMD routine, so the two
+    agree to rounding (~1e-16 relative); the spread is an output of the filters, never fed
+    back into them."""
+    return _pose_spread(F, np.ascontiguousarray(w, dtype=float), np.ascontiguousarray(R_ref),
+                        np.ascontiguousarray(t_ref))
+
+
+@_jit
+def _reparam_output(S, w, F_e, s_min, s_max, s_range, radius, mean, std, unit, H):
+    # trackers.filtering.weighted_state_mean, the pose of the mean state (grasp_axes), the
+    # spread of the particles' poses about it (pose_spread) and the state in box units
+    n = S.shape[0]
+    m = np.zeros(4)
+    q = np.zeros(4)
+    for j in range(n):
+        wj = w[j]
+        for k in range(4):
+            x = S[j, k]
+            m[k] += wj * x
+            q[k] += wj * (x * x)
+    finite = True
+    for k in range(4):
+        std[k] = math.sqrt(max(q[k] - m[k] * m[k], 0.0)) / s_range[k]
+        x = m[k]
+        if x < s_min[k]:  # clip, NaN kept
+            x = s_min[k]
+        elif x > s_max[k]:
+            x = s_max[k]
+        mean[k] = x
+        finite = finite and not math.isnan(x)
+        u = (x - s_min[k]) / s_range[k]
+        if u < 0.0:
+            u = 0.0
+        elif u > 1.0:
+            u = 1.0
+        unit[k] = u
+    F1 = np.empty((3, 4, 1))
+    _grasp_axes(mean.reshape((1, 4)), np.cbrt(mean[1:2]), radius, F1)
+    for i in range(3):
+        for a in range(4):
+            H[i, a] = F1[i, a, 0]
+    H[3, 0] = 0.0
+    H[3, 1] = 0.0
+    H[3, 2] = 0.0
+    H[3, 3] = 1.0
+    pos, rot = _pose_spread(F_e, w, H[:3, :3], H[:3, 3])
+    return pos, rot, finite
+
+
+def reparam_output_kernel(S: np.ndarray, w: np.ndarray, F_e: np.ndarray, s_min: np.ndarray,
+                          s_max: np.ndarray, s_range: np.ndarray, radius: float
+                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float,
+                                     float, bool]:
+    """The output of a reparameterised tracker in one pass: the weighted mean state (clipped to
+    G) and its std in box units, the mean in box units, its pose ``H_e_n`` (4, 4), the spread
+    ``(pos, rot)`` of the particle poses ``F_e`` about it, and whether the mean is a number.
+    Equal to the numpy forms to rounding (the weighted sums accumulate in another order than
+    BLAS's): outputs, never fed back into the filter's decisions."""
+    mean, std, unit, H = np.empty(4), np.empty(4), np.empty(4), np.empty((4, 4))
+    pos, rot, finite = _reparam_output(np.ascontiguousarray(S), np.ascontiguousarray(w), F_e,
+                                       s_min, s_max, s_range, float(radius), mean, std, unit, H)
+    return mean, std, unit, H, pos, rot, finite
+
+
+@_jit
+def _prepare_keypoints(kp, vis, cx, cy, f):  # pragma: no cover - compiled
+    # trackers.likelihood.prepare_keypoints' numpy form: usable = visible and finite; tail
+    # (k = 0, sign -1) and tip (k = K - 1, +1) rows (camera, sign, u, v) per camera; the body
+    # points' monomial rows per camera, with the same operations
+    K = kp.shape[1]
+    last = K - 1
+    ok = np.zeros((2, K), dtype=np.bool_)
+    n_points = 0
+    n_ends = 0
+    n_body = np.zeros(2, dtype=np.int64)
+    for c in range(2):
+        for k in range(K):
+            usable = vis[c, k] and math.isfinite(kp[c, k, 0]) and math.isfinite(kp[c, k, 1])
+            ok[c, k] = usable
+            if usable:
+                n_points += 1
+                if k == 0 or k == last:
+                    n_ends += 1
+                else:
+                    n_body[c] += 1
+    ends = np.empty((n_ends, 4))
+    e = 0
+    for c in range(2):
+        for k in (0, last):
+            if ok[c, k]:
+                ends[e, 0] = c
+                ends[e, 1] = -1.0 if k == 0 else 1.0
+                ends[e, 2] = kp[c, k, 0]
+                ends[e, 3] = kp[c, k, 1]
+                e += 1
+    rows0 = np.zeros((3 * n_body[0], 6))
+    rows1 = np.zeros((3 * n_body[1], 6))
+    for c in range(2):
+        rows = rows0 if c == 0 else rows1
+        p = n_body[c]
+        i = 0
+        for k in range(1, last):
+            if ok[c, k]:
+                x = (kp[c, k, 0] - cx) / f
+                y = (kp[c, k, 1] - cy) / f
+                rows[i, 0] = x * x
+                rows[i, 1] = 2.0 * x * y
+                rows[i, 2] = 2.0 * x
+                rows[i, 3] = y * y
+                rows[i, 4] = 2.0 * y
+                rows[i, 5] = 1.0
+                rows[p + i, 0] = x
+                rows[p + i, 1] = y
+                rows[p + i, 2] = 1.0
+                rows[2 * p + i, 1] = x
+                rows[2 * p + i, 3] = y
+                rows[2 * p + i, 4] = 1.0
+                i += 1
+    return n_points, ends, rows0, rows1
+
+
+def prepare_keypoints_kernel(kp: np.ndarray, vis: np.ndarray, cx: float, cy: float,
+                             f: float) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`trackers.likelihood.prepare_keypoints` compiled (validated ``(2, K, 2)``
+    keypoints and ``(2, K)`` visibility): ``(n_points, ends (E, 4), rows0, rows1)``, the same
+    values as the numpy form."""
+    n, ends, rows0, rows1 = _prepare_keypoints(np.ascontiguousarray(kp, dtype=np.float64),
+                                               np.ascontiguousarray(vis, dtype=np.bool_),
+                                               float(cx), float(cy), float(f))
+    return int(n), ends, rows0, rows1
+
+
+@_jit
+def _transform_in_place(F, R, t):  # pragma: no cover - compiled
+    # trackers.poses.transform_axes(H, F, out=F): R @ F.reshape(3, 4N) as BLAS rounds it
+    # (((r0 f0) + r1 f1) + r2 f2, each step one FMA), then the translation added to F[:, 3]
+    n = F.shape[2]
+    for a in range(4):
+        for j in range(n):
+            f0 = F[0, a, j]
+            f1 = F[1, a, j]
+            f2 = F[2, a, j]
+            for i in range(3):
+                F[i, a, j] = _fma(R[i, 2], f2, _fma(R[i, 1], f1, R[i, 0] * f0))
+    for i in range(3):
+        ti = t[i]
+        for j in range(n):
+            F[i, 3, j] = F[i, 3, j] + ti
+
+
+def move_and_perturb_poses_kernel(F: np.ndarray, H: np.ndarray, pos_std: float,
+                                  rot_std: float, rng: np.random.Generator, sinc: np.ndarray,
+                                  cosc: np.ndarray) -> np.ndarray:
+    """The PF's prediction in place on C-contiguous ``F``: ``transform_axes(H, F, out=F)``
+    then :func:`trackers.pf.perturb_poses`, the same bits and draws as the numpy code."""
+    _transform_in_place(F, np.ascontiguousarray(H[:3, :3]), np.ascontiguousarray(H[:3, 3]))
+    _perturb_poses(rng, F, float(pos_std), float(rot_std), np.empty((3, F.shape[2])), sinc,
+                   cosc)
+    return F
+
+
+@_jit
+def _weighted_axes_mean(F, w, M):  # pragma: no cover - compiled
+    n = F.shape[2]
+    for i in range(3):
+        for a in range(4):
+            acc = 0.0
+            for j in range(n):
+                acc += F[i, a, j] * w[j]
+            M[i, a] = acc
+
+
+def weighted_axes_mean_kernel(F: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """``F @ w`` ``(3, 4)`` for ``(3, 4, N)`` poses (to rounding: the sums run in another order
+    than BLAS's)."""
+    M = np.empty((3, 4))
+    _weighted_axes_mean(F, np.ascontiguousarray(w, dtype=float), M)
+    return M
+
+
+@_jit
+def _add_log_weights(log_w, ll, post):  # pragma: no cover - compiled
+    # post = log_w + ll; returns (max ll, max post), NaN if any is NaN (as numpy's max)
+    ll_max = -np.inf
+    post_max = -np.inf
+    ll_nan = False
+    post_nan = False
+    for j in range(ll.shape[0]):
+        x = ll[j]
+        p = log_w[j] + x
+        post[j] = p
+        if x > ll_max:
+            ll_max = x
+        elif x != x:
+            ll_nan = True
+        if p > post_max:
+            post_max = p
+        elif p != p:
+            post_nan = True
+    return (np.nan if ll_nan else ll_max), (np.nan if post_nan else post_max)
+
+
+def add_log_weights(log_w: np.ndarray, ll: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """``(log_w + ll, max(ll), max(log_w + ll))`` in one pass (the same sums as numpy's)."""
+    post = np.empty(ll.shape[0])
+    ll_max, post_max = _add_log_weights(log_w, ll, post)
+    return post, float(ll_max), float(post_max)
+
+
+@_jit
+def _normalize_weights(post, log_w, w):  # pragma: no cover - compiled
+    n = post.shape[0]
+    m = -np.inf
+    bad = False
+    for j in range(n):
+        p = post[j]
+        if p > m:
+            m = p
+        elif p != p:
+            bad = True
+    if bad or not (abs(m) < np.inf):
+        for j in range(n):
+            log_w[j] = -math.log(n)
+            w[j] = 1.0 / n
+        return float(n)
+    s = 0.0
+    for j in range(n):
+        e = math.exp(post[j] - m)
+        w[j] = e
+        s += e
+    log_z = m + math.log(s)
+    q = 0.0
+    for j in range(n):
+        log_w[j] = post[j] - log_z
+        wj = w[j] / s
+        w[j] = wj
+        q += wj * wj
+    return 1.0 / q
+
+
+def normalize_weights(post: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """Normalised log-weights, linear weights and effective sample size of log-weights
+    ``post`` in one pass: :func:`trackers.resampling.normalize_log_weights`, then
+    :func:`~trackers.resampling.weights_from_log` and ``1 / sum w^2``, equal to rounding (the C
+    library's ``exp`` and ``log`` instead of numpy's, sums in order); uniform if no weight is
+    finite."""
+    n = post.shape[0]
+    log_w, w = np.empty(n), np.empty(n)
+    ess = _normalize_weights(np.ascontiguousarray(post, dtype=float), log_w, w)
+    return log_w, w, float(ess)
+
+
+@_jit
+def _sincos_array(x, s, c):  # pragma: no cover - compiled
+    for j in range(x.shape[0]):
+        s[j], c[j] = _sincos(x[j])
+
+
+def sincos(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The kernels' ``(sin x, cos x)`` of a 1-D array (for tests and comparisons)."""
+    x = np.ascontiguousarray(x, dtype=float)
+    s, c = np.empty_like(x), np.empty_like(x)
+    _sincos_array(x, s, c)
+    return s, c
+
+
+@_jit
+def _pf_output(F, w, M, R):  # pragma: no cover - compiled
+    # trackers.poses.weighted_mean_pose (F @ w, then the nearest rotation by SVD with the
+    # determinant correction, geometry.project_to_so3) and the spread about it
+    _weighted_axes_mean(F, w, M)
+    A = np.ascontiguousarray(M[:, :3])
+    U, _, Vt = np.linalg.svd(A)
+    d = np.linalg.det(U @ Vt)
+    sign = 1.0 if d == 0.0 else (1.0 if d > 0.0 else -1.0)
+    for i in range(3):
+        U[i, 2] *= sign
+    R[:, :] = U @ Vt
+    return _pose_spread(F, w, R, np.ascontiguousarray(M[:, 3]))
+
+
+def pf_output_kernel(F: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray, float,
+                                                            float]:
+    """The PF's output in one call: the weighted mean pose ``(R, t)``
+    (:func:`trackers.poses.weighted_mean_pose`) and the spread ``(pos, rot)`` of the particles
+    about it, in the particles' frame (the same in any frame the particles move rigidly with).
+    Equal to the numpy forms to rounding (sums in order; LAPACK's SVD through numba)."""
+    M = np.empty((3, 4))
+    R = np.empty((3, 3))
+    pos, rot = _pf_output(F, np.ascontiguousarray(w, dtype=float), M, R)
+    return R, M[:, 3].copy(), pos, rot
+
+
+@_jit
+def _wrap_angle(angle, center):  # pragma: no cover - compiled
+    two_pi = 2.0 * np.pi
+    return (angle - center + math.pi) % two_pi + center - math.pi
+
+
+@_jit
+def _pose_feasibility(H, radius, alpha_c, theta_c, s_min, s_max, pos_tol, rot_tol,
+                      state):  # pragma: no cover - compiled
+    # trackers.feasibility.pose_feasibility, the same scalar operations (the C library's
+    # arctan2, arccos, cbrt and pow: equal to rounding); returns
+    # (defined, in_box, pos_err, rot_err, feasible) and fills state
+    two_pi = 2.0 * np.pi
+    for k in range(4):
+        state[k] = np.nan
+    for i in range(4):
+        for j in range(4):
+            if not math.isfinite(H[i, j]):
+                return False, False, np.inf, np.inf, False
+    bx, by, bz = H[0, 3], H[1, 3], H[2, 3]
+    yx, yy, yz = H[0, 1], H[1, 1], H[2, 1]
+    if abs(yz) < 1e-9 or bz == 0.0:  # feasibility._PARALLEL_TOL
+        return False, False, np.inf, np.inf, False
+    beta = -bz / yz
+    gx, gy, gz = bx + beta * yx, by + beta * yy, bz + beta * yz
+    alpha = _wrap_angle(math.atan2(gy, gx), alpha_c)
+    rx, ry, rz = bx - gx, by - gy, bz - gz
+    d = math.sqrt(rx * rx + ry * ry + rz * rz)
+    theta = _wrap_angle(math.atan2(ry, rx), theta_c)
+    phi = math.acos(min(max(rz / d, -1.0), 1.0))
+    state[0] = alpha
+    state[1] = d ** 3
+    state[2] = theta / two_pi
+    state[3] = 0.5 * (math.cos(phi) + 1.0)
+    in_box = True
+    for k in range(4):
+        e = 1e-12 * max(1.0, abs(s_max[k]))
+        if not (s_min[k] - e <= state[k] <= s_max[k] + e):
+            in_box = False
+    pos_err = np.inf
+    rot_err = np.inf
+    if in_box:
+        cp = 2.0 * state[3] - 1.0
+        sc = math.sqrt(max(1.0 - cp * cp, 0.0)) * math.cos(two_pi * state[2] - alpha)
+        if cp * cp + sc * sc > 1e-18:
+            phi2 = math.acos(min(max(cp, -1.0), 1.0))
+            d2 = np.cbrt(state[1])
+            th2 = two_pi * state[2]
+            ca, sa = math.cos(alpha), math.sin(alpha)
+            D0 = math.sin(phi2) * math.cos(th2)
+            D1 = math.sin(phi2) * math.sin(th2)
+            D2 = math.cos(phi2)
+            b0, b1, b2 = radius * ca + d2 * D0, radius * sa + d2 * D1, d2 * D2
+            y0, y1, y2 = -D0, -D1, -D2
+            t0, t1, t2 = -sa, ca, 0.0
+            x0, x1, x2 = y1 * t2 - y2 * t1, y2 * t0 - y0 * t2, y0 * t1 - y1 * t0
+            nx = math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
+            x0, x1, x2 = x0 / nx, x1 / nx, x2 / nx
+            z0, z1, z2 = x1 * y2 - x2 * y1, x2 * y0 - x0 * y2, x0 * y1 - x1 * y0
+            ex, ey, ez = bx - b0, by - b1, bz - b2
+            pos_err = math.sqrt(ex * ex + ey * ey + ez * ez)
+            # geometry.rotation_angle(H[:3, :3], Rp), Rp's columns x, y, z
+            Rp = np.empty((3, 3))
+            Rp[0, 0], Rp[1, 0], Rp[2, 0] = x0, x1, x2
+            Rp[0, 1], Rp[1, 1], Rp[2, 1] = y0, y1, y2
+            Rp[0, 2], Rp[1, 2], Rp[2, 2] = z0, z1, z2
+            Q = np.empty((3, 3))
+            for i in range(3):
+                for j in range(3):
+                    Q[i, j] = H[i, 0] * Rp[j, 0] + H[i, 1] * Rp[j, 1] + H[i, 2] * Rp[j, 2]
+            cos_a = (Q[0, 0] + Q[1, 1] + Q[2, 2] - 1.0) / 2.0
+            k0, k1, k2 = Q[2, 1] - Q[1, 2], Q[0, 2] - Q[2, 0], Q[1, 0] - Q[0, 1]
+            sin_a = 0.5 * math.sqrt(k0 * k0 + k1 * k1 + k2 * k2)
+            rot_err = math.atan2(sin_a, cos_a)
+    feasible = in_box and pos_err <= pos_tol and rot_err <= rot_tol
+    return True, in_box, pos_err, rot_err, feasible
+
+
+def pose_feasibility_kernel(H_n_e: np.ndarray, radius: float, box: Any, pos_tol: float,
+                            rot_tol: float) -> tuple[np.ndarray, bool, bool, float, float, bool]:
+    """:func:`trackers.feasibility.pose_feasibility` compiled: ``(state (4,), defined, in_box,
+    pos_err, rot_err, feasible)``, equal to it to rounding."""
+    state = np.empty(4)
+    defined, in_box, pos_err, rot_err, feasible = _pose_feasibility(
+        np.ascontiguousarray(H_n_e, dtype=float), float(radius), float(box.alpha_center),
+        float(box.theta_center), box.s_min, box.s_max, float(pos_tol), float(rot_tol), state)
+    return state, bool(defined), bool(in_box), float(pos_err), float(rot_err), bool(feasible)
+
+
+@_jit
+def _rigid_inverse(H, out):  # pragma: no cover - compiled
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = H[j, i]
+        out[i, 3] = -(H[0, i] * H[0, 3] + H[1, i] * H[1, 3] + H[2, i] * H[2, 3])
+        out[3, i] = 0.0
+    out[3, 3] = 1.0
+
+
+@_jit
+def _pf_estimate(F, w, H_c_e, radius, alpha_c, theta_c, s_min, s_max, pos_tol, rot_tol,
+                 H_e_n, H_c_n_est, state):  # pragma: no cover - compiled
+    M = np.empty((3, 4))
+    R = np.empty((3, 3))
+    pos, rot = _pf_output(F, w, M, R)
+    H_c_n = np.zeros((4, 4))
+    H_c_n[:3, :3] = R
+    H_c_n[:3, 3] = M[:, 3]
+    H_c_n[3, 3] = 1.0
+    H_e_c = np.empty((4, 4))
+    _rigid_inverse(H_c_e, H_e_c)
+    H_e_n[:, :] = H_e_c @ H_c_n
+    H_c_n_est[:, :] = H_c_e @ H_e_n
+    H_n_e = np.empty((4, 4))
+    _rigid_inverse(H_e_n, H_n_e)
+    defined, in_box, pos_err, rot_err, feasible = _pose_feasibility(
+        H_n_e, radius, alpha_c, theta_c, s_min, s_max, pos_tol, rot_tol, state)
+    return pos, rot, defined, pos_err, rot_err, feasible
+
+
+def pf_estimate_kernel(F: np.ndarray, w: np.ndarray, H_c_e: np.ndarray, radius: float,
+                       box: Any, pos_tol: float, rot_tol: float
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, bool, float, float,
+                                  float, float]:
+    """The pose-state PF's estimate in one call: ``(H_e_n, H_c_n, state or None, feasible,
+    pos_std, rot_std, pos_err, rot_err)``: the weighted mean pose
+    (:func:`pf_output_kernel`) relative to the detected EE ``H_c_e``, ``H_c_e @ H_e_n``, its
+    grasp projection and feasibility (:func:`pose_feasibility_kernel`). Equal to the numpy forms
+    to rounding."""
+    H_e_n, H_c_n, state = np.empty((4, 4)), np.empty((4, 4)), np.empty(4)
+    pos, rot, defined, pos_err, rot_err, feasible = _pf_estimate(
+        F, np.ascontiguousarray(w, dtype=float), np.ascontiguousarray(H_c_e, dtype=float),
+        float(radius), float(box.alpha_center), float(box.theta_center), box.s_min, box.s_max,
+        float(pos_tol), float(rot_tol), H_e_n, H_c_n, state)
+    return (H_e_n, H_c_n, state if defined else None, bool(feasible), float(pos), float(rot),
+            float(pos_err), float(rot_err))

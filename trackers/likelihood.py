@@ -108,10 +108,13 @@ class KeypointTerms:
     """
 
     n_points: int
-    ends: tuple[tuple[int, float, float, float], ...]
     body_rows: tuple[np.ndarray, np.ndarray]
     ends_array: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
     """``ends`` as a ``(E, 4)`` float array (for the compiled kernel)."""
+
+    @property
+    def ends(self) -> tuple[tuple[int, float, float, float], ...]:
+        return tuple((int(c), sign, u, v) for c, sign, u, v in self.ends_array.tolist())
 
     @property
     def n_body(self) -> tuple[int, int]:
@@ -150,6 +153,13 @@ def prepare_keypoints(keypoints: np.ndarray, visible: np.ndarray,
     vis = np.asarray(visible, dtype=bool)
     if vis.shape != kp.shape[:2]:
         raise ValueError(f"visible must have shape {kp.shape[:2]}, got {vis.shape}")
+    if kernels.ENABLED:
+        n_points, ends_array, rows0, rows1 = kernels.prepare_keypoints_kernel(
+            kp, vis, camera.cx, camera.cy, camera.focal_px)
+        if n_points < MIN_POINTS:
+            return None
+        return KeypointTerms(n_points=n_points, body_rows=(rows0, rows1),
+                             ends_array=ends_array)
     ok = usable_mask(kp, vis)
     n_points = int(ok.sum())
     if n_points < MIN_POINTS:
@@ -170,8 +180,7 @@ def prepare_keypoints(keypoints: np.ndarray, visible: np.ndarray,
                 + [[0.0, x, 0.0, y, 1.0, 0.0] for x, y in pts])
         body.append(np.array(rows, dtype=float).reshape(-1, 6))
     ends_array = np.array(ends, dtype=float).reshape(-1, 4)
-    return KeypointTerms(n_points=n_points, ends=ends, body_rows=(body[0], body[1]),
-                         ends_array=ends_array)
+    return KeypointTerms(n_points=n_points, body_rows=(body[0], body[1]), ends_array=ends_array)
 
 
 def log_likelihood_relative(F_e: np.ndarray, H_c_e: np.ndarray, obs: KeypointTerms,

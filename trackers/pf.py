@@ -127,9 +127,14 @@ class PF(FilterTracker):
 
     def _predict(self, m: Measurement, info: dict[str, Any]) -> None:
         motion = m.H_c_e @ geo.invert_transform(self._prev_H_c_e)
+        cfg = self.config
+        if kernels.ENABLED and self._F.flags.c_contiguous and self._F.dtype == np.float64:
+            kernels.move_and_perturb_poses_kernel(self._F, motion, cfg.motion_pos_std,
+                                                  cfg.motion_rot_std, self.rng, _SINC_ARRAY,
+                                                  _COSC_ARRAY)
+            return
         transform_axes(motion, self._F, out=self._F)
-        perturb_poses(self._F, self.config.motion_pos_std, self.config.motion_rot_std,
-                      self.rng)
+        perturb_poses(self._F, cfg.motion_pos_std, cfg.motion_rot_std, self.rng)
 
     def _camera_axes(self, m: Measurement) -> np.ndarray:
         return self._F
@@ -139,12 +144,30 @@ class PF(FilterTracker):
 
     def _output(self, m: Measurement, w: np.ndarray, ess: float, updated: bool,
                 recovered: bool, info: dict[str, Any]) -> NeedleEstimate:
+        if self._spread_in_camera_frame and kernels.ENABLED and self._F.flags.c_contiguous:
+            # one pass; the spread about the estimate is the same in {c} as in {e} (one rigid
+            # motion moves all of them): no need for the particles in {e}
+            cfg = self.config
+            H_e_n, H_c_n, state, feasible, pos_std, rot_std, pos_err, rot_err = \
+                kernels.pf_estimate_kernel(self._F, w, m.H_c_e, self.radius, self.box,
+                                           cfg.feasible_pos_tol, cfg.feasible_rot_tol)
+            info["pos_residual_m"] = pos_err
+            info["rot_residual_rad"] = rot_err
+            return NeedleEstimate(H_e_n=H_e_n, H_c_n=H_c_n, state=state,
+                                  state_unit=self._state_unit(state), feasible=feasible,
+                                  pos_std=pos_std, rot_std=rot_std, state_std=None, ess=ess,
+                                  n_particles=int(w.size), updated=updated,
+                                  recovered=recovered, info=info)
         R, t = weighted_mean_pose(self._F, w)
         H_c_n = geo.make_transform(R, t)
         H_e_n = geo.invert_transform(m.H_c_e) @ H_c_n
         F_e = transform_axes(geo.invert_transform(m.H_c_e), self._F)  # particles in {e}
         return self._estimate_from_relative(m, H_e_n, F_e, w, ess, updated, recovered, info,
                                             state_std=self._state_std(F_e, w))
+
+    _spread_in_camera_frame: ClassVar[bool] = True
+    """Whether the output needs nothing of the particles in {e} but their spread (the PF; the
+    constrained pose trackers also report the spread of the grasp states)."""
 
     def _state_std(self, F_e: np.ndarray, w: np.ndarray) -> np.ndarray | None:
         """Spread of the grasp state (constrained subclasses); the PF reports none."""

@@ -235,7 +235,7 @@ def weighted_mean_pose(F: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.nda
     The chordal mean ``argmin_R sum w_i |R - R_i|_F^2`` is the SVD projection of ``sum w_i R_i``
     (Hartley et al. 2013). Returns ``(R (3, 3), t (3,))``.
     """
-    M = F @ w  # (3, 4)
+    M = kernels.weighted_axes_mean_kernel(F, w) if kernels.ENABLED else F @ w  # (3, 4)
     return project_to_so3(M[:, :3]), M[:, 3].copy()
 
 
@@ -243,16 +243,25 @@ def pose_spread(F: np.ndarray, w: np.ndarray, R_ref: np.ndarray,
                 t_ref: np.ndarray) -> tuple[float, float]:
     """Weighted RMS position (m) and rotation (rad) deviation of the poses from a reference.
 
-    Numpy even with the compiled kernels: the trace's (1, 9) @ (9, N) product does not always
-    round as an FMA chain, and where a histogram filter's weight sits on one grid pose equal to
-    the reference, the angle of a rotation to itself is that rounding (~1e-8 rad), which the
-    regression runs compare."""
+    The angle between ``R_ref`` and ``R_i`` is computed from their chordal distance,
+    ``|R_ref - R_i|_F = 2 sqrt(2) sin(angle / 2)``, which is accurate for small angles (the
+    trace formula's ``arccos(1 - x)`` turns rounding into ~1e-8 rad, so a set collapsed on the
+    reference showed a spread of that size instead of zero). Compiled with
+    :data:`trackers.kernels.ENABLED` (one pass; equal to rounding: the sums accumulate in another
+    order than numpy's)."""
+    if kernels.ENABLED and F.dtype == np.float64:
+        return kernels.pose_spread_kernel(F, w, R_ref, t_ref)
     dt = F[:, 3] - t_ref[:, None]
     pos = float(np.sqrt(max(np.dot(w, (dt * dt).sum(axis=0)), 0.0)))
-    trace = R_ref.reshape(1, 9) @ np.ascontiguousarray(F[:, :3]).reshape(9, -1)
-    ang = np.arccos(np.clip(0.5 * (trace[0] - 1.0), -1.0, 1.0))
+    dR = F[:, :3] - R_ref[:, :, None]
+    chord = np.sqrt((dR * dR).sum(axis=(0, 1)))
+    ang = 2.0 * np.arcsin(np.minimum(chord / _CHORD_PI, 1.0))
     rot = float(np.sqrt(max(np.dot(w, ang * ang), 0.0)))
     return pos, rot
+
+
+_CHORD_PI = 2.0 * math.sqrt(2.0)
+"""Chordal distance ``|R1 - R2|_F`` of two rotations half a turn apart."""
 
 
 def kabsch(model: np.ndarray, data: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

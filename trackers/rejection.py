@@ -226,6 +226,8 @@ class CPFrj(PF):
             F = np.concatenate([F, F[:, :, rng.integers(0, count, size=n - count)]], axis=2)
         self._F = np.ascontiguousarray(F)
 
+    _spread_in_camera_frame: ClassVar[bool] = False  # the grasp states' spread needs F_e
+
     def _state_std(self, F_e: np.ndarray, w: np.ndarray) -> np.ndarray | None:
         return projected_state_std(F_e, w, self.box)
 
