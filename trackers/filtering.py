@@ -239,7 +239,8 @@ class FilterTracker(Tracker):
             if not post.max() >= self.config.recovery_loglik:
                 return False, True
         if kernels.ENABLED:
-            self._log_w, w, ess = kernels.normalize_weights(post)
+            self._log_w, w, ess = kernels.normalize_weights(post, post_max if compiled and
+                                                            not recovered else None)
             self._weights = (w, ess)
         else:
             self._log_w, _ = normalize_log_weights(post)

@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import math
 import os
+import threading
 from collections.abc import Callable
 from typing import Any
 
@@ -75,6 +76,22 @@ def use_numba(flag: bool) -> bool:
     old = ENABLED
     ENABLED = bool(flag) and AVAILABLE
     return old
+
+
+_SCRATCH = threading.local()
+
+
+def _scratch(key: str, shape: tuple[int, ...]) -> np.ndarray:
+    """A work array of ``shape`` kept between calls (one per thread and key): the kernels' large
+    temporaries (e.g. the likelihood's 26 rows per particle) would otherwise be allocated, and
+    at these sizes often page-faulted in afresh, on every frame."""
+    pool = getattr(_SCRATCH, "pool", None)
+    if pool is None:
+        pool = _SCRATCH.pool = {}
+    a = pool.get(key)
+    if a is None or a.shape != shape:
+        a = pool[key] = np.empty(shape)
+    return a
 
 
 def _jit(fn: Callable[..., Any]) -> Callable[..., Any]:
@@ -140,17 +157,17 @@ def _sincos(x):  # pragma: no cover - compiled
 
 
 @_jit
-def _grasp_axes(S, d, radius, out):  # pragma: no cover - compiled
+def _grasp_axes(S, d, radius, out, work):  # pragma: no cover - compiled
     two_pi = 2.0 * np.pi
     n = S.shape[0]
     # sin and cos of alpha and theta first, in one loop over a contiguous array (it vectorises,
-    # see _sincos), then the arithmetic
-    x = np.empty(2 * n)
+    # see _sincos), then the arithmetic; work: (3, 2N) scratch
+    x = work[0]
     for j in range(n):
         x[j] = S[j, 0]
         x[n + j] = two_pi * S[j, 2]
-    sin_x = np.empty(2 * n)
-    cos_x = np.empty(2 * n)
+    sin_x = work[1]
+    cos_x = work[2]
     for j in range(2 * n):
         sin_x[j], cos_x[j] = _sincos(x[j])
     for j in range(n):
@@ -202,7 +219,8 @@ def grasp_axes_kernel(states: np.ndarray, radius: float, out: np.ndarray) -> np.
     """:func:`trackers.poses.grasp_axes` compiled (``states`` ``(N, 4)`` float64, ``out``
     ``(3, 4, N)`` C-contiguous)."""
     S = np.ascontiguousarray(states, dtype=float)
-    _grasp_axes(S, np.cbrt(S[:, 1]), float(radius), out)
+    work = _scratch("grasp_axes", (3, 2 * S.shape[0]))
+    _grasp_axes(S, np.cbrt(S[:, 1]), float(radius), out, work)
     return out
 
 
@@ -365,7 +383,7 @@ def loglik_kernel(F: np.ndarray, ends: np.ndarray, body_rows: tuple[np.ndarray, 
     r1 = body_rows[1] if body_rows[1].size else _NO_ROWS
     _loglik(F, transform, R, t, ends, r0, r1, float(focal), float(cx), float(cy),
             float(baseline), float(near), float(radius), float(sigma_o), out,
-            np.empty((_WORK_ROWS, n)))
+            _scratch("loglik", (_WORK_ROWS, n)))
     return out
 
 
@@ -519,7 +537,7 @@ def residual_stats_kernel(F_e: np.ndarray, H: np.ndarray, ends: np.ndarray,
     _residual_stats(F_e, np.ascontiguousarray(H[:3, :3]), np.ascontiguousarray(H[:3, 3]), ends,
                     r0, r1, np.ascontiguousarray(JP, dtype=float), float(focal), float(cx),
                     float(cy), float(baseline), float(near), float(radius), sq, b, ok,
-                    np.empty((_WORK_ROWS, n)))
+                    _scratch("residuals", (_WORK_ROWS, n)))
     return sq, b, ok
 
 
@@ -689,14 +707,20 @@ def _reparam_output(S, w, F_e, s_min, s_max, s_range, radius, mean, std, unit, H
     # trackers.filtering.weighted_state_mean, the pose of the mean state (grasp_axes), the
     # spread of the particles' poses about it (pose_spread) and the state in box units
     n = S.shape[0]
-    m = np.zeros(4)
-    q = np.zeros(4)
+    m0 = m1 = m2 = m3 = q0 = q1 = q2 = q3 = 0.0  # independent accumulators, each in order
     for j in range(n):
         wj = w[j]
-        for k in range(4):
-            x = S[j, k]
-            m[k] += wj * x
-            q[k] += wj * (x * x)
+        x0, x1, x2, x3 = S[j, 0], S[j, 1], S[j, 2], S[j, 3]
+        m0 += wj * x0
+        m1 += wj * x1
+        m2 += wj * x2
+        m3 += wj * x3
+        q0 += wj * (x0 * x0)
+        q1 += wj * (x1 * x1)
+        q2 += wj * (x2 * x2)
+        q3 += wj * (x3 * x3)
+    m = np.array([m0, m1, m2, m3])
+    q = np.array([q0, q1, q2, q3])
     finite = True
     for k in range(4):
         std[k] = math.sqrt(max(q[k] - m[k] * m[k], 0.0)) / s_range[k]
@@ -714,7 +738,7 @@ def _reparam_output(S, w, F_e, s_min, s_max, s_range, radius, mean, std, unit, H
             u = 1.0
         unit[k] = u
     F1 = np.empty((3, 4, 1))
-    _grasp_axes(mean.reshape((1, 4)), np.cbrt(mean[1:2]), radius, F1)
+    _grasp_axes(mean.reshape((1, 4)), np.cbrt(mean[1:2]), radius, F1, np.empty((3, 2)))
     for i in range(3):
         for a in range(4):
             H[i, a] = F1[i, a, 0]
@@ -833,20 +857,33 @@ def move_and_perturb_poses_kernel(F: np.ndarray, H: np.ndarray, pos_std: float,
     """The PF's prediction in place on C-contiguous ``F``: ``transform_axes(H, F, out=F)``
     then :func:`trackers.pf.perturb_poses`, the same bits and draws as the numpy code."""
     _transform_in_place(F, np.ascontiguousarray(H[:3, :3]), np.ascontiguousarray(H[:3, 3]))
-    _perturb_poses(rng, F, float(pos_std), float(rot_std), np.empty((3, F.shape[2])), sinc,
-                   cosc)
+    _perturb_poses(rng, F, float(pos_std), float(rot_std), _scratch("omega", (3, F.shape[2])),
+                   sinc, cosc)
     return F
 
 
 @_jit
 def _weighted_axes_mean(F, w, M):  # pragma: no cover - compiled
+    # twelve sums in one pass (independent accumulators; each in order)
     n = F.shape[2]
-    for i in range(3):
-        for a in range(4):
-            acc = 0.0
-            for j in range(n):
-                acc += F[i, a, j] * w[j]
-            M[i, a] = acc
+    m00 = m01 = m02 = m03 = m10 = m11 = m12 = m13 = m20 = m21 = m22 = m23 = 0.0
+    for j in range(n):
+        wj = w[j]
+        m00 += F[0, 0, j] * wj
+        m01 += F[0, 1, j] * wj
+        m02 += F[0, 2, j] * wj
+        m03 += F[0, 3, j] * wj
+        m10 += F[1, 0, j] * wj
+        m11 += F[1, 1, j] * wj
+        m12 += F[1, 2, j] * wj
+        m13 += F[1, 3, j] * wj
+        m20 += F[2, 0, j] * wj
+        m21 += F[2, 1, j] * wj
+        m22 += F[2, 2, j] * wj
+        m23 += F[2, 3, j] * wj
+    M[0, 0], M[0, 1], M[0, 2], M[0, 3] = m00, m01, m02, m03
+    M[1, 0], M[1, 1], M[1, 2], M[1, 3] = m10, m11, m12, m13
+    M[2, 0], M[2, 1], M[2, 2], M[2, 3] = m20, m21, m22, m23
 
 
 def weighted_axes_mean_kernel(F: np.ndarray, w: np.ndarray) -> np.ndarray:
@@ -887,45 +924,36 @@ def add_log_weights(log_w: np.ndarray, ll: np.ndarray) -> tuple[np.ndarray, floa
 
 
 @_jit
-def _normalize_weights(post, log_w, w):  # pragma: no cover - compiled
+def _normalize_weights(post, e, m, log_w, w):  # pragma: no cover - compiled
+    # e = exp(post - m) (numpy's exp: vectorised); the sums in order
     n = post.shape[0]
-    m = -np.inf
-    bad = False
-    for j in range(n):
-        p = post[j]
-        if p > m:
-            m = p
-        elif p != p:
-            bad = True
-    if bad or not (abs(m) < np.inf):
-        for j in range(n):
-            log_w[j] = -math.log(n)
-            w[j] = 1.0 / n
-        return float(n)
     s = 0.0
     for j in range(n):
-        e = math.exp(post[j] - m)
-        w[j] = e
-        s += e
+        s += e[j]
     log_z = m + math.log(s)
-    q = 0.0
+    inv_s = 1.0 / s
     for j in range(n):
         log_w[j] = post[j] - log_z
-        wj = w[j] / s
-        w[j] = wj
-        q += wj * wj
+        w[j] = e[j] * inv_s
+    q = 0.0
+    for j in range(n):
+        q += w[j] * w[j]
     return 1.0 / q
 
 
-def normalize_weights(post: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+def normalize_weights(post: np.ndarray, post_max: float | None = None
+                      ) -> tuple[np.ndarray, np.ndarray, float]:
     """Normalised log-weights, linear weights and effective sample size of log-weights
     ``post`` in one pass: :func:`trackers.resampling.normalize_log_weights`, then
-    :func:`~trackers.resampling.weights_from_log` and ``1 / sum w^2``, equal to rounding (the C
-    library's ``exp`` and ``log`` instead of numpy's, sums in order); uniform if no weight is
-    finite."""
+    :func:`~trackers.resampling.weights_from_log` and ``1 / sum w^2``, equal to rounding (sums
+    in order); uniform if no weight is finite. ``post_max``: ``max(post)`` if known."""
     n = post.shape[0]
+    m = float(np.max(post)) if post_max is None else float(post_max)
+    if not math.isfinite(m):
+        return np.full(n, -math.log(n)), np.full(n, 1.0 / n), float(n)
+    post = np.ascontiguousarray(post, dtype=float)
     log_w, w = np.empty(n), np.empty(n)
-    ess = _normalize_weights(np.ascontiguousarray(post, dtype=float), log_w, w)
+    ess = _normalize_weights(post, np.exp(post - m), m, log_w, w)
     return log_w, w, float(ess)
 
 
@@ -1106,3 +1134,18 @@ def pf_estimate_kernel(F: np.ndarray, w: np.ndarray, H_c_e: np.ndarray, radius: 
         float(pos_tol), float(rot_tol), H_e_n, H_c_n, state)
     return (H_e_n, H_c_n, state if defined else None, bool(feasible), float(pos), float(rot),
             float(pos_err), float(rot_err))
+
+
+@_jit
+def _take_axes(F, idx, out):  # pragma: no cover - compiled
+    for i in range(3):
+        for a in range(4):
+            for k in range(idx.shape[0]):
+                out[i, a, k] = F[i, a, idx[k]]
+
+
+def take_axes_kernel(F: np.ndarray, idx: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """``np.take(F, idx, axis=2, out=out)`` for C-contiguous ``(3, 4, N)`` poses (a copy:
+    the same values)."""
+    _take_axes(F, np.ascontiguousarray(idx, dtype=np.int64), out)
+    return out

@@ -140,7 +140,19 @@ class PF(FilterTracker):
         return self._F
 
     def _apply_resample(self, idx: np.ndarray) -> None:
-        self._F = take_particles(self._F, idx)
+        # into the spare buffer of the same shape (two buffers taking turns: no new 200 kB
+        # array, often page-faulted in afresh, per resampling)
+        spare = getattr(self, "_F_spare", None)
+        if (spare is None or spare.shape != (3, 4, idx.size) or spare is self._F
+                or not self._F.flags.c_contiguous):
+            self._F_spare = self._F if self._F.shape == (3, 4, idx.size) else None
+            self._F = take_particles(self._F, idx)
+            return
+        if kernels.ENABLED:
+            kernels.take_axes_kernel(self._F, idx, spare)
+        else:
+            np.take(self._F, idx, axis=2, out=spare)
+        self._F, self._F_spare = spare, self._F
 
     def _output(self, m: Measurement, w: np.ndarray, ess: float, updated: bool,
                 recovered: bool, info: dict[str, Any]) -> NeedleEstimate:
