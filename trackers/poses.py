@@ -95,7 +95,8 @@ def grasp_axes(states: np.ndarray, radius: float, out: np.ndarray | None = None)
     :param radius: needle radius (m).
     :param out: optional preallocated ``(3, 4, N)`` output.
 
-    With :data:`trackers.kernels.ENABLED` the compiled kernel computes the same, to the bit.
+    With :data:`trackers.kernels.ENABLED` the compiled kernel computes the same to rounding (its
+    sin and cos are within an ulp of the library's; see :mod:`trackers.kernels`).
     """
     s = np.asarray(states, dtype=float)
     n = s.shape[0]
