@@ -225,7 +225,7 @@ def load_average() -> list[float]:
         return []
 
 
-def bench_trackers(tracker_frames: int = 50, numpy: bool = False, reference: str | None = None,
+def bench_trackers(tracker_frames: int = 200, numpy: bool = False, reference: str | None = None,
                    clock: str = "wall") -> dict[str, Any]:
     """Tracker timings (see the module docstring): ``tracker_ms``, ``tracker_ratio_to_pf``,
     ``tracker_ratio_to_reference`` (with ``reference``), ``tracker_table`` (markdown).
@@ -252,7 +252,7 @@ def bench_trackers(tracker_frames: int = 50, numpy: bool = False, reference: str
     return out
 
 
-def run_benchmarks(steps: int = 5000, resets: int = 200, tracker_frames: int = 50,
+def run_benchmarks(steps: int = 5000, resets: int = 200, tracker_frames: int = 200,
                    renders: int | None = None, rendered_steps: int | None = None,
                    full_grid: bool = False, grid_policy: str | None = None,
                    trackers_only: bool = False, tracker_numpy: bool = False,

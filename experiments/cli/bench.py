@@ -21,8 +21,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="steps per throughput figure")
     ap.add_argument("--resets", type=cli.positive_int, default=200,
                     help="resets for the reset figure")
-    ap.add_argument("--tracker-frames", type=cli.positive_int, default=50,
-                    help="frames per tracker timing")
+    ap.add_argument("--tracker-frames", type=cli.positive_int, default=200,
+                    help="frames per tracker timing (the median of as many updates; the first "
+                         "frames of a sequence, while the set converges, cost more)")
     ap.add_argument("--full-grid", action="store_true",
                     help="also time the full default evaluation grid (900 episodes, --jobs 2, "
                          "minutes) as eval_full_grid_s")
