@@ -36,6 +36,17 @@ is smoothed with the target's Gaussian, and one Newton step on its logarithm at 
 of a Gaussian is a quadratic, so a Gaussian blob's centre is recovered exactly, wherever it lies
 between cell centres (checked in ``tests/test_detector.py``).
 
+The body points on the arc
+--------------------------
+The three body points sit at fixed angles between the ends with nothing on the wire to mark
+them: a heatmap places them precisely across the wire but only loosely along it, and more so
+when a jaw hides an end (their error along the wire is most of the detector's 95th percentile).
+With ``arc_fit`` (the default) :func:`refine_on_arc` reads them off the needle's arc instead: an
+affine image of the semicircle fitted to the ends (sharp) and the body points (across the wire
+sharp, along it loose), each weighted by its confidence; a weak end under the detection
+threshold still enters the fit (and stays flagged not visible). The ends and all confidences are
+left as decoded.
+
 Checkpoints
 -----------
 One ``torch.save`` file (``model.pt``) holding a format tag, the :class:`DetectorConfig` and the
@@ -59,9 +70,11 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from regrasp_env import geometry as geo
 from regrasp_env.config import (
     Config,
     ConfigError,
+    boolean,
     integer,
     optional,
     param,
@@ -85,6 +98,10 @@ DEFAULT_CHECKPOINT = CHECKPOINT_DIR / "model.pt"
 
 _MEAN, _STD = 0.5, 0.25  # input normalisation of [0, 1] intensities
 
+ENV_RADIUS_OVER_BASELINE = 1.08
+"""The environment's needle radius over its stereo baseline (5.4 mm / 5 mm; checked in
+``tests/test_detector.py``)."""
+
 
 @dataclass(frozen=True, kw_only=True)
 class DetectorConfig(Config):
@@ -97,6 +114,16 @@ class DetectorConfig(Config):
     sigma: float = param(1.0, positive, "heatmap Gaussian sigma (cells)")
     threshold: float = param(0.5, unit_interval, "a point with a lower confidence (heatmap peak) "
                                                  "is flagged not visible")
+    arc_fit: bool = param(True, boolean,
+                          "refine the body points on the needle's arc "
+                          "(:func:`refine_on_arc`)")
+    arc_fit_confidence: float = param(0.2, unit_interval, "points with at least this "
+                                                          "confidence enter the arc fit")
+    arc_radius_over_baseline: float | None = param(
+        ENV_RADIUS_OVER_BASELINE, optional(positive),
+        "the needle's radius over the stereo baseline: ties the fitted arc's size to the "
+        "disparity of a stereo pair (the environment's sensor sets its own); None: no size "
+        "constraint")
     stereo_check_px: float | None = param(
         None, optional(positive), "if set: points found in both images whose rows differ by "
                                   "more than this (px; a rectified pair has equal rows) are "
@@ -270,6 +297,132 @@ def decode_heatmaps(heatmaps: np.ndarray, sigma: float, stride: int = STRIDE
     return uv.reshape(*lead, 2), conf.reshape(lead)
 
 
+ARC_SIGMA_END_PX = 1.0
+ARC_SIGMA_ACROSS_PX = 0.7
+ARC_SIGMA_ALONG_PX = 2.5
+"""The arc fit's error scales (px) of an end point, and of a body point across and along the
+wire (about the committed detector's validation spreads)."""
+
+ARC_SIGMA_SIZE_PX = 0.5
+"""The arc fit's error scale (px) of the arc's size (its major semi-axis) predicted from the
+stereo disparity."""
+
+ARC_ROBUST_PX = 5.0
+"""Scale (px) of the arc fit's Cauchy reweighting of points far from the fitted arc."""
+
+
+def refine_on_arc(uv: np.ndarray, confidence: np.ndarray, min_confidence: float = 0.2,
+                  pairs: bool = False, radius_over_baseline: float | None = None,
+                  disparity_confidence: float = 0.5, iterations: int = 6) -> np.ndarray:
+    """The body points (all but the first and last keypoint) read off the needle's arc fitted to
+    the detections (the ends are returned as they are).
+
+    The keypoints sit at the angles ``g_k`` of :func:`regrasp_env.geometry.keypoint_angles` on a
+    circle; their image is, up to perspective (under 0.3 px at the working distance), the affine
+    image ``x(g) = c + A cos g + B sin g`` of the circle. A detector places a body point
+    precisely across the wire but only loosely along it (nothing marks it there), while the ends
+    are sharp; the fit therefore weights an end's residual by ``1 / ARC_SIGMA_END_PX^2`` and a
+    body point's by ``1 / ARC_SIGMA_ACROSS_PX^2`` across the fitted arc and
+    ``1 / ARC_SIGMA_ALONG_PX^2`` along it, each times its confidence squared, over the points
+    with at least ``min_confidence`` (also ends under the detection threshold: a weak end still
+    fixes the arc better than the body points' positions along it). Weighted least squares in
+    ``(c, A, B)``, then ``iterations`` refits with the tangents of the last fit and Cauchy weights
+    (scale :data:`ARC_ROBUST_PX`) against points far from it.
+
+    With ``pairs`` the images come as rectified stereo pairs (left, right), fitted jointly: a
+    point has the same row in both images, so the rows of ``c``, ``A`` and ``B`` are shared. With
+    ``radius_over_baseline`` (the needle's radius over the stereo baseline) the arc's size is
+    tied to the pair's disparity ``d`` (the median of ``u_left - u_right`` over the points
+    detected in both with at least ``disparity_confidence``): the major semi-axis of the image
+    of a circle of radius ``r`` at depth ``Z`` is ``f r / Z = d r / b`` (weight
+    ``1 / ARC_SIGMA_SIZE_PX^2``). With the size known, one end and the body points' positions
+    across the wire fix the arc where a jaw hides the other end.
+
+    Images (pairs) with fewer than three points in the fit keep their detections.
+
+    :param uv: ``(..., K, 2)`` detected locations (px), K >= 3; with ``pairs``, the images
+        (flattened leading axes) alternate left, right.
+    :param confidence: ``(..., K)``.
+    :returns: ``uv`` with the body points replaced where the fit applies.
+    """
+    uv = np.asarray(uv, dtype=float)
+    lead, K = uv.shape[:-2], uv.shape[-2]
+    C = 2 if pairs else 1
+    P = uv.reshape(-1, C, K, 2)
+    N = len(P)
+    conf = np.asarray(confidence, dtype=float).reshape(N, C, K)
+    g = geo.keypoint_angles(K)
+    m = np.stack([np.ones(K), np.cos(g), np.sin(g)], axis=1)        # (K, 3)
+    dm = np.stack([np.zeros(K), -np.sin(g), np.cos(g)], axis=1)     # d/dg
+    finite = np.all(np.isfinite(P), axis=-1)
+    w = np.where((conf >= min_confidence) & finite, conf ** 2, 0.0)  # (N, C, K)
+    ok = (w > 0).sum(axis=(1, 2)) >= 3
+    end = np.zeros(K, dtype=bool)
+    end[[0, -1]] = True
+    Pz = np.nan_to_num(P)
+    # unknowns: per image the columns (c, A, B) of u, then (c, A, B) of v (shared by a pair)
+    n_x = 3 * C + 3
+    size = None
+    if pairs and radius_over_baseline is not None:
+        both = (conf >= disparity_confidence).all(axis=1) & finite.all(axis=1)  # (N, K)
+        disp = np.where(both, Pz[:, 0, :, 0] - Pz[:, 1, :, 0], np.nan)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # pairs without a common point
+            size = radius_over_baseline * np.nanmedian(disp, axis=1)
+        size = np.where(size > 0, size, np.nan)
+    sel = np.zeros((C, 3 * C, 3))  # sel[c] places image c's u columns (c, A, B) into x
+    for c in range(C):
+        sel[c, 3 * c:3 * c + 3] = np.eye(3)
+    mu = np.einsum("cjk,gk->cgj", sel, m)      # (C, K, 3C): the u part of x(g_k) per image
+    robust = np.ones_like(w)
+    x = np.zeros((N, n_x))
+    # first pass: image axes, body points loosely in both
+    D = np.broadcast_to(np.eye(2)[:, None, None, None, :], (2, N, C, K, 2))
+    S = np.stack([np.where(end, ARC_SIGMA_END_PX, 2.0 * ARC_SIGMA_ACROSS_PX)] * 2)
+    fit = Pz
+    for it in range(iterations + 1):
+        # one row per direction d, image, camera and point: d . x(g_k) against d . uv_k
+        rows = np.concatenate([mu[None, None] * D[..., :1], m * D[..., 1:]], axis=-1)
+        wt = w[None] * robust[None] / S[:, None, None, :] ** 2                # (2, N, C, K)
+        R = np.moveaxis(rows, 0, 1).reshape(N, -1, n_x)
+        Rw = R * np.moveaxis(wt, 0, 1).reshape(N, -1, 1)
+        b = np.moveaxis((D * Pz[None]).sum(axis=-1), 0, 1).reshape(N, -1)
+        ata = Rw.transpose(0, 2, 1) @ R
+        atb = (Rw * b[..., None]).sum(axis=1)
+        if size is not None and it > 0:
+            # each image's major semi-axis, the largest singular value of
+            # [[A_u, B_u], [A_v, B_v]], linearised at the last fit
+            AB = np.stack([x[:, :3 * C].reshape(N, C, 3)[..., 1:],
+                           np.broadcast_to(x[:, None, 3 * C + 1:], (N, C, 2))], axis=2)
+            U, sv, Vt = np.linalg.svd(AB)                                     # (N, C, 2, 2)
+            grad = U[..., :, 0, None] * Vt[..., None, 0, :]                   # dS1 / dAB
+            row = np.zeros((N, C, n_x))
+            row[..., :3 * C] = np.einsum("ncj,cij->nci", grad[:, :, 0], sel[:, :, 1:])
+            row[..., 3 * C + 1:] = grad[:, :, 1]
+            rhs = np.nan_to_num(size[:, None] - sv[..., 0] + (row * x[:, None]).sum(axis=-1))
+            wsize = np.where(np.isfinite(size), 1.0 / ARC_SIGMA_SIZE_PX ** 2, 0.0)[:, None]
+            wrow = wsize[..., None] * row
+            ata += wrow.transpose(0, 2, 1) @ row
+            atb += (wrow * rhs[..., None]).sum(axis=1)
+        ridge = 1e-9 * np.maximum(np.trace(ata, axis1=1, axis2=2), 1e-12)
+        ata += ridge[:, None, None] * np.eye(n_x)
+        x = np.linalg.solve(ata, atb[..., None])[..., 0]
+        X = np.concatenate([x[:, :3 * C].reshape(N, C, 3, 1),
+                            np.broadcast_to(x[:, None, 3 * C:, None], (N, C, 3, 1))], axis=-1)
+        fit = m @ X                                                            # (N, C, K, 2)
+        t = dm @ X
+        tangent = t / np.maximum(np.linalg.norm(t, axis=-1, keepdims=True), 1e-9)
+        D = np.stack([tangent, np.stack([-tangent[..., 1], tangent[..., 0]], axis=-1)])
+        S = np.stack([np.where(end, ARC_SIGMA_END_PX, ARC_SIGMA_ALONG_PX),
+                      np.where(end, ARC_SIGMA_END_PX, ARC_SIGMA_ACROSS_PX)])
+        robust = 1.0 / (1.0 + (np.linalg.norm(fit - Pz, axis=-1) / ARC_ROBUST_PX) ** 2)
+    good = ok & np.all(np.isfinite(fit), axis=(1, 2, 3))
+    out = P.copy()
+    idx = np.flatnonzero(good)
+    out[idx[:, None], :, ~end] = np.moveaxis(fit[idx][:, :, ~end], 2, 1)
+    return out.reshape(*lead, K, 2)
+
+
 # ------------------------------------------------------------------------------- the detector
 class Detector:
     """The keypoint detector: a :class:`HeatmapNet` in eval mode and its decoding.
@@ -301,10 +454,24 @@ class Detector:
             out = torch.sigmoid(self._module(x)(x))
         return out.float().numpy()
 
-    def locate(self, images: Any) -> tuple[np.ndarray, np.ndarray]:
+    def locate(self, images: Any, arc_fit: bool | None = None
+               ) -> tuple[np.ndarray, np.ndarray]:
         """Each keypoint's most likely location ``(N, K, 2)`` (px) and its confidence
-        ``(N, K)``, whatever the threshold."""
-        return decode_heatmaps(self.heatmaps(images), self.config.sigma)
+        ``(N, K)``, whatever the threshold; with the arc fit (``arc_fit``; None: the config's),
+        the body points as :meth:`refine` places them."""
+        uv, conf = decode_heatmaps(self.heatmaps(images), self.config.sigma)
+        if self.config.arc_fit if arc_fit is None else arc_fit:
+            uv = self.refine(uv, conf)
+        return uv, conf
+
+    def refine(self, uv: np.ndarray, confidence: np.ndarray) -> np.ndarray:
+        """:func:`refine_on_arc` of decoded points ``(N, K, 2)`` with this config: an even
+        number of images is taken as rectified stereo pairs (left, right, left, right, ...), an
+        odd one image by image."""
+        cfg = self.config
+        return refine_on_arc(uv, confidence, cfg.arc_fit_confidence, pairs=len(uv) % 2 == 0,
+                             radius_over_baseline=cfg.arc_radius_over_baseline,
+                             disparity_confidence=cfg.threshold)
 
     def _module(self, x: torch.Tensor) -> Any:
         """The network for inputs shaped like ``x``: traced and frozen per input shape
@@ -335,12 +502,13 @@ class Detector:
             confidence (N, K))``; a point is visible when its confidence reaches the threshold
             (and, with ``stereo_check_px``, its rows in a stereo pair agree).
         """
-        uv, conf = self.locate(images)
+        decoded, conf = self.locate(images, arc_fit=False)
+        uv = self.refine(decoded, conf) if self.config.arc_fit else decoded.copy()
         visible = conf >= self.config.threshold
         tol = self.config.stereo_check_px
-        if tol is not None and len(uv) == 2:
+        if tol is not None and len(uv) == 2:  # on the decoded rows (the pair fit shares them)
             both = visible[0] & visible[1]
-            bad = both & (np.abs(uv[0, :, 1] - uv[1, :, 1]) > tol)
+            bad = both & (np.abs(decoded[0, :, 1] - decoded[1, :, 1]) > tol)
             visible[:, bad] = False
         uv[~visible] = np.nan
         return uv, visible, conf
@@ -348,6 +516,16 @@ class Detector:
     def replace(self, **changes: Any) -> Detector:
         """The same network with some config fields changed (e.g. ``threshold``)."""
         return Detector(self.net, self.config.replace(**changes), self.source, self.compile)
+
+    def for_rig(self, needle_radius: float, baseline: float) -> Detector:
+        """This detector with the arc fit's size constraint for a needle of ``needle_radius``
+        seen by a stereo pair of ``baseline`` (both m): itself when unchanged, or when it has no
+        size constraint."""
+        ratio = self.config.arc_radius_over_baseline
+        new = float(needle_radius) / float(baseline)
+        if ratio is None or abs(ratio - new) <= 1e-9 * new:
+            return self
+        return self.replace(arc_radius_over_baseline=new)
 
 
 # ------------------------------------------------------------------------------- checkpoints

@@ -59,6 +59,8 @@ class Detections:
     visible: np.ndarray
     confidence: np.ndarray
     peak_uv: np.ndarray
+    decoded_uv: np.ndarray | None = None
+    """The heatmap peaks before the arc fit (for the stereo row check), if it moved them."""
 
 
 def detect_frames(detector: Any, frames: Frames, threshold: float | None = None,
@@ -69,16 +71,19 @@ def detect_frames(detector: Any, frames: Frames, threshold: float | None = None,
     :param batch: images per forward pass (2: one stereo pair, as in the environment).
     """
     imgs = frames.images.reshape(-1, *frames.images.shape[2:])
-    peaks, confs = [], []
+    fit = bool(getattr(detector.config, "arc_fit", False))
+    peaks, decoded, confs = [], [], []
     for i in range(0, len(imgs), batch):
-        uv, conf = detector.locate(imgs[i:i + batch])
-        peaks.append(uv)
+        uv, conf = detector.locate(imgs[i:i + batch], arc_fit=False)
+        decoded.append(uv)
+        peaks.append(detector.refine(uv, conf) if fit else uv)
         confs.append(conf)
     shape = frames.uv.shape
     peak_uv = np.concatenate(peaks).reshape(shape)
+    decoded_uv = np.concatenate(decoded).reshape(shape) if fit else None
     conf = np.concatenate(confs).reshape(shape[:-1])
     th = detector.config.threshold if threshold is None else threshold
-    return apply_threshold(Detections(peak_uv, conf >= th, conf, peak_uv), th,
+    return apply_threshold(Detections(peak_uv, conf >= th, conf, peak_uv, decoded_uv), th,
                            detector.config.stereo_check_px)
 
 
@@ -88,13 +93,14 @@ def apply_threshold(d: Detections, threshold: float, stereo_check_px: float | No
     :class:`regrasp_env.detector.DetectorConfig`)."""
     vis = d.confidence >= threshold
     if stereo_check_px is not None:
+        rows = (d.peak_uv if d.decoded_uv is None else d.decoded_uv)[..., 1]
         both = vis[:, 0] & vis[:, 1]
-        bad = both & (np.abs(d.peak_uv[:, 0, :, 1] - d.peak_uv[:, 1, :, 1]) > stereo_check_px)
+        bad = both & (np.abs(rows[:, 0] - rows[:, 1]) > stereo_check_px)
         vis[:, 0] &= ~bad
         vis[:, 1] &= ~bad
     uv = d.peak_uv.copy()
     uv[~vis] = np.nan
-    return Detections(uv, vis, d.confidence, d.peak_uv)
+    return Detections(uv, vis, d.confidence, d.peak_uv, d.decoded_uv)
 
 
 def _rate(num: float, den: float) -> float:
@@ -228,6 +234,14 @@ def error_model(m: Mapping[str, Any]) -> str:
     return "; ".join(parts) + "."
 
 
+def _fit_words(cfg: Any) -> str:
+    if not getattr(cfg, "arc_fit", False):
+        return "body points as decoded"
+    size = ("" if cfg.arc_radius_over_baseline is None
+            else ", its size from the stereo disparity")
+    return f"body points read off the arc fitted to each stereo pair{size}"
+
+
 def report(results: Mapping[str, Mapping[str, Any]], timing: Mapping[str, float],
            detector: Any, command: str, figure: str | None = None) -> str:
     """``docs/results/detector.md``: the table, the error model per set, the definitions, the
@@ -236,7 +250,8 @@ def report(results: Mapping[str, Mapping[str, Any]], timing: Mapping[str, float]
     lines = ["# Keypoint detector: accuracy against the analytic projection", "",
              f"Checkpoint `{pathlib.Path(detector.source).name if detector.source else '?'}` "
              f"(channels {list(cfg.channels)}, stride {STRIDE}, confidence threshold "
-             f"{cfg.threshold:g}), on held-out seeds, the environment's look unless stated.",
+             f"{cfg.threshold:g}, {_fit_words(cfg)}), on held-out seeds, the environment's "
+             "look unless stated.",
              "", markdown_table(results), ""]
     lines += target_lines(results) + ["Error model (what a tracker's likelihood must tolerate):",
                                       ""]
@@ -286,9 +301,9 @@ def target_lines(results: Mapping[str, Mapping[str, Any]]) -> list[str]:
                    "median met, 95th percentile not" if med <= TARGET_MEDIAN_PX else
                    "95th percentile met, median not" if p95 <= TARGET_P95_PX else "neither met")
         out.append(f"*{name}*: {verdict} ({med:.2f} / {p95:.2f} px).")
-    out[-1] += (" The 95th percentile is mostly the body points' position along the wire "
-                "(nothing marks them there; the likelihood uses only their distance to the "
-                "wire, see the last column) and points next to a closing jaw.")
+    out[-1] += (" The largest errors are the body points' positions along the wire (nothing "
+                "marks them there; the likelihood uses only their distance to the wire, see "
+                "the last column) where a jaw hides an end, and points next to a closing jaw.")
     return [" ".join(out), ""]
 
 

@@ -76,7 +76,8 @@ class Sensor:
         if detector is not None and keypoints != "detector":
             raise ValueError(f"detector= is used only with keypoints='detector', not with "
                              f"keypoints={keypoints!r}")
-        self.detector = _load_detector(detector) if keypoints == "detector" else None
+        self.detector = (_load_detector(detector).for_rig(needle_radius, camera.baseline)
+                         if keypoints == "detector" else None)
         self.last_detection: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         """With ``keypoints="detector"``: ``(uv, visible, confidence)`` of the last frame, as
         :meth:`regrasp_env.detector.Detector.detect` returned them (before any pixel noise)."""

@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from regrasp_env import detector as det
+from regrasp_env import geometry as geo
 
 
 def _blob(u, v, shape=(64, 64), stride=4, sigma_px=4.0):
@@ -85,6 +86,59 @@ def test_detect_flags_low_confidence_points_and_checks_stereo_rows(monkeypatch):
     assert conf[0, 2] == pytest.approx(0.4 * math.exp(-8.0 / 32.0), rel=1e-5)  # nearest cell
 
 
+def _arc(c, A, B, n=5):
+    """The keypoints of an affine image ``c + A cos g + B sin g`` of the needle's circle."""
+    g = geo.keypoint_angles(n)
+    return c + np.cos(g)[:, None] * np.asarray(A) + np.sin(g)[:, None] * np.asarray(B)
+
+
+def test_arc_fit_keeps_exact_keypoints_and_the_ends():
+    rng = np.random.default_rng(3)
+    uv = np.stack([_arc(rng.uniform(60, 200, 2), rng.normal(0, 20, 2), rng.normal(0, 20, 2))
+                   for _ in range(20)])
+    conf = rng.uniform(0.3, 1.0, (20, 5))
+    out = det.refine_on_arc(uv, conf)
+    np.testing.assert_allclose(out, uv, atol=1e-4)
+    shifted = uv + rng.normal(0, 3.0, uv.shape)
+    out = det.refine_on_arc(shifted, conf)
+    np.testing.assert_array_equal(out[:, [0, -1]], shifted[:, [0, -1]])  # ends as detected
+
+
+def test_arc_fit_pins_body_points_slid_along_the_wire():
+    # body points slid along the arc by up to +-5 px (nothing marks them there), ends exact:
+    # the fit reads them off the arc the ends and their across-wire positions fix
+    rng = np.random.default_rng(4)
+    g = geo.keypoint_angles(5)
+    before, after = [], []
+    for _ in range(50):
+        c, A, B = rng.uniform(60, 200, 2), rng.normal(0, 20, 2), rng.normal(0, 20, 2)
+        if min(np.linalg.svd(np.stack([A, B]))[1]) < 8.0:  # a needle seen nearly edge-on
+            continue
+        truth = _arc(c, A, B)
+        tangent = -np.sin(g)[:, None] * A + np.cos(g)[:, None] * B
+        speed = np.linalg.norm(tangent, axis=1)
+        slide = rng.uniform(-5.0, 5.0, 5) / speed  # angle offsets that move ~5 px at most
+        slid = c + np.cos(g + slide)[:, None] * A + np.sin(g + slide)[:, None] * B
+        slid[[0, -1]] = truth[[0, -1]]
+        out = det.refine_on_arc(slid, np.ones(5))
+        before.append(np.linalg.norm(slid - truth, axis=1)[1:-1])
+        after.append(np.linalg.norm(out - truth, axis=1)[1:-1])
+    assert len(before) > 20
+    assert np.mean(after) < 0.4 * np.mean(before)
+
+
+def test_arc_fit_needs_three_confident_points_and_tolerates_undetected_ones():
+    uv = _arc(np.array([128.0, 128.0]), [20.0, 0.0], [0.0, 25.0]) + [[0, 0], [2, 2], [3, -1],
+                                                                      [0, 4], [0, 0]]
+    conf = np.array([0.9, 0.9, 0.1, 0.1, 0.1])  # two points with enough confidence
+    np.testing.assert_array_equal(det.refine_on_arc(uv, conf, min_confidence=0.2), uv)
+    nan = uv.copy()
+    nan[2] = np.nan  # an undetected point: left out of the fit, and stays NaN
+    out = det.refine_on_arc(nan, np.array([0.9, 0.9, 0.9, 0.9, 0.9]))
+    assert np.isfinite(out[[0, 1, 3, 4]]).all()
+    assert out.shape == uv.shape
+
+
 # ------------------------------------------------------------------------------ checkpoints
 def test_checkpoint_round_trip(tmp_path):
     torch.manual_seed(0)
@@ -127,3 +181,60 @@ def test_missing_and_corrupt_checkpoints_are_one_clear_error(tmp_path):
             det.load_detector(missing if err is FileNotFoundError else corrupt)
         except err as exc:
             assert len(str(exc).splitlines()) == 1
+
+
+def test_arc_fit_of_stereo_pairs_uses_shared_rows_and_the_disparity():
+    # a needle at depth Z seen by the environment's rig: the right image is the left one shifted
+    # by the disparity f b / Z; a jaw hides the tip in both, the body points slide along the wire
+    from regrasp_env.camera import StereoCamera
+    from regrasp_env.geometry import DEFAULT_NEEDLE_RADIUS
+
+    cam = StereoCamera()
+    assert det.ENV_RADIUS_OVER_BASELINE == pytest.approx(DEFAULT_NEEDLE_RADIUS / cam.baseline)
+    rng = np.random.default_rng(5)
+    g = geo.keypoint_angles(5)
+    errs = {"mono": [], "pairs": [], "pairs+size": [], "raw": []}
+    for _ in range(40):
+        z = rng.uniform(0.08, 0.12)
+        a = cam.focal_px * DEFAULT_NEEDLE_RADIUS / z  # the circle's image radius
+        rot = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+        A, B = a * rot[:2, 0], a * rot[:2, 1]
+        c = rng.uniform(90, 160, 2)
+        left = _arc(c, A, B)
+        disparity = cam.focal_px * cam.baseline / z
+        right = left - [disparity, 0.0]
+        truth = np.stack([left, right])
+        tangent = -np.sin(g)[:, None] * A + np.cos(g)[:, None] * B
+        # the same slide in both images (the two views look alike), and a little apiece
+        slide = (rng.uniform(-4.0, 4.0, 5) + rng.uniform(-0.5, 0.5, (2, 5))
+                 ) / np.linalg.norm(tangent, axis=1)
+        seen = truth.copy()
+        for cam_i, off in ((0, [0.0, 0.0]), (1, [-disparity, 0.0])):
+            gg = g + slide[cam_i]
+            seen[cam_i] = (c + off + np.cos(gg)[:, None] * A + np.sin(gg)[:, None] * B)
+        seen[:, 0] = truth[:, 0]
+        conf = np.ones((2, 5))
+        conf[:, -1] = 0.0  # the tip hidden in both images
+        seen[:, -1] = np.nan
+        err = {"raw": seen,
+               "mono": det.refine_on_arc(seen, conf),
+               "pairs": det.refine_on_arc(seen, conf, pairs=True),
+               "pairs+size": det.refine_on_arc(seen, conf, pairs=True,
+                                               radius_over_baseline=DEFAULT_NEEDLE_RADIUS
+                                               / cam.baseline)}
+        for k, v in err.items():
+            errs[k].append(np.linalg.norm(v[:, 1:4] - truth[:, 1:4], axis=-1))
+    mean = {k: float(np.mean(v)) for k, v in errs.items()}
+    # one end and the wire leave the arc's size free: only the disparity pins the body points
+    assert mean["pairs+size"] < 0.5 * mean["raw"]
+    assert mean["pairs+size"] < 0.75 * min(mean["mono"], mean["pairs"])
+    assert mean["mono"] < mean["raw"]
+
+
+def test_the_sensor_gives_the_detector_its_rig():
+    cfg = det.DetectorConfig()
+    d = det.Detector(det.HeatmapNet(cfg), cfg)
+    assert d.for_rig(5.4e-3, 5e-3) is d
+    assert d.for_rig(2.7e-3, 5e-3).config.arc_radius_over_baseline == pytest.approx(0.54)
+    free = d.replace(arc_radius_over_baseline=None)
+    assert free.for_rig(2.7e-3, 5e-3) is free

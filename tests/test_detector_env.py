@@ -70,6 +70,9 @@ def test_detector_mode_in_the_environment():
     obs, _ = env.reset(seed=5)
     m = env.measurement
     assert env.keypoints_mode == "detector"
+    # the arc fit knows this environment's needle and stereo baseline
+    assert env.sensor.detector.config.arc_radius_over_baseline == pytest.approx(
+        env.needle_radius / env.camera.baseline)
     assert m.keypoints.shape == (2, 5, 2) and m.visible.shape == (2, 5)
     assert np.isnan(m.keypoints[~m.visible]).all()
     uv, vis, conf = env.sensor.last_detection

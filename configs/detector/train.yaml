@@ -37,6 +37,9 @@ net:
   n_keypoints: 5
   sigma: 1.0
   threshold: 0.5
+  arc_fit: true
+  arc_fit_confidence: 0.2
+  arc_radius_over_baseline: 1.08
   stereo_check_px: null
   threads: 1
 scenes:
