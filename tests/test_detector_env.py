@@ -59,10 +59,15 @@ def test_committed_checkpoint_meets_an_accuracy_floor():
 
     frames = render_frames(range(900_000, 900_012))
     m = accuracy(detect_frames(det.load_detector(), frames), frames)
-    assert m["median_px"] < 1.5
+    assert m["median_px"] < 1.2
+    assert m["p95_px"] < 4.5
     assert m["frac_over_5px"] < 0.1
     assert m["miss_rate"] < 0.35
     assert m["swap_rate"] < 0.1
+    # the arc fit moves only the body points, and brings them nearer the truth
+    raw = accuracy(detect_frames(det.load_detector(arc_fit=False), frames), frames)
+    assert raw["detected"] == m["detected"] and raw["median_px_ends"] == m["median_px_ends"]
+    assert m["median_px_body"] < raw["median_px_body"]
 
 
 def test_detector_mode_in_the_environment():
