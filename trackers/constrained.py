@@ -143,11 +143,9 @@ class _ReparameterisedTracker(FilterTracker):
                 kernels.reparam_output_kernel(self._S, w, self._F_e, box.s_min, box.s_max,
                                               self._s_range, self.radius)
             self._H_lin = H_e_n
-            return NeedleEstimate(H_e_n=H_e_n, H_c_n=m.H_c_e @ H_e_n, state=state,
+            return self._estimate(m, H_e_n, w, ess, updated, recovered, info, state=state,
                                   state_unit=unit, feasible=finite, pos_std=pos_std,
-                                  rot_std=rot_std, state_std=state_std, ess=ess,
-                                  n_particles=int(w.size), updated=updated,
-                                  recovered=recovered, info=info)
+                                  rot_std=rot_std, state_std=state_std)
         state, state_std = weighted_state_mean(self._S, w, self.box)
         H_e_n = axes_to_matrices(grasp_axes(state[None], self.radius))[0]  # state_to_pose^-1
         self._H_lin = H_e_n

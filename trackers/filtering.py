@@ -296,11 +296,23 @@ class FilterTracker(Tracker):
             feasible = bool(fz.feasible[0])
             info["pos_residual_m"] = float(fz.pos_err[0])
             info["rot_residual_rad"] = float(fz.rot_err[0])
-        return NeedleEstimate(H_e_n=H_e_n, H_c_n=m.H_c_e @ H_e_n, state=state,
+        return self._estimate(m, H_e_n, w, ess, updated, recovered, info, state=state,
                               state_unit=self._state_unit(state), feasible=feasible,
                               pos_std=float(pos_std), rot_std=float(rot_std),
-                              state_std=state_std, ess=ess, n_particles=int(w.size),
-                              updated=updated, recovered=recovered, info=info)
+                              state_std=state_std)
+
+    def _estimate(self, m: Measurement, H_e_n: np.ndarray, w: np.ndarray, ess: float,
+                  updated: bool, recovered: bool, info: dict[str, Any], *,
+                  state: np.ndarray | None, state_unit: np.ndarray | None, feasible: bool,
+                  pos_std: float, rot_std: float, state_std: np.ndarray | None = None,
+                  H_c_n: np.ndarray | None = None) -> NeedleEstimate:
+        """The frame's :class:`NeedleEstimate` from its parts (``H_c_n``: ``H_c_e @ H_e_n``
+        unless given)."""
+        return NeedleEstimate(H_e_n=H_e_n, H_c_n=m.H_c_e @ H_e_n if H_c_n is None else H_c_n,
+                              state=state, state_unit=state_unit, feasible=feasible,
+                              pos_std=pos_std, rot_std=rot_std, state_std=state_std, ess=ess,
+                              n_particles=int(w.size), updated=updated, recovered=recovered,
+                              info=info)
 
 
 def projected_state_std(F_rel: np.ndarray, w: np.ndarray, box: geo.GraspBox) -> np.ndarray:

@@ -596,12 +596,12 @@ def _stratified(w, r, out):  # pragma: no cover - compiled
     for i in range(n_w):
         cum[i] = cum[i] / last
     n = out.shape[0]
-    i = 0
+    u = np.empty(n)
     for k in range(n):
-        x = (k + r[k]) / n
-        while i < n_w and cum[i] <= x:
-            i += 1
-        out[k] = min(i, n_w - 1)
+        u[k] = (k + r[k]) / n
+    _merge_search(cum, u, out)
+    for k in range(n):
+        out[k] = min(out[k], n_w - 1)
 
 
 def stratified_kernel(w: np.ndarray, rng: np.random.Generator, n: int) -> np.ndarray:
@@ -986,18 +986,6 @@ def _pf_output(F, w, M, R):  # pragma: no cover - compiled
     return _pose_spread(F, w, R, np.ascontiguousarray(M[:, 3]))
 
 
-def pf_output_kernel(F: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray, float,
-                                                            float]:
-    """The PF's output in one call: the weighted mean pose ``(R, t)``
-    (:func:`trackers.poses.weighted_mean_pose`) and the spread ``(pos, rot)`` of the particles
-    about it, in the particles' frame (the same in any frame the particles move rigidly with).
-    Equal to the numpy forms to rounding (sums in order; LAPACK's SVD through numba)."""
-    M = np.empty((3, 4))
-    R = np.empty((3, 3))
-    pos, rot = _pf_output(F, np.ascontiguousarray(w, dtype=float), M, R)
-    return R, M[:, 3].copy(), pos, rot
-
-
 @_jit
 def _wrap_angle(angle, center):  # pragma: no cover - compiled
     two_pi = 2.0 * np.pi
@@ -1124,7 +1112,7 @@ def pf_estimate_kernel(F: np.ndarray, w: np.ndarray, H_c_e: np.ndarray, radius: 
                                   float, float]:
     """The pose-state PF's estimate in one call: ``(H_e_n, H_c_n, state or None, feasible,
     pos_std, rot_std, pos_err, rot_err)``: the weighted mean pose
-    (:func:`pf_output_kernel`) relative to the detected EE ``H_c_e``, ``H_c_e @ H_e_n``, its
+    (``F @ w`` and its SVD projection) relative to the detected EE ``H_c_e``, ``H_c_e @ H_e_n``, its
     grasp projection and feasibility (:func:`pose_feasibility_kernel`). Equal to the numpy forms
     to rounding."""
     H_e_n, H_c_n, state = np.empty((4, 4)), np.empty((4, 4)), np.empty(4)

@@ -165,11 +165,9 @@ class PF(FilterTracker):
                                            cfg.feasible_pos_tol, cfg.feasible_rot_tol)
             info["pos_residual_m"] = pos_err
             info["rot_residual_rad"] = rot_err
-            return NeedleEstimate(H_e_n=H_e_n, H_c_n=H_c_n, state=state,
+            return self._estimate(m, H_e_n, w, ess, updated, recovered, info, state=state,
                                   state_unit=self._state_unit(state), feasible=feasible,
-                                  pos_std=pos_std, rot_std=rot_std, state_std=None, ess=ess,
-                                  n_particles=int(w.size), updated=updated,
-                                  recovered=recovered, info=info)
+                                  pos_std=pos_std, rot_std=rot_std, H_c_n=H_c_n)
         R, t = weighted_mean_pose(self._F, w)
         H_c_n = geo.make_transform(R, t)
         H_e_n = geo.invert_transform(m.H_c_e) @ H_c_n
