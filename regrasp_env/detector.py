@@ -45,7 +45,14 @@ With ``arc_fit`` (the default) :func:`refine_on_arc` reads them off the needle's
 affine image of the semicircle fitted to the ends (sharp) and the body points (across the wire
 sharp, along it loose), each weighted by its confidence; a weak end under the detection
 threshold still enters the fit (and stays flagged not visible). The ends and all confidences are
-left as decoded.
+left as decoded. Where an end is hidden or weak, nothing pins the body points down along the
+wire; the fit's own standard error along it (:func:`refine_on_arc_std`, the linear propagation
+of its error scales) says so, and a body point above ``max_along_std_px`` (1.5 px) is flagged not
+visible rather than reported at a guessed place: on held-out frames with the tools in view this
+withholds about a sixth of the body points and takes the 95th-percentile error from 3.8 to
+2.7 px (``docs/results/detector.md``). The constrained trackers lose nothing measurable by it in
+the loop (``docs/results/middle_detector.md``): their likelihood uses a body point only through
+its distance to the projected wire.
 
 Checkpoints
 -----------
@@ -124,6 +131,13 @@ class DetectorConfig(Config):
         "the needle's radius over the stereo baseline: ties the fitted arc's size to the "
         "disparity of a stereo pair (the environment's sensor sets its own); None: no size "
         "constraint")
+    max_along_std_px: float | None = param(
+        1.5, optional(positive),
+        "a body point that the arc fit places along the wire only to a standard error above "
+        "this (px; :func:`refine_on_arc_std`: an end hidden under a jaw or too weak to fix the "
+        "arc) is flagged not visible; None: no check. 1.5 px was chosen on the validation "
+        "frames (seeds 200000-200299, tools in view: 95th percentile 3.19 -> 2.83 px, miss rate "
+        "0.13 -> 0.19)")
     stereo_check_px: float | None = param(
         None, optional(positive), "if set: points found in both images whose rows differ by "
                                   "more than this (px; a rectified pair has equal rows) are "
@@ -345,6 +359,22 @@ def refine_on_arc(uv: np.ndarray, confidence: np.ndarray, min_confidence: float 
     :param confidence: ``(..., K)``.
     :returns: ``uv`` with the body points replaced where the fit applies.
     """
+    return refine_on_arc_std(uv, confidence, min_confidence, pairs, radius_over_baseline,
+                             disparity_confidence, iterations)[0]
+
+
+def refine_on_arc_std(uv: np.ndarray, confidence: np.ndarray, min_confidence: float = 0.2,
+                      pairs: bool = False, radius_over_baseline: float | None = None,
+                      disparity_confidence: float = 0.5, iterations: int = 6
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`refine_on_arc` and the standard error (px) of each fitted body point along the
+    fitted arc, ``(..., K)``: the linear propagation of the fit's error scales (the
+    ``ARC_SIGMA_*`` constants, a point's weight scaled by its confidence squared) through the
+    last weighted least-squares step, ``sqrt(t^T J (R^T W R)^-1 J^T t)`` with ``t`` the arc's
+    tangent at the point. It is small where both ends pin the arc's parameterisation down and
+    grows where an end is weak or missing (under a jaw) and only the body points' loose
+    positions along the wire remain. 0 for the ends (returned as detected), NaN where the fit
+    does not apply (the body points keep their detections)."""
     uv = np.asarray(uv, dtype=float)
     lead, K = uv.shape[:-2], uv.shape[-2]
     C = 2 if pairs else 1
@@ -420,7 +450,15 @@ def refine_on_arc(uv: np.ndarray, confidence: np.ndarray, min_confidence: float 
     out = P.copy()
     idx = np.flatnonzero(good)
     out[idx[:, None], :, ~end] = np.moveaxis(fit[idx][:, :, ~end], 2, 1)
-    return out.reshape(*lead, K, 2)
+    # d(t . x(g_k)) / dx for each image and point, through the covariance of the last solve
+    a = np.zeros((N, C, K, n_x))
+    a[..., :3 * C] = tangent[..., 0, None] * mu[None]
+    a[..., 3 * C:] = tangent[..., 1, None] * m[None, None]
+    cov = np.linalg.inv(ata)                                                  # (N, n_x, n_x)
+    along = np.sqrt(np.maximum(np.einsum("ncki,nij,nckj->nck", a, cov, a), 0.0))
+    along[~good] = np.nan
+    along[..., end] = 0.0
+    return out.reshape(*lead, K, 2), along.reshape(*lead, K)
 
 
 # ------------------------------------------------------------------------------- the detector
@@ -468,10 +506,26 @@ class Detector:
         """:func:`refine_on_arc` of decoded points ``(N, K, 2)`` with this config: an even
         number of images is taken as rectified stereo pairs (left, right, left, right, ...), an
         odd one image by image."""
+        return self.refine_std(uv, confidence)[0]
+
+    def refine_std(self, uv: np.ndarray, confidence: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`refine` and each point's standard error along the arc ``(N, K)`` (px,
+        :func:`refine_on_arc_std`)."""
         cfg = self.config
-        return refine_on_arc(uv, confidence, cfg.arc_fit_confidence, pairs=len(uv) % 2 == 0,
-                             radius_over_baseline=cfg.arc_radius_over_baseline,
-                             disparity_confidence=cfg.threshold)
+        return refine_on_arc_std(uv, confidence, cfg.arc_fit_confidence,
+                                 pairs=len(uv) % 2 == 0,
+                                 radius_over_baseline=cfg.arc_radius_over_baseline,
+                                 disparity_confidence=cfg.threshold)
+
+    def placed(self, along_std: np.ndarray) -> np.ndarray:
+        """Which points the arc fit places well enough along the wire to report
+        (``max_along_std_px``; all where the check is off or the fit did not apply)."""
+        limit = self.config.max_along_std_px
+        along_std = np.asarray(along_std, dtype=float)
+        if limit is None:
+            return np.ones(along_std.shape, dtype=bool)
+        return ~(along_std > limit)           # NaN (no fit): kept
 
     def _module(self, x: torch.Tensor) -> Any:
         """The network for inputs shaped like ``x``: traced and frozen per input shape
@@ -503,8 +557,12 @@ class Detector:
             (and, with ``stereo_check_px``, its rows in a stereo pair agree).
         """
         decoded, conf = self.locate(images, arc_fit=False)
-        uv = self.refine(decoded, conf) if self.config.arc_fit else decoded.copy()
         visible = conf >= self.config.threshold
+        if self.config.arc_fit:
+            uv, along = self.refine_std(decoded, conf)
+            visible &= self.placed(along)
+        else:
+            uv = decoded.copy()
         tol = self.config.stereo_check_px
         if tol is not None and len(uv) == 2:  # on the decoded rows (the pair fit shares them)
             both = visible[0] & visible[1]

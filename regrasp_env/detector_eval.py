@@ -53,7 +53,8 @@ TAIL, TIP = 0, -1
 class Detections:
     """The detector's output on frames: ``uv (N, 2, K, 2)`` (NaN where not detected),
     ``visible (N, 2, K)``, ``confidence (N, 2, K)``, and the peak locations ``peak_uv`` (also
-    where under the threshold)."""
+    where under the threshold); ``placed (N, 2, K)``: the points the arc fit places well enough
+    along the wire to report (``Detector.placed``), whatever the threshold."""
 
     uv: np.ndarray
     visible: np.ndarray
@@ -61,6 +62,7 @@ class Detections:
     peak_uv: np.ndarray
     decoded_uv: np.ndarray | None = None
     """The heatmap peaks before the arc fit (for the stereo row check), if it moved them."""
+    placed: np.ndarray | None = None
 
 
 def detect_frames(detector: Any, frames: Frames, threshold: float | None = None,
@@ -72,18 +74,25 @@ def detect_frames(detector: Any, frames: Frames, threshold: float | None = None,
     """
     imgs = frames.images.reshape(-1, *frames.images.shape[2:])
     fit = bool(getattr(detector.config, "arc_fit", False))
-    peaks, decoded, confs = [], [], []
+    peaks, decoded, confs, placed = [], [], [], []
     for i in range(0, len(imgs), batch):
         uv, conf = detector.locate(imgs[i:i + batch], arc_fit=False)
         decoded.append(uv)
-        peaks.append(detector.refine(uv, conf) if fit else uv)
         confs.append(conf)
+        if fit:
+            refined, along = detector.refine_std(uv, conf)
+            peaks.append(refined)
+            placed.append(detector.placed(along))
+        else:
+            peaks.append(uv)
+            placed.append(np.ones(conf.shape, dtype=bool))
     shape = frames.uv.shape
     peak_uv = np.concatenate(peaks).reshape(shape)
     decoded_uv = np.concatenate(decoded).reshape(shape) if fit else None
     conf = np.concatenate(confs).reshape(shape[:-1])
     th = detector.config.threshold if threshold is None else threshold
-    return apply_threshold(Detections(peak_uv, conf >= th, conf, peak_uv, decoded_uv), th,
+    return apply_threshold(Detections(peak_uv, conf >= th, conf, peak_uv, decoded_uv,
+                                      np.concatenate(placed).reshape(shape[:-1])), th,
                            detector.config.stereo_check_px)
 
 
@@ -92,6 +101,8 @@ def apply_threshold(d: Detections, threshold: float, stereo_check_px: float | No
     """The detections with another confidence threshold (and the optional row check of
     :class:`regrasp_env.detector.DetectorConfig`)."""
     vis = d.confidence >= threshold
+    if d.placed is not None:
+        vis &= d.placed
     if stereo_check_px is not None:
         rows = (d.peak_uv if d.decoded_uv is None else d.decoded_uv)[..., 1]
         both = vis[:, 0] & vis[:, 1]
@@ -100,7 +111,7 @@ def apply_threshold(d: Detections, threshold: float, stereo_check_px: float | No
         vis[:, 1] &= ~bad
     uv = d.peak_uv.copy()
     uv[~vis] = np.nan
-    return Detections(uv, vis, d.confidence, d.peak_uv, d.decoded_uv)
+    return Detections(uv, vis, d.confidence, d.peak_uv, d.decoded_uv, d.placed)
 
 
 def _rate(num: float, den: float) -> float:
@@ -239,7 +250,10 @@ def _fit_words(cfg: Any) -> str:
         return "body points as decoded"
     size = ("" if cfg.arc_radius_over_baseline is None
             else ", its size from the stereo disparity")
-    return f"body points read off the arc fitted to each stereo pair{size}"
+    check = ("" if getattr(cfg, "max_along_std_px", None) is None else
+             f"; a body point that the fit places along the wire only to a standard error above "
+             f"{cfg.max_along_std_px:g} px is withheld (not detected)")
+    return f"body points read off the arc fitted to each stereo pair{size}{check}"
 
 
 def report(results: Mapping[str, Mapping[str, Any]], timing: Mapping[str, float],
@@ -303,7 +317,9 @@ def target_lines(results: Mapping[str, Mapping[str, Any]]) -> list[str]:
         out.append(f"*{name}*: {verdict} ({med:.2f} / {p95:.2f} px).")
     out[-1] += (" The largest errors are the body points' positions along the wire (nothing "
                 "marks them there; the likelihood uses only their distance to the wire, see "
-                "the last column) where a jaw hides an end, and points next to a closing jaw.")
+                "the last column) where a jaw hides an end, and points next to a closing jaw; "
+                "the along-wire check withholds the worst placed of them, at the cost of a "
+                "higher miss rate (compare the rows without it).")
     return [" ".join(out), ""]
 
 

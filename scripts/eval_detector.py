@@ -88,6 +88,13 @@ def main(argv: list[str] | None = None) -> int:
         seeds, dd.Appearance(), variation=moved, labels=True, progress=progress,
         desc="randomised look")
     results = ev.evaluate_sets(detector, sets)
+    if detector.config.arc_fit and detector.config.max_along_std_px is not None:
+        # what the along-wire check costs and buys: the same frames, every body point reported
+        unchecked = detector.replace(max_along_std_px=None)
+        for name in ("tools in view", "scripted episodes"):
+            if name in sets:
+                results[f"{name}, without the along-wire check"] = ev.accuracy(
+                    ev.detect_frames(unchecked, sets[name]), sets[name])
     timing = ev.time_detector(detector, sets["tools in view"].images)
     timing["load_average_1min"] = os.getloadavg()[0]
     command = "python scripts/eval_detector.py " + shlex.join(sys.argv[1:] if argv is None

@@ -127,6 +127,44 @@ def test_arc_fit_pins_body_points_slid_along_the_wire():
     assert np.mean(after) < 0.4 * np.mean(before)
 
 
+def test_arc_fit_along_std_matches_the_spread_of_fits_to_noisy_points():
+    # the predicted standard error along the wire is the linear propagation of the fit's error
+    # scales: fitting many draws of points perturbed with exactly those scales (ends
+    # isotropic, body points along / across the true arc) must spread the fitted body points
+    # along the arc by that much
+    rng = np.random.default_rng(11)
+    g = geo.keypoint_angles(5)
+    c, A, B = np.array([128.0, 120.0]), np.array([24.0, 6.0]), np.array([-5.0, 18.0])
+    truth = _arc(c, A, B)
+    t = -np.sin(g)[:, None] * A + np.cos(g)[:, None] * B
+    t /= np.linalg.norm(t, axis=1, keepdims=True)
+    n = np.stack([-t[:, 1], t[:, 0]], axis=1)
+    draws = 4000
+    along_s = np.where(np.arange(5) % 4 == 0, det.ARC_SIGMA_END_PX, det.ARC_SIGMA_ALONG_PX)
+    across_s = np.where(np.arange(5) % 4 == 0, det.ARC_SIGMA_END_PX, det.ARC_SIGMA_ACROSS_PX)
+    noisy = (truth + rng.normal(0, 1, (draws, 5, 1)) * along_s[:, None] * t
+             + rng.normal(0, 1, (draws, 5, 1)) * across_s[:, None] * n)
+    out, along = det.refine_on_arc_std(noisy, np.ones((draws, 5)))
+    spread = np.std(np.einsum("nkd,kd->nk", out - truth, t), axis=0)
+    np.testing.assert_allclose(np.median(along, axis=0)[1:-1], spread[1:-1], rtol=0.15)
+    np.testing.assert_array_equal(along[:, [0, -1]], 0.0)  # the ends are not fitted
+
+
+def test_arc_fit_along_std_grows_when_an_end_is_missing_and_detect_withholds_those():
+    uv = _arc(np.array([128.0, 128.0]), [20.0, 0.0], [0.0, 25.0])
+    both = det.refine_on_arc_std(uv, np.ones(5))[1]
+    weak = det.refine_on_arc_std(uv, np.array([0.05, 1.0, 1.0, 1.0, 1.0]))[1]  # tail left out
+    assert np.all(both[1:-1] < 1.2)
+    # the body points' positions along the wire now rest on their own loose placement and the
+    # tip alone; the nearest the hidden tail is placed worst
+    assert np.all(weak[1:-1] > both[1:-1])
+    assert weak[1] > 1.5 > max(both)
+    d = det.Detector(det.HeatmapNet(det.DetectorConfig()), det.DetectorConfig())
+    assert d.placed(weak).tolist() == [True, False] + (weak[2:] <= 1.5).tolist()
+    assert d.replace(max_along_std_px=None).placed(weak).all()
+    assert d.placed(np.full(5, np.nan)).all()  # no fit: the detections stay
+
+
 def test_arc_fit_needs_three_confident_points_and_tolerates_undetected_ones():
     uv = _arc(np.array([128.0, 128.0]), [20.0, 0.0], [0.0, 25.0]) + [[0, 0], [2, 2], [3, -1],
                                                                       [0, 4], [0, 0]]

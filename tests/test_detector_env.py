@@ -65,9 +65,15 @@ def test_committed_checkpoint_meets_an_accuracy_floor():
     assert m["miss_rate"] < 0.35
     assert m["swap_rate"] < 0.1
     # the arc fit moves only the body points, and brings them nearer the truth
+    unchecked = accuracy(detect_frames(det.load_detector(max_along_std_px=None), frames), frames)
     raw = accuracy(detect_frames(det.load_detector(arc_fit=False), frames), frames)
-    assert raw["detected"] == m["detected"] and raw["median_px_ends"] == m["median_px_ends"]
-    assert m["median_px_body"] < raw["median_px_body"]
+    assert raw["detected"] == unchecked["detected"]
+    assert raw["median_px_ends"] == unchecked["median_px_ends"] == m["median_px_ends"]
+    assert unchecked["median_px_body"] < raw["median_px_body"]
+    # withholding the body points the fit cannot place along the wire withholds only body
+    # points, and the worst placed ones: the error's tail shrinks
+    assert unchecked["detected"] > m["detected"]
+    assert m["p95_px"] < unchecked["p95_px"]
 
 
 def test_detector_mode_in_the_environment():
