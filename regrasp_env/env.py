@@ -175,8 +175,9 @@ class NeedleRegraspEnv(gym.Env):
         lo_r, hi_r = NEEDLE_RADIUS_RANGE
         if not lo_r <= self.needle_radius <= hi_r:
             raise ValueError(f"needle_radius must be between {lo_r * 1e3:g} mm and "
-                             f"{hi_r * 1e3:g} mm (the range in which reset finds scenes), "
-                             f"got {self.needle_radius * 1e3:g} mm")
+                             f"{hi_r * 1e3:g} mm (the range in which reset finds scenes; the "
+                             f"argument is in metres: {lo_r:g} to {hi_r:g}), got "
+                             f"{self.needle_radius:g} m = {self.needle_radius * 1e3:g} mm")
         noise = NoiseModel(_check_nonneg("keypoint_noise_px", keypoint_noise_px),
                            _check_nonneg("ee_pos_noise_m", ee_pos_noise_m),
                            _check_nonneg("ee_rot_noise_rad", ee_rot_noise_rad))

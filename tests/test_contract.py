@@ -262,8 +262,9 @@ def test_numeric_and_flag_kwargs_reject_other_types_naming_the_kwarg(key, value)
 
 @pytest.mark.parametrize("radius", [1.0e-3, 2.9e-3, 31e-3, 50e-3])
 def test_radius_outside_the_resettable_range_is_refused(radius):
-    with pytest.raises(ValueError, match="needle_radius must be between 3 mm and 30 mm"):
+    with pytest.raises(ValueError, match="needle_radius must be between 3 mm and 30 mm") as e:
         NeedleRegraspEnv(needle_radius=radius)
+    assert f"got {radius:g} m" in str(e.value)  # the argument's own unit, metres, too
 
 
 @pytest.mark.parametrize("radius", NEEDLE_RADIUS_RANGE)
