@@ -143,6 +143,44 @@ def run_task(task: Task) -> Record:
     return rec
 
 
+SCENE_CHECKS = 2
+"""Recorded episodes whose initial scene :func:`check_scenes` replays before a run resumes."""
+
+
+def scene_mismatch(records: Sequence[Record], where: str, n: int = SCENE_CHECKS) -> str | None:
+    """Whether a run was recorded with an environment that resets differently: ``None``, or
+    one line naming the file, the seed and the difference.
+
+    A run directory can outlive the code that wrote it: when the environment's scene sampler (or
+    anything else that reset depends on) has changed since, the same seed starts another
+    episode, and a resumed run would mix episodes of two versions in one table. For up to ``n``
+    recorded episodes (the lowest seeds) this resets the episode's environment with its seed and
+    compares the initial scene with the recorded one (PSM1's grasp state and the goal, to 1e-9).
+    Records without a scene (older runs) are not checked.
+
+    :param records: the recorded episodes.
+    :param where: the file they come from (for the message).
+    """
+    seen: set[int] = set()
+    picked = []
+    for rec in sorted((r for r in records if "scene" in r), key=lambda r: r["seed"]):
+        if rec["seed"] not in seen:
+            seen.add(rec["seed"])
+            picked.append(rec)
+        if len(picked) >= n:
+            break
+    for rec in picked:
+        env, _ = make_env_and_policy({k: rec[k] for k in TASK_FIELDS})
+        _, info = env.reset(seed=rec["seed"])
+        now = np.array([*info["true_grasp_state"], info["alpha_goal"]], dtype=float)
+        then = np.array([*rec["scene"]["grasp_state"], rec["scene"]["alpha_goal"]], dtype=float)
+        if now.shape != then.shape or not np.allclose(now, then, rtol=0.0, atol=1e-9):
+            return (f"{where}: recorded with an environment that resets seed {rec['seed']} to "
+                    f"another scene (grasp state and goal {np.round(then, 6).tolist()}, now "
+                    f"{np.round(now, 6).tolist()})")
+    return None
+
+
 def check_needle_radius(radius_mm: float, where: str) -> None:
     """Check a needle radius against the environment's range
     (:data:`regrasp_env.env.NEEDLE_RADIUS_RANGE`, the one place it is defined).

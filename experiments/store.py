@@ -18,7 +18,9 @@ On reopening, :class:`EpisodeStore` reads the records back and decides:
   or mixed by hand, nothing is counted or changed, the user decides.
 
 :func:`check_writable` tests an output directory (or the place it would be created) before
-anything runs.
+anything runs. That the recorded episodes come from an environment that still resets their seeds
+to the same scenes is checked by the command line (:func:`experiments.runner.scene_mismatch`),
+which needs the environment.
 """
 
 from __future__ import annotations

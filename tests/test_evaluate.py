@@ -269,3 +269,29 @@ def test_parallel_and_ray_match_serial(tmp_path):
         outs[name] = sorted((r["tracker"], r["trial"], r["success"], r["steps"],
                              r["scene"]["alpha_goal"]) for r in _lines(out))
     assert outs["serial"] == outs["jobs"] == outs["ray"]
+
+
+def test_resume_with_an_environment_that_resets_differently_is_refused(tmp_path, capsys,
+                                                                       cli_fails):
+    # a run recorded before the environment's reset changed: the same seed now starts another
+    # scene, so resuming would mix two versions of the environment in one table
+    out = tmp_path / "out"
+    assert main(["--out", str(out), "--episodes", "3", *SMALL]) == 0
+    path = out / "episodes.jsonl"
+    recs = _lines(out)
+    path.write_text("".join(json.dumps(r) + "\n" for r in recs[:2]))  # as if interrupted
+    assert main(["--out", str(out), "--episodes", "3", *SMALL]) == 0  # same env: resumes
+    assert _lines(out)[:2] == recs[:2] and len(_lines(out)) == 3
+    recs = _lines(out)[:2]
+    recs[0]["scene"]["grasp_state"][0] += 0.01
+    path.write_text("".join(json.dumps(r) + "\n" for r in recs))
+    text = path.read_text()
+    capsys.readouterr()
+    cli_fails(main, ["--out", str(out), "--episodes", "3", *SMALL], str(path), "seed 0",
+              "another scene", "new --out")
+    assert path.read_text() == text  # nothing run, nothing changed
+    # a complete run is only reported again (nothing would be mixed), with a warning
+    recs = _lines(out)
+    path.write_text(text + json.dumps({**recs[1], "trial": 2, "seed": 2}) + "\n")
+    assert main(["--out", str(out), "--episodes", "3", *SMALL]) == 0
+    assert "warning" in capsys.readouterr().err

@@ -34,7 +34,7 @@ from typing import Any
 from experiments import cli
 from experiments.grid import REPO_ROOT, Grid, grid_path, task_key
 from experiments.report import REPORT_FILES, single_cell, summarize, write_reports
-from experiments.runner import check_backend, check_setup, run_tasks
+from experiments.runner import check_backend, check_setup, run_tasks, scene_mismatch
 from experiments.store import EpisodeStore, check_writable
 
 STORE_FILES = ("episodes.jsonl", "grid.json")
@@ -160,10 +160,17 @@ def main(argv: list[str] | None = None) -> int:
         check_setup(grid, "--needle-radius" if args.needle_radius is not None
                     else f"{source}: needle_radius_mm")
         store = EpisodeStore(out, grid, log=log) if out is not None else None
+        records = {} if store is None else store.records
+        tasks = [t for t in grid.tasks() if task_key(t) not in records]
+        stale = (scene_mismatch(list(records.values()), str(store.path))
+                 if store is not None and records else None)
+        if stale and tasks:   # resuming would mix two versions of the environment in one table
+            raise ValueError(f"{stale}; resuming would mix two versions in one table: use a "
+                             f"new --out directory or delete this one")
+        if stale:             # nothing left to run: the report is the recorded episodes'
+            log(f"warning: {stale}; the report below is of the recorded episodes")
     except cli.USAGE_ERRORS as exc:
         return cli.fail(exc)
-    records = {} if store is None else store.records
-    tasks = [t for t in grid.tasks() if task_key(t) not in records]
     if store is not None and len(records):
         log(f"resuming {out}: {len(records)} episodes done, {len(tasks)} to run")
     bar = None
