@@ -14,7 +14,12 @@
     the policy with the true needle pose, the ceiling of each row;
 ``tests``
     per end-effector noise level, McNemar's exact test of the first two trackers over the row's
-    paired episodes (only with two or more trackers).
+    paired episodes (only with two or more trackers);
+``scenes``
+    ``{seed: scene}``, the initial scene each seed reset to (the same in every cell: the scene
+    depends on the seed and the needle, not on the tracker, the noise or the policy), from which
+    :func:`scene_fingerprint` stamps the table, so that a report can be checked against the
+    environment of a later version (``tests/test_results_current.py``).
 
 :func:`markdown_table` (``table.md``), :func:`write_csv` (``results.csv``) and :func:`plot`
 (``success.png``) render it. Where a cell is one of the paper's Table I (PF or cPFrp at its noise
@@ -27,7 +32,10 @@ from __future__ import annotations
 
 import collections
 import csv
+import hashlib
+import json
 import pathlib
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -64,6 +72,21 @@ def paper_value(label: str, ep: float, eo: float, kp: float) -> float | None:
     return row[int(kp) - 1]
 
 
+def scene_fingerprint(scenes: Mapping[int, Mapping[str, Any]]) -> str:
+    """A short hash of the initial scenes of some seeds (``{seed: {"grasp_state": [4 floats],
+    "alpha_goal": float}}``, as the episode records carry them), rounded to 1e-9: equal for two
+    environments exactly when they reset those seeds to the same scenes (up to rounding)."""
+    canon = [[int(seed), [round(float(x), 9) for x in sc["grasp_state"]],
+              round(float(sc["alpha_goal"]), 9)] for seed, sc in sorted(scenes.items())]
+    return hashlib.sha256(json.dumps(canon).encode()).hexdigest()[:16]
+
+
+SCENES_LINE = ("Initial scenes (seeds {first}..{last}, needle radius {radius:g} mm): fingerprint "
+               "`{fingerprint}` (`experiments.report.scene_fingerprint`; "
+               "`tests/test_results_current.py` checks it against the current environment).")
+"""The table's last line, stamping the scenes its episodes started from."""
+
+
 def _median(values: list[float]) -> float:
     return float(np.median(values)) if values else float("nan")
 
@@ -80,6 +103,10 @@ def summarize(grid: Grid, records: Records) -> Summary:
     for k, r in records.items():
         by_cell[k[:4]].append(r)
     cells, oracle = {}, {}
+    scenes: dict[int, Any] = {}
+    for r in records.values():
+        if "scene" in r:
+            scenes.setdefault(int(r["seed"]), r["scene"])
     for label, _, ep, eo, kp in grid.cells():
         recs = by_cell.get((label, float(ep), float(eo), float(kp)), [])
         k_succ = sum(r["success"] for r in recs)
@@ -110,7 +137,8 @@ def summarize(grid: Grid, records: Records) -> Summary:
                         pa.append(records[ka]["success"])
                         pb.append(records[kb]["success"])
             tests[(ep, eo)] = {**mcnemar_exact(pa, pb), "pairs": len(pa)}
-    return {"labels": labels, "cells": cells, "oracle": oracle, "tests": tests}
+    return {"labels": labels, "cells": cells, "oracle": oracle, "tests": tests,
+            "scenes": scenes}
 
 
 def markdown_table(grid: Grid, summary: Summary) -> str:
@@ -169,6 +197,11 @@ def markdown_table(grid: Grid, summary: Summary) -> str:
     lines.append("Cells: success rate [95 % Wilson interval]"
                  + (" / the paper's Table I (Chiu et al., ICRA 2023: its learned policy, 30 "
                     "trials per cell)." if has_paper else "."))
+    scenes = summary.get("scenes")
+    if scenes:
+        lines += ["", SCENES_LINE.format(first=min(scenes), last=max(scenes),
+                                         radius=grid.needle_radius_mm,
+                                         fingerprint=scene_fingerprint(scenes))]
     return "\n".join(lines) + "\n"
 
 

@@ -1,0 +1,68 @@
+"""The committed results were made by this version's environment: every report in docs/results
+that carries a scene fingerprint (the Table I grids and the middle rows) must start its seeds from
+the scenes the environment resets them to now. A change to the scene sampler (or anything else
+reset depends on) fails here until the reports are regenerated."""
+
+import pathlib
+import re
+
+import pytest
+
+from experiments.report import SCENES_LINE, scene_fingerprint
+from regrasp_env.env import NeedleRegraspEnv
+
+RESULTS = pathlib.Path(__file__).resolve().parent.parent / "docs" / "results"
+PATTERN = re.compile(r"Initial scenes \(seeds (\d+)\.\.(\d+), needle radius ([0-9.]+) mm\): "
+                     r"fingerprint `([0-9a-f]{16})`")
+
+
+def _stamps():
+    out = {}
+    for path in sorted(RESULTS.glob("*.md")):
+        m = PATTERN.search(path.read_text(encoding="utf-8"))
+        if m:
+            out[path.name] = (int(m[1]), int(m[2]), float(m[3]), m[4])
+    return out
+
+
+def _scenes(first, last, radius_mm):
+    env = NeedleRegraspEnv(needle_radius=radius_mm * 1e-3, info_level="full")
+    scenes = {}
+    for seed in range(first, last + 1):
+        _, info = env.reset(seed=seed)
+        scenes[seed] = {"grasp_state": list(info["true_grasp_state"]),
+                        "alpha_goal": info["alpha_goal"]}
+    env.close()
+    return scenes
+
+
+def test_the_stamp_is_the_reports_own_line():
+    line = SCENES_LINE.format(first=0, last=29, radius=5.4, fingerprint="0123456789abcdef")
+    assert PATTERN.search(line)
+
+
+def test_every_table_one_report_is_stamped():
+    stamps = _stamps()
+    tables = sorted(p.name for p in RESULTS.glob("table1_*.md"))
+    assert len(tables) == 8
+    assert set(tables) <= set(stamps), sorted(set(tables) - set(stamps))
+
+
+@pytest.mark.parametrize("name", sorted(_stamps()))
+def test_committed_report_matches_the_current_environment(name):
+    first, last, radius, fingerprint = _stamps()[name]
+    assert scene_fingerprint(_scenes(first, last, radius)) == fingerprint, (
+        f"docs/results/{name} was made with an environment that resets seeds {first}..{last} "
+        "to other scenes: regenerate it with the command it names")
+
+
+def test_fingerprint_sees_a_changed_scene_but_not_rounding():
+    scenes = _scenes(0, 2, 5.4)
+    fp = scene_fingerprint(scenes)
+    assert scene_fingerprint(dict(reversed(list(scenes.items())))) == fp  # order-free
+    nudged = {k: dict(v) for k, v in scenes.items()}
+    nudged[1]["alpha_goal"] += 1e-13  # rounding noise
+    assert scene_fingerprint(nudged) == fp
+    nudged[1]["alpha_goal"] += 1e-6
+    assert scene_fingerprint(nudged) != fp
+    assert scene_fingerprint({0: scenes[0], 1: scenes[1]}) != fp  # another set of seeds
