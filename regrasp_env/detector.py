@@ -553,8 +553,10 @@ class Detector:
         """Keypoints of each image, e.g. a stereo pair ``(2, H, W, 3)`` uint8.
 
         :returns: ``(uv (N, K, 2) px, NaN where not visible; visible (N, K) bool;
-            confidence (N, K))``; a point is visible when its confidence reaches the threshold
-            (and, with ``stereo_check_px``, its rows in a stereo pair agree).
+            confidence (N, K))``; a point is visible when its confidence reaches the threshold,
+            a body point also when the arc fit places it along the wire
+            (``max_along_std_px``, :meth:`placed`), and, with ``stereo_check_px``, when its
+            rows in a stereo pair agree.
         """
         decoded, conf = self.locate(images, arc_fit=False)
         visible = conf >= self.config.threshold
