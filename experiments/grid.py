@@ -20,6 +20,12 @@ name, loaded from strict YAML (``configs/experiments/<name>.yaml``; see :func:`l
 
 A task's identity within a grid is its :func:`task_key`
 ``(tracker label, sigma_ep, sigma_eo, sigma_n, trial)``.
+
+``planner`` holds keyword options of the scripted planner
+(:class:`policies.scripted.ScriptedPlanner`, e.g. ``max_settle_steps: 60``) for grids that
+study the policy rather than the trackers; only with ``policy: scripted`` (a learned policy's
+planner is part of what it was trained with). Its tasks carry the options as the optional field
+:data:`OPTIONAL_TASK_FIELDS` ``planner``; a grid without options writes records as before.
 """
 
 from __future__ import annotations
@@ -41,7 +47,8 @@ DEFAULT_NEEDLE_RADIUS_MM = round(DEFAULT_NEEDLE_RADIUS * 1e3, 9)
 """The environment's default needle radius (mm), 5.4 (the paper's simulation)."""
 
 Task = dict[str, Any]
-"""One episode of a grid: the keys of :data:`TASK_FIELDS` (and nothing else)."""
+"""One episode of a grid: the keys of :data:`TASK_FIELDS` (and those of
+:data:`OPTIONAL_TASK_FIELDS` the grid sets; nothing else)."""
 TaskKey = tuple[str, float, float, float, int]
 """``(tracker label, sigma_ep [mm], sigma_eo [deg], sigma_n [px], trial)``."""
 
@@ -50,6 +57,36 @@ TASK_FIELDS: tuple[str, ...] = (
     "trial", "seed", "policy", "n_particles", "max_steps", "keypoints", "ee_filter",
     "needle_radius_mm")
 """The keys of a task; every episode record repeats them."""
+
+OPTIONAL_TASK_FIELDS: tuple[str, ...] = ("planner",)
+"""Keys a task (and its records) has only when the grid sets them: ``planner``, the scripted
+planner's options (a plain dict)."""
+
+PLANNER_FROM_ENV = ("needle_radius", "wire_radius", "box", "candidates", "goal_tolerance",
+                    "ee_noise", "max_retries")
+"""Scripted-planner arguments a grid cannot set: the environment gives them (``max_retries`` is
+the legacy name of ``max_attempts``)."""
+
+
+def _planner_options(where: str, value: Any) -> Any:
+    """A mapping of :class:`policies.scripted.ScriptedPlanner` keyword options, checked by
+    building a planner with them."""
+    import inspect
+
+    from policies.scripted import ScriptedPlanner
+
+    options = C.mapping(where, value)
+    allowed = sorted(k for k in inspect.signature(ScriptedPlanner.__init__).parameters
+                     if k != "self" and k not in PLANNER_FROM_ENV)
+    unknown = sorted(set(options) - set(allowed))
+    if unknown:
+        raise C.ConfigError(f"{where}: unknown scripted-planner option(s) {unknown}; the options "
+                            f"are {allowed}")
+    try:
+        ScriptedPlanner(**C.plain(options))
+    except (TypeError, ValueError) as exc:
+        raise C.ConfigError(f"{where}: {exc}") from None
+    return options
 
 
 def _noise_pair(where: str, value: Any) -> tuple[float, ...]:
@@ -122,11 +159,18 @@ class Grid(C.Config):
     oracle_row: bool = C.param(True, C.boolean,
                                "also run the policy with the oracle at every EE-noise level (the "
                                "ceiling of the table; keypoint noise does not reach the oracle)")
+    planner: Any = C.param(C.frozen(), _planner_options,
+                           "scripted-planner options (policies.scripted.ScriptedPlanner keyword "
+                           "arguments, e.g. max_settle_steps: 60); only with policy: scripted")
 
     def __post_init__(self) -> None:
         super().__post_init__()
         for t in self.trackers:
             tracker_name(t)     # an unknown name or suffix is refused here, naming it
+        if self.planner and self.policy.lower() != "scripted":
+            raise C.ConfigError(f"Grid.planner ('planner') sets options of the scripted planner; "
+                                f"it needs policy: scripted, got policy {self.policy!r} (a learned "
+                                f"policy's planner is part of its training)")
         labels = [tracker_label(t) for t in self.trackers]
         if len(set(labels)) != len(labels):
             raise C.ConfigError(f"Grid.trackers ('trackers') must have unique labels (a config "
@@ -144,12 +188,13 @@ class Grid(C.Config):
 
     def tasks(self) -> list[Task]:
         """Every episode of the grid, in a fixed order (the :meth:`cells`, then the trial)."""
+        extra = {"planner": C.plain(self.planner)} if self.planner else {}
         return [{"tracker": label, "tracker_spec": spec, "ee_pos_noise_mm": ep,
                  "ee_rot_noise_deg": eo, "keypoint_noise_px": kp, "trial": trial,
                  "seed": self.seed + trial, "policy": self.policy,
                  "n_particles": self.n_particles, "max_steps": self.max_steps,
                  "keypoints": self.keypoints, "ee_filter": self.ee_filter,
-                 "needle_radius_mm": self.needle_radius_mm}
+                 "needle_radius_mm": self.needle_radius_mm, **extra}
                 for label, spec, ep, eo, kp in self.cells() for trial in range(self.trials)]
 
 

@@ -151,8 +151,10 @@ def markdown_table(grid: Grid, summary: Summary) -> str:
     """
     labels = summary["labels"]
     kps = grid.keypoint_noise_px
-    lines = [f"# Regrasp success rate: {grid.name} (policy {grid.policy}, {grid.trials} trials "
-             f"per cell, paired seeds {grid.seed}..{grid.seed + grid.trials - 1})", ""]
+    options = "".join(f", {k}={v}" for k, v in sorted(grid.planner.items()))
+    last = grid.seed + grid.trials - 1
+    lines = [f"# Regrasp success rate: {grid.name} (policy {grid.policy}{options}, "
+             f"{grid.trials} trials per cell, paired seeds {grid.seed}..{last})", ""]
     for ep, eo in grid.ee_noise:
         lines.append(f"**sigma_ep = {ep:g} mm, sigma_eo = {eo:g} deg**")
         lines.append("")

@@ -26,6 +26,7 @@ each worker has its own PyBullet client; torch limited to one thread per worker)
 
 from __future__ import annotations
 
+import json
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -33,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from experiments.grid import TASK_FIELDS, Grid, Task, tracker_name
+from experiments.grid import OPTIONAL_TASK_FIELDS, TASK_FIELDS, Grid, Task, tracker_name
 from experiments.metrics import to_display_units
 from regrasp_env.config import ConfigError
 
@@ -94,15 +95,17 @@ def make_env_and_policy(task: Task) -> tuple[Any, Any]:
     import regrasp_env  # noqa: F401  (registers the environment)
     from policies import load_policy
 
+    planner = dict(task.get("planner") or {})
     key = tuple(task[k] for k in ("tracker_spec", "ee_pos_noise_mm", "ee_rot_noise_deg",
                                   "keypoint_noise_px", "policy", "n_particles", "max_steps",
-                                  "keypoints", "ee_filter", "needle_radius_mm"))
+                                  "keypoints", "ee_filter", "needle_radius_mm")) + (
+        json.dumps(planner, sort_keys=True),)
     if key not in _ENV_CACHE:
         while len(_ENV_CACHE) >= CACHE_SIZE:
             _, (old_env, _) = _ENV_CACHE.popitem()
             old_env.close()
         env = gym.make("NeedleRegrasp-v0", **env_kwargs(task))
-        _ENV_CACHE[key] = (env, load_policy(task["policy"], env))
+        _ENV_CACHE[key] = (env, load_policy(task["policy"], env, **planner))
     return _ENV_CACHE[key]
 
 
@@ -132,7 +135,7 @@ def run_task(task: Task) -> Record:
             break
     seconds = time.perf_counter() - t0
     reason = None if info["is_success"] else (info.get("failure_reason") or "timeout")
-    rec: Record = {k: task[k] for k in TASK_FIELDS}
+    rec: Record = {k: task[k] for k in TASK_FIELDS + OPTIONAL_TASK_FIELDS if k in task}
     rec.update({"success": bool(info["is_success"]), "failure_reason": reason, "steps": steps,
                 "seconds": seconds, "ms_per_step": 1e3 * seconds / steps, "scene": scene})
     if errors:

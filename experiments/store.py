@@ -32,7 +32,7 @@ import tempfile
 from collections.abc import Callable, Iterable
 from typing import Any
 
-from experiments.grid import TASK_FIELDS, Grid, TaskKey, task_key
+from experiments.grid import OPTIONAL_TASK_FIELDS, TASK_FIELDS, Grid, TaskKey, task_key
 from regrasp_env.config import ConfigError
 
 Log = Callable[[str], None]
@@ -154,7 +154,8 @@ class EpisodeStore:
                 raise StoreError(f"line {i + 1} of {self.path} holds episode {key}, which is "
                                  f"not part of the grid in {self.grid_path}; refusing to count "
                                  f"it: move that line out of the file")
-            wrong = [k for k in TASK_FIELDS if k in rec and rec[k] != task[k]]
+            wrong = [k for k in TASK_FIELDS if k in rec and rec[k] != task[k]] + [
+                k for k in OPTIONAL_TASK_FIELDS if rec.get(k) != task.get(k)]
             if wrong:
                 raise StoreError(f"line {i + 1} of {self.path}: episode {key} disagrees with "
                                  f"the grid in {self.grid_path} on {wrong}; refusing to count "

@@ -295,3 +295,46 @@ def test_resume_with_an_environment_that_resets_differently_is_refused(tmp_path,
     path.write_text(text + json.dumps({**recs[1], "trial": 2, "seed": 2}) + "\n")
     assert main(["--out", str(out), "--episodes", "3", *SMALL]) == 0
     assert "warning" in capsys.readouterr().err
+
+
+def test_grid_planner_options_reach_the_planner_and_the_records(tmp_path, capsys):
+    from experiments.grid import load_grid
+
+    options = {"max_settle_steps": 100, "phase_budget": [50, 20, 12]}
+    path = _grid_yaml(tmp_path, trackers=["oracle"], trials=1, oracle_row=False,
+                      planner=options)
+    task = load_grid(str(path)).tasks()[0]
+    _, planner = make_env_and_policy(task)
+    assert planner.max_settle_steps == 100
+    assert planner.phase_budget == {"approach_far": 50, "approach": 20, "insert": 12}
+    _, default = make_env_and_policy({k: v for k, v in task.items() if k != "planner"})
+    assert default.max_settle_steps == 30 and default is not planner
+    out = tmp_path / "out"
+    assert main(["--grid", str(path), "--out", str(out), "--no-progress"]) == 0
+    rec = _lines(out)[0]
+    assert rec["planner"] == options and rec["success"]
+    assert "max_settle_steps=100" in (out / "table.md").read_text()
+    assert main(["--grid", str(path), "--out", str(out), "--no-progress"]) == 0  # reopens
+    # a grid without options writes records without the field, as before
+    out2 = tmp_path / "out2"
+    assert main(["--grid", str(_grid_yaml(tmp_path, trackers=["oracle"], trials=1,
+                                          oracle_row=False)), "--out", str(out2),
+                 "--no-progress"]) == 0
+    assert "planner" not in _lines(out2)[0]
+
+
+@pytest.mark.parametrize("planner, words", [
+    ({"max_settle": 60}, ["unknown scripted-planner option", "max_settle", "max_settle_steps"]),
+    ({"max_attempts": 0}, ["max_attempts must be >= 1"]),
+    ({"ee_noise": [0.001, 0.1]}, ["unknown scripted-planner option", "ee_noise"]),
+])
+def test_bad_grid_planner_options_are_one_line_naming_them(tmp_path, cli_fails, planner, words):
+    grid = _grid_yaml(tmp_path, planner=planner)
+    cli_fails(main, ["--grid", str(grid), "--out", str(tmp_path / "o"), "--no-progress"],
+              str(grid), *words)
+
+
+def test_grid_planner_options_need_the_scripted_planner(tmp_path, cli_fails):
+    grid = _grid_yaml(tmp_path, policy="learned", planner={"max_settle_steps": 60})
+    cli_fails(main, ["--grid", str(grid), "--out", str(tmp_path / "o"), "--no-progress"],
+              str(grid), "policy: scripted")
