@@ -147,7 +147,7 @@ def run_task(task: Task) -> Record:
 
 
 SCENE_CHECKS = 2
-"""Recorded episodes whose initial scene :func:`check_scenes` replays before a run resumes."""
+"""Recorded episodes whose initial scene :func:`scene_mismatch` replays before a run resumes."""
 
 
 def scene_mismatch(records: Sequence[Record], where: str, n: int = SCENE_CHECKS) -> str | None:
@@ -173,7 +173,8 @@ def scene_mismatch(records: Sequence[Record], where: str, n: int = SCENE_CHECKS)
         if len(picked) >= n:
             break
     for rec in picked:
-        env, _ = make_env_and_policy({k: rec[k] for k in TASK_FIELDS})
+        env, _ = make_env_and_policy({k: rec[k] for k in TASK_FIELDS + OPTIONAL_TASK_FIELDS
+                                      if k in rec})
         _, info = env.reset(seed=rec["seed"])
         now = np.array([*info["true_grasp_state"], info["alpha_goal"]], dtype=float)
         then = np.array([*rec["scene"]["grasp_state"], rec["scene"]["alpha_goal"]], dtype=float)
