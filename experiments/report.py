@@ -81,10 +81,19 @@ def scene_fingerprint(scenes: Mapping[int, Mapping[str, Any]]) -> str:
     return hashlib.sha256(json.dumps(canon).encode()).hexdigest()[:16]
 
 
-SCENES_LINE = ("Initial scenes (seeds {first}..{last}, needle radius {radius:g} mm): fingerprint "
-               "`{fingerprint}` (`experiments.report.scene_fingerprint`; "
+SCENES_LINE = ("Initial scenes (seeds {first}..{last}, needle radius {radius:g} mm{camera}): "
+               "fingerprint `{fingerprint}` (`experiments.report.scene_fingerprint`; "
                "`tests/test_results_current.py` checks it against the current environment).")
-"""The table's last line, stamping the scenes its episodes started from."""
+"""A report's last line, stamping the scenes its episodes started from (``camera``: empty for
+the environment's default camera, else ``", camera field of view F deg"``)."""
+
+
+def scenes_line(scenes: Mapping[int, Mapping[str, Any]], radius_mm: float,
+                camera_fov_deg: float | None = None) -> str:
+    """:data:`SCENES_LINE` for these scenes."""
+    camera = "" if camera_fov_deg is None else f", camera field of view {camera_fov_deg:g} deg"
+    return SCENES_LINE.format(first=min(scenes), last=max(scenes), radius=radius_mm,
+                              camera=camera, fingerprint=scene_fingerprint(scenes))
 
 
 def _median(values: list[float]) -> float:
@@ -201,9 +210,7 @@ def markdown_table(grid: Grid, summary: Summary) -> str:
                     "trials per cell)." if has_paper else "."))
     scenes = summary.get("scenes")
     if scenes:
-        lines += ["", SCENES_LINE.format(first=min(scenes), last=max(scenes),
-                                         radius=grid.needle_radius_mm,
-                                         fingerprint=scene_fingerprint(scenes))]
+        lines += ["", scenes_line(scenes, grid.needle_radius_mm)]
     return "\n".join(lines) + "\n"
 
 

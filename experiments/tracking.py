@@ -530,6 +530,25 @@ def noise_note(cfg: TrackingConfig) -> str:
     return " ".join(parts)
 
 
+def trial_scenes_line(cfg: TrackingConfig) -> str:
+    """The stamp of the scenes the experiment's trials start from
+    (:func:`experiments.report.scenes_line`), read off fresh resets of its seeds: the
+    recordings' environment differs from a plain one only in settings that do not change the
+    scene (noise, slip step, episode length)."""
+    from experiments.report import scenes_line
+    from regrasp_env.env import NeedleRegraspEnv
+
+    env = NeedleRegraspEnv(needle_radius=cfg.needle_radius_mm * 1e-3, camera=cfg.camera(),
+                           info_level="full")
+    scenes = {}
+    for seed in range(cfg.seed, cfg.seed + cfg.trials):
+        _, info = env.reset(seed=seed)
+        scenes[seed] = {"grasp_state": [float(x) for x in info["true_grasp_state"]],
+                        "alpha_goal": float(info["alpha_goal"])}
+    env.close()
+    return scenes_line(scenes, cfg.needle_radius_mm, cfg.camera_fov_deg)
+
+
 def markdown(summary: Summary, cfg: TrackingConfig) -> str:
     """``summary.md``: per EE-noise level and error, a table of trackers x keypoint noise, and
     the update time and feasible share per tracker.
@@ -567,6 +586,7 @@ def markdown(summary: Summary, cfg: TrackingConfig) -> str:
         if ss:
             lines.append(f"| {name} | {np.median([s['ms'][0] for s in ss]):.2f} | "
                          f"{np.mean([s['feasible'] for s in ss]):.2f} |")
+    lines += ["", trial_scenes_line(cfg)]
     return "\n".join(lines) + "\n"
 
 
@@ -631,6 +651,7 @@ def slip_markdown(slips: Sequence[dict[str, Any]], cfg: TrackingConfig) -> str:
         lines.append(f"| {name} | {len(rs)} | {len(ok)} | "
                      f"{np.median(ok) if ok else float('nan'):.0f} | "
                      f"{max(ok) if ok else float('nan')} |")
+    lines += ["", trial_scenes_line(cfg)]
     return "\n".join(lines) + "\n"
 
 

@@ -1,32 +1,34 @@
 """The committed results were made by this version's environment: every report in docs/results
-that carries a scene fingerprint (the Table I grids and the middle rows) must start its seeds from
-the scenes the environment resets them to now. A change to the scene sampler (or anything else
-reset depends on) fails here until the reports are regenerated."""
+that carries a scene fingerprint (the Table I grids, the middle rows, the tracking reports) must
+start its seeds from the scenes the environment resets them to now. A change to the scene
+sampler (or anything else reset depends on) fails here until the reports are regenerated."""
 
 import pathlib
 import re
 
 import pytest
 
-from experiments.report import SCENES_LINE, scene_fingerprint
+from experiments.report import SCENES_LINE, scene_fingerprint, scenes_line
+from regrasp_env.camera import StereoCamera
 from regrasp_env.env import NeedleRegraspEnv
 
 RESULTS = pathlib.Path(__file__).resolve().parent.parent / "docs" / "results"
-PATTERN = re.compile(r"Initial scenes \(seeds (\d+)\.\.(\d+), needle radius ([0-9.]+) mm\): "
-                     r"fingerprint `([0-9a-f]{16})`")
+PATTERN = re.compile(r"Initial scenes \(seeds (\d+)\.\.(\d+), needle radius ([0-9.]+) mm"
+                     r"(?:, camera field of view ([0-9.]+) deg)?\): fingerprint `([0-9a-f]{16})`")
 
 
 def _stamps():
     out = {}
     for path in sorted(RESULTS.glob("*.md")):
-        m = PATTERN.search(path.read_text(encoding="utf-8"))
-        if m:
-            out[path.name] = (int(m[1]), int(m[2]), float(m[3]), m[4])
+        for i, m in enumerate(PATTERN.finditer(path.read_text(encoding="utf-8"))):
+            fov = None if m[4] is None else float(m[4])
+            out[f"{path.name}#{i}"] = (int(m[1]), int(m[2]), float(m[3]), fov, m[5])
     return out
 
 
-def _scenes(first, last, radius_mm):
-    env = NeedleRegraspEnv(needle_radius=radius_mm * 1e-3, info_level="full")
+def _scenes(first, last, radius_mm, fov_deg=None):
+    camera = None if fov_deg is None else StereoCamera.from_fov(fov_deg)
+    env = NeedleRegraspEnv(needle_radius=radius_mm * 1e-3, camera=camera, info_level="full")
     scenes = {}
     for seed in range(first, last + 1):
         _, info = env.reset(seed=seed)
@@ -37,21 +39,26 @@ def _scenes(first, last, radius_mm):
 
 
 def test_the_stamp_is_the_reports_own_line():
-    line = SCENES_LINE.format(first=0, last=29, radius=5.4, fingerprint="0123456789abcdef")
-    assert PATTERN.search(line)
+    line = SCENES_LINE.format(first=0, last=29, radius=5.4, camera="",
+                              fingerprint="0123456789abcdef")
+    assert PATTERN.search(line)[4] is None
+    scenes = _scenes(0, 1, 5.4, 65.0)
+    m = PATTERN.search(scenes_line(scenes, 5.4, 65.0))
+    assert m[4] == "65" and m[5] == scene_fingerprint(scenes)
 
 
-def test_every_table_one_report_is_stamped():
-    stamps = _stamps()
+def test_the_reports_are_stamped():
+    stamped = {name.split("#")[0] for name in _stamps()}
     tables = sorted(p.name for p in RESULTS.glob("table1_*.md"))
     assert len(tables) == 8
-    assert set(tables) <= set(stamps), sorted(set(tables) - set(stamps))
+    expected = set(tables) | {"tracking.md", "tracking_detector.md", "slip.md"}
+    assert expected <= stamped, sorted(expected - stamped)
 
 
 @pytest.mark.parametrize("name", sorted(_stamps()))
 def test_committed_report_matches_the_current_environment(name):
-    first, last, radius, fingerprint = _stamps()[name]
-    assert scene_fingerprint(_scenes(first, last, radius)) == fingerprint, (
+    first, last, radius, fov, fingerprint = _stamps()[name]
+    assert scene_fingerprint(_scenes(first, last, radius, fov)) == fingerprint, (
         f"docs/results/{name} was made with an environment that resets seeds {first}..{last} "
         "to other scenes: regenerate it with the command it names")
 

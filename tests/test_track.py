@@ -249,6 +249,10 @@ def test_track_with_the_new_rows_end_to_end(tmp_path, capsys):
     capsys.readouterr()
     text = (out / "summary.md").read_text()
     assert "camera field of view 65 deg (f = 201 px)" in text
+    # stamped with the scenes of its seeds and its camera (tests/test_results_current.py)
+    assert text.rstrip().splitlines()[-1].startswith(
+        "Initial scenes (seeds 0..0, needle radius 5.4 mm, camera field of view 65 deg): "
+        "fingerprint `")
     assert "told the recording's noise" in text.lower()
     told_line = next(line for line in text.splitlines() if line.startswith("Told"))
     assert "): cpfrp_tuned." in told_line and "Not told the noise: cpfrp_tuned:untold, pf" in \
