@@ -88,6 +88,27 @@ SCENES_LINE = ("Initial scenes (seeds {first}..{last}, needle radius {radius:g} 
 the environment's default camera, else ``", camera field of view F deg"``)."""
 
 
+def reset_scenes_line(seeds: range, radius_mm: float, camera_fov_deg: float | None = None) -> str:
+    """:func:`scenes_line` of the scenes the current environment resets ``seeds`` to (for
+    experiments whose records keep no scenes): with the default camera, or one of
+    ``camera_fov_deg``. The scene depends only on the seed, the needle and the camera, not on
+    the sensor noise, a slip or the episode length."""
+    from regrasp_env.camera import StereoCamera
+    from regrasp_env.env import NeedleRegraspEnv
+
+    camera = None if camera_fov_deg is None else StereoCamera.from_fov(camera_fov_deg)
+    env = NeedleRegraspEnv(needle_radius=radius_mm * 1e-3, camera=camera, info_level="full")
+    scenes = {}
+    try:
+        for seed in seeds:
+            _, info = env.reset(seed=seed)
+            scenes[seed] = {"grasp_state": [float(x) for x in info["true_grasp_state"]],
+                            "alpha_goal": float(info["alpha_goal"])}
+    finally:
+        env.close()
+    return scenes_line(scenes, radius_mm, camera_fov_deg)
+
+
 def scenes_line(scenes: Mapping[int, Mapping[str, Any]], radius_mm: float,
                 camera_fov_deg: float | None = None) -> str:
     """:data:`SCENES_LINE` for these scenes."""

@@ -532,21 +532,11 @@ def noise_note(cfg: TrackingConfig) -> str:
 
 def trial_scenes_line(cfg: TrackingConfig) -> str:
     """The stamp of the scenes the experiment's trials start from
-    (:func:`experiments.report.scenes_line`), read off fresh resets of its seeds: the
-    recordings' environment differs from a plain one only in settings that do not change the
-    scene (noise, slip step, episode length)."""
-    from experiments.report import scenes_line
-    from regrasp_env.env import NeedleRegraspEnv
+    (:func:`experiments.report.reset_scenes_line` of its seeds, needle and camera)."""
+    from experiments.report import reset_scenes_line
 
-    env = NeedleRegraspEnv(needle_radius=cfg.needle_radius_mm * 1e-3, camera=cfg.camera(),
-                           info_level="full")
-    scenes = {}
-    for seed in range(cfg.seed, cfg.seed + cfg.trials):
-        _, info = env.reset(seed=seed)
-        scenes[seed] = {"grasp_state": [float(x) for x in info["true_grasp_state"]],
-                        "alpha_goal": float(info["alpha_goal"])}
-    env.close()
-    return scenes_line(scenes, cfg.needle_radius_mm, cfg.camera_fov_deg)
+    return reset_scenes_line(range(cfg.seed, cfg.seed + cfg.trials), cfg.needle_radius_mm,
+                             cfg.camera_fov_deg)
 
 
 def markdown(summary: Summary, cfg: TrackingConfig) -> str:

@@ -51,7 +51,7 @@ def test_the_reports_are_stamped():
     stamped = {name.split("#")[0] for name in _stamps()}
     tables = sorted(p.name for p in RESULTS.glob("table1_*.md"))
     assert len(tables) == 8
-    expected = set(tables) | {"tracking.md", "tracking_detector.md", "slip.md"}
+    expected = set(tables) | {"tracking.md", "tracking_detector.md", "slip.md", "tolerance.md"}
     assert expected <= stamped, sorted(expected - stamped)
 
 
@@ -73,3 +73,16 @@ def test_fingerprint_sees_a_changed_scene_but_not_rounding():
     nudged[1]["alpha_goal"] += 1e-6
     assert scene_fingerprint(nudged) != fp
     assert scene_fingerprint({0: scenes[0], 1: scenes[1]}) != fp  # another set of seeds
+
+
+def test_the_tolerance_curve_is_stamped_with_its_seeds(tmp_path, capsys):
+    from experiments.cli.tolerance import main
+
+    out = tmp_path / "tol"
+    assert main(["--pos-mm", "0", "--episodes", "2", "--seed", "3", "--out", str(out),
+                 "--no-progress"]) == 0
+    text = (out / "table.md").read_text()
+    assert "| 0 | 2/2 = 1.00 |" in text  # the oracle with no error succeeds
+    m = PATTERN.search(text)
+    assert m is not None and (int(m[1]), int(m[2]), m[4]) == (3, 4, None)
+    assert m[5] == scene_fingerprint(_scenes(3, 4, 5.4))

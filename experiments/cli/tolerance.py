@@ -20,6 +20,7 @@ import sys
 import time
 
 from experiments import cli
+from experiments.grid import DEFAULT_NEEDLE_RADIUS_MM
 from experiments.store import check_writable
 
 OUTPUT_FILES = ("table.md", "results.csv", "tolerance.png")
@@ -106,8 +107,13 @@ def main(argv: list[str] | None = None) -> int:
              f"{args.episodes} paired trials per level (seeds {args.seed}.."
              f"{args.seed + args.episodes - 1})")
     if out is not None:
+        from experiments.report import reset_scenes_line
+
         out.mkdir(parents=True, exist_ok=True)
-        (out / "table.md").write_text(tol.markdown(result, title), encoding="utf-8")
+        stamp = reset_scenes_line(range(args.seed, args.seed + args.episodes),
+                                  DEFAULT_NEEDLE_RADIUS_MM)
+        (out / "table.md").write_text(tol.markdown(result, title) + "\n" + stamp + "\n",
+                                      encoding="utf-8")
         tol.write_csv(out / "results.csv", result)
         tol.plot(out / "tolerance.png", result, title)
     if args.json:
