@@ -82,8 +82,9 @@ def scene_fingerprint(scenes: Mapping[int, Mapping[str, Any]]) -> str:
 
 
 SCENES_LINE = ("Initial scenes (seeds {first}..{last}, needle radius {radius:g} mm{camera}): "
-               "fingerprint `{fingerprint}` (`experiments.report.scene_fingerprint`; "
-               "`tests/test_results_current.py` checks it against the current environment).")
+               "fingerprint `{fingerprint}` (`experiments.report.scene_fingerprint`; for the "
+               "reports in docs/results, `tests/test_results_current.py` checks it against the "
+               "current environment).")
 """A report's last line, stamping the scenes its episodes started from (``camera``: empty for
 the environment's default camera, else ``", camera field of view F deg"``)."""
 
