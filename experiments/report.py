@@ -72,6 +72,13 @@ def paper_value(label: str, ep: float, eo: float, kp: float) -> float | None:
     return row[int(kp) - 1]
 
 
+def initial_scene(info: Mapping[str, Any]) -> dict[str, Any]:
+    """The initial scene as the records keep it, from a reset's full ``info``: PSM1's grasp state
+    and the goal needle angle, ``{"grasp_state": [4 floats], "alpha_goal": float}``."""
+    return {"grasp_state": [float(x) for x in info["true_grasp_state"]],
+            "alpha_goal": float(info["alpha_goal"])}
+
+
 def scene_fingerprint(scenes: Mapping[int, Mapping[str, Any]]) -> str:
     """A short hash of the initial scenes of some seeds (``{seed: {"grasp_state": [4 floats],
     "alpha_goal": float}}``, as the episode records carry them), rounded to 1e-9: equal for two
@@ -102,9 +109,7 @@ def reset_scenes_line(seeds: range, radius_mm: float, camera_fov_deg: float | No
     scenes = {}
     try:
         for seed in seeds:
-            _, info = env.reset(seed=seed)
-            scenes[seed] = {"grasp_state": [float(x) for x in info["true_grasp_state"]],
-                            "alpha_goal": float(info["alpha_goal"])}
+            scenes[seed] = initial_scene(env.reset(seed=seed)[1])
     finally:
         env.close()
     return scenes_line(scenes, radius_mm, camera_fov_deg)

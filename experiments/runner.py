@@ -36,6 +36,7 @@ import numpy as np
 
 from experiments.grid import OPTIONAL_TASK_FIELDS, TASK_FIELDS, Grid, Task, tracker_name
 from experiments.metrics import to_display_units
+from experiments.report import initial_scene
 from regrasp_env.config import ConfigError
 
 Record = dict[str, Any]
@@ -116,8 +117,7 @@ def run_task(task: Task) -> Record:
     """
     env, policy = make_env_and_policy(task)
     obs, info = env.reset(seed=task["seed"])
-    scene = {"grasp_state": [float(x) for x in info["true_grasp_state"]],
-             "alpha_goal": float(info["alpha_goal"])}
+    scene = initial_scene(info)
     policy.reset()
     t0 = time.perf_counter()
     steps = 0
@@ -175,9 +175,9 @@ def scene_mismatch(records: Sequence[Record], where: str, n: int = SCENE_CHECKS)
     for rec in picked:
         env, _ = make_env_and_policy({k: rec[k] for k in TASK_FIELDS + OPTIONAL_TASK_FIELDS
                                       if k in rec})
-        _, info = env.reset(seed=rec["seed"])
-        now = np.array([*info["true_grasp_state"], info["alpha_goal"]], dtype=float)
-        then = np.array([*rec["scene"]["grasp_state"], rec["scene"]["alpha_goal"]], dtype=float)
+        scene = initial_scene(env.reset(seed=rec["seed"])[1])
+        now, then = (np.array([*sc["grasp_state"], sc["alpha_goal"]], dtype=float)
+                     for sc in (scene, rec["scene"]))
         if now.shape != then.shape or not np.allclose(now, then, rtol=0.0, atol=1e-9):
             return (f"{where}: recorded with an environment that resets seed {rec['seed']} to "
                     f"another scene (grasp state and goal {np.round(then, 6).tolist()}, now "

@@ -85,15 +85,14 @@ def detect_frames(detector: Any, frames: Frames, threshold: float | None = None,
             placed.append(detector.placed(along))
         else:
             peaks.append(uv)
-            placed.append(np.ones(conf.shape, dtype=bool))
     shape = frames.uv.shape
     peak_uv = np.concatenate(peaks).reshape(shape)
     decoded_uv = np.concatenate(decoded).reshape(shape) if fit else None
     conf = np.concatenate(confs).reshape(shape[:-1])
     th = detector.config.threshold if threshold is None else threshold
+    placed_all = np.concatenate(placed).reshape(shape[:-1]) if fit else None
     return apply_threshold(Detections(peak_uv, conf >= th, conf, peak_uv, decoded_uv,
-                                      np.concatenate(placed).reshape(shape[:-1])), th,
-                           detector.config.stereo_check_px)
+                                      placed_all), th, detector.config.stereo_check_px)
 
 
 def apply_threshold(d: Detections, threshold: float, stereo_check_px: float | None = None
