@@ -152,8 +152,9 @@ class PolicyInputs:
         self._filter = ArmsRelativeFilter()
         self.planner_action = act.make()
         self.env: gym.Env | None = None
-        """The environment whose sensor noise the planner is told at each episode's start
-        (:meth:`for_env`; it changes between the variants of a training mixture)."""
+        """The environment whose sensor noise and EE filter the planner is told at each
+        episode's start (:meth:`for_env`; they change between the variants of a training
+        mixture)."""
         self.reset()
 
     @classmethod
@@ -163,6 +164,7 @@ class PolicyInputs:
         u: Any = env.unwrapped
         planner = {"goal_tolerance": u.goal_tolerance,
                    "ee_noise": (u.noise.ee_pos_m, u.noise.ee_rot_rad),
+                   "ee_filter": getattr(u, "ee_filter", "none"),
                    **dict(kwargs.pop("planner", None) or {})}
         inputs = cls(u.needle_radius, u.wire_radius, u.box, planner=planner, **kwargs)
         inputs.env = env
@@ -185,6 +187,8 @@ class PolicyInputs:
             noise = getattr(self.env.unwrapped, "noise", None)
             if noise is not None:
                 self.planner.ee_noise = (noise.ee_pos_m, noise.ee_rot_rad)
+            self.planner.ee_filter = getattr(self.env.unwrapped, "ee_filter",
+                                             self.planner.ee_filter)
         self.planner_action = self.planner.act(observation)
         out = dict(observation)
         if self.estimate_smoothing < 1.0 or self.smoothing == "kinematic":

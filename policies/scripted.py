@@ -8,7 +8,13 @@ single-frame pose is the option ``"none"``) and the moving average of the tracke
 (``estimate_smoothing``). Then, by phase:
 
 1. ``settle``: hold still until the tracker's position spread is below ``settle_fraction`` of the
-   goal tolerance, or for at most ``max_settle_steps``.
+   goal tolerance, or for at most ``max_settle_steps``. When the end-effector detections that
+   the tracker weighs are the kinematic filter's (``ee_filter="kinematic"``, told like the
+   noise), it also holds until that filter's error, ``max(sigma_ep, 2 r sigma_eo) / sqrt(n)``
+   after ``n`` steps, is below ``filter_fraction`` of the goal tolerance (at most
+   ``max_filter_settle_steps``; :meth:`ScriptedPlanner.filter_settle_steps`): the tracker's
+   estimate can only become as good as the poses it is given. With raw detections
+   (``"none"``, the paper's setting) their error does not fall with time and nothing is added.
 2. ``plan``: pick a PSM2 grasp at the goal point (:meth:`policies.planning.GraspPlanner.plan`:
    reachable, clear of the wire and of PSM1's tool along the whole approach), with clearances
    that grow with the uncertainty: the estimate's spread and the EE noise it is told about
@@ -50,6 +56,14 @@ SETTLE_STD = 1.0e-3
 tolerance) ..."""
 MAX_SETTLE_STEPS = 30
 """... or after this many steps of holding still."""
+FILTER_FRACTION = 0.12
+"""With kinematically filtered end-effector detections, settle until their error at the needle,
+``max(sigma_ep, 2 r sigma_eo) / sqrt(n)``, is below this fraction of the goal tolerance (0.3 mm
+of the 2.5 mm: 45 steps at 2 mm / 10 deg, 12 at 1 mm / 5 deg for the 5.4 mm needle) ..."""
+MAX_FILTER_SETTLE_STEPS = 60
+"""... or for at most this many steps since the episode's start (an attempt needs ~70 of the
+150)."""
+EE_FILTERS = ("none", "kinematic")
 ESTIMATE_SMOOTHING = 0.1
 """Weight of the newest tracker estimate in the moving average the policies act on."""
 SHUT_ANGLE = 0.02
@@ -83,6 +97,10 @@ class ScriptedPlanner(Policy):
     :param approach_jaw: PSM2's jaw opening (rad) on the way to the grasp.
     :param capture_jaw: PSM2's jaw opening (rad) while it slides onto the goal point: wider
         opens a wider V to catch a wire the estimate misplaces (the tool opens to 80 deg).
+    :param ee_filter: the end-effector detections the tracker weighs: ``"none"`` (raw, the
+        paper's setting) or ``"kinematic"`` (the environment's filter; the planner then also
+        settles for :meth:`filter_settle_steps`).
+    :param filter_fraction, max_filter_settle_steps: see :data:`FILTER_FRACTION`.
     :param max_retries: legacy name: ``max_attempts - 1``.
     """
 
@@ -99,7 +117,17 @@ class ScriptedPlanner(Policy):
                  clearance_gain: float = 1.0, smoothing: str = "kinematic",
                  estimate_smoothing: float = ESTIMATE_SMOOTHING,
                  approach_jaw: float = act.JAW_OPEN,
-                 capture_jaw: float = act.JAW_OPEN, max_retries: int | None = None) -> None:
+                 capture_jaw: float = act.JAW_OPEN, ee_filter: str = "none",
+                 filter_fraction: float = FILTER_FRACTION,
+                 max_filter_settle_steps: int = MAX_FILTER_SETTLE_STEPS,
+                 max_retries: int | None = None) -> None:
+        if ee_filter not in EE_FILTERS:
+            raise ValueError(f"ee_filter must be 'none' or 'kinematic', got {ee_filter!r}")
+        if not filter_fraction > 0.0:
+            raise ValueError(f"filter_fraction must be > 0, got {filter_fraction!r}")
+        self.ee_filter = ee_filter
+        self.filter_fraction = float(filter_fraction)
+        self.max_filter_settle_steps = int(max_filter_settle_steps)
         self.approach_jaw = float(approach_jaw)
         self.capture_jaw = float(capture_jaw)
         self.planning = GraspPlanner(needle_radius, wire_radius, box, candidates, pos_tol,
@@ -123,7 +151,21 @@ class ScriptedPlanner(Policy):
         u = env.unwrapped
         kwargs.setdefault("goal_tolerance", u.goal_tolerance)
         kwargs.setdefault("ee_noise", (u.noise.ee_pos_m, u.noise.ee_rot_rad))
+        kwargs.setdefault("ee_filter", getattr(u, "ee_filter", "none"))
         return cls(u.needle_radius, u.wire_radius, u.box, **kwargs)
+
+    def filter_settle_steps(self) -> int:
+        """Steps from the episode's start the first settling lasts at least: 0 with raw
+        detections or no EE noise; else the ``n`` at which the filtered detections' error at the
+        needle, ``max(sigma_ep, 2 r sigma_eo) / sqrt(n)``, falls below ``filter_fraction`` of the
+        goal tolerance, at most ``max_filter_settle_steps``."""
+        if self.ee_filter == "none":
+            return 0
+        err = max(self.ee_noise[0], 2.0 * self.needle_radius * self.ee_noise[1])
+        if err <= 0.0:
+            return 0
+        n = math.ceil((err / (self.filter_fraction * self.goal_tolerance)) ** 2 - 1e-9)
+        return min(n, self.max_filter_settle_steps)
 
     @property
     def needle_radius(self) -> float:
@@ -136,6 +178,7 @@ class ScriptedPlanner(Policy):
     def reset(self) -> None:
         self.phase = "settle"
         self.phase_steps = 0
+        self.steps = 0
         self.attempts = 0
         self.settle_steps = 0
         self.wait = 0
@@ -195,8 +238,11 @@ class ScriptedPlanner(Policy):
         # PSM1 keeps squeezing; PSM2's jaw goes to (or stays at) its approach opening
         a = act.make(jaw1=act.CLOSE, jaw2=act.jaw_command(self.approach_jaw - setpoint2))
         cands = P.candidates
+        self.steps += 1
         if self.phase == "settle":
             valid = o["est_valid"][0] > 0.5
+            if self.attempts == 0 and self.steps <= self.filter_settle_steps():
+                return a                      # the filtered EE poses are still converging
             if self.settle_steps < self.max_settle_steps and (
                     not valid or o["est_pos_std"][0] > self.settle_std):
                 self.settle_steps += 1

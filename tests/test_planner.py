@@ -55,3 +55,63 @@ def test_planner_without_estimate_holds_or_acts_finitely():
         obs, r, term, trunc, info = env.step(a)
         if term:
             break
+
+
+
+def test_filter_settle_steps_follow_the_filtered_detections_error():
+    """n = ceil((max(sigma_ep, 2 r sigma_eo) / (0.12 x 2.5 mm))^2), at most 60, and nothing with
+    raw detections or without EE noise (worked out by hand for the 5.4 mm needle)."""
+    import pytest
+
+    from policies.scripted import ScriptedPlanner
+
+    def steps(ep_mm, eo_deg, ee_filter="kinematic", **kw):
+        p = ScriptedPlanner(needle_radius=5.4e-3, goal_tolerance=2.5e-3,
+                            ee_noise=(ep_mm * 1e-3, np.radians(eo_deg)), ee_filter=ee_filter, **kw)
+        return p.filter_settle_steps()
+
+    assert steps(2.0, 10.0) == 45          # (2 mm / 0.3 mm)^2 = 44.4 (2 r sigma_eo = 1.88 mm)
+    assert steps(1.0, 5.0) == 12           # 11.1
+    assert steps(0.0, 10.0) == 40          # the rotation alone: (1.885 mm / 0.3 mm)^2 = 39.5
+    assert steps(3.0, 15.0) == 60          # 100, capped
+    assert steps(3.0, 15.0, max_filter_settle_steps=200) == 100
+    assert steps(2.0, 10.0, filter_fraction=0.24) == 12    # (2 / 0.6)^2 = 11.1
+    assert steps(2.0, 10.0, ee_filter="none") == 0         # raw detections do not improve
+    assert steps(0.0, 0.0) == 0
+    with pytest.raises(ValueError, match="ee_filter"):
+        ScriptedPlanner(ee_filter="kalman")
+    with pytest.raises(ValueError, match="filter_fraction"):
+        ScriptedPlanner(filter_fraction=0.0)
+
+
+def _psm2_still_steps(ee_filter):
+    """Steps before the planner first moves PSM2 (oracle estimate, 2 mm / 10 deg EE noise)."""
+    from regrasp_env import actions as act
+
+    env = gym.make("NeedleRegrasp-v0", tracker="oracle", ee_pos_noise_m=2e-3,
+                   ee_rot_noise_rad=np.radians(10.0), ee_filter=ee_filter)
+    policy = load_policy("scripted", env)
+    assert policy.ee_filter == ee_filter           # told by the environment
+    obs, _ = env.reset(seed=1)
+    policy.reset()
+    for t in range(80):
+        a = policy.act(obs)
+        if np.any(a[act.motion(act.PSM2)] != 0.0):
+            return t
+        obs, *_ = env.step(a)
+    return 80
+
+
+def test_planner_waits_for_the_kinematic_filter_and_not_for_raw_detections():
+    """With filtered EE detections PSM2 holds still for the 45 steps the filter needs at
+    2 mm / 10 deg; with raw ones (and the oracle's zero spread) it starts at once."""
+    assert _psm2_still_steps("kinematic") == 45
+    assert _psm2_still_steps("none") <= 2
+
+
+def test_learned_policy_planner_is_told_the_ee_filter():
+    from policies.learned import PolicyInputs
+
+    for ee_filter in ("none", "kinematic"):
+        env = gym.make("NeedleRegrasp-v0", tracker="oracle", ee_filter=ee_filter)
+        assert PolicyInputs.for_env(env).planner.ee_filter == ee_filter
