@@ -188,6 +188,10 @@ def markdown_table(grid: Grid, summary: Summary) -> str:
     labels = summary["labels"]
     kps = grid.keypoint_noise_px
     options = "".join(f", {k}={v}" for k, v in sorted(grid.planner.items()))
+    if grid.keypoints != "projected":          # the defaults stay unnamed
+        options += f", keypoints {grid.keypoints}"
+    if grid.ee_filter != "none":
+        options += f", EE filter {grid.ee_filter}"
     last = grid.seed + grid.trials - 1
     lines = [f"# Regrasp success rate: {grid.name} (policy {grid.policy}{options}, "
              f"{grid.trials} trials per cell, paired seeds {grid.seed}..{last})", ""]

@@ -65,3 +65,16 @@ def test_missing_records_are_empty_cells():
     assert "| pf | - / 0.90 | " in markdown_table(grid, summary).replace("|\n", "| \n")
     with pytest.raises(KeyError):
         summary["cells"][("pf", 0.0, 0.0, 2.0)]
+
+
+def test_title_names_a_filter_or_keypoint_mode_other_than_the_default():
+    def title(**kw):
+        grid = Grid(trackers=("cpfrp",), ee_noise=[[0, 0]], keypoint_noise_px=[1], trials=1,
+                    oracle_row=False, name="g", **kw)
+        return markdown_table(grid, summarize(grid, _records(grid, lambda t: True))).split("\n")[0]
+
+    assert title() == ("# Regrasp success rate: g (policy learned, 1 trials per cell, "
+                       "paired seeds 0..0)")
+    assert "EE filter kinematic" in title(ee_filter="kinematic")
+    assert "keypoints rendered" in title(keypoints="rendered")
+    assert "EE filter" not in title(keypoints="rendered")
