@@ -298,11 +298,20 @@ def plot(path: pathlib.Path, grid: Grid, summary: Summary) -> None:
         if o is not None and o["n"]:
             ax.axhline(o["rate"], color="0.3", linestyle="--", linewidth=1,
                        label="oracle (ceiling)")
+    finish_panels(fig, axes, grid.ee_noise, "success rate (95 % Wilson)", path)
+
+
+def finish_panels(fig: Any, axes: Any, ee_noise: Any, ylabel: str, path: pathlib.Path) -> None:
+    """Label one row of success-rate panels (one per EE-noise level, keypoint noise on x),
+    write the figure to ``path`` and close it."""
+    import matplotlib.pyplot as plt
+
+    for ax, (ep, eo) in zip(axes[0], ee_noise, strict=True):
         ax.set_title(f"EE noise {ep:g} mm, {eo:g} deg")
         ax.set_xlabel("keypoint noise sigma_n (px)")
         ax.set_ylim(-0.03, 1.03)
         ax.grid(alpha=0.3)
-    axes[0][0].set_ylabel("success rate (95 % Wilson)")
+    axes[0][0].set_ylabel(ylabel)
     axes[0][-1].legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=120)

@@ -10,7 +10,7 @@ import pytest
 from regrasp_env.task import FAILURE_REASONS
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
-FRONT_ENDS = ("evaluate", "track", "reconstruct", "bench")
+FRONT_ENDS = ("evaluate", "track", "reconstruct", "bench", "compare")
 
 
 def _run(*args, check=True):
