@@ -63,9 +63,9 @@ OPTIONAL_TASK_FIELDS: tuple[str, ...] = ("planner",)
 planner's options (a plain dict)."""
 
 PLANNER_FROM_ENV = ("needle_radius", "wire_radius", "box", "candidates", "goal_tolerance",
-                    "ee_noise", "max_retries")
-"""Scripted-planner arguments a grid cannot set: the environment gives them (``max_retries`` is
-the legacy name of ``max_attempts``)."""
+                    "ee_noise", "ee_filter", "max_retries")
+"""Scripted-planner arguments a grid cannot set: the environment gives them (``ee_filter`` is
+the grid's own ``ee_filter``; ``max_retries`` is the legacy name of ``max_attempts``)."""
 
 
 def _planner_options(where: str, value: Any) -> Any:
@@ -78,6 +78,11 @@ def _planner_options(where: str, value: Any) -> Any:
     options = C.mapping(where, value)
     allowed = sorted(k for k in inspect.signature(ScriptedPlanner.__init__).parameters
                      if k != "self" and k not in PLANNER_FROM_ENV)
+    given = sorted(set(options) & set(PLANNER_FROM_ENV))
+    if given:
+        raise C.ConfigError(f"{where}: scripted-planner option(s) {given} come from the "
+                            f"environment (the grid's ee_filter and noise levels), not from "
+                            f"planner:")
     unknown = sorted(set(options) - set(allowed))
     if unknown:
         raise C.ConfigError(f"{where}: unknown scripted-planner option(s) {unknown}; the options "

@@ -326,7 +326,9 @@ def test_grid_planner_options_reach_the_planner_and_the_records(tmp_path, capsys
 @pytest.mark.parametrize("planner, words", [
     ({"max_settle": 60}, ["unknown scripted-planner option", "max_settle", "max_settle_steps"]),
     ({"max_attempts": 0}, ["max_attempts must be >= 1"]),
-    ({"ee_noise": [0.001, 0.1]}, ["unknown scripted-planner option", "ee_noise"]),
+    ({"ee_noise": [0.001, 0.1]}, ["ee_noise", "come from the environment"]),
+    ({"ee_filter": "kinematic"}, ["ee_filter", "come from the environment"]),
+    ({"filter_fraction": -1}, ["filter_fraction must be > 0"]),
 ])
 def test_bad_grid_planner_options_are_one_line_naming_them(tmp_path, cli_fails, planner, words):
     grid = _grid_yaml(tmp_path, planner=planner)
