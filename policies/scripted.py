@@ -125,6 +125,9 @@ class ScriptedPlanner(Policy):
             raise ValueError(f"ee_filter must be 'none' or 'kinematic', got {ee_filter!r}")
         if not filter_fraction > 0.0:
             raise ValueError(f"filter_fraction must be > 0, got {filter_fraction!r}")
+        if int(max_filter_settle_steps) < 0:
+            raise ValueError(f"max_filter_settle_steps must be >= 0, got "
+                             f"{max_filter_settle_steps!r}")
         self.ee_filter = ee_filter
         self.filter_fraction = float(filter_fraction)
         self.max_filter_settle_steps = int(max_filter_settle_steps)

@@ -82,6 +82,9 @@ def test_filter_settle_steps_follow_the_filtered_detections_error():
         ScriptedPlanner(ee_filter="kalman")
     with pytest.raises(ValueError, match="filter_fraction"):
         ScriptedPlanner(filter_fraction=0.0)
+    with pytest.raises(ValueError, match="max_filter_settle_steps"):
+        ScriptedPlanner(max_filter_settle_steps=-1)
+    assert steps(2.0, 10.0, max_filter_settle_steps=0) == 0    # the wait switched off
 
 
 def _psm2_still_steps(ee_filter):
