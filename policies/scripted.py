@@ -10,10 +10,11 @@ single-frame pose is the option ``"none"``) and the moving average of the tracke
 1. ``settle``: hold still until the tracker's position spread is below ``settle_fraction`` of the
    goal tolerance, or for at most ``max_settle_steps``. When the end-effector detections that
    the tracker weighs are the kinematic filter's (``ee_filter="kinematic"``, told like the
-   noise), it also holds until that filter's error, ``max(sigma_ep, 2 r sigma_eo) / sqrt(n)``
-   after ``n`` steps, is below ``filter_fraction`` of the goal tolerance (at most
-   ``max_filter_settle_steps``; :meth:`ScriptedPlanner.filter_settle_steps`): the tracker's
-   estimate can only become as good as the poses it is given. With raw detections
+   noise), it also holds (the two waits run at the same time) until that filter's error,
+   ``max(sigma_ep, 2 r sigma_eo) / sqrt(n)`` after ``n`` steps, is below ``filter_fraction``
+   of the goal tolerance (at most ``max_filter_settle_steps``;
+   :meth:`ScriptedPlanner.filter_settle_steps`): the tracker's estimate can only become as good
+   as the poses it is given. With raw detections
    (``"none"``, the paper's setting) their error does not fall with time and nothing is added.
 2. ``plan``: pick a PSM2 grasp at the goal point (:meth:`policies.planning.GraspPlanner.plan`:
    reachable, clear of the wire and of PSM1's tool along the whole approach), with clearances
@@ -56,13 +57,15 @@ SETTLE_STD = 1.0e-3
 tolerance) ..."""
 MAX_SETTLE_STEPS = 30
 """... or after this many steps of holding still."""
-FILTER_FRACTION = 0.12
+FILTER_FRACTION = 0.09
 """With kinematically filtered end-effector detections, settle until their error at the needle,
-``max(sigma_ep, 2 r sigma_eo) / sqrt(n)``, is below this fraction of the goal tolerance (0.3 mm
-of the 2.5 mm: 45 steps at 2 mm / 10 deg, 12 at 1 mm / 5 deg for the 5.4 mm needle) ..."""
-MAX_FILTER_SETTLE_STEPS = 60
+``max(sigma_ep, 2 r sigma_eo) / sqrt(n)``, is below this fraction of the goal tolerance (0.225 mm
+of the 2.5 mm: 20 steps at 1 mm / 5 deg, 79 at 2 mm / 10 deg for the 5.4 mm needle) ...
+Chosen on seeds 30..89 (``configs/experiments/filter_wait.yaml``; 0.2 / 0.15 / 0.12 / 0.09 /
+0.07 tried), not on Table I's seeds."""
+MAX_FILTER_SETTLE_STEPS = 75
 """... or for at most this many steps since the episode's start (an attempt needs ~70 of the
-150)."""
+150; 60 and 75 tried)."""
 EE_FILTERS = ("none", "kinematic")
 ESTIMATE_SMOOTHING = 0.1
 """Weight of the newest tracker estimate in the moving average the policies act on."""
@@ -245,6 +248,7 @@ class ScriptedPlanner(Policy):
         if self.phase == "settle":
             valid = o["est_valid"][0] > 0.5
             if self.attempts == 0 and self.steps <= self.filter_settle_steps():
+                self.settle_steps += 1        # the two waits overlap: the spread's budget runs
                 return a                      # the filtered EE poses are still converging
             if self.settle_steps < self.max_settle_steps and (
                     not valid or o["est_pos_std"][0] > self.settle_std):

@@ -59,7 +59,7 @@ def test_planner_without_estimate_holds_or_acts_finitely():
 
 
 def test_filter_settle_steps_follow_the_filtered_detections_error():
-    """n = ceil((max(sigma_ep, 2 r sigma_eo) / (0.12 x 2.5 mm))^2), at most 60, and nothing with
+    """n = ceil((max(sigma_ep, 2 r sigma_eo) / (0.09 x 2.5 mm))^2), at most 75, and nothing with
     raw detections or without EE noise (worked out by hand for the 5.4 mm needle)."""
     import pytest
 
@@ -70,11 +70,11 @@ def test_filter_settle_steps_follow_the_filtered_detections_error():
                             ee_noise=(ep_mm * 1e-3, np.radians(eo_deg)), ee_filter=ee_filter, **kw)
         return p.filter_settle_steps()
 
-    assert steps(2.0, 10.0) == 45          # (2 mm / 0.3 mm)^2 = 44.4 (2 r sigma_eo = 1.88 mm)
-    assert steps(1.0, 5.0) == 12           # 11.1
-    assert steps(0.0, 10.0) == 40          # the rotation alone: (1.885 mm / 0.3 mm)^2 = 39.5
-    assert steps(3.0, 15.0) == 60          # 100, capped
-    assert steps(3.0, 15.0, max_filter_settle_steps=200) == 100
+    assert steps(1.0, 5.0) == 20           # (1 mm / 0.225 mm)^2 = 19.75 (2 r sigma_eo = 0.94 mm)
+    assert steps(0.0, 10.0) == 71          # the rotation alone: (1.885 mm / 0.225 mm)^2 = 70.2
+    assert steps(2.0, 10.0) == 75          # 79.0, capped
+    assert steps(2.0, 10.0, max_filter_settle_steps=200) == 80
+    assert steps(2.0, 10.0, filter_fraction=0.12) == 45    # (2 / 0.3)^2 = 44.4
     assert steps(2.0, 10.0, filter_fraction=0.24) == 12    # (2 / 0.6)^2 = 11.1
     assert steps(2.0, 10.0, ee_filter="none") == 0         # raw detections do not improve
     assert steps(0.0, 0.0) == 0
@@ -87,29 +87,36 @@ def test_filter_settle_steps_follow_the_filtered_detections_error():
     assert steps(2.0, 10.0, max_filter_settle_steps=0) == 0    # the wait switched off
 
 
-def _psm2_still_steps(ee_filter):
-    """Steps before the planner first moves PSM2 (oracle estimate, 2 mm / 10 deg EE noise)."""
+def _psm2_still_steps(ee_filter, tracker="oracle", seed=1, **planner):
+    """Steps before the planner first moves PSM2 (2 mm / 10 deg EE noise)."""
     from regrasp_env import actions as act
 
-    env = gym.make("NeedleRegrasp-v0", tracker="oracle", ee_pos_noise_m=2e-3,
+    env = gym.make("NeedleRegrasp-v0", tracker=tracker, ee_pos_noise_m=2e-3,
                    ee_rot_noise_rad=np.radians(10.0), ee_filter=ee_filter)
-    policy = load_policy("scripted", env)
+    policy = load_policy("scripted", env, **planner)
     assert policy.ee_filter == ee_filter           # told by the environment
-    obs, _ = env.reset(seed=1)
+    obs, _ = env.reset(seed=seed)
     policy.reset()
-    for t in range(80):
+    for t in range(130):
         a = policy.act(obs)
         if np.any(a[act.motion(act.PSM2)] != 0.0):
             return t
         obs, *_ = env.step(a)
-    return 80
+    return 130
 
 
 def test_planner_waits_for_the_kinematic_filter_and_not_for_raw_detections():
-    """With filtered EE detections PSM2 holds still for the 45 steps the filter needs at
+    """With filtered EE detections PSM2 holds still for the 75 steps the filter needs at
     2 mm / 10 deg; with raw ones (and the oracle's zero spread) it starts at once."""
-    assert _psm2_still_steps("kinematic") == 45
+    assert _psm2_still_steps("kinematic") == 75
     assert _psm2_still_steps("none") <= 2
+    # the spread's settling budget runs during the filter's wait, not after it: a planner whose
+    # spread threshold no tracker meets spends its whole budget (30 or 100 steps) and starts
+    # after the longer of the two waits, not after their sum
+    kw = {"tracker": "cpfrp", "settle_fraction": 1e-9, "seed": 0}
+    assert _psm2_still_steps("none", **kw) == 30
+    assert _psm2_still_steps("kinematic", **kw) == 75
+    assert _psm2_still_steps("kinematic", max_settle_steps=100, **kw) == 100
 
 
 def test_learned_policy_planner_is_told_the_ee_filter():
