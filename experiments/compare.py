@@ -22,7 +22,7 @@ from collections.abc import Mapping
 from typing import Any
 
 from experiments.grid import ORACLE_LABEL, Grid
-from experiments.report import finish_panels, scene_fingerprint, scenes_line
+from experiments.report import finish_panels, grid_options, scene_fingerprint, scenes_line
 from experiments.stats import mcnemar_exact
 from experiments.store import EpisodeStore, StoreError
 
@@ -63,13 +63,7 @@ def load_run(out: pathlib.Path) -> tuple[Grid, dict[PairKey, dict[str, Any]]]:
 
 def describe(grid: Grid) -> str:
     """One line naming what a run varies: grid name, policy, planner options, keypoints, filter."""
-    parts = [f"grid {grid.name}", f"policy {grid.policy}"]
-    parts += [f"{k}={v}" for k, v in sorted(grid.planner.items())]
-    if grid.keypoints != "projected":
-        parts.append(f"keypoints {grid.keypoints}")
-    if grid.ee_filter != "none":
-        parts.append(f"EE filter {grid.ee_filter}")
-    return ", ".join(parts)
+    return ", ".join([f"grid {grid.name}", f"policy {grid.policy}", *grid_options(grid)])
 
 
 def pair(a: Mapping[PairKey, Mapping[str, Any]], b: Mapping[PairKey, Mapping[str, Any]],

@@ -177,6 +177,17 @@ def summarize(grid: Grid, records: Records) -> Summary:
             "scenes": scenes}
 
 
+def grid_options(grid: Grid) -> list[str]:
+    """What a grid sets beyond its trackers and noise levels, for report titles: the planner
+    options (``key=value``), and the keypoint mode and EE filter where not the defaults."""
+    parts = [f"{k}={v}" for k, v in sorted(grid.planner.items())]
+    if grid.keypoints != "projected":
+        parts.append(f"keypoints {grid.keypoints}")
+    if grid.ee_filter != "none":
+        parts.append(f"EE filter {grid.ee_filter}")
+    return parts
+
+
 def markdown_table(grid: Grid, summary: Summary) -> str:
     """Table I: one table per end-effector noise level, a row per tracker, a column per keypoint
     noise level, cells ``rate [Wilson 95 %]`` (``/ paper`` where the paper has the cell), the
@@ -187,11 +198,7 @@ def markdown_table(grid: Grid, summary: Summary) -> str:
     """
     labels = summary["labels"]
     kps = grid.keypoint_noise_px
-    options = "".join(f", {k}={v}" for k, v in sorted(grid.planner.items()))
-    if grid.keypoints != "projected":          # the defaults stay unnamed
-        options += f", keypoints {grid.keypoints}"
-    if grid.ee_filter != "none":
-        options += f", EE filter {grid.ee_filter}"
+    options = "".join(f", {part}" for part in grid_options(grid))
     last = grid.seed + grid.trials - 1
     lines = [f"# Regrasp success rate: {grid.name} (policy {grid.policy}{options}, "
              f"{grid.trials} trials per cell, paired seeds {grid.seed}..{last})", ""]

@@ -84,7 +84,7 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from policies.base import ArmsRelativeFilter, EstimateSmoother, Policy, check_smoothing
 from policies.planning import approach_angles
 from policies.scripted import ESTIMATE_SMOOTHING as SCRIPTED_ESTIMATE_SMOOTHING
-from policies.scripted import PHASES, ScriptedPlanner
+from policies.scripted import PHASES, ScriptedPlanner, told
 from regrasp_env import actions as act
 from regrasp_env import geometry as geo
 from regrasp_env import observation as ob
@@ -162,10 +162,7 @@ class PolicyInputs:
         if env is None:
             return cls(**kwargs)
         u: Any = env.unwrapped
-        planner = {"goal_tolerance": u.goal_tolerance,
-                   "ee_noise": (u.noise.ee_pos_m, u.noise.ee_rot_rad),
-                   "ee_filter": getattr(u, "ee_filter", "none"),
-                   **dict(kwargs.pop("planner", None) or {})}
+        planner = {**told(env), **dict(kwargs.pop("planner", None) or {})}
         inputs = cls(u.needle_radius, u.wire_radius, u.box, planner=planner, **kwargs)
         inputs.env = env
         return inputs
@@ -184,11 +181,7 @@ class PolicyInputs:
                              f"environment's default layout, goal_in_observation=False), "
                              f"got shape {raw.shape}")
         if self._prev is None and self.env is not None:   # an episode's first observation
-            noise = getattr(self.env.unwrapped, "noise", None)
-            if noise is not None:
-                self.planner.ee_noise = (noise.ee_pos_m, noise.ee_rot_rad)
-            self.planner.ee_filter = getattr(self.env.unwrapped, "ee_filter",
-                                             self.planner.ee_filter)
+            self.planner.tell(self.env)
         self.planner_action = self.planner.act(observation)
         out = dict(observation)
         if self.estimate_smoothing < 1.0 or self.smoothing == "kinematic":

@@ -75,6 +75,15 @@ keeps them at least ``2 atan(rho / L)`` (0.039 rad for a 0.2 mm wire at the 10.2
 apart."""
 
 
+def told(env: Any) -> dict[str, Any]:
+    """What the robot is told about an environment's task and sensors: the planner keywords
+    ``goal_tolerance``, ``ee_noise`` ``(sigma_ep [m], sigma_eo [rad])`` and ``ee_filter``."""
+    u = env.unwrapped
+    return {"goal_tolerance": u.goal_tolerance,
+            "ee_noise": (u.noise.ee_pos_m, u.noise.ee_rot_rad),
+            "ee_filter": getattr(u, "ee_filter", "none")}
+
+
 class ScriptedPlanner(Policy):
     """Closed-loop handover planner (see the module docstring). ``env`` (:meth:`for_env`) is
     used once for constants (needle and wire radius, box, goal tolerance, the noise levels the
@@ -155,10 +164,14 @@ class ScriptedPlanner(Policy):
     @classmethod
     def for_env(cls, env: Any, **kwargs: Any) -> ScriptedPlanner:
         u = env.unwrapped
-        kwargs.setdefault("goal_tolerance", u.goal_tolerance)
-        kwargs.setdefault("ee_noise", (u.noise.ee_pos_m, u.noise.ee_rot_rad))
-        kwargs.setdefault("ee_filter", getattr(u, "ee_filter", "none"))
-        return cls(u.needle_radius, u.wire_radius, u.box, **kwargs)
+        return cls(u.needle_radius, u.wire_radius, u.box, **{**told(env), **kwargs})
+
+    def tell(self, env: Any) -> None:
+        """Take the sensor setup of ``env`` (its EE noise and EE filter; they change between the
+        variants of a training mixture) for the next episode."""
+        t = told(env)
+        self.ee_noise = (float(t["ee_noise"][0]), float(t["ee_noise"][1]))
+        self.ee_filter = t["ee_filter"]
 
     def filter_settle_steps(self) -> int:
         """Steps from the episode's start the first settling lasts at least: 0 with raw
