@@ -25,7 +25,8 @@
 (``success.png``) render it. Where a cell is one of the paper's Table I (PF or cPFrp at its noise
 levels, :data:`PAPER_TABLE_I`), the table shows ``ours / paper`` and the plot marks the paper's
 value; :func:`single_cell` is the one-cell result of the command line's
-``--json``. :data:`REPORT_FILES` names the files a grid run writes besides the store's.
+``--json``. :data:`REPORT_FILES` names the files a grid run writes besides the store's (with
+``failures.md``, where the episodes failed: :mod:`experiments.failures`).
 """
 
 from __future__ import annotations
@@ -40,6 +41,7 @@ from typing import Any
 
 import numpy as np
 
+from experiments.failures import failure_report
 from experiments.grid import ORACLE_LABEL, Grid, TaskKey, tracker_label
 from experiments.stats import mcnemar_exact, wilson_interval
 from regrasp_env.task import FAILURE_REASONS
@@ -47,7 +49,7 @@ from regrasp_env.task import FAILURE_REASONS
 Records = dict[TaskKey, dict[str, Any]]
 Summary = dict[str, Any]
 
-REPORT_FILES: tuple[str, ...] = ("table.md", "results.csv", "success.png")
+REPORT_FILES: tuple[str, ...] = ("table.md", "results.csv", "success.png", "failures.md")
 """The report files of a grid run in its output directory."""
 
 PAPER_TABLE_I: dict[tuple[str, float, float], tuple[float, ...]] = {
@@ -325,17 +327,27 @@ def finish_panels(fig: Any, axes: Any, ee_noise: Any, ylabel: str, path: pathlib
     plt.close(fig)
 
 
-def write_reports(out: pathlib.Path, grid: Grid, summary: Summary) -> str:
-    """Write :data:`REPORT_FILES` into ``out``; return the markdown table.
+def write_reports(out: pathlib.Path, grid: Grid, summary: Summary,
+                  records: Records | None = None) -> str:
+    """Write :data:`REPORT_FILES` into ``out`` (``failures.md`` only with ``records``); return
+    the markdown table.
 
     :param out: the output directory.
     :param grid: the grid.
     :param summary: :func:`summarize` of its records.
+    :param records: the records, for where the episodes failed
+        (:func:`experiments.failures.failure_report`).
     """
     table = markdown_table(grid, summary)
     (out / "table.md").write_text(table, encoding="utf-8")
     write_csv(out / "results.csv", summary)
     plot(out / "success.png", grid, summary)
+    if records is not None:
+        options = "".join(f", {part}" for part in grid_options(grid))
+        scenes = summary.get("scenes")
+        footer = scenes_line(scenes, grid.needle_radius_mm) if scenes else ""
+        (out / "failures.md").write_text(failure_report(grid, records, options, footer),
+                                         encoding="utf-8")
     return table
 
 

@@ -6,6 +6,11 @@ runs the policy until the episode ends and returns the episode's *record*: the t
 
     success          bool, judged on the true state
     failure_reason   None on success, else one of :data:`regrasp_env.task.FAILURE_REASONS`
+    failure_detail   (failed episodes) which contact, for a collision ("psm2 finger in the
+                     wire", "the tools touch"), else None
+    policy_phase     (planner-based policies, :meth:`policies.base.Policy.status`) the phase of
+                     the policy's last action: where a failed episode failed
+    failed_clamps    (same) clamp attempts the policy's verification rejected (each one retried)
     steps            episode length (steps)
     seconds          wall time of the rollout (s); ms_per_step the same per step (ms)
     scene            {"grasp_state": PSM1's initial grasp state (4,), "alpha_goal": goal (rad)}
@@ -138,6 +143,12 @@ def run_task(task: Task) -> Record:
     rec: Record = {k: task[k] for k in TASK_FIELDS + OPTIONAL_TASK_FIELDS if k in task}
     rec.update({"success": bool(info["is_success"]), "failure_reason": reason, "steps": steps,
                 "seconds": seconds, "ms_per_step": 1e3 * seconds / steps, "scene": scene})
+    if not rec["success"]:
+        rec["failure_detail"] = info.get("failure_detail")
+    status = policy.status() if hasattr(policy, "status") else {}
+    if status:
+        rec["policy_phase"] = str(status["phase"])
+        rec["failed_clamps"] = int(status["failed_clamps"])
     if errors:
         last = at_grasp if at_grasp is not None else errors[-1]
         rec["error_at_grasp"] = {**to_display_units(last), "grasped": at_grasp is not None}

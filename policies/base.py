@@ -8,6 +8,7 @@ policy-facing observation: the tracker's needle estimate, never the true needle 
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from typing import Any
 
 import numpy as np
 
@@ -27,6 +28,12 @@ class Policy(ABC):
     @abstractmethod
     def act(self, observation: dict[str, np.ndarray]) -> np.ndarray:
         """Action (14,) float32 in [-1, 1] for one (unbatched) observation."""
+
+    def status(self) -> dict[str, Any]:
+        """Where the policy is in its episode, for the episode records: ``{"phase": ...,
+        "failed_clamps": ...}`` for the planner-based policies (the phase of the last action
+        and the clamp attempts its verification has rejected so far), ``{}`` by default."""
+        return {}
 
 
 class ArmsRelativeFilter:

@@ -415,6 +415,10 @@ class LearnedPolicy(Policy):
     def reset(self) -> None:
         self.inputs.reset()
 
+    def status(self) -> dict[str, Any]:
+        """The status of the planner it corrects (:meth:`ScriptedPlanner.status`)."""
+        return self.inputs.planner.status()
+
     def check_env(self, env: gym.Env) -> None:
         """Raise ``ValueError`` unless ``env``'s spaces are the ones this policy was trained on;
         warn (once per policy) if its needle radius is not one the policy was trained with."""

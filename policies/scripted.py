@@ -207,6 +207,9 @@ class ScriptedPlanner(Policy):
         self.last_jaw2 = math.nan
         self.failures: list[str] = []
 
+    def status(self) -> dict[str, Any]:
+        return {"phase": self.phase, "failed_clamps": self.attempts}
+
     # ------------------------------------------------------------------------ helpers
     def _estimate(self, o: dict[str, np.ndarray]) -> np.ndarray:
         raw = self.planning.needle_estimate(o)

@@ -14,6 +14,7 @@ import yaml
 
 from experiments.cli.evaluate import main
 from experiments.runner import make_env_and_policy
+from policies.scripted import PHASES
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 
@@ -53,6 +54,9 @@ def test_trials_are_paired_across_trackers(tmp_path, capsys):
     assert (out / "success.png").stat().st_size > 1000
     assert (out / "results.csv").read_text().count("\n") == 3
     assert "McNemar" in capsys.readouterr().out
+    # where the episodes ended: the planner's phase in every record, the oracle row in failures.md
+    assert all(r["policy_phase"] in PHASES and r["failed_clamps"] >= 0 for r in recs)
+    assert "| oracle | " in (out / "failures.md").read_text()
 
 
 def test_records_carry_tracking_errors_in_display_units(tmp_path, capsys):

@@ -28,6 +28,7 @@ from policies.learned import (
     compose,
     trained_needle_radii,
 )
+from policies.scripted import PHASES
 from regrasp_env import observation as ob
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
@@ -79,6 +80,8 @@ def test_committed_checkpoint_acts_finite_in_range(env):
     # deterministic, and reset() forgets the episode
     again = _episode_actions(env, policy, seed=3)
     np.testing.assert_array_equal(acts, again)
+    # its status (the episode records' policy_phase): PSM2 moved, so past settling
+    assert policy.status()["phase"] in PHASES[1:] and policy.status()["failed_clamps"] >= 0
 
 
 @pytest.mark.slow

@@ -205,10 +205,10 @@ def main(argv: list[str] | None = None) -> int:
     if out is None:
         _print_single(single_cell(grid, records, elapsed), args.json)
         return 0
-    table = write_reports(out, grid, summarize(grid, records))
+    table = write_reports(out, grid, summarize(grid, records), records)
     print(table)
     print(f"{len(records)} episodes in {out} ({elapsed:.1f} s this run): episodes.jsonl, "
-          f"table.md, results.csv, success.png")
+          f"table.md, results.csv, success.png, failures.md")
     return 0
 
 
