@@ -7,15 +7,21 @@ through the kinematic filter of the detections (``smoothing="kinematic"``, the d
 single-frame pose is the option ``"none"``) and the moving average of the tracker's estimate
 (``estimate_smoothing``). Then, by phase:
 
-1. ``settle``: hold still until the tracker's position spread is below ``settle_fraction`` of the
-   goal tolerance, or for at most ``max_settle_steps``. When the end-effector detections that
-   the tracker weighs are the kinematic filter's (``ee_filter="kinematic"``, told like the
-   noise), it also holds (the two waits run at the same time) until that filter's error,
-   ``max(sigma_ep, 2 r sigma_eo) / sqrt(n)`` after ``n`` steps, is below ``filter_fraction``
-   of the goal tolerance (at most ``max_filter_settle_steps``;
-   :meth:`ScriptedPlanner.filter_settle_steps`): the tracker's estimate can only become as good
-   as the poses it is given. With raw detections
-   (``"none"``, the paper's setting) their error does not fall with time and nothing is added.
+1. ``settle``: when the end-effector detections are exact (told no EE noise; ``sweep="auto"``),
+   first sweep the needle: PSM1's wrist pitches by ``sweep_angle`` about its tool x axis and
+   back, both ways (:data:`SWEEP_ANGLE`; :meth:`ScriptedPlanner.sweep_steps`). A semicircular
+   needle seen in stereo has two poses that explain its keypoints about equally (the mirror
+   tilts of its plane against the line of sight); the tracker can settle on the wrong one, by
+   ~5 mm / ~55 deg with a spread that does not show it, and tilting the plane against the view
+   tells them apart. Then hold still until the tracker's position spread is below
+   ``settle_fraction`` of the goal tolerance, or for at most ``max_settle_steps``. When the
+   end-effector detections that the tracker weighs are the kinematic filter's
+   (``ee_filter="kinematic"``, told like the noise), it also holds (the two waits run at the
+   same time) until that filter's error, ``max(sigma_ep, 2 r sigma_eo) / sqrt(n)`` after ``n``
+   steps, is below ``filter_fraction`` of the goal tolerance (at most
+   ``max_filter_settle_steps``; :meth:`ScriptedPlanner.filter_settle_steps`): the tracker's
+   estimate can only become as good as the poses it is given. With raw detections (``"none"``,
+   the paper's setting) their error does not fall with time and nothing is added.
 2. ``plan``: pick a PSM2 grasp at the goal point (:meth:`policies.planning.GraspPlanner.plan`:
    reachable, clear of the wire and of PSM1's tool along the whole approach), with clearances
    that grow with the uncertainty: the estimate's spread and the EE noise it is told about
@@ -66,6 +72,17 @@ Chosen on seeds 30..89 (``configs/experiments/filter_wait.yaml``; 0.2 / 0.15 / 0
 MAX_FILTER_SETTLE_STEPS = 75
 """... or for at most this many steps since the episode's start (an attempt needs ~70 of the
 150; 60 and 75 tried)."""
+SWEEP_ANGLE = 0.4
+"""Amplitude (rad, 23 deg) of the needle sweep at the start of an episode (PSM1's wrist about its
+tool x axis: up, back through the start to the other side, back to the start). Chosen on seeds
+30..89 (0.2 / 0.4 / 0.6 rad about x, 0.4 about y and z; 0.6 made the oracle fail in 1 and 3 of
+60 episodes), not on Table I's seeds."""
+SWEEP_AXIS = 0
+"""The tool-frame axis (x) of the sweep's rotation."""
+SWEEPS = ("auto", "always", "never")
+"""``sweep``: ``"auto"`` sweeps when told the EE detections are exact (with EE noise the sweep
+measured no gain for cPFrp on seeds 30..89: 141 against 133 of 180 at 1 mm / 5 deg, 96 against
+96 at 2 mm / 10 deg, and it cost PF 10 of 60 at 1 mm / 5 deg, 3 px)."""
 EE_FILTERS = ("none", "kinematic")
 ESTIMATE_SMOOTHING = 0.1
 """Weight of the newest tracker estimate in the moving average the policies act on."""
@@ -113,6 +130,9 @@ class ScriptedPlanner(Policy):
         paper's setting) or ``"kinematic"`` (the environment's filter; the planner then also
         settles for :meth:`filter_settle_steps`).
     :param filter_fraction, max_filter_settle_steps: see :data:`FILTER_FRACTION`.
+    :param sweep: when to sweep the needle first (:data:`SWEEPS`): ``"auto"`` (told no EE
+        noise), ``"always"`` or ``"never"``.
+    :param sweep_angle: the sweep's amplitude (rad; :data:`SWEEP_ANGLE`).
     :param max_retries: legacy name: ``max_attempts - 1``.
     """
 
@@ -132,6 +152,7 @@ class ScriptedPlanner(Policy):
                  capture_jaw: float = act.JAW_OPEN, ee_filter: str = "none",
                  filter_fraction: float = FILTER_FRACTION,
                  max_filter_settle_steps: int = MAX_FILTER_SETTLE_STEPS,
+                 sweep: str = "auto", sweep_angle: float = SWEEP_ANGLE,
                  max_retries: int | None = None) -> None:
         if ee_filter not in EE_FILTERS:
             raise ValueError(f"ee_filter must be 'none' or 'kinematic', got {ee_filter!r}")
@@ -143,6 +164,13 @@ class ScriptedPlanner(Policy):
         self.ee_filter = ee_filter
         self.filter_fraction = float(filter_fraction)
         self.max_filter_settle_steps = int(max_filter_settle_steps)
+        if sweep not in SWEEPS:
+            raise ValueError(f"sweep must be one of {SWEEPS}, got {sweep!r}")
+        if isinstance(sweep_angle, bool) or not isinstance(sweep_angle, (int, float)) \
+                or not 0.0 < sweep_angle <= math.pi / 4:
+            raise ValueError(f"sweep_angle must be in (0, pi/4] rad, got {sweep_angle!r}")
+        self.sweep = sweep
+        self.sweep_angle = float(sweep_angle)
         self.approach_jaw = float(approach_jaw)
         self.capture_jaw = float(capture_jaw)
         self.planning = GraspPlanner(needle_radius, wire_radius, box, candidates, pos_tol,
@@ -185,6 +213,23 @@ class ScriptedPlanner(Policy):
             return 0
         n = math.ceil((err / (self.filter_fraction * self.goal_tolerance)) ** 2 - 1e-9)
         return min(n, self.max_filter_settle_steps)
+
+    def sweep_steps(self) -> int:
+        """Steps of the needle sweep at the start of the episode: 0 when it is off (``"never"``,
+        or ``"auto"`` when told of EE noise), else four legs of ``ceil(sweep_angle /
+        MAX_STEP_RAD)`` steps (20 for 0.4 rad)."""
+        if self.sweep == "never" or (self.sweep == "auto" and max(self.ee_noise) > 0.0):
+            return 0
+        return 4 * math.ceil(self.sweep_angle / act.MAX_STEP_RAD - 1e-9)
+
+    def _sweep_action(self, a: np.ndarray) -> None:
+        """PSM1's wrist command of this step of the sweep (``a`` in place): legs up, down, down,
+        up, so it ends where it started."""
+        leg = self.sweep_steps() // 4
+        k = self.steps - 1
+        sign = 1.0 if (k < leg or k >= 3 * leg) else -1.0
+        a[act.motion(act.PSM1).start + 3 + SWEEP_AXIS] = \
+            sign * self.sweep_angle / (leg * act.MAX_STEP_RAD)
 
     @property
     def needle_radius(self) -> float:
@@ -262,6 +307,9 @@ class ScriptedPlanner(Policy):
         cands = P.candidates
         self.steps += 1
         if self.phase == "settle":
+            if self.attempts == 0 and self.steps <= self.sweep_steps():
+                self._sweep_action(a)         # the settling (both waits) starts after it
+                return a
             valid = o["est_valid"][0] > 0.5
             if self.attempts == 0 and self.steps <= self.filter_settle_steps():
                 self.settle_steps += 1        # the two waits overlap: the spread's budget runs

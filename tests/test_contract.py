@@ -5,6 +5,7 @@ import gc
 import math
 import pickle
 import warnings
+from fractions import Fraction
 
 import gymnasium as gym
 import numpy as np
@@ -89,8 +90,10 @@ def test_no_failure_returns_more_than_a_success():
     failure = [s[1] for s in _episode(env, action=act.make(jaw1=act.OPEN))]
     assert len(failure) == 150 and env.unwrapped.state.done_reason == "dropped"
     for gamma in (0.5, 0.9, 0.98, 0.999):
-        def ret(rs, g=gamma):
-            return sum(r * g**t for t, r in enumerate(rs))
+        # exact sums: at gamma 0.5 the two returns differ by ~gamma^len(success), below a
+        # float's resolution for episodes longer than ~50 steps
+        def ret(rs, g=Fraction(gamma)):
+            return sum(Fraction(r) * g**t for t, r in enumerate(rs))
         assert ret(success) > ret(failure)
 
 

@@ -28,7 +28,7 @@ from policies.learned import (
     compose,
     trained_needle_radii,
 )
-from policies.scripted import PHASES
+from policies.scripted import PHASES, ScriptedPlanner
 from regrasp_env import observation as ob
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
@@ -228,7 +228,7 @@ def test_wrapper_and_policy_inputs_agree(env):
     inputs.reset()
     rng = np.random.default_rng(0)
     planned = []
-    for _ in range(8):
+    for _ in range(inputs.planner.sweep_steps() + 8):    # the needle sweep, then it plans
         mine = inputs(obs)
         assert mine["observation"].shape == (AUGMENTED_SIZE,)
         assert wrapped.observation_space["observation"].contains(mine["observation"])
@@ -285,7 +285,7 @@ def test_features_reproduce_the_environment_geometry(env):
     wrapped = LearnedEnv(gym.make("NeedleRegrasp-v0", tracker="oracle"))
     feats = RegraspFeatures(wrapped.observation_space)
     obs, _ = wrapped.reset(seed=7)
-    for _ in range(3):
+    for _ in range(ScriptedPlanner().sweep_steps() + 3):    # the needle sweep, then it plans
         obs, *_ = wrapped.step(np.zeros(14, dtype=np.float32))
     batch = {k: th.as_tensor(v[None]) for k, v in obs.items()}
     f = feats(batch)[0].numpy()

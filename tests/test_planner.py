@@ -125,3 +125,91 @@ def test_learned_policy_planner_is_told_the_ee_filter():
     for ee_filter in ("none", "kinematic"):
         env = gym.make("NeedleRegrasp-v0", tracker="oracle", ee_filter=ee_filter)
         assert PolicyInputs.for_env(env).planner.ee_filter == ee_filter
+
+
+def test_sweep_steps_and_bad_values():
+    """Four legs of ceil(angle / 0.08 rad) steps; "auto" only when told the EE detections are
+    exact."""
+    import pytest
+
+    from policies.scripted import ScriptedPlanner
+
+    def steps(ee=(0.0, 0.0), **kw):
+        return ScriptedPlanner(ee_noise=ee, **kw).sweep_steps()
+
+    assert steps() == 20                                    # 0.4 rad = 5 full-scale steps
+    assert steps(sweep_angle=0.3) == 16                     # 3.75 -> 4 steps a leg
+    assert steps(sweep_angle=0.08) == 4
+    assert steps(ee=(1e-3, 0.0)) == 0 and steps(ee=(0.0, 0.01)) == 0
+    assert steps(ee=(2e-3, 0.17), sweep="always") == 20
+    assert steps(sweep="never") == 0
+    for bad in ({"sweep": "sometimes"}, {"sweep_angle": 0.0}, {"sweep_angle": -0.1},
+                {"sweep_angle": 1.0}, {"sweep_angle": True}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            ScriptedPlanner(**bad)
+
+
+def _true_ee(env, k):
+    return np.array(env.unwrapped.psms[k].H_c_e)
+
+
+def test_sweep_pitches_psm1_and_returns_it_with_psm2_still():
+    """Without EE noise PSM1's tool turns by the sweep's angle about its own x axis (after one
+    leg), ends where it started (after four), and PSM2 does not move meanwhile."""
+    from regrasp_env import actions as act
+    from regrasp_env import geometry as geo
+
+    env = gym.make("NeedleRegrasp-v0", tracker="oracle")
+    policy = load_policy("scripted", env)
+    obs, _ = env.reset(seed=1)
+    policy.reset()
+    start1, start2 = _true_ee(env, 0), _true_ee(env, 1)
+    poses = []
+    for _ in range(policy.sweep_steps()):
+        a = policy.act(obs)
+        assert np.all(a[act.motion(act.PSM2)] == 0.0)
+        obs, *_ = env.step(a)
+        poses.append(_true_ee(env, 0))
+    leg = policy.sweep_steps() // 4
+    R = start1[:3, :3].T @ poses[leg - 1][:3, :3]              # in PSM1's tool frame
+    assert abs(geo.rotation_angle(R, np.eye(3)) - 0.4) < 1e-3
+    axis = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    assert abs(axis[0]) / np.linalg.norm(axis) > 0.999         # about x
+    np.testing.assert_allclose(poses[-1], start1, atol=1e-6)
+    np.testing.assert_allclose(_true_ee(env, 1), start2, atol=1e-12)
+
+
+def test_no_sweep_with_ee_noise():
+    env = gym.make("NeedleRegrasp-v0", tracker="oracle", ee_pos_noise_m=1e-3,
+                   ee_rot_noise_rad=np.radians(5.0))
+    policy = load_policy("scripted", env)
+    obs, _ = env.reset(seed=1)
+    policy.reset()
+    start = _true_ee(env, 0)
+    for _ in range(5):
+        obs, *_ = env.step(policy.act(obs))
+    np.testing.assert_allclose(_true_ee(env, 0), start, atol=1e-12)
+
+
+def _error_after(sweep, seed=5, steps=50):
+    """cPFrp's error relative to PSM1 (mm, deg) after ``steps`` of the planner's settling (the
+    planner plans and moves PSM2 after that; only the estimate is read here)."""
+    env = gym.make("NeedleRegrasp-v0", tracker="cpfrp", keypoint_noise_px=1.0,
+                   info_level="full")
+    policy = load_policy("scripted", env, sweep=sweep, max_settle_steps=100,
+                         settle_fraction=1e-9)               # hold still after the sweep
+    obs, _ = env.reset(seed=seed)
+    policy.reset()
+    for _ in range(steps):
+        obs, _, _, _, info = env.step(policy.act(obs))
+    e = info["tracking_error"]
+    return e["rel_pos_m"] * 1e3, np.degrees(e["rel_rot_rad"])
+
+
+def test_sweep_resolves_the_mirror_pose_of_an_ambiguous_scene():
+    """Seed 5 (1 px, no EE noise): held still, cPFrp settles on the mirror pose, ~4.5 mm / ~55
+    deg off; after the sweep it is within 2 mm / 20 deg."""
+    pos, rot = _error_after("never")
+    assert pos > 3.5 and rot > 40.0, (pos, rot)
+    pos, rot = _error_after("auto")
+    assert pos < 2.0 and rot < 20.0, (pos, rot)
