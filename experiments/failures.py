@@ -28,7 +28,7 @@ from regrasp_env.task import FAILURE_REASONS
 UNRECORDED = "unrecorded"
 """The phase of a record that does not carry ``policy_phase``."""
 TOOL_CONTACT = "the tools touch"
-"""``failure_detail`` of a tool-tool collision (:meth:`regrasp_env.env.RegraspEnv`)."""
+"""``failure_detail`` of a tool-tool collision (:class:`regrasp_env.env.NeedleRegraspEnv`)."""
 
 
 def _retried(rec: Mapping[str, Any]) -> bool:

@@ -228,8 +228,8 @@ class ScriptedPlanner(Policy):
         leg = self.sweep_steps() // 4
         k = self.steps - 1
         sign = 1.0 if (k < leg or k >= 3 * leg) else -1.0
-        a[act.motion(act.PSM1).start + 3 + SWEEP_AXIS] = \
-            sign * self.sweep_angle / (leg * act.MAX_STEP_RAD)
+        rotation = act.motion(act.PSM1).start + 3     # translation entries, then rotation
+        a[rotation + SWEEP_AXIS] = sign * self.sweep_angle / (leg * act.MAX_STEP_RAD)
 
     @property
     def needle_radius(self) -> float:
@@ -308,7 +308,7 @@ class ScriptedPlanner(Policy):
         self.steps += 1
         if self.phase == "settle":
             if self.attempts == 0 and self.steps <= self.sweep_steps():
-                self._sweep_action(a)         # the settling (both waits) starts after it
+                self._sweep_action(a)         # the spread's settling starts after it
                 return a
             valid = o["est_valid"][0] > 0.5
             if self.attempts == 0 and self.steps <= self.filter_settle_steps():
