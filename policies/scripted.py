@@ -80,9 +80,10 @@ tool x axis: up, back through the start to the other side, back to the start). C
 SWEEP_AXIS = 0
 """The tool-frame axis (x) of the sweep's rotation."""
 SWEEPS = ("auto", "always", "never")
-"""``sweep``: ``"auto"`` sweeps when told the EE detections are exact (with EE noise the sweep
-measured no gain for cPFrp on seeds 30..89: 141 against 133 of 180 at 1 mm / 5 deg, 96 against
-96 at 2 mm / 10 deg, and it cost PF 10 of 60 at 1 mm / 5 deg, 3 px)."""
+"""``sweep``: ``"auto"`` sweeps when told the EE detections are exact. With EE noise, on seeds
+30..89 (``docs/results/sweep.md``), the sweep gained for cPFrp at 1 mm / 5 deg (238 against 222
+of 300, McNemar p = 0.04), nothing at 2 mm / 10 deg (161 against 161), nothing measurable for PF,
+and the oracle lost one of 60 episodes in each row; ``"always"`` turns it on there."""
 EE_FILTERS = ("none", "kinematic")
 ESTIMATE_SMOOTHING = 0.1
 """Weight of the newest tracker estimate in the moving average the policies act on."""
