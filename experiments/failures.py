@@ -13,16 +13,19 @@ episode records' ``policy_phase`` and ``failed_clamps`` (written by
   wire.
 
 Records without the fields (runs of older versions, policies without a status) count as phase
-``unrecorded``. :func:`failure_report` returns the markdown (``failures.md`` of a grid run).
+``unrecorded``. :func:`failure_report` returns the markdown, :func:`write_failures` writes it as a
+grid run's ``failures.md``.
 """
 
 from __future__ import annotations
 
 import collections
+import pathlib
 from collections.abc import Iterable, Mapping
 from typing import Any
 
 from experiments.grid import ORACLE_LABEL, Grid, TaskKey, tracker_label
+from experiments.report import grid_options, record_scenes, scenes_line
 from regrasp_env.task import FAILURE_REASONS
 
 UNRECORDED = "unrecorded"
@@ -62,15 +65,14 @@ def row_summary(recs: list[Mapping[str, Any]]) -> dict[str, Any]:
     }
 
 
-def failure_report(grid: Grid, records: Mapping[TaskKey, Mapping[str, Any]],
-                   title_options: str = "", footer: str = "") -> str:
-    """The markdown report (see the module docstring).
+def failure_report(grid: Grid, records: Mapping[TaskKey, Mapping[str, Any]]) -> str:
+    """The markdown report (see the module docstring), titled like the grid's ``table.md`` and
+    ending with the same scene stamp.
 
     :param grid: the grid the records belong to.
     :param records: finished episodes keyed by :func:`experiments.grid.task_key`.
-    :param title_options: what the title adds after the policy (``", EE filter kinematic"``).
-    :param footer: a last line (the grid report's scene stamp).
     """
+    title_options = "".join(f", {part}" for part in grid_options(grid))
     labels = [tracker_label(t) for t in grid.trackers]
     rows: dict[tuple[str, float, float], list[Mapping[str, Any]]] = collections.defaultdict(list)
     for k, r in records.items():
@@ -110,6 +112,14 @@ def failure_report(grid: Grid, records: Mapping[TaskKey, Mapping[str, Any]],
         lines.append("Collisions of tool against tool (the rest: a finger in the wire): "
                      + (", ".join(tools) if tools else "none") + ".")
         lines.append("")
-    if footer:
-        lines += [footer, ""]
+    scenes = record_scenes(records)
+    if scenes:
+        lines += [scenes_line(scenes, grid.needle_radius_mm), ""]
     return "\n".join(lines)
+
+
+def write_failures(out: pathlib.Path, grid: Grid,
+                   records: Mapping[TaskKey, Mapping[str, Any]]) -> None:
+    """Write :func:`failure_report` as ``out / "failures.md"``."""
+    (pathlib.Path(out) / "failures.md").write_text(failure_report(grid, records),
+                                                   encoding="utf-8")

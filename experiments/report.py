@@ -25,8 +25,8 @@
 (``success.png``) render it. Where a cell is one of the paper's Table I (PF or cPFrp at its noise
 levels, :data:`PAPER_TABLE_I`), the table shows ``ours / paper`` and the plot marks the paper's
 value; :func:`single_cell` is the one-cell result of the command line's
-``--json``. :data:`REPORT_FILES` names the files a grid run writes besides the store's (with
-``failures.md``, where the episodes failed: :mod:`experiments.failures`).
+``--json``. :data:`REPORT_FILES` names the files a grid run writes besides the store's
+(``failures.md``, where the episodes failed, is :mod:`experiments.failures`'s).
 """
 
 from __future__ import annotations
@@ -41,7 +41,6 @@ from typing import Any
 
 import numpy as np
 
-from experiments.failures import failure_report
 from experiments.grid import ORACLE_LABEL, Grid, TaskKey, tracker_label
 from experiments.stats import mcnemar_exact, wilson_interval
 from regrasp_env.task import FAILURE_REASONS
@@ -129,6 +128,16 @@ def _median(values: list[float]) -> float:
     return float(np.median(values)) if values else float("nan")
 
 
+def record_scenes(records: Mapping[Any, Mapping[str, Any]]) -> dict[int, Any]:
+    """``{seed: scene}``: the initial scene each seed of the records reset to (records of older
+    versions keep none)."""
+    scenes: dict[int, Any] = {}
+    for r in records.values():
+        if "scene" in r:
+            scenes.setdefault(int(r["seed"]), r["scene"])
+    return scenes
+
+
 def summarize(grid: Grid, records: Records) -> Summary:
     """Per-cell statistics and paired tests of a grid's records (see the module docstring).
 
@@ -141,10 +150,7 @@ def summarize(grid: Grid, records: Records) -> Summary:
     for k, r in records.items():
         by_cell[k[:4]].append(r)
     cells, oracle = {}, {}
-    scenes: dict[int, Any] = {}
-    for r in records.values():
-        if "scene" in r:
-            scenes.setdefault(int(r["seed"]), r["scene"])
+    scenes = record_scenes(records)
     for label, _, ep, eo, kp in grid.cells():
         recs = by_cell.get((label, float(ep), float(eo), float(kp)), [])
         k_succ = sum(r["success"] for r in recs)
@@ -327,27 +333,18 @@ def finish_panels(fig: Any, axes: Any, ee_noise: Any, ylabel: str, path: pathlib
     plt.close(fig)
 
 
-def write_reports(out: pathlib.Path, grid: Grid, summary: Summary,
-                  records: Records | None = None) -> str:
-    """Write :data:`REPORT_FILES` into ``out`` (``failures.md`` only with ``records``); return
-    the markdown table.
+def write_reports(out: pathlib.Path, grid: Grid, summary: Summary) -> str:
+    """Write :data:`REPORT_FILES` but ``failures.md`` (:func:`experiments.failures.write_failures`)
+    into ``out``; return the markdown table.
 
     :param out: the output directory.
     :param grid: the grid.
     :param summary: :func:`summarize` of its records.
-    :param records: the records, for where the episodes failed
-        (:func:`experiments.failures.failure_report`).
     """
     table = markdown_table(grid, summary)
     (out / "table.md").write_text(table, encoding="utf-8")
     write_csv(out / "results.csv", summary)
     plot(out / "success.png", grid, summary)
-    if records is not None:
-        options = "".join(f", {part}" for part in grid_options(grid))
-        scenes = summary.get("scenes")
-        footer = scenes_line(scenes, grid.needle_radius_mm) if scenes else ""
-        (out / "failures.md").write_text(failure_report(grid, records, options, footer),
-                                         encoding="utf-8")
     return table
 
 

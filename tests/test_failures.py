@@ -11,9 +11,9 @@ from policies import load_policy
 from policies.scripted import PHASES
 
 
-def _grid():
+def _grid(**kw):
     return Grid(trackers=("pf", "cpfrp"), ee_noise=[[0, 0], [2, 10]], keypoint_noise_px=[1, 3],
-                trials=2, name="g")
+                trials=2, name="g", **kw)
 
 
 def _records(grid, outcome):
@@ -45,8 +45,8 @@ def _outcome(t):
 
 
 def test_counts_phases_retries_and_tool_contacts_by_hand():
-    grid = _grid()
-    md = failure_report(grid, _records(grid, _outcome), ", EE filter kinematic")
+    grid = _grid(ee_filter="kinematic")
+    md = failure_report(grid, _records(grid, _outcome))
     assert md.splitlines()[0] == ("# Where the episodes failed: g (policy learned, EE filter "
                                   "kinematic, 2 trials per cell, paired seeds 0..1)")
     # each row: pf 0/4, 2 tool collisions approaching, 2 misses in hold on a retry; cpfrp 2/4,

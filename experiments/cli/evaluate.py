@@ -32,6 +32,7 @@ import time
 from typing import Any
 
 from experiments import cli
+from experiments.failures import write_failures
 from experiments.grid import REPO_ROOT, Grid, grid_path, task_key
 from experiments.report import REPORT_FILES, single_cell, summarize, write_reports
 from experiments.runner import check_backend, check_setup, run_tasks, scene_mismatch
@@ -205,7 +206,8 @@ def main(argv: list[str] | None = None) -> int:
     if out is None:
         _print_single(single_cell(grid, records, elapsed), args.json)
         return 0
-    table = write_reports(out, grid, summarize(grid, records), records)
+    table = write_reports(out, grid, summarize(grid, records))
+    write_failures(out, grid, records)
     print(table)
     print(f"{len(records)} episodes in {out} ({elapsed:.1f} s this run): episodes.jsonl, "
           f"table.md, results.csv, success.png, failures.md")
