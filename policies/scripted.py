@@ -7,21 +7,22 @@ through the kinematic filter of the detections (``smoothing="kinematic"``, the d
 single-frame pose is the option ``"none"``) and the moving average of the tracker's estimate
 (``estimate_smoothing``). Then, by phase:
 
-1. ``settle``: when the end-effector detections are exact (told no EE noise; ``sweep="auto"``),
-   first sweep the needle: PSM1's wrist pitches by ``sweep_angle`` about its tool x axis and
-   back, both ways (:data:`SWEEP_ANGLE`; :meth:`ScriptedPlanner.sweep_steps`). A semicircular
-   needle seen in stereo has two poses that explain its keypoints about equally (the mirror
-   tilts of its plane against the line of sight); the tracker can settle on the wrong one, by
-   ~5 mm / ~55 deg with a spread that does not show it, and tilting the plane against the view
-   tells them apart. Then hold still until the tracker's position spread is below
-   ``settle_fraction`` of the goal tolerance, or for at most ``max_settle_steps``. When the
-   end-effector detections that the tracker weighs are the kinematic filter's
-   (``ee_filter="kinematic"``, told like the noise), it also holds (the two waits run at the
-   same time) until that filter's error, ``max(sigma_ep, 2 r sigma_eo) / sqrt(n)`` after ``n``
-   steps, is below ``filter_fraction`` of the goal tolerance (at most
-   ``max_filter_settle_steps``; :meth:`ScriptedPlanner.filter_settle_steps`): the tracker's
-   estimate can only become as good as the poses it is given. With raw detections (``"none"``,
-   the paper's setting) their error does not fall with time and nothing is added.
+1. ``settle``: unless told the EE detections are too noisy for it (``sweep="auto"``:
+   :data:`SWEEP_MAX_EE_FRACTION`), first sweep the needle: PSM1's wrist pitches by
+   ``sweep_angle`` about its tool x axis and back, both ways (:data:`SWEEP_ANGLE`;
+   :meth:`ScriptedPlanner.sweep_steps`). A semicircular needle seen in stereo has two poses
+   that explain its keypoints about equally (the mirror tilts of its plane against the line of
+   sight); the tracker can settle on the wrong one, by ~5 mm / ~55 deg with a spread that does
+   not show it, and tilting the plane against the view tells them apart. Then hold still until
+   the tracker's position spread is below ``settle_fraction`` of the goal tolerance, or for at
+   most ``max_settle_steps``. When the end-effector detections that the tracker weighs are the
+   kinematic filter's (``ee_filter="kinematic"``, told like the noise), it also holds (the two
+   waits run at the same time, and the sweep within them) until that filter's error,
+   ``max(sigma_ep, 2 r sigma_eo) / sqrt(n)`` after ``n`` steps, is below ``filter_fraction`` of
+   the goal tolerance (at most ``max_filter_settle_steps``;
+   :meth:`ScriptedPlanner.filter_settle_steps`): the tracker's estimate can only become as good
+   as the poses it is given. With raw detections (``"none"``, the paper's setting) their error
+   does not fall with time and nothing is added.
 2. ``plan``: pick a PSM2 grasp at the goal point (:meth:`policies.planning.GraspPlanner.plan`:
    reachable, clear of the wire and of PSM1's tool along the whole approach), with clearances
    that grow with the uncertainty: the estimate's spread and the EE noise it is told about
@@ -80,10 +81,17 @@ tool x axis: up, back through the start to the other side, back to the start). C
 SWEEP_AXIS = 0
 """The tool-frame axis (x) of the sweep's rotation."""
 SWEEPS = ("auto", "always", "never")
-"""``sweep``: ``"auto"`` sweeps when told the EE detections are exact. With EE noise, on seeds
-30..89 (``docs/results/sweep.md``), the sweep gained for cPFrp at 1 mm / 5 deg (238 against 222
-of 300, McNemar p = 0.04), nothing at 2 mm / 10 deg (161 against 161), nothing measurable for PF,
-and the oracle lost one of 60 episodes in each row; ``"always"`` turns it on there."""
+"""``sweep``: ``"auto"`` (the default) sweeps when the told EE error at the needle is at most
+:data:`SWEEP_MAX_EE_FRACTION` of the goal tolerance; ``"always"`` in every episode."""
+SWEEP_MAX_EE_FRACTION = 0.5
+"""``sweep="auto"`` sweeps when the told EE detections' error at the needle, ``max(sigma_ep, 2 r
+sigma_eo)``, is at most this fraction of the goal tolerance (1.25 mm of the 2.5 mm): at 0, and at
+1 mm / 5 deg (1.0 mm, 0.4 of it), not at 2 mm / 10 deg (2.0 mm, 0.8 of it). Measured on seeds
+30..89 (``docs/results/sweep.md``), scripted planner, 60 trials per cell, the sweep against none:
+without EE noise cPFrp 298 against 284 of 300 (McNemar p = 5e-4), PF 214 against 195 (p = 0.03);
+at 1 mm / 5 deg cPFrp 238 against 222 (p = 0.04), PF 127 against 125; at 2 mm / 10 deg cPFrp 161
+against 161, PF 64 against 59, and there its 20 steps are time a retry no longer has (cPFrp's
+timeouts 5 -> 12 of 300). Levels between the two measured ones are not measured."""
 EE_FILTERS = ("none", "kinematic")
 ESTIMATE_SMOOTHING = 0.1
 """Weight of the newest tracker estimate in the moving average the policies act on."""
@@ -131,8 +139,10 @@ class ScriptedPlanner(Policy):
         paper's setting) or ``"kinematic"`` (the environment's filter; the planner then also
         settles for :meth:`filter_settle_steps`).
     :param filter_fraction, max_filter_settle_steps: see :data:`FILTER_FRACTION`.
-    :param sweep: when to sweep the needle first (:data:`SWEEPS`): ``"auto"`` (told no EE
-        noise), ``"always"`` or ``"never"``.
+    :param sweep: when to sweep the needle first (:data:`SWEEPS`): ``"auto"`` (default: when
+        the told EE error is at most ``sweep_max_ee_fraction`` of the goal tolerance),
+        ``"always"`` or ``"never"``.
+    :param sweep_max_ee_fraction: see :data:`SWEEP_MAX_EE_FRACTION`.
     :param sweep_angle: the sweep's amplitude (rad; :data:`SWEEP_ANGLE`).
     :param max_retries: legacy name: ``max_attempts - 1``.
     """
@@ -154,6 +164,7 @@ class ScriptedPlanner(Policy):
                  filter_fraction: float = FILTER_FRACTION,
                  max_filter_settle_steps: int = MAX_FILTER_SETTLE_STEPS,
                  sweep: str = "auto", sweep_angle: float = SWEEP_ANGLE,
+                 sweep_max_ee_fraction: float = SWEEP_MAX_EE_FRACTION,
                  max_retries: int | None = None) -> None:
         if ee_filter not in EE_FILTERS:
             raise ValueError(f"ee_filter must be 'none' or 'kinematic', got {ee_filter!r}")
@@ -170,8 +181,13 @@ class ScriptedPlanner(Policy):
         if isinstance(sweep_angle, bool) or not isinstance(sweep_angle, (int, float)) \
                 or not 0.0 < sweep_angle <= math.pi / 4:
             raise ValueError(f"sweep_angle must be in (0, pi/4] rad, got {sweep_angle!r}")
+        if isinstance(sweep_max_ee_fraction, bool) or not isinstance(
+                sweep_max_ee_fraction, (int, float)) or not sweep_max_ee_fraction >= 0.0:
+            raise ValueError(f"sweep_max_ee_fraction must be a number >= 0, got "
+                             f"{sweep_max_ee_fraction!r}")
         self.sweep = sweep
         self.sweep_angle = float(sweep_angle)
+        self.sweep_max_ee_fraction = float(sweep_max_ee_fraction)
         self.approach_jaw = float(approach_jaw)
         self.capture_jaw = float(capture_jaw)
         self.planning = GraspPlanner(needle_radius, wire_radius, box, candidates, pos_tol,
@@ -209,17 +225,24 @@ class ScriptedPlanner(Policy):
         goal tolerance, at most ``max_filter_settle_steps``."""
         if self.ee_filter == "none":
             return 0
-        err = max(self.ee_noise[0], 2.0 * self.needle_radius * self.ee_noise[1])
+        err = self.told_ee_error()
         if err <= 0.0:
             return 0
         n = math.ceil((err / (self.filter_fraction * self.goal_tolerance)) ** 2 - 1e-9)
         return min(n, self.max_filter_settle_steps)
 
+    def told_ee_error(self) -> float:
+        """The told EE detections' error at the needle (m): ``max(sigma_ep, 2 r sigma_eo)``, the
+        position noise or the rotation noise's displacement across the needle's diameter."""
+        return max(self.ee_noise[0], 2.0 * self.needle_radius * self.ee_noise[1])
+
     def sweep_steps(self) -> int:
         """Steps of the needle sweep at the start of the episode: 0 when it is off (``"never"``,
-        or ``"auto"`` when told of EE noise), else four legs of ``ceil(sweep_angle /
-        MAX_STEP_RAD)`` steps (20 for 0.4 rad)."""
-        if self.sweep == "never" or (self.sweep == "auto" and max(self.ee_noise) > 0.0):
+        or ``"auto"`` when :meth:`told_ee_error` is above ``sweep_max_ee_fraction`` of the goal
+        tolerance), else four legs of ``ceil(sweep_angle / MAX_STEP_RAD)`` steps (20 for 0.4
+        rad)."""
+        if self.sweep == "never" or (self.sweep == "auto" and self.told_ee_error()
+                                     > self.sweep_max_ee_fraction * self.goal_tolerance):
             return 0
         return 4 * math.ceil(self.sweep_angle / act.MAX_STEP_RAD - 1e-9)
 

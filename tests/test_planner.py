@@ -1,6 +1,8 @@
 """Scripted planner end to end with the oracle tracker (the full 200-episode figure is measured
 by scripts/evaluate.py; this is a quick regression check that can fail)."""
 
+import math
+
 import gymnasium as gym
 import numpy as np
 
@@ -107,8 +109,9 @@ def _psm2_still_steps(ee_filter, tracker="oracle", seed=1, **planner):
 
 def test_planner_waits_for_the_kinematic_filter_and_not_for_raw_detections():
     """With filtered EE detections PSM2 holds still for the 75 steps the filter needs at
-    2 mm / 10 deg; with raw ones (and the oracle's zero spread) it starts at once."""
-    assert _psm2_still_steps("kinematic") == 75
+    2 mm / 10 deg; with raw ones (and the oracle's zero spread) it starts at once, or after the
+    needle sweep."""
+    assert _psm2_still_steps("kinematic") == 75       # no sweep at 2 mm / 10 deg by default
     assert _psm2_still_steps("none") <= 2
     # the spread's settling budget runs during the filter's wait, not after it: a planner whose
     # spread threshold no tracker meets spends its whole budget (30 or 100 steps) and starts
@@ -117,6 +120,12 @@ def test_planner_waits_for_the_kinematic_filter_and_not_for_raw_detections():
     assert _psm2_still_steps("none", **kw) == 30
     assert _psm2_still_steps("kinematic", **kw) == 75
     assert _psm2_still_steps("kinematic", max_settle_steps=100, **kw) == 100
+    # with the needle sweep (20 steps, PSM2 still) the filter's wait counts from the episode's
+    # start and holds the sweep; the spread's budget starts after it
+    kw["sweep"] = "always"
+    assert _psm2_still_steps("kinematic", **kw) == 75
+    assert _psm2_still_steps("none", **kw) == 50
+    assert _psm2_still_steps("kinematic", max_settle_steps=100, **kw) == 120
 
 
 def test_learned_policy_planner_is_told_the_ee_filter():
@@ -128,8 +137,8 @@ def test_learned_policy_planner_is_told_the_ee_filter():
 
 
 def test_sweep_steps_and_bad_values():
-    """Four legs of ceil(angle / 0.08 rad) steps; "auto" only when told the EE detections are
-    exact."""
+    """Four legs of ceil(angle / 0.08 rad) steps; by default ("auto") only when the told EE
+    error at the needle, max(sigma_ep, 2 r sigma_eo), is at most half the 2.5 mm tolerance."""
     import pytest
 
     from policies.scripted import ScriptedPlanner
@@ -140,11 +149,17 @@ def test_sweep_steps_and_bad_values():
     assert steps() == 20                                    # 0.4 rad = 5 full-scale steps
     assert steps(sweep_angle=0.3) == 16                     # 3.75 -> 4 steps a leg
     assert steps(sweep_angle=0.08) == 4
-    assert steps(ee=(1e-3, 0.0)) == 0 and steps(ee=(0.0, 0.01)) == 0
-    assert steps(ee=(2e-3, 0.17), sweep="always") == 20
+    assert steps(ee=(1e-3, np.radians(5.0))) == 20        # 1.0 mm (2 x 5.4 mm x 0.087: 0.94)
+    assert steps(ee=(2e-3, np.radians(10.0))) == 0        # 2.0 mm
+    assert steps(ee=(2e-3, np.radians(10.0)), sweep="always") == 20
+    assert steps(ee=(1.2e-3, 0.0)) == 20 and steps(ee=(1.3e-3, 0.0)) == 0
+    assert steps(ee=(0.0, 0.11)) == 20 and steps(ee=(0.0, 0.12)) == 0   # 1.19 / 1.30 mm
+    assert steps(ee=(1.3e-3, 0.0), sweep_max_ee_fraction=0.6) == 20
+    assert steps(ee=(1e-4, 0.0), sweep_max_ee_fraction=0.0) == 0
     assert steps(sweep="never") == 0
     for bad in ({"sweep": "sometimes"}, {"sweep_angle": 0.0}, {"sweep_angle": -0.1},
-                {"sweep_angle": 1.0}, {"sweep_angle": True}):
+                {"sweep_angle": 1.0}, {"sweep_angle": True}, {"sweep_max_ee_fraction": -0.1},
+                {"sweep_max_ee_fraction": "0.5"}, {"sweep_max_ee_fraction": math.nan}):
         with pytest.raises(ValueError, match=next(iter(bad))):
             ScriptedPlanner(**bad)
 
@@ -179,16 +194,25 @@ def test_sweep_pitches_psm1_and_returns_it_with_psm2_still():
     np.testing.assert_allclose(_true_ee(env, 1), start2, atol=1e-12)
 
 
-def test_no_sweep_with_ee_noise():
-    env = gym.make("NeedleRegrasp-v0", tracker="oracle", ee_pos_noise_m=1e-3,
-                   ee_rot_noise_rad=np.radians(5.0))
-    policy = load_policy("scripted", env)
-    obs, _ = env.reset(seed=1)
-    policy.reset()
-    start = _true_ee(env, 0)
-    for _ in range(5):
-        obs, *_ = env.step(policy.act(obs))
-    np.testing.assert_allclose(_true_ee(env, 0), start, atol=1e-12)
+def test_sweep_at_1_mm_5_deg_and_none_at_2_mm_10_deg():
+    """Told 1 mm / 5 deg EE noise, the default planner pitches PSM1 (by 5 x 0.08 rad after the
+    first leg); told 2 mm / 10 deg, PSM1 holds still, unless ``sweep="always"``."""
+    from regrasp_env import geometry as geo
+
+    for ep, eo, sweep, turned in ((1e-3, 5.0, "auto", 0.4), (2e-3, 10.0, "auto", 0.0),
+                                  (2e-3, 10.0, "always", 0.4)):
+        env = gym.make("NeedleRegrasp-v0", tracker="oracle", ee_pos_noise_m=ep,
+                       ee_rot_noise_rad=np.radians(eo))
+        policy = load_policy("scripted", env, sweep=sweep)
+        obs, _ = env.reset(seed=1)
+        policy.reset()
+        start = _true_ee(env, 0)
+        for _ in range(5):
+            obs, *_ = env.step(policy.act(obs))
+        R = start[:3, :3].T @ _true_ee(env, 0)[:3, :3]
+        assert abs(geo.rotation_angle(R, np.eye(3)) - turned) < 1e-3, (ep, sweep)
+        if turned == 0.0:
+            np.testing.assert_allclose(_true_ee(env, 0), start, atol=1e-12)
 
 
 def _error_after(sweep, seed=5, steps=50):

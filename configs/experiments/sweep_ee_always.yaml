@@ -1,4 +1,4 @@
-# sweep_ee.yaml with the planner's needle sweep forced on; see sweep_ee.yaml.
+# sweep_ee.yaml with the planner's needle sweep in every episode; see sweep_ee.yaml.
 name: sweep_ee_always
 policy: scripted
 planner:
