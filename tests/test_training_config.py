@@ -41,8 +41,10 @@ def test_residual_yaml_spells_out_the_defaults():
 
 def test_noisy_config_trains_over_the_table_i_conditions():
     cfg = load_train_config(ROOT / "configs" / "train" / "residual_noisy.yaml", ENV)
-    assert len(cfg.variants) == 21
+    assert len(cfg.variants) == 27
     specs = cfg.env_specs()
+    filtered = [(t, k) for t, k in specs if k.get("ee_filter", "none") == "kinematic"]
+    assert len(filtered) == 6 and all(k["ee_pos_noise_m"] > 0.0 for _, k in filtered)
     assert {t for t, _ in specs} == {"oracle", "cpfrp", "pf"}
     levels = {(k.get("keypoint_noise_px", 0.0), k.get("ee_pos_noise_m", 0.0)) for _, k in specs}
     assert {(px, 0.002) for px in (1.0, 3.0, 5.0)} <= levels        # the paper's grid corners

@@ -95,6 +95,40 @@ NeedleRegrasp-v0:
       keypoint_noise_px: 5.0
       ee_pos_noise_m: 0.002
       ee_rot_noise_rad: 0.1745329
+  - tracker: oracle
+    env_kwargs:
+      ee_pos_noise_m: 0.001
+      ee_rot_noise_rad: 0.0872665
+      ee_filter: kinematic
+  - tracker: oracle
+    env_kwargs:
+      ee_pos_noise_m: 0.002
+      ee_rot_noise_rad: 0.1745329
+      ee_filter: kinematic
+  - tracker: cpfrp
+    env_kwargs:
+      keypoint_noise_px: 3.0
+      ee_pos_noise_m: 0.001
+      ee_rot_noise_rad: 0.0872665
+      ee_filter: kinematic
+  - tracker: cpfrp
+    env_kwargs:
+      keypoint_noise_px: 3.0
+      ee_pos_noise_m: 0.002
+      ee_rot_noise_rad: 0.1745329
+      ee_filter: kinematic
+  - tracker: pf
+    env_kwargs:
+      keypoint_noise_px: 3.0
+      ee_pos_noise_m: 0.001
+      ee_rot_noise_rad: 0.0872665
+      ee_filter: kinematic
+  - tracker: pf
+    env_kwargs:
+      keypoint_noise_px: 3.0
+      ee_pos_noise_m: 0.002
+      ee_rot_noise_rad: 0.1745329
+      ee_filter: kinematic
   demo_episodes: 400
   demo_seed: 100000
   demo_noise: 0.5
