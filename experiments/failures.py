@@ -25,7 +25,7 @@ from collections.abc import Iterable, Mapping
 from typing import Any
 
 from experiments.grid import ORACLE_LABEL, Grid, TaskKey, tracker_label
-from experiments.report import grid_options, record_scenes, scenes_line
+from experiments.report import record_scenes, scenes_line, title_details
 from regrasp_env.task import FAILURE_REASONS
 
 UNRECORDED = "unrecorded"
@@ -72,16 +72,13 @@ def failure_report(grid: Grid, records: Mapping[TaskKey, Mapping[str, Any]]) -> 
     :param grid: the grid the records belong to.
     :param records: finished episodes keyed by :func:`experiments.grid.task_key`.
     """
-    title_options = "".join(f", {part}" for part in grid_options(grid))
     labels = [tracker_label(t) for t in grid.trackers]
     rows: dict[tuple[str, float, float], list[Mapping[str, Any]]] = collections.defaultdict(list)
     for k, r in records.items():
         rows[(k[0], float(k[1]), float(k[2]))].append(r)
     if grid.oracle_row and ORACLE_LABEL not in labels:
         labels = labels + [ORACLE_LABEL]
-    last = grid.seed + grid.trials - 1
-    lines = [f"# Where the episodes failed: {grid.name} (policy {grid.policy}{title_options}, "
-             f"{grid.trials} trials per cell, paired seeds {grid.seed}..{last})", "",
+    lines = [f"# Where the episodes failed: {grid.name} ({title_details(grid)})", "",
              "Per row, each tracker's successes (and how many came on a retry, after the "
              "policy's verification rejected a clamp), then each failure reason with the phases "
              "of the policy the failed episodes ended in (`policies/scripted.py`: settle, "

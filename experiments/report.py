@@ -196,6 +196,15 @@ def grid_options(grid: Grid) -> list[str]:
     return parts
 
 
+def title_details(grid: Grid) -> str:
+    """What a report's title says of the run after the grid's name: ``policy P, options..., N
+    trials per cell, paired seeds a..b`` (:func:`grid_options`)."""
+    options = "".join(f", {part}" for part in grid_options(grid))
+    last = grid.seed + grid.trials - 1
+    return (f"policy {grid.policy}{options}, {grid.trials} trials per cell, paired seeds "
+            f"{grid.seed}..{last}")
+
+
 def markdown_table(grid: Grid, summary: Summary) -> str:
     """Table I: one table per end-effector noise level, a row per tracker, a column per keypoint
     noise level, cells ``rate [Wilson 95 %]`` (``/ paper`` where the paper has the cell), the
@@ -206,10 +215,7 @@ def markdown_table(grid: Grid, summary: Summary) -> str:
     """
     labels = summary["labels"]
     kps = grid.keypoint_noise_px
-    options = "".join(f", {part}" for part in grid_options(grid))
-    last = grid.seed + grid.trials - 1
-    lines = [f"# Regrasp success rate: {grid.name} (policy {grid.policy}{options}, "
-             f"{grid.trials} trials per cell, paired seeds {grid.seed}..{last})", ""]
+    lines = [f"# Regrasp success rate: {grid.name} ({title_details(grid)})", ""]
     for ep, eo in grid.ee_noise:
         lines.append(f"**sigma_ep = {ep:g} mm, sigma_eo = {eo:g} deg**")
         lines.append("")

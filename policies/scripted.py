@@ -52,6 +52,7 @@ import numpy as np
 from policies.base import EstimateSmoother, Policy
 from policies.planning import GraspPlanner, clamped_angle
 from regrasp_env import actions as act
+from regrasp_env import config as cfg
 from regrasp_env import geometry as geo
 from regrasp_env import kinematics as kin
 from regrasp_env import observation as ob
@@ -181,16 +182,11 @@ class ScriptedPlanner(Policy):
         self.max_filter_settle_steps = int(max_filter_settle_steps)
         if sweep not in SWEEPS:
             raise ValueError(f"sweep must be one of {SWEEPS}, got {sweep!r}")
-        if isinstance(sweep_angle, bool) or not isinstance(sweep_angle, (int, float)) \
-                or not 0.0 < sweep_angle <= math.pi / 4:
-            raise ValueError(f"sweep_angle must be in (0, pi/4] rad, got {sweep_angle!r}")
-        if isinstance(sweep_max_ee_fraction, bool) or not isinstance(
-                sweep_max_ee_fraction, (int, float)) or not sweep_max_ee_fraction >= 0.0:
-            raise ValueError(f"sweep_max_ee_fraction must be a number >= 0, got "
-                             f"{sweep_max_ee_fraction!r}")
         self.sweep = sweep
-        self.sweep_angle = float(sweep_angle)
-        self.sweep_max_ee_fraction = float(sweep_max_ee_fraction)
+        self.sweep_angle = cfg.positive("sweep_angle", sweep_angle)
+        if not self.sweep_angle <= math.pi / 4:
+            raise ValueError(f"sweep_angle must be in (0, pi/4] rad, got {sweep_angle!r}")
+        self.sweep_max_ee_fraction = cfg.nonneg("sweep_max_ee_fraction", sweep_max_ee_fraction)
         self.approach_jaw = float(approach_jaw)
         self.capture_jaw = float(capture_jaw)
         self.planning = GraspPlanner(needle_radius, wire_radius, box, candidates, pos_tol,
