@@ -96,12 +96,13 @@ class GraspPlanner:
 
     # ------------------------------------------------------------------------ planning
     def plan(self, o: Decoded, H_e1_n: np.ndarray | None = None, wire_margin: float = 0.0,
-             tool_margin: float = 0.0) -> np.ndarray | None:
+             tool_margin: float = 0.0, capture_jaw: float | None = None) -> np.ndarray | None:
         """A feasible PSM2 grasp ``H_n_e`` at the goal point from the estimate (or ``H_e1_n``),
         or ``None``: reachable, its approach clear of the wire (grown by ``wire_margin``) and
         (with ``tool_clearance``) of PSM1's tool by the candidates' ``min_tool_clearance`` plus
         ``tool_margin``, checked on the robot's own collision model at the arms' bases as
-        detected."""
+        detected; with ``capture_jaw`` (rad), for a jaw that opens to it on the last leg and
+        closes from it (the candidates' own ``capture_jaw`` otherwise)."""
         if H_e1_n is None:
             H_e1_n = self.needle_estimate(o)
         H_c_e1 = ob.pose_from(o["ee1_pos"], o["ee1_rot"])
@@ -120,6 +121,8 @@ class GraspPlanner:
         cands = self.candidates
         if tool_margin:
             cands = cands.replace(min_tool_clearance=cands.min_tool_clearance + tool_margin)
+        if capture_jaw is not None:
+            cands = cands.replace(capture_jaw=capture_jaw)
         found = feasible_psm2_grasps(H_c_e1 @ H_e1_n, self.goal_angle(o),
                                      self.needle_radius, self.wire_radius, psm2, H_c_e1, cands,
                                      max_results=1, tools=tools, q1=q1,

@@ -28,8 +28,8 @@ single-frame pose is the option ``"none"``) and the moving average of the tracke
    that grow with the uncertainty: the estimate's spread and the EE noise it is told about
    (``clearance_gain``); if nothing fits, smaller margins, then wait and re-plan.
 3. ``approach_far``, ``approach``, ``insert``: servo PSM2 to the far and the near pre-grasp back
-   along its jaw axis, then onto the goal point, jaws open (each phase ends when converged or
-   after its budget).
+   along its jaw axis, jaws open, then onto the goal point with the jaws opened wide
+   (:data:`CAPTURE_JAW`; each phase ends when converged or after its budget).
 4. ``close``: close PSM2's jaws until they stop.
 5. ``verify``: before PSM1 lets go, check the clamp from what the robot knows: the exact jaw
    angle (shut through, at or near zero, means the wire slipped out or was missed) and, from the
@@ -96,6 +96,21 @@ timeouts 5 -> 12 of 300). Levels between the two measured ones are not measured.
 was set after Table I's seeds had been run with the sweep in every episode (cPFrp 75 against 91
 of 150 at 2 mm / 10 deg, 130 against 124 at 1 mm / 5 deg), so at 2 mm / 10 deg those seeds are
 not an independent check of it."""
+CAPTURE_JAW = act.JAW_MAX
+"""PSM2's jaw opening (rad) while it slides from the near pre-grasp onto the goal point: the
+tool's full 80 deg, as a surgeon opens the needle driver wide to catch a needle whose place is
+uncertain; the V of the open fingers then takes a wire misplaced by up to ``d sin 40 deg``
+(3.2 mm at the 5 mm grasp depth) against ``d sin 20 deg`` (1.7 mm) at the approach's 40 deg.
+The approach legs keep :data:`regrasp_env.actions.JAW_OPEN`. The grasp's feasibility checks
+(:func:`regrasp_env.task.feasible_psm2_grasps`) see the last leg and the closing at this
+opening; where no grasp fits it, the plan falls back to the approach's opening
+(:meth:`ScriptedPlanner.capture_openings`). Measured on seeds 30..89 (60 paired trials per
+cell, sigma_n = 1, 3, 5 px, scripted planner, raw EE detections), against 40 deg all the way:
+cPFrp 180 against 178 of 180 without EE noise, 150 against 141 at 1 mm / 5 deg (McNemar p =
+0.004), 109 against 95 at 2 mm / 10 deg (p = 0.01; collisions 69 -> 51); PF 134 / 80 / 42
+against 127 / 74 / 31; the oracle 60 of 60 in each row either way. 60 deg was tried too (cPFrp
+101 against 95 at 2 mm / 10 deg, before the checks saw the wider jaw). Not chosen on Table I's
+seeds."""
 EE_FILTERS = ("none", "kinematic")
 ESTIMATE_SMOOTHING = 0.1
 """Weight of the newest tracker estimate in the moving average the policies act on."""
@@ -137,8 +152,8 @@ class ScriptedPlanner(Policy):
     :param smoothing: ``"kinematic"`` (default) or ``"none"`` (raw relative pose each step).
     :param estimate_smoothing: weight of the newest estimate in its moving average (1: none).
     :param approach_jaw: PSM2's jaw opening (rad) on the way to the grasp.
-    :param capture_jaw: PSM2's jaw opening (rad) while it slides onto the goal point: wider
-        opens a wider V to catch a wire the estimate misplaces (the tool opens to 80 deg).
+    :param capture_jaw: PSM2's jaw opening (rad) while it slides onto the goal point
+        (:data:`CAPTURE_JAW`: wide, to catch a wire the estimate misplaces).
     :param ee_filter: the end-effector detections the tracker weighs: ``"none"`` (raw, the
         paper's setting) or ``"kinematic"`` (the environment's filter; the planner then also
         settles for :meth:`filter_settle_steps`).
@@ -164,7 +179,7 @@ class ScriptedPlanner(Policy):
                  clearance_gain: float = 1.0, smoothing: str = "kinematic",
                  estimate_smoothing: float = ESTIMATE_SMOOTHING,
                  approach_jaw: float = act.JAW_OPEN,
-                 capture_jaw: float = act.JAW_OPEN, ee_filter: str = "none",
+                 capture_jaw: float = CAPTURE_JAW, ee_filter: str = "none",
                  filter_fraction: float = FILTER_FRACTION,
                  max_filter_settle_steps: int = MAX_FILTER_SETTLE_STEPS,
                  sweep: str = "auto", sweep_angle: float = SWEEP_ANGLE,
@@ -272,6 +287,7 @@ class ScriptedPlanner(Policy):
         self.planning.reset()
         self._ema.reset()
         self.grasp_H_n_e: np.ndarray | None = None
+        self.grasp_capture = self.capture_jaw     # the planned grasp's opening on the last leg
         self.last_jaw2 = math.nan
         self.failures: list[str] = []
 
@@ -288,13 +304,22 @@ class ScriptedPlanner(Policy):
         m = scale * self.clearance_gain * (spread + self.ee_noise[0])
         return m, m
 
+    def capture_openings(self) -> tuple[float, ...]:
+        """The jaw openings on the last leg that a plan may use, widest first:
+        ``capture_jaw``, then the approach's (where the wide fingers do not fit the scene)."""
+        if self.capture_jaw > self.approach_jaw:
+            return (self.capture_jaw, self.approach_jaw)
+        return (self.capture_jaw,)
+
     def _plan(self, o: dict[str, np.ndarray], H_e1_n: np.ndarray) -> bool:
         for scale in (1.0, 0.5, 0.0):     # the widest margins first
             wire_m, tool_m = self._margins(o, scale)
-            grasp = self.planning.plan(o, H_e1_n, wire_margin=wire_m, tool_margin=tool_m)
-            if grasp is not None:
-                self.grasp_H_n_e = grasp
-                return True
+            for jaw in self.capture_openings():   # at each, the widest capture that fits
+                grasp = self.planning.plan(o, H_e1_n, wire_margin=wire_m, tool_margin=tool_m,
+                                           capture_jaw=jaw)
+                if grasp is not None:
+                    self.grasp_H_n_e, self.grasp_capture = grasp, jaw
+                    return True
             if wire_m == 0.0:
                 break
         return False
@@ -356,7 +381,7 @@ class ScriptedPlanner(Policy):
                 u, done = P.servo(o, self.grasp_H_n_e, back, H_e1_e2, H_e1_n)
                 a[act.motion(act.PSM2)] = u
                 if phase == "insert":
-                    a[jaw2] = act.jaw_command(self.capture_jaw - setpoint2)
+                    a[jaw2] = act.jaw_command(self.grasp_capture - setpoint2)
                 self.phase_steps += 1
                 if done or self.phase_steps >= self.phase_budget[phase]:
                     self.phase, self.phase_steps = nxt, 0

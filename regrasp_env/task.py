@@ -62,7 +62,17 @@ from regrasp_env import geometry as geo
 from regrasp_env import kinematics as kin
 from regrasp_env.actions import JAW_MAX, JAW_OPEN, displacement, step_toward
 from regrasp_env.camera import DEFAULT_WORKING_DISTANCE, StereoCamera
-from regrasp_env.config import Config, integer, nonneg, number, param, positive, sequence
+from regrasp_env.config import (
+    Config,
+    in_range,
+    integer,
+    nonneg,
+    number,
+    optional,
+    param,
+    positive,
+    sequence,
+)
 from regrasp_env.psm import Psm
 
 FAILURE_REASONS: tuple[str, ...] = ("missed", "collision", "dropped", "timeout", "unreachable")
@@ -137,6 +147,10 @@ class GraspCandidates(Config):
     approach: float = param(6.0e-3, positive, "near pre-grasp distance along the jaw axis (m)")
     far: float = param(15.0e-3, positive, "far pre-grasp distance along the jaw axis (m)")
     open_jaw: float = param(JAW_OPEN, positive, "jaw opening during the approach (rad)")
+    capture_jaw: float | None = param(
+        None, optional(in_range(0.0, JAW_MAX)),
+        "jaw opening (rad) on the last leg, from the near pre-grasp onto the grasp, and when "
+        "closing there (a wider V catches a wire the estimate misplaces); None: open_jaw")
     min_clearance: float = param(3.0e-3, nonneg, "least distance (m) of PSM2's jaw axis from "
                                                  "PSM1's at the grasp")
     min_tool_clearance: float = param(
@@ -145,6 +159,19 @@ class GraspCandidates(Config):
     servo_pos_tol: float = param(0.15e-3, positive, "the servo has reached a waypoint within "
                                                     "this distance (m)")
     servo_rot_tol: float = param(0.01, positive, "... and this rotation (rad)")
+
+    @property
+    def capture_opening(self) -> float:
+        """The jaw opening at the grasp, where the fingers close (rad)."""
+        return self.open_jaw if self.capture_jaw is None else self.capture_jaw
+
+    def insert_openings(self) -> tuple[float, ...]:
+        """The jaw openings the fingers pass through on the last leg (rad): ``open_jaw``, and
+        when the jaw opens wider there, halfway and ``capture_jaw``."""
+        if self.capture_opening == self.open_jaw:
+            return (self.open_jaw,)
+        return (self.open_jaw, 0.5 * (self.open_jaw + self.capture_opening),
+                self.capture_opening)
 
     def params(self, alpha: float) -> np.ndarray:
         th, ph = np.meshgrid(self.thetas, self.phis, indexing="ij")
@@ -240,21 +267,24 @@ def approach_waypoints(H_b_grasp: np.ndarray, cands: GraspCandidates) -> list[np
     return out
 
 
-def approach_path(H_b_now: np.ndarray, H_b_grasp: np.ndarray, cands: GraspCandidates,
-                  max_steps: int = 60) -> list[np.ndarray]:
+def approach_legs(H_b_now: np.ndarray, H_b_grasp: np.ndarray, cands: GraspCandidates,
+                  max_steps: int = 60) -> list[list[np.ndarray]]:
     """The poses (base frame) that the straight-line servo (:func:`regrasp_env.actions.
-    step_toward`) visits from ``H_b_now`` through the waypoints of :func:`approach_waypoints`,
-    each until converged (``servo_pos_tol``, ``servo_rot_tol``) or ``max_steps``."""
-    out = []
+    step_toward`) visits from ``H_b_now`` to each waypoint of :func:`approach_waypoints` in
+    turn (one list per leg: the transit to the far pre-grasp, then the two legs along the jaw
+    axis), each until converged (``servo_pos_tol``, ``servo_rot_tol``) or ``max_steps``."""
+    legs = []
     H = H_b_now.copy()
     for target in approach_waypoints(H_b_grasp, cands):
+        leg = []
         for _ in range(max_steps):
             err = geo.invert_transform(H) @ target
             if converged(err, cands.servo_pos_tol, cands.servo_rot_tol):
                 break
             H = H @ displacement(step_toward(err))
-            out.append(H)
-    return out
+            leg.append(H)
+        legs.append(leg)
+    return legs
 
 
 def feasible_psm2_grasps(H_c_n: np.ndarray, alpha: float, radius: float, wire_radius: float,
@@ -264,15 +294,19 @@ def feasible_psm2_grasps(H_c_n: np.ndarray, alpha: float, radius: float, wire_ra
                          q1: np.ndarray | None = None, jaw1: float = 0.0,
                          wire_margin: float = 0.0) -> list[CandidateResult]:
     """PSM2 grasps at needle angle ``alpha`` that are reachable (IK, joint limits) for the
-    pre-grasp and the grasp, whose open jaws do not penetrate the wire along the approach, and
-    that keep ``min_clearance`` from PSM1's jaws. Sorted by the rotation from PSM2's current
-    orientation (cheapest checks first, stopping after ``max_results``). ``H_b2_c`` is PSM2's
-    base pose as known to the caller (default: the true one).
+    pre-grasp and the grasp, whose open jaws do not penetrate the wire along the approach (the
+    transit from PSM2's current pose to the far pre-grasp, :func:`approach_legs`, and the
+    straight line from there to the grasp), and that keep ``min_clearance`` from PSM1's jaws.
+    Sorted by the rotation from PSM2's current orientation (cheapest checks first, stopping
+    after ``max_results``). ``H_b2_c`` is PSM2's base pose as known to the caller (default: the
+    true one).
 
     With ``tools`` (a :class:`regrasp_env.scene.ToolModel` at the bases the caller knows) and
-    PSM1's joints ``q1`` / jaw angle ``jaw1``, the whole approach (:func:`approach_path`, jaws
-    open) must also keep ``min_tool_clearance`` between the two tools. ``wire_margin`` (m) grows
-    the wire for the approach's finger-penetration test (room for an uncertain estimate).
+    PSM1's joints ``q1`` / jaw angle ``jaw1``, the whole approach (:func:`approach_legs`, jaws
+    open) must also keep ``min_tool_clearance`` between the two tools. Where the candidates open
+    the jaw wider on the last leg (``capture_jaw``), that leg and the closing are checked at
+    the wider openings too. ``wire_margin`` (m) grows
+    the wire for the approach's finger-penetration tests (room for an uncertain estimate).
     """
     H_b2_c = psm2.H_base_c if H_b2_c is None else H_b2_c
     params = cands.params(alpha)
@@ -289,6 +323,8 @@ def feasible_psm2_grasps(H_c_n: np.ndarray, alpha: float, radius: float, wire_ra
     wire_g, wire_n = _WIRE_CACHE[radius]
     H_e_n = geo.invert_transform(H_n_e)
     shifts = np.array([[0.0, b, 0.0] for b in np.arange(0.0, cands.far + 1e-9, 1.0e-3)])
+    insert = shifts[shifts[:, 1] <= cands.approach + 1e-9]     # the last leg
+    wider = cands.insert_openings()[1:]
     out = []
     for k in np.argsort(cost):
         if clearance[k] < cands.min_clearance:
@@ -296,8 +332,8 @@ def feasible_psm2_grasps(H_c_n: np.ndarray, alpha: float, radius: float, wire_ra
         wire_e = wire_n @ H_e_n[k, :3, :3].T + H_e_n[k, :3, 3]
         # closing at the grasp must first touch the wire at the goal point (not a curved part
         # of the wire lying along the jaw)
-        hit = wire_in_jaws(wire_g, wire_e, cands.open_jaw, jaw_len, psm2.jaw_geometry.width,
-                           wire_radius)
+        hit = wire_in_jaws(wire_g, wire_e, cands.capture_opening, jaw_len,
+                           psm2.jaw_geometry.width, wire_radius)
         if (hit is None or abs(hit.g - alpha) * radius > 0.3e-3
                 or abs(hit.g_first - alpha) * radius > psm2.jaw_geometry.width):
             continue
@@ -305,6 +341,11 @@ def feasible_psm2_grasps(H_c_n: np.ndarray, alpha: float, radius: float, wire_ra
         if psm2.finger_penetration(shifted, wire_radius + wire_margin,
                                    jaw_angle=cands.open_jaw).max() > 0:
             continue
+        if wider:                                      # the jaw opens wider on the last leg
+            last = (wire_e[None] + insert[:, None, :]).reshape(-1, 3)
+            if any(psm2.finger_penetration(last, wire_radius + wire_margin,
+                                           jaw_angle=jaw).max() > 0 for jaw in wider):
+                continue
         far = H_b_e[k].copy()
         far[:3, 3] -= cands.far * far[:3, 1]
         res_pre = kin.ik(far, q_ref=psm2.q)
@@ -313,8 +354,12 @@ def feasible_psm2_grasps(H_c_n: np.ndarray, alpha: float, radius: float, wire_ra
         res = kin.ik(H_b_e[k], q_ref=res_pre.q)
         if not res.success:
             continue
+        legs = approach_legs(kin.fk(psm2.q), H_b_e[k], cands)
+        if not _transit_clear(psm2, legs[0], H_b2_c @ H_c_n, wire_n, wire_radius + wire_margin,
+                              cands.open_jaw):
+            continue
         if tools is not None and q1 is not None and not _approach_clear(
-                tools, q1, jaw1, psm2.q, H_b_e[k], cands):
+                tools, q1, jaw1, psm2.q, legs, cands):
             continue
         out.append(CandidateResult(params[k], H_n_e[k], res.q, float(cost[k])))
         if max_results is not None and len(out) >= max_results:
@@ -322,21 +367,37 @@ def feasible_psm2_grasps(H_c_n: np.ndarray, alpha: float, radius: float, wire_ra
     return out
 
 
+def _transit_clear(psm2: Psm, transit: list[np.ndarray], H_b_n: np.ndarray,
+                   wire_n: np.ndarray, wire_radius: float, jaw: float) -> bool:
+    """Whether PSM2's open fingers (opening ``jaw``) stay out of the wire (grown to
+    ``wire_radius``) at every pose of the transit to the far pre-grasp (base frame, the needle
+    at ``H_b_n`` in PSM2's base frame): the servo's way there is not along the jaw axis, so it
+    can sweep a finger across the needle before the straight approach begins."""
+    if not transit:
+        return True
+    H_e_n = geo.invert_transform(np.asarray(transit)) @ H_b_n
+    wire_e = np.einsum("tij,nj->tni", H_e_n[:, :3, :3], wire_n) + H_e_n[:, None, :3, 3]
+    return bool(psm2.finger_penetration(wire_e.reshape(-1, 3), wire_radius,
+                                        jaw_angle=jaw).max() <= 0.0)
+
+
 def _approach_clear(tools: Any, q1: np.ndarray, jaw1: float, q2_now: np.ndarray,
-                    H_b_grasp: np.ndarray, cands: GraspCandidates) -> bool:
-    """Whether every pose the servo visits on PSM2's approach is reachable and keeps
-    ``min_tool_clearance`` from PSM1 with the jaws open, and the closing jaws at the grasp keep
-    it too."""
+                    legs: list[list[np.ndarray]], cands: GraspCandidates) -> bool:
+    """Whether every pose of PSM2's approach (base frame, :func:`approach_legs`) is reachable
+    and keeps ``min_tool_clearance`` from PSM1 with the jaws open (on the last leg at each of
+    :meth:`GraspCandidates.insert_openings`), and the closing jaws at the grasp keep it too."""
     q = np.asarray(q2_now, dtype=float)
     tol = cands.min_tool_clearance
-    for H in approach_path(kin.fk(q), H_b_grasp, cands):
-        res = kin.ik(H, q_ref=q)
-        if not res.success:
-            return False
-        q = res.q
-        if tools.distance(q1, jaw1, q, cands.open_jaw, margin=tol) < tol:
-            return False
-    for jaw in (0.5 * cands.open_jaw, 0.0):       # the fingers' sweep when closing
+    for i, leg in enumerate(legs):
+        jaws = cands.insert_openings() if i == len(legs) - 1 else (cands.open_jaw,)
+        for H in leg:
+            res = kin.ik(H, q_ref=q)
+            if not res.success:
+                return False
+            q = res.q
+            if any(tools.distance(q1, jaw1, q, jaw, margin=tol) < tol for jaw in jaws):
+                return False
+    for jaw in (0.5 * cands.capture_opening, 0.0):    # the fingers' sweep when closing
         if tools.distance(q1, jaw1, q, jaw, margin=tol) < tol:
             return False
     return True

@@ -5,6 +5,7 @@ import math
 
 import gymnasium as gym
 import numpy as np
+import pytest
 
 import regrasp_env  # noqa: F401
 from policies import load_policy
@@ -63,7 +64,6 @@ def test_planner_without_estimate_holds_or_acts_finitely():
 def test_filter_settle_steps_follow_the_filtered_detections_error():
     """n = ceil((max(sigma_ep, 2 r sigma_eo) / (0.09 x 2.5 mm))^2), at most 75, and nothing with
     raw detections or without EE noise (worked out by hand for the 5.4 mm needle)."""
-    import pytest
 
     from policies.scripted import ScriptedPlanner
 
@@ -139,7 +139,6 @@ def test_learned_policy_planner_is_told_the_ee_filter():
 def test_sweep_steps_and_bad_values():
     """Four legs of ceil(angle / 0.08 rad) steps; by default ("auto") only when the told EE
     error at the needle, max(sigma_ep, 2 r sigma_eo), is at most half the 2.5 mm tolerance."""
-    import pytest
 
     from policies.scripted import ScriptedPlanner
 
@@ -237,3 +236,101 @@ def test_sweep_resolves_the_mirror_pose_of_an_ambiguous_scene():
     assert pos > 3.5 and rot > 40.0, (pos, rot)
     pos, rot = _error_after("auto")
     assert pos < 2.0 and rot < 20.0, (pos, rot)
+
+
+def test_psm2_slides_onto_the_goal_with_the_jaw_wide_open():
+    """The jaw keeps the approach's 40 deg to the near pre-grasp, opens to the tool's full 80
+    deg (at 0.2 rad a step) while PSM2 slides onto the goal point, and closes from there."""
+    from regrasp_env import actions as act
+
+    env = gym.make("NeedleRegrasp-v0", tracker="oracle")
+    policy = load_policy("scripted", env)
+    obs, _ = env.reset(seed=3)
+    policy.reset()
+    jaws: dict[str, list[float]] = {}
+    for _ in range(150):
+        obs, _, terminated, truncated, info = env.step(policy.act(obs))
+        jaws.setdefault(policy.phase, []).append(float(env.unwrapped.psms[1].jaw))
+        if terminated or truncated:
+            break
+    assert info["is_success"]
+    assert max(jaws["approach"]) == pytest.approx(act.JAW_OPEN, abs=1e-6)
+    assert max(jaws["insert"]) == pytest.approx(act.JAW_MAX, abs=1e-6)
+    assert min(jaws["insert"]) < act.JAW_OPEN + act.JAW_SPEED + 1e-6    # it opens on the way
+    # told to keep the approach's opening, it does; and where no grasp fits the wide fingers
+    # (seed 43: every grasp the 80 deg jaw would close on first touches the wire elsewhere),
+    # it falls back to the approach's opening instead of waiting out the episode
+    assert policy.capture_openings() == (act.JAW_MAX, act.JAW_OPEN)
+    for seed, kw in ((3, {"capture_jaw": act.JAW_OPEN}), (43, {})):
+        policy = load_policy("scripted", env, **kw)
+        obs, _ = env.reset(seed=seed)
+        policy.reset()
+        for _ in range(150):
+            obs, _, terminated, truncated, info = env.step(policy.act(obs))
+            if policy.phase == "insert":
+                assert env.unwrapped.psms[1].jaw <= act.JAW_OPEN + 1e-6, seed
+            if terminated or truncated:
+                break
+        assert info["is_success"], seed
+    assert load_policy("scripted", env, capture_jaw=act.JAW_OPEN).capture_openings() == (
+        act.JAW_OPEN,)
+
+
+def _leg_hits_the_wire(env, r, jaw):
+    """Whether the judge finds a PSM2 finger in the wire anywhere on the last leg (near
+    pre-grasp to grasp ``r``, 0.5 mm apart) with the jaw open at ``jaw``."""
+    from regrasp_env.task import EpisodeState
+
+    st, psm2 = env.state, env.psms[1]
+    probe = EpisodeState(holder=0, holds=[True, False], H_c_n=st.H_c_n, H_e_n=st.H_e_n,
+                         clamp_ref=st.clamp_ref)
+    H_c_g = st.H_c_n @ r.H_n_e
+    for back in np.arange(env.candidates.approach, -1e-9, -0.5e-3):
+        H = H_c_g.copy()
+        H[:3, 3] -= back * H[:3, 1]
+        res = psm2.solve(H, q_ref=r.q)
+        assert res.success
+        psm2.set_state(res.q, jaw)
+        env.judge.check_collision(probe, env.psms)
+        if probe.done_reason is not None:
+            return True
+    return False
+
+
+def test_the_grasps_are_checked_at_the_jaw_they_close_from():
+    """A grasp is offered only if, at the opening the planner slides in and closes with, the
+    fingers keep out of the wire on the last leg and first touch it at the goal point when they
+    close: the 80 deg capture drops the grasps whose wider fingers first meet another part of
+    the curved wire (by the jaw contact model) or meet the wire on the way in (by the judge),
+    and keeps the rest."""
+    from regrasp_env import actions as act
+    from regrasp_env import geometry as geo
+    from regrasp_env.config import ConfigError
+    from regrasp_env.env import NeedleRegraspEnv
+    from regrasp_env.task import feasible_psm2_grasps, wire_in_jaws
+
+    env = NeedleRegraspEnv(info_level="full")
+    dropped = 0
+    for seed in range(6):
+        env.reset(seed=seed)
+        st, (psm1, psm2) = env.state, env.psms
+        q2 = psm2.q.copy()
+        args = (st.H_c_n, st.alpha_goal, env.needle_radius, env.wire_radius, psm2, psm1.H_c_e)
+        narrow = feasible_psm2_grasps(*args, env.candidates)
+        wide = feasible_psm2_grasps(*args, env.candidates.replace(capture_jaw=act.JAW_MAX))
+        keys = {tuple(np.round(r.params, 6)) for r in wide}
+        assert keys <= {tuple(np.round(r.params, 6)) for r in narrow}
+        for r in narrow:
+            if tuple(np.round(r.params, 6)) in keys:
+                continue
+            dropped += 1
+            wire_e = env.judge.wire_in_ee(geo.invert_transform(r.H_n_e))
+            hit = wire_in_jaws(env.judge.wire_g, wire_e, act.JAW_MAX, psm2.jaw_geometry.length,
+                               psm2.jaw_geometry.width, env.wire_radius)
+            off_goal = (hit is None or abs(hit.g_first - st.alpha_goal) * env.needle_radius
+                        > psm2.jaw_geometry.width)
+            assert off_goal or _leg_hits_the_wire(env, r, act.JAW_MAX), (seed, r.params)
+            psm2.set_state(q2, act.JAW_OPEN)
+    assert dropped >= 1
+    with pytest.raises(ConfigError, match="capture_jaw"):
+        env.candidates.replace(capture_jaw=2.0)

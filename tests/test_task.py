@@ -16,9 +16,11 @@ from regrasp_env.psm import Psm
 from regrasp_env.task import (
     JAW_SETPOINT_MIN,
     EpisodeState,
+    GraspCandidates,
     GraspJudge,
     JudgeConfig,
     SceneLayout,
+    feasible_psm2_grasps,
 )
 
 R = geo.DEFAULT_NEEDLE_RADIUS
@@ -170,6 +172,80 @@ def test_opening_psm1_with_nothing_else_holding_drops_the_needle():
     assert st.holder == 0 and not st.over      # still squeezing: the set point is inside
     judge.jaw_step(st, psms, 0, OPEN)
     assert st.done_reason == "dropped" and st.holder is None
+
+
+# -------------------------------------------------------------- PSM2's approach planning
+_ONE_GRASP = GraspCandidates(thetas=(math.pi,), phis=(0.0,))  # jaw axis along the plane normal
+
+
+def _psm2_beside(shift_e: list[float]) -> tuple[Psm, np.ndarray, np.ndarray, np.ndarray]:
+    """The handover scene's needle and PSM1, and PSM2 (jaw open, mid-insertion) at the one
+    candidate grasp at alpha = pi moved by ``shift_e`` (m, in the grasp's own frame: x the
+    closing direction, y the jaw axis); also the needle pose, PSM1's pose and the far
+    pre-grasp."""
+    H_c_n = geo.make_transform(np.eye(3), [0.0, 0.0, 0.1])
+    H_c_e1 = H_c_n @ geo.params_to_pose(np.array([0.6 * math.pi, 5e-3, math.pi,
+                                                  math.radians(40)]), R)
+    H_c_g = H_c_n @ geo.params_to_pose(np.array([math.pi, _ONE_GRASP.d, math.pi, 0.0]), R)
+    start = H_c_g.copy()
+    start[:3, 3] += H_c_g[:3, :3] @ np.asarray(shift_e)
+    q_mid = np.array([0.0, 0.0, 0.12, 0.0, 0.0, 0.0])
+    psm2 = Psm("psm2", start @ geo.invert_transform(kin.fk(q_mid)))
+    psm2.set_state(q_mid, act.JAW_OPEN)
+    far = H_c_g.copy()
+    far[:3, 3] -= _ONE_GRASP.far * far[:3, 1]
+    return psm2, H_c_n, H_c_e1, far
+
+
+def _judged_transit(psm2: Psm, H_c_n: np.ndarray, far: np.ndarray,
+                    clearance: float = 0.0) -> bool:
+    """Walk PSM2 with the straight-line servo the actions command (one saturated step at a
+    time) to the far pre-grasp and ask the judge, at every pose, whether a finger is in the
+    wire (grown by ``clearance``); ``True`` if it never is."""
+    judge = GraspJudge(JudgeConfig(), R, RHO + clearance)
+    st = EpisodeState(holder=0, holds=[True, False], H_c_n=H_c_n)
+    H = psm2.H_c_e
+    for _ in range(200):
+        err = geo.invert_transform(H) @ far
+        if np.linalg.norm(err[:3, 3]) < 0.15e-3:
+            return True
+        H = H @ act.displacement(act.step_toward(err))
+        res = psm2.solve(H)
+        assert res.success
+        psm2.set_state(res.q, act.JAW_OPEN)
+        judge.check_collision(st, (None, psm2))
+        if st.done_reason is not None:
+            return False
+    raise AssertionError("the servo did not reach the far pre-grasp")
+
+
+@pytest.mark.parametrize("side", [4e-3, -4e-3])
+def test_a_transit_that_sweeps_a_finger_through_the_wire_is_refused(side):
+    """PSM2 starts beside the goal point with the wire outside its open fingers; the straight
+    servo to the far pre-grasp (back along the jaw axis and sideways at once) drags a finger
+    tip through the wire, as the judge confirms: the grasp is not offered, though the straight
+    line from the far pre-grasp to the grasp is clear."""
+    psm2, H_c_n, H_c_e1, far = _psm2_beside([side, 0.0, 0.0])
+    args = (H_c_n, math.pi, R, RHO, psm2, H_c_e1, _ONE_GRASP)
+    assert feasible_psm2_grasps(*args) == []
+    assert not _judged_transit(psm2, H_c_n, far)
+    # from behind the far pre-grasp, on the jaw axis, the same grasp is offered and the
+    # judge finds the way clear
+    psm2, *_ = _psm2_beside([0.0, -25e-3, 0.0])
+    assert len(feasible_psm2_grasps(H_c_n, math.pi, R, RHO, psm2, H_c_e1, _ONE_GRASP)) == 1
+    assert _judged_transit(psm2, H_c_n, far)
+
+
+def test_the_wire_margin_applies_to_the_transit():
+    """6 mm to the side the transit clears the wire, but by less than 1 mm: a 1 mm margin
+    (room for an uncertain estimate) refuses the grasp."""
+    psm2, H_c_n, H_c_e1, far = _psm2_beside([6e-3, 0.0, 0.0])
+    args = (H_c_n, math.pi, R, RHO, psm2, H_c_e1, _ONE_GRASP)
+    assert len(feasible_psm2_grasps(*args)) == 1
+    assert feasible_psm2_grasps(*args, wire_margin=1e-3) == []
+    assert _judged_transit(psm2, H_c_n, far)
+    psm2, *_ = _psm2_beside([6e-3, 0.0, 0.0])
+    assert not _judged_transit(psm2, H_c_n, far, clearance=1e-3)
 
 
 def test_classify_end():
