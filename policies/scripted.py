@@ -203,7 +203,7 @@ class ScriptedPlanner(Policy):
             raise ValueError(f"sweep_angle must be in (0, pi/4] rad, got {sweep_angle!r}")
         self.sweep_max_ee_fraction = cfg.nonneg("sweep_max_ee_fraction", sweep_max_ee_fraction)
         self.approach_jaw = float(approach_jaw)
-        self.capture_jaw = float(capture_jaw)
+        self.capture_jaw = cfg.in_range(0.0, act.JAW_MAX)("capture_jaw", capture_jaw)
         self.planning = GraspPlanner(needle_radius, wire_radius, box, candidates, pos_tol,
                                      rot_tol, smoothing)
         self.phase_budget = dict(zip(("approach_far", "approach", "insert"), phase_budget,

@@ -274,6 +274,11 @@ def test_psm2_slides_onto_the_goal_with_the_jaw_wide_open():
         assert info["is_success"], seed
     assert load_policy("scripted", env, capture_jaw=act.JAW_OPEN).capture_openings() == (
         act.JAW_OPEN,)
+    from policies.scripted import ScriptedPlanner
+
+    for bad in (2.0, -0.1, math.nan, "wide"):
+        with pytest.raises(ValueError, match="capture_jaw"):
+            ScriptedPlanner(capture_jaw=bad)
 
 
 def _leg_hits_the_wire(env, r, jaw):
