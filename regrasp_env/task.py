@@ -305,8 +305,8 @@ def feasible_psm2_grasps(H_c_n: np.ndarray, alpha: float, radius: float, wire_ra
     PSM1's joints ``q1`` / jaw angle ``jaw1``, the whole approach (:func:`approach_legs`, jaws
     open) must also keep ``min_tool_clearance`` between the two tools. Where the candidates open
     the jaw wider on the last leg (``capture_jaw``), that leg and the closing are checked at
-    the wider openings too. ``wire_margin`` (m) grows
-    the wire for the approach's finger-penetration tests (room for an uncertain estimate).
+    the wider openings too. ``wire_margin`` (m) grows the wire for the approach's
+    finger-penetration tests (room for an uncertain estimate).
     """
     H_b2_c = psm2.H_base_c if H_b2_c is None else H_b2_c
     params = cands.params(alpha)
@@ -323,7 +323,7 @@ def feasible_psm2_grasps(H_c_n: np.ndarray, alpha: float, radius: float, wire_ra
     wire_g, wire_n = _WIRE_CACHE[radius]
     H_e_n = geo.invert_transform(H_n_e)
     shifts = np.array([[0.0, b, 0.0] for b in np.arange(0.0, cands.far + 1e-9, 1.0e-3)])
-    insert = shifts[shifts[:, 1] <= cands.approach + 1e-9]     # the last leg
+    n_insert = int(np.count_nonzero(shifts[:, 1] <= cands.approach + 1e-9))  # the last leg
     wider = cands.insert_openings()[1:]
     out = []
     for k in np.argsort(cost):
@@ -342,7 +342,7 @@ def feasible_psm2_grasps(H_c_n: np.ndarray, alpha: float, radius: float, wire_ra
                                    jaw_angle=cands.open_jaw).max() > 0:
             continue
         if wider:                                      # the jaw opens wider on the last leg
-            last = (wire_e[None] + insert[:, None, :]).reshape(-1, 3)
+            last = shifted[:n_insert * len(wire_e)]
             if any(psm2.finger_penetration(last, wire_radius + wire_margin,
                                            jaw_angle=jaw).max() > 0 for jaw in wider):
                 continue

@@ -64,7 +64,6 @@ def test_planner_without_estimate_holds_or_acts_finitely():
 def test_filter_settle_steps_follow_the_filtered_detections_error():
     """n = ceil((max(sigma_ep, 2 r sigma_eo) / (0.09 x 2.5 mm))^2), at most 75, and nothing with
     raw detections or without EE noise (worked out by hand for the 5.4 mm needle)."""
-
     from policies.scripted import ScriptedPlanner
 
     def steps(ep_mm, eo_deg, ee_filter="kinematic", **kw):
@@ -139,7 +138,6 @@ def test_learned_policy_planner_is_told_the_ee_filter():
 def test_sweep_steps_and_bad_values():
     """Four legs of ceil(angle / 0.08 rad) steps; by default ("auto") only when the told EE
     error at the needle, max(sigma_ep, 2 r sigma_eo), is at most half the 2.5 mm tolerance."""
-
     from policies.scripted import ScriptedPlanner
 
     def steps(ee=(0.0, 0.0), **kw):
