@@ -14,6 +14,9 @@
   stereo pair (``regrasp_env.detector``, batch 2, after the first calls);
   :func:`bench_detector_steps`: steps/s with ``keypoints="detector"`` (a stereo render and the
   detector per step; tracker None), PSM1's jaw kept closed.
+* :func:`bench_policies`: the scripted planner's and the learned policy's time per ``act`` call
+  (ms, the environment's step excluded) in the hardest cell of the paper grid (cPFrp, 2 mm /
+  10 deg EE noise, 3 px), where they plan most: the planning's share of an evaluation.
 * :func:`bench_full_grid`: wall time (s) of the paper grid with two worker processes.
 * :func:`bench_trackers`: the median ``update`` time per stereo frame of every tracker and named
   configuration at 2000 particles (:func:`trackers.benchmark.benchmark_trackers`, interleaved in
@@ -200,6 +203,49 @@ def bench_detector_steps(n: int) -> float:
     return bench_steps(None, n, True, keypoints="detector")[0]
 
 
+POLICY_CELL = ("cpfrp", 2.0, 3.0)
+"""The cell of :func:`bench_policies` in the paper grid (tracker, sigma_ep in mm, sigma_n in px):
+the one with the most re-planning."""
+
+
+def bench_policies(episodes: int) -> dict[str, float]:
+    """Time per ``act`` call (ms) of the scripted planner and of the learned policy (which runs
+    the planner and its network), over the same ``episodes`` seeds of :data:`POLICY_CELL`,
+    and the steps timed.
+
+    :param episodes: episodes per policy (seeds ``0 .. episodes - 1``).
+    """
+    import gymnasium as gym
+
+    import regrasp_env  # noqa: F401  (registers the environment)
+    from experiments.grid import load_grid
+    from experiments.runner import env_kwargs
+    from policies import load_policy
+
+    task = next(t for t in load_grid("paper").tasks()
+                if (t["tracker"], t["ee_pos_noise_mm"], t["keypoint_noise_px"]) == POLICY_CELL)
+    out: dict[str, float] = {}
+    for name in ("scripted", "learned"):
+        env = gym.make("NeedleRegrasp-v0", **env_kwargs(task))   # the evaluation's own
+        policy = load_policy(name, env)
+        act_s, n = 0.0, 0
+        for seed in range(episodes):
+            obs, _ = env.reset(seed=seed)
+            policy.reset()
+            while True:
+                t0 = time.perf_counter()
+                a = policy.act(obs)
+                act_s += time.perf_counter() - t0
+                obs, _, term, trunc, _ = env.step(a)
+                n += 1
+                if term or trunc:
+                    break
+        out[f"policy_ms_{name}"] = 1e3 * act_s / n
+        out[f"policy_steps_{name}"] = float(n)
+        env.close()
+    return out
+
+
 def bench_full_grid(policy: str | None) -> float:
     """Wall time (s) of ``scripts/evaluate.py --grid paper --jobs 2`` into a fresh directory.
 
@@ -257,7 +303,8 @@ def run_benchmarks(steps: int = 5000, resets: int = 200, tracker_frames: int = 2
                    full_grid: bool = False, grid_policy: str | None = None,
                    trackers_only: bool = False, tracker_numpy: bool = False,
                    reference: str | None = None, tracker_clock: str = "wall",
-                   detector_frames: int | None = None) -> dict[str, Any]:
+                   detector_frames: int | None = None, policy_episodes: int | None = None,
+                   policies_only: bool = False) -> dict[str, Any]:
     """Every figure of the module docstring, keyed by name (plus the machine).
 
     :param steps: steps per throughput figure.
@@ -271,6 +318,9 @@ def run_benchmarks(steps: int = 5000, resets: int = 200, tracker_frames: int = 2
     :param full_grid: also time the full paper grid (minutes).
     :param grid_policy: the policy of the full grid (``None``: the grid's own).
     :param trackers_only: only the tracker timings.
+    :param policy_episodes: episodes per policy for :func:`bench_policies` (default: ``steps /
+        500``, at least 5).
+    :param policies_only: only the policy figures (and the full grid with ``full_grid``).
     :param tracker_numpy, reference, tracker_clock: see :func:`bench_trackers`.
     """
     out: dict[str, Any] = {"machine": {"python": platform.python_version(),
@@ -283,6 +333,12 @@ def run_benchmarks(steps: int = 5000, resets: int = 200, tracker_frames: int = 2
 
     if trackers_only:
         trackers()
+        return out
+    n_policy = policy_episodes if policy_episodes is not None else max(5, steps // 500)
+    if policies_only:
+        out.update(bench_policies(n_policy))
+        if full_grid:
+            out["eval_full_grid_s"] = bench_full_grid(grid_policy)
         return out
     out["env_reset_ms"] = bench_reset(None, resets)
     out["env_steps_per_s"], out["env_steps_per_s_with_resets"] = bench_steps(None, steps)
@@ -298,6 +354,7 @@ def run_benchmarks(steps: int = 5000, resets: int = 200, tracker_frames: int = 2
     trackers()
     out["env_steps_per_s_cpfrp"], _ = bench_steps("cpfrp", max(200, steps // 10), True)
     out["tool_collisions"] = bench_tool_collisions(max(5, steps // 250))
+    out.update(bench_policies(n_policy))
     if full_grid:
         out["eval_full_grid_s"] = bench_full_grid(grid_policy)
     return out

@@ -34,7 +34,7 @@ from regrasp_env import kinematics as kin
 from regrasp_env import observation as ob
 from regrasp_env.psm import Psm
 from regrasp_env.scene import ToolModel
-from regrasp_env.task import GraspCandidates, converged, feasible_psm2_grasps
+from regrasp_env.task import GraspCandidates, PlanCache, converged, feasible_psm2_grasps
 
 Decoded = dict[str, np.ndarray]
 """An observation dict split into named entries (:func:`regrasp_env.observation.decode_dict`)."""
@@ -69,6 +69,7 @@ class GraspPlanner:
         self._filter = ArmsRelativeFilter()
         self.tool_clearance = bool(tool_clearance)
         self._tools: ToolModel | None = None
+        self._cache = PlanCache()     # one scene's candidate checks, across margins and jaws
 
     def reset(self) -> None:
         """Start a new episode (forgets the kinematic filter's history)."""
@@ -126,7 +127,8 @@ class GraspPlanner:
         found = feasible_psm2_grasps(H_c_e1 @ H_e1_n, self.goal_angle(o),
                                      self.needle_radius, self.wire_radius, psm2, H_c_e1, cands,
                                      max_results=1, tools=tools, q1=q1,
-                                     jaw1=float(o["jaw1"][0]), wire_margin=wire_margin)
+                                     jaw1=float(o["jaw1"][0]), wire_margin=wire_margin,
+                                     cache=self._cache)
         return found[0].H_n_e if found else None
 
     def servo(self, o: Decoded, grasp_H_n_e: np.ndarray, back: float,

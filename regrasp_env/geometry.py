@@ -58,6 +58,7 @@ Engineering defaults of the box (see :class:`GraspBox`)
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -424,6 +425,46 @@ def rotation_angle(R_a, R_b) -> np.ndarray:
                      R[..., 1, 0] - R[..., 0, 1]], axis=-1)
     sin = 0.5 * np.linalg.norm(skew, axis=-1)
     return np.arctan2(sin, cos)  # accurate near 0 and pi, unlike arccos alone
+
+
+def log_so3(R) -> np.ndarray:
+    """Rotation vector (axis times angle, rad, angle in [0, pi]) of one rotation matrix
+    ``(3, 3)``: through the unit quaternion (Shepperd's choice of the largest component, so it
+    is accurate at every angle, 0 and pi included), as ``scipy``'s ``Rotation.from_matrix(R)
+    .as_rotvec()`` but for one matrix at a tenth of the cost (the planner's servo paths call it
+    thousands of times per plan). ``R`` is taken to be a rotation (not re-orthogonalised)."""
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = np.asarray(R, dtype=float).tolist()
+    tr = r00 + r11 + r22
+    k = max(range(4), key=(tr, r00, r11, r22).__getitem__)
+    if k == 0:
+        w, x, y, z = 1.0 + tr, r21 - r12, r02 - r20, r10 - r01
+    elif k == 1:
+        w, x, y, z = r21 - r12, 1.0 + 2.0 * r00 - tr, r01 + r10, r02 + r20
+    elif k == 2:
+        w, x, y, z = r02 - r20, r01 + r10, 1.0 + 2.0 * r11 - tr, r12 + r21
+    else:
+        w, x, y, z = r10 - r01, r02 + r20, r12 + r21, 1.0 + 2.0 * r22 - tr
+    if w < 0.0:                           # the quaternion with w >= 0: angle in [0, pi]
+        w, x, y, z = -w, -x, -y, -z
+    v = math.sqrt(x * x + y * y + z * z)             # |vector part|, unnormalised
+    scale = 2.0 * math.atan2(v, w) / v if v > 0.0 else 0.0   # angle / |vector part|
+    return np.array([scale * x, scale * y, scale * z])
+
+
+def exp_so3(rotvec) -> np.ndarray:
+    """Rotation matrix ``(3, 3)`` of one rotation vector (Rodrigues' formula, its series at small
+    angles): the inverse of :func:`log_so3`, as ``scipy``'s ``Rotation.from_rotvec(v)
+    .as_matrix()``."""
+    x, y, z = (float(c) for c in rotvec)
+    th2 = x * x + y * y + z * z
+    if th2 < 1e-12:
+        a, b = 1.0 - th2 / 6.0, 0.5 - th2 / 24.0
+    else:
+        th = math.sqrt(th2)
+        a, b = math.sin(th) / th, (1.0 - math.cos(th)) / th2
+    return np.array([[1.0 - b * (y * y + z * z), b * x * y - a * z, b * x * z + a * y],
+                     [b * x * y + a * z, 1.0 - b * (x * x + z * z), b * y * z - a * x],
+                     [b * x * z - a * y, b * y * z + a * x, 1.0 - b * (x * x + y * y)]])
 
 
 def project_to_so3(M) -> np.ndarray:

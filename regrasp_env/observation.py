@@ -124,14 +124,29 @@ def rot6(R: np.ndarray) -> np.ndarray:
     return np.concatenate([R[:3, 0], R[:3, 1]])
 
 
+_ROT6_CACHE: dict[bytes, np.ndarray] = {}
+_ROT6_CACHE_SIZE = 64
+
+
 def rot_from6(v: np.ndarray) -> np.ndarray:
-    """Rotation matrix from a 6-D representation (Gram-Schmidt of the two columns)."""
-    a = np.asarray(v[:3], dtype=float)
-    b = np.asarray(v[3:6], dtype=float)
-    x = a / max(np.linalg.norm(a), 1e-12)
-    b = b - x * (x @ b)
-    y = b / max(np.linalg.norm(b), 1e-12)
-    return np.column_stack([x, y, np.cross(x, y)])
+    """Rotation matrix from a 6-D representation (Gram-Schmidt of the two columns).
+
+    The last few results are kept by their input's exact value: a policy decodes the same
+    observation entries several times per step (the planner, its filters, the network's
+    inputs)."""
+    v6 = np.asarray(v[:6], dtype=float)
+    key = v6.tobytes()
+    R = _ROT6_CACHE.get(key)
+    if R is None:
+        a, b = v6[:3], v6[3:6]
+        x = a / max(np.linalg.norm(a), 1e-12)
+        b = b - x * (x @ b)
+        y = b / max(np.linalg.norm(b), 1e-12)
+        R = np.column_stack([x, y, np.cross(x, y)])
+        if len(_ROT6_CACHE) >= _ROT6_CACHE_SIZE:
+            _ROT6_CACHE.clear()
+        _ROT6_CACHE[key] = R
+    return R.copy()
 
 
 def pose_from(pos: np.ndarray, rot: np.ndarray) -> np.ndarray:

@@ -79,6 +79,8 @@ class ToolModel:
         self._sim: Sim | None = None
         self.queries = 0
         """PyBullet queries made (the broad phase skips the rest)."""
+        self._tip1: tuple[bytes, np.ndarray] | None = None   # PSM1's fk, by its joints
+        self._joints: dict[str, tuple[bytes, float]] = {}   # joints and jaw last set, per arm
 
     @property
     def sim(self) -> Sim:
@@ -89,6 +91,11 @@ class ToolModel:
             for name, H in zip(self.NAMES, self._bases, strict=True):
                 self._sim.load_psm(name, H)
         return self._sim
+
+    @property
+    def bases(self) -> tuple[np.ndarray, ...]:
+        """The base poses of PSM1 and PSM2 in the camera frame."""
+        return self._bases
 
     def set_bases(self, H_c_b1: np.ndarray, H_c_b2: np.ndarray) -> None:
         """Move the arms' bases (e.g. to the poses a planner knows from detections)."""
@@ -107,13 +114,22 @@ class ToolModel:
         from regrasp_env import kinematics as kin
 
         H1, H2 = self._bases
-        tip1 = H1 @ kin.fk(np.asarray(q1, dtype=float))
-        tip2 = H2 @ kin.fk(np.asarray(q2, dtype=float))
+        q1, q2 = np.asarray(q1, dtype=float), np.asarray(q2, dtype=float)
+        if self._tip1 is None or self._tip1[0] != q1.tobytes():  # PSM1 stays, PSM2 moves
+            self._tip1 = (q1.tobytes(), kin.fk(q1))
+        tip1 = H1 @ self._tip1[1]
+        tip2 = H2 @ kin.fk(q2)
         if segment_distance(H1[:3, 3], tip1[:3, 3], H2[:3, 3], tip2[:3, 3]) > BROAD_PHASE:
             return math.inf
         sim = self.sim
-        sim.set_psm("psm1", q1, jaw1)
-        sim.set_psm("psm2", q2, jaw2)
+        for name, q, jaw in (("psm1", q1, jaw1), ("psm2", q2, jaw2)):
+            key = (q.tobytes(), float(jaw))   # set only what changed since the last query
+            last = self._joints.get(name)
+            if last is None or last[0] != key[0]:
+                sim.set_psm(name, q, jaw)
+            elif last[1] != key[1]:
+                sim.set_jaw(name, jaw)
+            self._joints[name] = key
         self.queries += 1
         pts = sim.client.getClosestPoints(sim.bodies["psm1"], sim.bodies["psm2"],
                                           distance=float(margin))
@@ -123,6 +139,7 @@ class ToolModel:
         if self._sim is not None:
             self._sim.close()
             self._sim = None
+        self._joints = {}
 
 
 class StereoScene:

@@ -362,6 +362,13 @@ class Sim:
         reset(body, index["jaw_left"], 0.5 * float(jaw))
         reset(body, index["jaw_right"], 0.5 * float(jaw))
 
+    def set_jaw(self, name: str, jaw: float) -> None:
+        """Only the jaw of a PSM (as :meth:`set_psm` sets it)."""
+        body = self.bodies[name]
+        index = self._joint_index[name]
+        self.client.resetJointState(body, index["jaw_left"], 0.5 * float(jaw))
+        self.client.resetJointState(body, index["jaw_right"], 0.5 * float(jaw))
+
     def set_pose(self, name: str, H: np.ndarray) -> None:
         self.client.resetBasePositionAndOrientation(self.bodies[name], H[:3, 3].tolist(),
                                                     _quat(H[:3, :3]))

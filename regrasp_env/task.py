@@ -60,7 +60,7 @@ from scipy.spatial.transform import Rotation
 
 from regrasp_env import geometry as geo
 from regrasp_env import kinematics as kin
-from regrasp_env.actions import JAW_MAX, JAW_OPEN, displacement, step_toward
+from regrasp_env.actions import JAW_MAX, JAW_OPEN, MAX_STEP_M, MAX_STEP_RAD, motion_entries
 from regrasp_env.camera import DEFAULT_WORKING_DISTANCE, StereoCamera
 from regrasp_env.config import (
     Config,
@@ -273,15 +273,25 @@ def approach_legs(H_b_now: np.ndarray, H_b_grasp: np.ndarray, cands: GraspCandid
     step_toward`) visits from ``H_b_now`` to each waypoint of :func:`approach_waypoints` in
     turn (one list per leg: the transit to the far pre-grasp, then the two legs along the jaw
     axis), each until converged (``servo_pos_tol``, ``servo_rot_tol``) or ``max_steps``."""
+    # the servo's step (converged, step_toward, displacement) in closed form for one pose: the
+    # same poses to rounding (a test compares them) at a fraction of scipy's per-call cost
     legs = []
     H = H_b_now.copy()
     for target in approach_waypoints(H_b_grasp, cands):
         leg = []
         for _ in range(max_steps):
-            err = geo.invert_transform(H) @ target
-            if converged(err, cands.servo_pos_tol, cands.servo_rot_tol):
+            R_t = H[:3, :3].T
+            d_pos = R_t @ (target[:3, 3] - H[:3, 3])
+            d_rot = geo.log_so3(R_t @ target[:3, :3])
+            if (np.linalg.norm(d_pos) < cands.servo_pos_tol
+                    and np.linalg.norm(d_rot) < cands.servo_rot_tol):
                 break
-            H = H @ displacement(step_toward(err))
+            u = motion_entries(d_pos, d_rot)
+            u /= max(1.0, float(np.abs(u[:3]).max()), float(np.abs(u[3:]).max()))
+            step = np.eye(4)
+            step[:3, :3] = geo.exp_so3(u[3:] * MAX_STEP_RAD)
+            step[:3, 3] = u[:3] * MAX_STEP_M
+            H = H @ step
             leg.append(H)
         legs.append(leg)
     return legs
@@ -292,7 +302,8 @@ def feasible_psm2_grasps(H_c_n: np.ndarray, alpha: float, radius: float, wire_ra
                          H_b2_c: np.ndarray | None = None,
                          max_results: int | None = None, tools: Any = None,
                          q1: np.ndarray | None = None, jaw1: float = 0.0,
-                         wire_margin: float = 0.0) -> list[CandidateResult]:
+                         wire_margin: float = 0.0,
+                         cache: PlanCache | None = None) -> list[CandidateResult]:
     """PSM2 grasps at needle angle ``alpha`` that are reachable (IK, joint limits) for the
     pre-grasp and the grasp, whose open jaws do not penetrate the wire along the approach (the
     transit from PSM2's current pose to the far pre-grasp, :func:`approach_legs`, and the
@@ -307,6 +318,11 @@ def feasible_psm2_grasps(H_c_n: np.ndarray, alpha: float, radius: float, wire_ra
     the jaw wider on the last leg (``capture_jaw``), that leg and the closing are checked at
     the wider openings too. ``wire_margin`` (m) grows the wire for the approach's
     finger-penetration tests (room for an uncertain estimate).
+
+    ``cache`` (a :class:`PlanCache`) keeps the checks of each candidate for the next call on the
+    same scene (the same needle pose, goal, arms' joints and bases): a planner that tries
+    several margins and openings in turn pays for each candidate's inverse kinematics, servo
+    path and clearance queries once. The result is the same with and without it.
     """
     H_b2_c = psm2.H_base_c if H_b2_c is None else H_b2_c
     params = cands.params(alpha)
@@ -325,11 +341,18 @@ def feasible_psm2_grasps(H_c_n: np.ndarray, alpha: float, radius: float, wire_ra
     shifts = np.array([[0.0, b, 0.0] for b in np.arange(0.0, cands.far + 1e-9, 1.0e-3)])
     n_insert = int(np.count_nonzero(shifts[:, 1] <= cands.approach + 1e-9))  # the last leg
     wider = cands.insert_openings()[1:]
+    if cache is not None:
+        cache.bind(H_c_n, alpha, radius, wire_radius, psm2.q, psm2.jaw, H_b2_c, H_c_e1, params,
+                   cands.far, cands.approach, cands.servo_pos_tol, cands.servo_rot_tol,
+                   q1, jaw1, *(() if tools is None else (id(tools), *tools.bases)))
     out = []
     for k in np.argsort(cost):
         if clearance[k] < cands.min_clearance:
             continue
-        wire_e = wire_n @ H_e_n[k, :3, :3].T + H_e_n[k, :3, 3]
+        memo = {} if cache is None else cache.candidate(int(k))
+        wire_e = memo.get("wire_e")
+        if wire_e is None:
+            wire_e = memo["wire_e"] = wire_n @ H_e_n[k, :3, :3].T + H_e_n[k, :3, 3]
         # closing at the grasp must first touch the wire at the goal point (not a curved part
         # of the wire lying along the jaw)
         hit = wire_in_jaws(wire_g, wire_e, cands.capture_opening, jaw_len,
@@ -346,20 +369,25 @@ def feasible_psm2_grasps(H_c_n: np.ndarray, alpha: float, radius: float, wire_ra
             if any(psm2.finger_penetration(last, wire_radius + wire_margin,
                                            jaw_angle=jaw).max() > 0 for jaw in wider):
                 continue
-        far = H_b_e[k].copy()
-        far[:3, 3] -= cands.far * far[:3, 1]
-        res_pre = kin.ik(far, q_ref=psm2.q)
-        if not res_pre.success:
-            continue
-        res = kin.ik(H_b_e[k], q_ref=res_pre.q)
+        if "ik" not in memo:
+            far = H_b_e[k].copy()
+            far[:3, 3] -= cands.far * far[:3, 1]
+            res_pre = kin.ik(far, q_ref=psm2.q)
+            memo["ik"] = (kin.ik(H_b_e[k], q_ref=res_pre.q) if res_pre.success else res_pre)
+        res = memo["ik"]
         if not res.success:
             continue
-        legs = approach_legs(kin.fk(psm2.q), H_b_e[k], cands)
-        if not _transit_clear(psm2, legs[0], H_b2_c @ H_c_n, wire_n, wire_radius + wire_margin,
-                              cands.open_jaw):
+        if "legs" not in memo:
+            memo["legs"] = approach_legs(kin.fk(psm2.q), H_b_e[k], cands)
+        legs = memo["legs"]
+        transit_key = ("transit", wire_radius + wire_margin, cands.open_jaw)
+        if transit_key not in memo:
+            memo[transit_key] = _transit_clear(psm2, legs[0], H_b2_c @ H_c_n, wire_n,
+                                               wire_radius + wire_margin, cands.open_jaw)
+        if not memo[transit_key]:
             continue
         if tools is not None and q1 is not None and not _approach_clear(
-                tools, q1, jaw1, psm2.q, legs, cands):
+                tools, q1, jaw1, psm2.q, legs, cands, memo):
             continue
         out.append(CandidateResult(params[k], H_n_e[k], res.q, float(cost[k])))
         if max_results is not None and len(out) >= max_results:
@@ -382,25 +410,62 @@ def _transit_clear(psm2: Psm, transit: list[np.ndarray], H_b_n: np.ndarray,
 
 
 def _approach_clear(tools: Any, q1: np.ndarray, jaw1: float, q2_now: np.ndarray,
-                    legs: list[list[np.ndarray]], cands: GraspCandidates) -> bool:
+                    legs: list[list[np.ndarray]], cands: GraspCandidates,
+                    memo: dict | None = None) -> bool:
     """Whether every pose of PSM2's approach (base frame, :func:`approach_legs`) is reachable
     and keeps ``min_tool_clearance`` from PSM1 with the jaws open (on the last leg at each of
-    :meth:`GraspCandidates.insert_openings`), and the closing jaws at the grasp keep it too."""
-    q = np.asarray(q2_now, dtype=float)
+    :meth:`GraspCandidates.insert_openings`), and the closing jaws at the grasp keep it too.
+    ``memo`` (one candidate's, see :class:`PlanCache`) keeps the joints along the approach and
+    the clearance tests made for the next call."""
+    memo = {} if memo is None else memo
+    chain: list = memo.setdefault("chain", [])        # IK along the approach, pose by pose
     tol = cands.min_tool_clearance
+
+    def clear(where: tuple, q: np.ndarray, jaw: float) -> bool:
+        key = ("clear", where, jaw, tol)
+        if key not in memo:
+            memo[key] = not tools.distance(q1, jaw1, q, jaw, margin=tol) < tol
+        return memo[key]
+
+    q = np.asarray(q2_now, dtype=float)
+    n = 0
     for i, leg in enumerate(legs):
         jaws = cands.insert_openings() if i == len(legs) - 1 else (cands.open_jaw,)
         for H in leg:
-            res = kin.ik(H, q_ref=q)
-            if not res.success:
+            if n == len(chain):
+                res = kin.ik(H, q_ref=q)
+                chain.append(res.q if res.success else None)
+            if chain[n] is None:
                 return False
-            q = res.q
-            if any(tools.distance(q1, jaw1, q, jaw, margin=tol) < tol for jaw in jaws):
+            q = chain[n]
+            if not all(clear((n,), q, jaw) for jaw in jaws):
                 return False
+            n += 1
     for jaw in (0.5 * cands.capture_opening, 0.0):    # the fingers' sweep when closing
-        if tools.distance(q1, jaw1, q, jaw, margin=tol) < tol:
+        if not clear(("closing",), q, jaw):
             return False
     return True
+
+
+class PlanCache:
+    """Checks of :func:`feasible_psm2_grasps` kept per candidate for the next call on the same
+    scene (see there). A call on another scene (any of the inputs the kept checks depend on
+    changed) empties it first, so a stale entry is never used."""
+
+    def __init__(self) -> None:
+        self._key: tuple | None = None
+        self._candidates: dict[int, dict] = {}
+
+    def bind(self, *inputs: Any) -> None:
+        """Make the cache that of the scene given by ``inputs`` (arrays compared exactly)."""
+        key = tuple(np.asarray(x, dtype=float).tobytes() if x is not None and not isinstance(
+            x, (int, str)) else x for x in inputs)
+        if key != self._key:
+            self._key, self._candidates = key, {}
+
+    def candidate(self, k: int) -> dict:
+        """The kept checks of candidate ``k`` (filled in by the caller)."""
+        return self._candidates.setdefault(k, {})
 
 
 @dataclass

@@ -251,6 +251,31 @@ def test_tool_distance_matches_the_geometry():
     assert tools.distance(q, 0.0, q, 0.0) == math.inf and tools.queries == 0
 
 
+def test_tool_distance_does_not_depend_on_the_queries_before():
+    """The tool model keeps PSM1's joints between queries where they stay: alternating PSM1's
+    and PSM2's joints and jaws, every distance equals that of a fresh model."""
+    from regrasp_env import kinematics as kin
+    from regrasp_env.scene import ToolModel
+
+    q = np.array([0.1, -0.2, 0.12, 0.3, 0.0, 0.0])
+    H_c_b = geo.make_transform(np.eye(3), [0.0, 0.0, 0.3])
+    other = H_c_b.copy()
+    other[:3, 3] += 11e-3 * (H_c_b @ kin.fk(q))[:3, 2]
+    near = q + [0.0, 0.0, 0.0, 0.0, 0.4, 0.3]
+    queries = [(q, 0.0, q, 0.0), (q, 0.0, near, 0.5), (near, 0.6, q, 0.0), (near, 0.6, q, 0.6),
+               (q, 0.0, q, 0.6), (q, 0.6, q, 0.6)]
+    kept = ToolModel((H_c_b, other))
+    seen = set()
+    for query in queries * 2:
+        fresh = ToolModel((H_c_b, other))
+        d = kept.distance(*query, margin=10e-3)
+        assert d == fresh.distance(*query, margin=10e-3)
+        seen.add(round(d, 6))
+        fresh.close()
+    assert len(seen) >= 3          # the queries do differ
+    kept.close()
+
+
 # --------------------------------------------------------------------------- bad input
 @pytest.mark.parametrize("key, value", [
     ("keypoint_noise_px", "1"), ("keypoint_noise_px", True), ("ee_pos_noise_m", 1j),

@@ -200,3 +200,31 @@ def test_project_to_so3():
     # the chordal mean of rotations about one axis is the rotation by the mean angle
     mean = np.mean(G.rot_y(np.array([0.1, 0.3])), axis=0)
     np.testing.assert_allclose(G.project_to_so3(mean), G.rot_y(0.2), atol=1e-12)
+
+
+def test_log_and_exp_so3_known_values_and_round_trips():
+    """Rotation vectors of known rotations (a quarter turn about z, a half turn about x, the
+    identity), and round trips at every angle: tiny ones, ordinary ones and close to pi (where
+    the axis comes from the matrix's symmetric part)."""
+    Rz = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    np.testing.assert_allclose(G.log_so3(Rz), [0.0, 0.0, np.pi / 2], atol=1e-15)
+    Rx = np.diag([1.0, -1.0, -1.0])
+    assert abs(abs(G.log_so3(Rx)[0]) - np.pi) < 1e-15
+    np.testing.assert_array_equal(G.log_so3(np.eye(3)), np.zeros(3))
+    np.testing.assert_allclose(G.exp_so3([0.0, 0.0, np.pi / 2]), Rz, atol=1e-15)
+    np.testing.assert_array_equal(G.exp_so3(np.zeros(3)), np.eye(3))
+    rng = np.random.default_rng(3)
+    for angle in (1e-12, 1e-7, 1e-3, 0.5, 2.0, np.pi - 1e-4, np.pi - 1e-9):
+        for _ in range(20):
+            axis = rng.normal(size=3)
+            v = angle * axis / np.linalg.norm(axis)
+            R = G.exp_so3(v)
+            np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-14)
+            assert np.linalg.det(R) == pytest.approx(1.0, abs=1e-14)
+            w = G.log_so3(R)
+            assert np.linalg.norm(w) == pytest.approx(angle, rel=1e-9, abs=1e-15)
+            np.testing.assert_allclose(G.exp_so3(w), R, atol=1e-14)
+            if angle < 3.0:                # away from pi the vector itself comes back
+                np.testing.assert_allclose(w, v, rtol=1e-9, atol=1e-15)
+            # the geodesic angle agrees with the trace formula used elsewhere
+            assert G.rotation_angle(R, np.eye(3)) == pytest.approx(angle, rel=1e-9, abs=1e-15)

@@ -55,7 +55,10 @@ def test_bad_input_through_the_script_is_one_line():
 @pytest.mark.slow
 def test_bench_json():
     out = _run("scripts/bench.py", "--json", "--steps", "50", "--resets", "5",
-               "--tracker-frames", "2")
+               "--tracker-frames", "2", "--policy-episodes", "1")
     res = json.loads(out.stdout)
-    for key in ("env_reset_ms", "env_steps_per_s", "env_steps_per_s_oracle"):
+    for key in ("env_reset_ms", "env_steps_per_s", "env_steps_per_s_oracle",
+                "policy_ms_scripted", "policy_ms_learned"):
         assert res[key] > 0
+    # one episode each, on the same seed, ends within the episode length
+    assert 1 <= res["policy_steps_scripted"] <= 150 and 1 <= res["policy_steps_learned"] <= 150

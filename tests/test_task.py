@@ -276,3 +276,69 @@ def test_layout_and_judge_configs_validate_and_load(tmp_path):
     path.write_text("goal_tolerance: 2e-3\ngoal_tol: 1\n")
     with pytest.raises(ConfigError, match=r"judge\.yaml: unknown key\(s\) \['goal_tol'\]"):
         JudgeConfig.from_yaml(path)
+
+
+def _servo_walk(H_now: np.ndarray, H_grasp: np.ndarray, cands: GraspCandidates,
+                max_steps: int = 60) -> list[list[np.ndarray]]:
+    """The poses the policy-side servo visits (``converged``, ``step_toward``,
+    ``displacement``, the functions the planner's actions use), leg by leg."""
+    from regrasp_env.task import approach_waypoints, converged
+
+    legs, H = [], H_now.copy()
+    for target in approach_waypoints(H_grasp, cands):
+        leg = []
+        for _ in range(max_steps):
+            err = geo.invert_transform(H) @ target
+            if converged(err, cands.servo_pos_tol, cands.servo_rot_tol):
+                break
+            H = H @ act.displacement(act.step_toward(err))
+            leg.append(H)
+        legs.append(leg)
+    return legs
+
+
+def test_approach_legs_are_the_poses_the_servo_visits():
+    """The planner's closed-form servo path visits the poses the actions' servo visits, step
+    for step, from starts that need a long turn, a short one and none."""
+    from regrasp_env.task import approach_legs
+
+    cands = GraspCandidates()
+    grasp = geo.make_transform(np.eye(3), [0.0, 0.0, 0.1])
+    rng = np.random.default_rng(0)
+    for turn in (2.5, 0.3, 0.0):
+        axis = rng.normal(size=3)
+        start = geo.make_transform(geo.exp_so3(turn * axis / np.linalg.norm(axis)),
+                                   [0.01, -0.02, 0.08])
+        ours, ref = approach_legs(start, grasp, cands), _servo_walk(start, grasp, cands)
+        assert [len(leg) for leg in ours] == [len(leg) for leg in ref]
+        assert sum(len(leg) for leg in ours) > 20
+        for a, b in zip(sum(ours, []), sum(ref, []), strict=True):
+            np.testing.assert_allclose(a, b, atol=1e-12)
+
+
+def test_the_plan_cache_gives_the_grasps_found_without_it():
+    """A planner's sequence of calls on one scene (margins shrinking, wide and narrow capture)
+    finds with a :class:`PlanCache` the grasps it finds without one, and a cache carried over
+    to another scene is not used stale."""
+    from regrasp_env.env import NeedleRegraspEnv
+    from regrasp_env.task import PlanCache
+
+    env = NeedleRegraspEnv(info_level="full")
+    cache = PlanCache()
+    calls = [(m, jaw) for m in (2e-3, 1e-3, 0.0) for jaw in (act.JAW_MAX, None)]
+    found = 0
+    for seed in range(3):
+        env.reset(seed=seed)
+        st, (psm1, psm2) = env.state, env.psms
+        args = (st.H_c_n, st.alpha_goal, env.needle_radius, env.wire_radius, psm2, psm1.H_c_e)
+        for margin, jaw in calls:
+            cands = env.candidates.replace(capture_jaw=jaw)
+            kw = dict(max_results=2, tools=env.tools, q1=psm1.q, jaw1=psm1.jaw,
+                      wire_margin=margin)
+            plain = feasible_psm2_grasps(*args, cands, **kw)
+            cached = feasible_psm2_grasps(*args, cands, cache=cache, **kw)
+            assert [r.params.tolist() for r in cached] == [r.params.tolist() for r in plain]
+            for a, b in zip(cached, plain, strict=True):
+                np.testing.assert_array_equal(a.q, b.q)
+            found += len(plain)
+    assert found > 0

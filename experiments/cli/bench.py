@@ -25,8 +25,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="frames per tracker timing (the median of as many updates; the first "
                          "frames of a sequence, while the set converges, cost more)")
     ap.add_argument("--full-grid", action="store_true",
-                    help="also time the full default evaluation grid (900 episodes, --jobs 2, "
-                         "minutes) as eval_full_grid_s")
+                    help="also time the full default evaluation grid (990 episodes: 900 and "
+                         "the oracle row's 90, --jobs 2, minutes) as eval_full_grid_s")
     ap.add_argument("--grid-policy", default=None,
                     help="policy for --full-grid (default: the grid's own)")
     ap.add_argument("--renders", type=cli.positive_int, default=None,
@@ -40,6 +40,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--reference", default=None, metavar="MODULE:FUNC",
                     help="time another tracker implementation in the same run (reference_pf)")
     ap.add_argument("--trackers-only", action="store_true", help="skip the environment figures")
+    ap.add_argument("--policy-episodes", type=cli.positive_int, default=None,
+                    help="episodes per policy for policy_ms_* (default: steps / 500, at least 5)")
+    ap.add_argument("--policies-only", action="store_true",
+                    help="only the policies' figures (and the grid's with --full-grid)")
     ap.add_argument("--tracker-clock", choices=("wall", "cpu"), default="wall",
                     help="tracker timings in wall time (default) or the thread's CPU time")
     args = ap.parse_args(argv)
@@ -48,7 +52,8 @@ def main(argv: list[str] | None = None) -> int:
     out = run_benchmarks(args.steps, args.resets, args.tracker_frames, args.renders,
                          args.rendered_steps, args.full_grid, args.grid_policy,
                          args.trackers_only, args.tracker_numpy, args.reference,
-                         args.tracker_clock, detector_frames=args.detector_frames)
+                         args.tracker_clock, detector_frames=args.detector_frames,
+                         policy_episodes=args.policy_episodes, policies_only=args.policies_only)
     if args.json:
         print(json.dumps(out))
         return 0
