@@ -636,12 +636,15 @@ def rest_angle(psm: Psm, wire_g: np.ndarray, wire_e: np.ndarray, wire_radius: fl
     """The jaw angle at which the fingers rest on a seated wire (samples ``wire_e`` in the
     end-effector frame): where they first touch the part of the rigid, curved wire between them
     (``max 2 atan((|x_e| + rho) / y_e)``, :func:`wire_in_jaws` at ``opening``), at least the
-    contact angle of the clamped point."""
+    contact angle of the clamped point, and at most :data:`JAW_MAX`: the seated wire may push
+    the fingers apart, but not past the tool's widest opening."""
     hit = wire_in_jaws(wire_g, wire_e, opening, psm.jaw_geometry.length,
                        psm.jaw_geometry.width, wire_radius)
     if hit is None:
-        return contact_angle(wire_radius, float(np.min(np.abs(wire_e[:, 1]))), min_y)
-    return max(hit.stop_angle, contact_angle(wire_radius, float(hit.point[1]), min_y))
+        return min(contact_angle(wire_radius, float(np.min(np.abs(wire_e[:, 1]))), min_y),
+                   JAW_MAX)
+    return min(max(hit.stop_angle, contact_angle(wire_radius, float(hit.point[1]), min_y)),
+               JAW_MAX)
 
 
 JAW_SETPOINT_MIN = -math.radians(20.0)
@@ -817,8 +820,10 @@ class GraspJudge:
         st.H_e_n[k] = clamp.H_e_n
         st.clamp_ref[k] = H_e_n.copy()
         # the grip holds while the set point stays below the angle at which the fingers first
-        # met the wire (they rest, seated, at the smaller clamp.jaw_angle)
-        st.clamp_angle[k] = max(hit.stop_angle, clamp.jaw_angle)
+        # met the wire (they rest, seated, at the smaller clamp.jaw_angle), at most the widest
+        # set point: a wire met at the edge of a fully open jaw (first contact wider than the
+        # tool opens) is let go when the jaw opens fully again
+        st.clamp_angle[k] = min(max(hit.stop_angle, clamp.jaw_angle), JAW_MAX)
         psm.jaw = clamp.jaw_angle
         if st.holder is None:
             st.holder = k

@@ -197,3 +197,24 @@ def test_a_clamp_made_above_the_seated_angle_keeps_holding_as_the_jaw_closes_on(
         assert st.holds[1] and not st.over
     judge.check_collision(st, psms)
     assert not st.over
+
+
+def test_a_wire_against_a_finger_at_the_edge_grips_where_the_jaw_is():
+    """The jaw wide open (80 deg, the tool's limit) with the wire against one finger at the
+    edge of the opening (inside the opening by half the wire's radius, so its first contact
+    would be wider than the tool opens): closing grips at once, the fingers rest within the
+    tool's limit, and opening the jaw to its limit lets go (the grip's release angle is not
+    beyond what the jaw can reach)."""
+    psms, st = _scene(_shift(x=5e-3 * math.tan(0.5 * act.JAW_MAX) + 0.5 * RHO))
+    psm2 = psms[1]
+    psm2.jaw = psm2.jaw_setpoint = act.JAW_MAX
+    judge = GraspJudge(JudgeConfig(), R, RHO)
+    hit = judge._contact(psm2, st.needle_in(psm2))
+    assert hit is not None and hit.stop_angle > act.JAW_MAX      # the case at hand
+    judge.jaw_step(st, psms, 1, CLOSE)
+    assert st.holds[1]
+    assert psm2.jaw <= act.JAW_MAX and st.clamp_angle[1] <= act.JAW_MAX
+    for _ in range(20):
+        judge.jaw_step(st, psms, 1, OPEN)
+    assert psm2.jaw_setpoint == act.JAW_MAX
+    assert not st.holds[1] and st.holds[0] and st.holder == 0
