@@ -416,9 +416,20 @@ def _approach_clear(tools: Any, q1: np.ndarray, jaw1: float, q2_now: np.ndarray,
     and keeps ``min_tool_clearance`` from PSM1 with the jaws open (on the last leg at each of
     :meth:`GraspCandidates.insert_openings`), and the closing jaws at the grasp keep it too.
     ``memo`` (one candidate's, see :class:`PlanCache`) keeps the joints along the approach and
-    the clearance tests made for the next call."""
+    the clearance tests made for the next call.
+
+    The joints come first, pose by pose (each pose's inverse kinematics starts from the last
+    one's joints, as the servo moves); then the clearance, from the grasp backwards: where the
+    approach meets PSM1's tool it is nearly always close to the grasp (the far poses are
+    answered by the broad phase), so a refusal costs a few queries instead of a whole path."""
     memo = {} if memo is None else memo
     chain: list = memo.setdefault("chain", [])        # IK along the approach, pose by pose
+    poses = [H for leg in legs for H in leg]
+    while len(chain) < len(poses) and (not chain or chain[-1] is not None):
+        res = kin.ik(poses[len(chain)], q_ref=chain[-1] if chain else q2_now)
+        chain.append(res.q if res.success else None)
+    if chain and chain[-1] is None:
+        return False
     tol = cands.min_tool_clearance
 
     def clear(where: tuple, q: np.ndarray, jaw: float) -> bool:
@@ -427,22 +438,14 @@ def _approach_clear(tools: Any, q1: np.ndarray, jaw1: float, q2_now: np.ndarray,
             memo[key] = not tools.distance(q1, jaw1, q, jaw, margin=tol) < tol
         return memo[key]
 
-    q = np.asarray(q2_now, dtype=float)
-    n = 0
-    for i, leg in enumerate(legs):
-        jaws = cands.insert_openings() if i == len(legs) - 1 else (cands.open_jaw,)
-        for H in leg:
-            if n == len(chain):
-                res = kin.ik(H, q_ref=q)
-                chain.append(res.q if res.success else None)
-            if chain[n] is None:
-                return False
-            q = chain[n]
-            if not all(clear((n,), q, jaw) for jaw in jaws):
-                return False
-            n += 1
+    q_grasp = chain[-1] if poses else np.asarray(q2_now, dtype=float)
     for jaw in (0.5 * cands.capture_opening, 0.0):    # the fingers' sweep when closing
-        if not clear(("closing",), q, jaw):
+        if not clear(("closing",), q_grasp, jaw):
+            return False
+    n_last = len(poses) - len(legs[-1]) if legs else 0    # where the last leg starts
+    for n in range(len(poses) - 1, -1, -1):
+        jaws = cands.insert_openings() if n >= n_last else (cands.open_jaw,)
+        if not all(clear((n,), chain[n], jaw) for jaw in jaws):
             return False
     return True
 

@@ -342,3 +342,86 @@ def test_the_plan_cache_gives_the_grasps_found_without_it():
                 np.testing.assert_array_equal(a.q, b.q)
             found += len(plain)
     assert found > 0
+
+
+def _clear_forward(tools, q1, jaw1, q2, legs, cands) -> bool:
+    """The approach's tool clearance walked the way the servo goes (pose by pose from PSM2's
+    start, then the closing at the grasp): the reference for the planner's backward check."""
+    tol = cands.min_tool_clearance
+    q = np.asarray(q2, dtype=float)
+    for i, leg in enumerate(legs):
+        jaws = cands.insert_openings() if i == len(legs) - 1 else (cands.open_jaw,)
+        for H in leg:
+            res = kin.ik(H, q_ref=q)
+            if not res.success:
+                return False
+            q = res.q
+            if any(tools.distance(q1, jaw1, q, jaw, margin=tol) < tol for jaw in jaws):
+                return False
+    return all(tools.distance(q1, jaw1, q, jaw, margin=tol) >= tol
+               for jaw in (0.5 * cands.capture_opening, 0.0))
+
+
+def test_the_approach_clearance_checked_backwards_decides_as_walked_forwards():
+    """The planner checks the approach's clearance from the grasp backwards (a refusal costs a
+    few queries); over every candidate of three reset scenes, at both captures, it accepts and
+    refuses the candidates that a walk along the servo's way accepts and refuses."""
+    from regrasp_env.env import NeedleRegraspEnv
+    from regrasp_env.task import _approach_clear, approach_legs
+
+    env = NeedleRegraspEnv(info_level="full")
+    verdicts = set()
+    for seed in range(3):
+        env.reset(seed=seed)
+        st, (psm1, psm2) = env.state, env.psms
+        H_n_e = geo.params_to_pose(env.candidates.params(st.alpha_goal), env.needle_radius)
+        H_b_e = psm2.H_base_c @ st.H_c_n @ H_n_e
+        for jaw in (None, act.JAW_MAX):
+            cands = env.candidates.replace(capture_jaw=jaw)
+            for H in H_b_e[::3]:
+                legs = approach_legs(kin.fk(psm2.q), H, cands)
+                ours = _approach_clear(env.tools, psm1.q, psm1.jaw, psm2.q, legs, cands)
+                assert ours == _clear_forward(env.tools, psm1.q, psm1.jaw, psm2.q, legs, cands)
+                verdicts.add(ours)
+    assert verdicts == {True, False}
+
+
+class _OneContact:
+    """A stand-in for the tool model: the tools touch only at PSM2's joints ``q`` (and, if
+    given, only at jaw angle ``jaw``); everywhere else they are far apart."""
+
+    def __init__(self, q: np.ndarray, jaw: float | None = None) -> None:
+        self.q, self.jaw = q, jaw
+
+    def distance(self, q1, jaw1, q2, jaw2, margin=1e-3):
+        touch = np.array_equal(q2, self.q) and (self.jaw is None or jaw2 == self.jaw)
+        return -1e-4 if touch else math.inf
+
+
+def test_the_backward_clearance_check_refuses_a_contact_anywhere_on_the_way():
+    """A single contact anywhere along the approach (the transit's first pose, the middle of
+    the way, the last leg at its widest opening only, the grasp) refuses it, as walking the
+    servo's way does; without one it is accepted."""
+    from regrasp_env.env import NeedleRegraspEnv
+    from regrasp_env.task import _approach_clear, approach_legs
+
+    env = NeedleRegraspEnv(info_level="full")
+    env.reset(seed=0)
+    st, (psm1, psm2) = env.state, env.psms
+    cands = env.candidates.replace(capture_jaw=act.JAW_MAX)
+    found = feasible_psm2_grasps(st.H_c_n, st.alpha_goal, env.needle_radius, env.wire_radius,
+                                 psm2, psm1.H_c_e, cands, max_results=1)
+    legs = approach_legs(kin.fk(psm2.q), psm2.H_base_c @ st.H_c_n @ found[0].H_n_e, cands)
+    chain, q = [], psm2.q
+    for H in (H for leg in legs for H in leg):
+        q = kin.ik(H, q_ref=q).q
+        chain.append(q)
+    n_last = len(chain) - len(legs[-1])
+    cases = [(_OneContact(chain[0]), False), (_OneContact(chain[len(chain) // 2]), False),
+             (_OneContact(chain[n_last], act.JAW_MAX), False),
+             (_OneContact(chain[n_last - 1], act.JAW_MAX), True),   # 40 deg before the last leg
+             (_OneContact(chain[-1], 0.0), False), (_OneContact(np.zeros(6)), True)]
+    for tools, clear in cases:
+        args = (tools, psm1.q, psm1.jaw, psm2.q, legs, cands)
+        assert _approach_clear(*args) is clear
+        assert _clear_forward(*args) is clear
