@@ -128,7 +128,12 @@ def step_toward(error: np.ndarray) -> np.ndarray:
     down together so that no entry exceeds full scale (a straight-line servo)."""
     from scipy.spatial.transform import Rotation
 
-    u = motion_entries(error[:3, 3], Rotation.from_matrix(error[:3, :3]).as_rotvec())
+    return saturate(motion_entries(error[:3, 3], Rotation.from_matrix(error[:3, :3]).as_rotvec()))
+
+
+def saturate(u: np.ndarray) -> np.ndarray:
+    """6 motion entries scaled down together so that none exceeds full scale (the translation
+    and the rotation each at most 1): the straight-line servo's step toward ``u``."""
     return u / max(1.0, float(np.abs(u[:3]).max()), float(np.abs(u[3:]).max()))
 
 

@@ -60,7 +60,14 @@ from scipy.spatial.transform import Rotation
 
 from regrasp_env import geometry as geo
 from regrasp_env import kinematics as kin
-from regrasp_env.actions import JAW_MAX, JAW_OPEN, MAX_STEP_M, MAX_STEP_RAD, motion_entries
+from regrasp_env.actions import (
+    JAW_MAX,
+    JAW_OPEN,
+    MAX_STEP_M,
+    MAX_STEP_RAD,
+    motion_entries,
+    saturate,
+)
 from regrasp_env.camera import DEFAULT_WORKING_DISTANCE, StereoCamera
 from regrasp_env.config import (
     Config,
@@ -286,8 +293,7 @@ def approach_legs(H_b_now: np.ndarray, H_b_grasp: np.ndarray, cands: GraspCandid
             if (np.linalg.norm(d_pos) < cands.servo_pos_tol
                     and np.linalg.norm(d_rot) < cands.servo_rot_tol):
                 break
-            u = motion_entries(d_pos, d_rot)
-            u /= max(1.0, float(np.abs(u[:3]).max()), float(np.abs(u[3:]).max()))
+            u = saturate(motion_entries(d_pos, d_rot))
             step = np.eye(4)
             step[:3, :3] = geo.exp_so3(u[3:] * MAX_STEP_RAD)
             step[:3, 3] = u[:3] * MAX_STEP_M
