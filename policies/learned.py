@@ -226,14 +226,22 @@ class PolicyInputs:
         achieved = np.array(observation["achieved_goal"], dtype=float)
         desired = np.array(observation["desired_goal"], dtype=float)
         H12 = ob.pose_from(o["ee2_in_ee1_pos"], o["ee2_in_ee1_rot"])
+        planner = self.planner      # it has just acted on this observation
         if self.estimate_smoothing < 1.0 and o["est_valid"][0] > 0.5:
             H = ob.pose_from(o["est_pos"], o["est_rot"])
             alpha = ob.goal_angle(desired, H)       # the goal's angle on the raw estimate
-            S = self._ema(H)
+            if planner.estimate is not None and planner.estimate_smoothing == \
+                    self.estimate_smoothing:         # the same average of the same estimates
+                S = planner.estimate
+            else:
+                S = self._ema(H)
             vec[L["est_pos"]], vec[L["est_rot"]] = S[:3, 3], ob.rot6(S)
             desired[:3] = S[:3, :3] @ geo.needle_points(alpha, self.needle_radius) + S[:3, 3]
         if self.smoothing == "kinematic":
-            H12 = self._filter(o)
+            if planner.arms is not None and planner.planning.smoothing == "kinematic":
+                H12 = planner.arms                   # the same filter of the same detections
+            else:
+                H12 = self._filter(o)
             vec[L["ee2_in_ee1_pos"]], vec[L["ee2_in_ee1_rot"]] = H12[:3, 3], ob.rot6(H12)
         achieved[:3] = ob.goal_entries(desired[:3], np.zeros(3), H12)[2]
         lo, hi = ob.bounds()
@@ -402,12 +410,14 @@ class LearnedPolicy(Policy):
         self.trained_radii: tuple[float, ...] | None = None
         self.radius_record: pathlib.Path | None = None
         self._radius_warned = False
+        self._actor: Any = None
         if sb3_policy is not None:
             self.path, self.policy = None, sb3_policy
         else:
             self.path = resolve_checkpoint(path)
             self.policy = load_sb3_policy(self.path)
             self.trained_radii, self.radius_record = trained_needle_radii(self.path)
+            self._actor = trace_actor(self.policy)
         self.inputs = PolicyInputs.for_env(env)
         if env is not None:
             self.check_env(env)
@@ -456,12 +466,16 @@ class LearnedPolicy(Policy):
         the tensors of its public ``obs_to_tensor``), clipped to [-1, 1]. Not
         ``policy.predict``: it maps the tanh output ``a`` through ``unscale_action``,
         ``-1 + 0.5 (a + 1) 2``, which for the [-1, 1] action box is the identity only up to
-        float32 rounding (about 6e-8) and would change the actions' last bits.
+        float32 rounding (about 6e-8) and would change the actions' last bits. A loaded
+        checkpoint runs the same computation through its traced actor (:func:`trace_actor`).
         """
         batch, _ = self.policy.obs_to_tensor(
             {k: np.asarray(v, dtype=np.float32) for k, v in observation.items()})
         with th.no_grad():
-            a = self.policy(batch, deterministic=True)
+            if self._actor is not None and batch["observation"].shape[0] == 1:
+                a = self._actor(*(batch[k] for k in ACTOR_INPUTS))
+            else:
+                a = self.policy(batch, deterministic=True)
         a = a[0].cpu().numpy().astype(np.float32)
         if not np.all(np.isfinite(a)):
             raise RuntimeError("learned policy produced a non-finite action")
@@ -585,6 +599,49 @@ def load_sb3_policy(path: str | pathlib.Path) -> Any:
                          f"({_one_line(exc)})") from exc
     policy.set_training_mode(False)
     return policy
+
+
+ACTOR_INPUTS = ("observation", "achieved_goal", "desired_goal")
+"""The observation keys the traced actor (:func:`trace_actor`) takes, in order."""
+
+
+class _ActorOnTensors(th.nn.Module):
+    """The deterministic actor of an SB3 off-policy policy on its three observation tensors
+    (what ``policy(obs, deterministic=True)`` computes), for tracing."""
+
+    def __init__(self, policy: Any) -> None:
+        super().__init__()
+        self.actor = policy.actor
+
+    def forward(self, observation: th.Tensor, achieved_goal: th.Tensor,
+                desired_goal: th.Tensor) -> th.Tensor:
+        return self.actor({"observation": observation, "achieved_goal": achieved_goal,
+                           "desired_goal": desired_goal})
+
+
+def trace_actor(policy: Any) -> Any:
+    """The policy's deterministic actor traced by TorchScript for one observation at a time,
+    or ``None`` where it cannot be traced (a policy without a single ``actor``, as SB3's
+    off-policy algorithms have).
+
+    The same tensor operations in the same order on the CPU as the Python module (the JIT
+    fuses no CPU kernels), without the interpreter's cost per operation: about half of the
+    network's time per step, which for one observation is the feature extractor's ~100 small
+    operations. The weights are shared with ``policy``: use it only for a policy that is no
+    longer trained (a loaded checkpoint).
+    """
+    actor = getattr(policy, "actor", None)
+    space = getattr(policy, "observation_space", None)
+    if not isinstance(actor, th.nn.Module) or not isinstance(space, spaces.Dict) \
+            or set(space.spaces) != set(ACTOR_INPUTS):
+        return None
+    example = tuple(th.zeros((1, *space[k].shape), dtype=th.float32) for k in ACTOR_INPUTS)
+    try:
+        with th.no_grad(), warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            return th.jit.trace(_ActorOnTensors(policy).eval(), example, check_trace=False)
+    except Exception:  # noqa: BLE001 - any module the tracer cannot follow runs eagerly
+        return None
 
 
 # ---------------------------------------------------------------------- training record

@@ -270,6 +270,11 @@ class ScriptedPlanner(Policy):
         a[rotation + SWEEP_AXIS] = sign * self.sweep_angle / (leg * act.MAX_STEP_RAD)
 
     @property
+    def estimate_smoothing(self) -> float:
+        """Weight of the newest tracker estimate in the moving average it acts on."""
+        return self._ema.weight
+
+    @property
     def needle_radius(self) -> float:
         return self.planning.needle_radius
 
@@ -290,6 +295,12 @@ class ScriptedPlanner(Policy):
         self.grasp_capture = self.capture_jaw     # the planned grasp's opening on the last leg
         self.last_jaw2 = math.nan
         self.failures: list[str] = []
+        self.arms: np.ndarray | None = None
+        """The arms' relative pose ``H_e1_e2`` the last :meth:`act` acted on (the kinematic
+        filter's with ``smoothing="kinematic"``), for the learned policy's inputs."""
+        self.estimate: np.ndarray | None = None
+        """The needle estimate ``H_e1_n`` the last :meth:`act` acted on: the moving average
+        (``estimate_smoothing``) when the tracker's estimate was valid, else the prior."""
 
     def status(self) -> dict[str, Any]:
         return {"phase": self.phase, "failed_clamps": self.attempts}
@@ -348,6 +359,7 @@ class ScriptedPlanner(Policy):
         P = self.planning
         H_e1_e2 = P.arms_relative(o)
         H_e1_n = self._estimate(o)
+        self.arms, self.estimate = H_e1_e2, H_e1_n
         jaw1, jaw2 = act.jaw(act.PSM1), act.jaw(act.PSM2)
         setpoint2 = float(o["jaw2_set"][0])
         # PSM1 keeps squeezing; PSM2's jaw goes to (or stays at) its approach opening

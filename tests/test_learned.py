@@ -403,7 +403,41 @@ def test_estimate_smoothing_is_an_exponential_moving_average():
             PolicyInputs(estimate_smoothing=bad)
 
 
+@pytest.mark.parametrize("planner", [{}, {"smoothing": "none"}, {"estimate_smoothing": 0.3}])
+def test_smoothed_inputs_are_the_filter_and_average_of_the_observations(planner):
+    """The policy's smoothed relative pose and estimate are the kinematic filter and the moving
+    average of the observations so far (both recomputed here, independently of the policy),
+    whether the planner it corrects smooths as it does (it then reuses the planner's) or not."""
+    from policies.base import ArmsRelativeFilter, EstimateSmoother
+
+    e = gym.make("NeedleRegrasp-v0", tracker="cpfrp", keypoint_noise_px=3,
+                 ee_pos_noise_m=2e-3, ee_rot_noise_rad=0.17)
+    inputs = PolicyInputs(planner=planner)
+    arms, ema = ArmsRelativeFilter(), EstimateSmoother(inputs.estimate_smoothing)
+    obs, _ = e.reset(seed=5)
+    inputs.reset()
+    for _ in range(30):
+        o = ob.decode_dict(obs)
+        H12 = arms(o)
+        out = inputs(obs)
+        s_ = ob.decode(out["observation"][:ob.OBS_SIZE].astype(float))
+        np.testing.assert_allclose(s_["ee2_in_ee1_pos"], H12[:3, 3], rtol=0, atol=1e-7)
+        if o["est_valid"][0] > 0.5:
+            S = ema(ob.pose_from(o["est_pos"], o["est_rot"]))
+            np.testing.assert_allclose(s_["est_pos"], S[:3, 3], rtol=0, atol=1e-7)
+            np.testing.assert_allclose(s_["est_rot"], ob.rot6(S), rtol=0, atol=1e-6)
+        obs, *_ = e.step(compose(inputs.planner_action, np.zeros(14)))
+    e.close()
+
+
 # --------------------------------------------------------------------- SB3's public API
+def _eager_actor(policy, aug):
+    """The SB3 actor's output for one augmented observation, run eagerly in Python."""
+    batch = {k: th.as_tensor(np.asarray(v, dtype=np.float32)[None]) for k, v in aug.items()}
+    with th.no_grad():
+        return policy.policy.actor(batch)[0].numpy()
+
+
 def test_actions_are_the_actor_network_output_through_the_public_api(env):
     """act_augmented returns the deterministic actor's tanh output as is (the committed Table I
     depends on these exact bits); SB3's predict() agrees up to float32 rounding at 1 (its
@@ -414,13 +448,43 @@ def test_actions_are_the_actor_network_output_through_the_public_api(env):
     for _ in range(5):
         aug = policy.inputs(obs)
         a = policy.act_augmented(aug)
-        batch = {k: th.as_tensor(np.asarray(v, dtype=np.float32)[None]) for k, v in aug.items()}
-        with th.no_grad():
-            raw = policy.policy.actor(batch)[0].numpy()
-        np.testing.assert_array_equal(a, raw)
+        np.testing.assert_array_equal(a, _eager_actor(policy, aug))
         predicted, _ = policy.policy.predict(aug, deterministic=True)
         np.testing.assert_allclose(predicted, a, rtol=0, atol=2.0 ** -23)
         obs, *_ = env.step(a)
+
+
+def test_traced_actor_computes_the_network_bit_for_bit():
+    """A loaded checkpoint acts through its TorchScript-traced actor, which gives the eager
+    network's output bit for bit (the committed Table I depends on these bits) on the
+    observations of a noisy episode; a policy handed in memory (training, its weights change)
+    runs eagerly and follows a change of its weights."""
+    e = gym.make("NeedleRegrasp-v0", tracker="cpfrp", keypoint_noise_px=3,
+                 ee_pos_noise_m=2e-3, ee_rot_noise_rad=0.17)
+    policy = LearnedPolicy(DEFAULT_CHECKPOINT, e)
+    assert policy._actor is not None
+    obs, _ = e.reset(seed=1)
+    policy.reset()
+    for _ in range(60):
+        aug = policy.inputs(obs)
+        np.testing.assert_array_equal(policy.act_augmented(aug), _eager_actor(policy, aug))
+        a = policy.act_augmented(aug)
+        obs, _, term, trunc, _ = e.step(compose(policy.inputs.planner_action, a))
+        if term or trunc:
+            break
+    training = LearnedPolicy(env=e, sb3_policy=policy.policy)
+    assert training._actor is None
+    aug = training.inputs(obs)
+    before = training.act_augmented(aug)
+    with th.no_grad():
+        last = policy.policy.actor.mu[-2]
+        last.bias.add_(1.0)
+    try:
+        assert not np.array_equal(training.act_augmented(aug), before)
+    finally:
+        with th.no_grad():
+            last.bias.sub_(1.0)
+    e.close()
 
 
 # ------------------------------------------------------------------------- needle radius
