@@ -635,7 +635,8 @@ def trace_actor(policy: Any) -> Any:
     if not isinstance(actor, th.nn.Module) or not isinstance(space, spaces.Dict) \
             or set(space.spaces) != set(ACTOR_INPUTS):
         return None
-    example = tuple(th.zeros((1, *space[k].shape), dtype=th.float32) for k in ACTOR_INPUTS)
+    example = tuple(th.zeros((1, *(space[k].shape or ())), dtype=th.float32)
+                    for k in ACTOR_INPUTS)
     try:
         with th.no_grad(), warnings.catch_warnings():
             warnings.simplefilter("ignore")
