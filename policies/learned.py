@@ -625,10 +625,11 @@ def trace_actor(policy: Any) -> Any:
     off-policy algorithms have).
 
     The same tensor operations in the same order on the CPU as the Python module (the JIT
-    fuses no CPU kernels), without the interpreter's cost per operation: about half of the
-    network's time per step, which for one observation is the feature extractor's ~100 small
-    operations. The weights are shared with ``policy``: use it only for a policy that is no
-    longer trained (a loaded checkpoint).
+    fuses no CPU kernels), without the interpreter's cost per operation (for one observation
+    the network's time is mostly the feature extractor's ~100 small operations): half the time
+    per call measured alone, about a quarter less inside an episode's loop. The weights are
+    shared with ``policy``: use it only for a policy that is no longer trained (a loaded
+    checkpoint).
     """
     actor = getattr(policy, "actor", None)
     space = getattr(policy, "observation_space", None)
