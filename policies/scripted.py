@@ -95,8 +95,10 @@ against 161, PF 64 against 59, and there its 20 steps are time a retry no longer
 timeouts 5 -> 12 of 300). Those were measured with the planner before its wide capture and
 transit check; re-run with this planner: without EE noise cPFrp 300 against 285 (p = 6e-5), PF
 231 against 200; at 1 mm / 5 deg no measurable gain (cPFrp 253 against 244, p = 0.24, PF 139
-against 150); at 2 mm / 10 deg none (cPFrp 180 against 187). Levels between the two measured
-ones are not measured. The threshold
+against 150); at 2 mm / 10 deg none (cPFrp 180 against 187). On fresh seeds 90..149 (used for
+no choice; ``configs/experiments/sweep_fresh*.yaml``) at 1 mm / 5 deg, 1 / 3 / 5 px: cPFrp 160
+against 145 of 180 (p = 0.01), PF 92 against 93. Levels between the two measured ones are not
+measured. The threshold
 was set after Table I's seeds had been run with the sweep in every episode (cPFrp 75 against 91
 of 150 at 2 mm / 10 deg, 130 against 124 at 1 mm / 5 deg), so at 2 mm / 10 deg those seeds are
 not an independent check of it."""
