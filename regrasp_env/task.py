@@ -650,10 +650,10 @@ def rest_angle(psm: Psm, wire_g: np.ndarray, wire_e: np.ndarray, wire_radius: fl
     hit = wire_in_jaws(wire_g, wire_e, opening, psm.jaw_geometry.length,
                        psm.jaw_geometry.width, wire_radius)
     if hit is None:
-        return min(contact_angle(wire_radius, float(np.min(np.abs(wire_e[:, 1]))), min_y),
-                   JAW_MAX)
-    return min(max(hit.stop_angle, contact_angle(wire_radius, float(hit.point[1]), min_y)),
-               JAW_MAX)
+        angle = contact_angle(wire_radius, float(np.min(np.abs(wire_e[:, 1]))), min_y)
+    else:
+        angle = max(hit.stop_angle, contact_angle(wire_radius, float(hit.point[1]), min_y))
+    return min(angle, JAW_MAX)
 
 
 JAW_SETPOINT_MIN = -math.radians(20.0)
