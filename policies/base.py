@@ -78,24 +78,33 @@ class EstimateSmoother:
     estimate jitters from frame to frame with the detection noise.
 
     :param weight: weight of the newest estimate in ``(0, 1]`` (1: no smoothing).
+    :param running: weigh the ``n``-th estimate since :meth:`reset` by ``max(weight, 1 / n)``:
+        the plain mean of the estimates until there are ``1 / weight`` of them, a moving average
+        after (default ``False``: ``weight`` from the second estimate on).
     """
 
-    def __init__(self, weight: float) -> None:
+    def __init__(self, weight: float, running: bool = False) -> None:
         if isinstance(weight, bool) or not isinstance(weight, (int, float)) \
                 or not 0.0 < weight <= 1.0:
             raise ValueError(f"estimate_smoothing must be in (0, 1], got {weight!r}")
+        if not isinstance(running, bool):
+            raise ValueError(f"running must be True or False, got {running!r}")
         self.weight = float(weight)
+        self.running = running
         self.reset()
 
     def reset(self) -> None:
         self._pos: np.ndarray | None = None
         self._rot = np.zeros((3, 3))
+        self._n = 0
 
     def __call__(self, H: np.ndarray) -> np.ndarray:
         """The smoothed pose ``(4, 4)`` after adding estimate ``H``."""
-        if self._pos is None or self.weight == 1.0:
+        self._n += 1
+        w = max(self.weight, 1.0 / self._n) if self.running else self.weight
+        if self._pos is None or w == 1.0:
             self._pos, self._rot = H[:3, 3].copy(), H[:3, :3].copy()
         else:
-            self._pos += self.weight * (H[:3, 3] - self._pos)
-            self._rot += self.weight * (H[:3, :3] - self._rot)
+            self._pos += w * (H[:3, 3] - self._pos)
+            self._rot += w * (H[:3, :3] - self._rot)
         return geo.make_transform(geo.project_to_so3(self._rot), self._pos)

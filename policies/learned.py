@@ -118,7 +118,9 @@ def compose(planner_action: np.ndarray, residual: np.ndarray) -> np.ndarray:
 
 ESTIMATE_SMOOTHING = SCRIPTED_ESTIMATE_SMOOTHING
 """Weight of the newest tracker estimate in the policy's moving average of it
-(:meth:`PolicyInputs._smoothed`; 1 = no smoothing), as the scripted planner's."""
+(:meth:`PolicyInputs._smoothed`; 1 = no smoothing), as the scripted planner's moving average
+(the network was trained on it; where the planner acts on the running mean of the estimates,
+with noisy raw EE detections, the inputs keep their own moving average)."""
 
 POS_SCALE = 100.0
 """Positions enter the network in cm."""
@@ -230,8 +232,8 @@ class PolicyInputs:
         if self.estimate_smoothing < 1.0 and o["est_valid"][0] > 0.5:
             H = ob.pose_from(o["est_pos"], o["est_rot"])
             alpha = ob.goal_angle(desired, H)       # the goal's angle on the raw estimate
-            if planner.estimate is not None and planner.estimate_smoothing == \
-                    self.estimate_smoothing:         # the same average of the same estimates
+            if planner.estimate is not None and not planner.estimate_running and \
+                    planner.estimate_smoothing == self.estimate_smoothing:   # the same average
                 S = planner.estimate
             else:
                 S = self._ema(H)

@@ -4,8 +4,10 @@ It reads only what a policy may know (exact joints and jaw angles, detected end-
 the needle estimate, the desired goal, the sensor-noise levels it is told about) and never the
 true needle pose. Every step it first updates its two pieces of memory: the arms' relative pose
 through the kinematic filter of the detections (``smoothing="kinematic"``, the default; the raw
-single-frame pose is the option ``"none"``) and the moving average of the tracker's estimate
-(``estimate_smoothing``). Then, by phase:
+single-frame pose is the option ``"none"``) and an average of the tracker's estimates: with noisy
+raw EE detections the mean of the episode's last :data:`ESTIMATE_MEMORY`, with the kinematic
+filter's or without EE noise a moving average (``estimate_smoothing``; :data:`ESTIMATE_MEANS`).
+Then, by phase:
 
 1. ``settle``: unless told the EE detections are too noisy for it (``sweep="auto"``:
    :data:`SWEEP_MAX_EE_FRACTION`), first sweep the needle: PSM1's wrist pitches by
@@ -117,6 +119,27 @@ seeds."""
 EE_FILTERS = ("none", "kinematic")
 ESTIMATE_SMOOTHING = 0.1
 """Weight of the newest tracker estimate in the moving average the policies act on."""
+ESTIMATE_MEANS = ("auto", "running", "moving")
+"""``estimate_mean``: how the planner averages the tracker's estimates. ``"moving"``: the moving
+average of weight ``estimate_smoothing``; ``"running"``: the plain mean of the episode's
+estimates, up to the last :data:`ESTIMATE_MEMORY` of them; ``"auto"`` (the default): running
+with noisy raw EE detections (``ee_filter="none"``, the paper's setting, and a told EE noise),
+moving with the kinematic filter's or without EE noise."""
+ESTIMATE_MEMORY = 50
+"""``"running"``: the mean covers the episode's first ``ESTIMATE_MEMORY`` estimates, then goes on
+as a moving average of weight ``1 / ESTIMATE_MEMORY`` (so a needle that slips in PSM1's jaws is
+followed within about that many steps). With raw EE detections every frame's estimate errs by
+an offset the detections' noise sets, which lasts tens of steps and does not shrink with time;
+a longer memory averages more of them (the goal point's error at 2 mm / 10 deg, median / 90th
+percentile, held-out seeds 30..39: 1.20 / 4.13 mm with the 0.1 moving average, 1.07 / 3.01 with
+the mean of every estimate since step 10). Measured on seeds 30..89
+(``docs/results/estimate_mean.md``; scripted planner, cPFrp, 60 paired trials per cell,
+1 / 3 / 5 px), against the 0.1 moving average, raw detections: 157 against 150 of 180 at
+1 mm / 5 deg (McNemar p = 0.02), 124 against 109 at 2 mm / 10 deg (p = 0.03); memory 100 did as
+well (157 / 126), 20 worse (155 / 104), restarts of the mean no better. Without EE noise
+(cPFrp 179 against 180, PF 128 against 134) and with the kinematic filter (170 against 167,
+155 against 158) no gain: there the estimates improve with time, and ``"auto"`` keeps the moving
+average. Not chosen on Table I's seeds."""
 SHUT_ANGLE = 0.02
 """A jaw that stops at or below this angle (rad) holds nothing: a wire between the fingers
 keeps them at least ``2 atan(rho / L)`` (0.039 rad for a 0.2 mm wire at the 10.2 mm tip)
@@ -154,6 +177,9 @@ class ScriptedPlanner(Policy):
         sigma_ep), for the wire and for PSM1's tool.
     :param smoothing: ``"kinematic"`` (default) or ``"none"`` (raw relative pose each step).
     :param estimate_smoothing: weight of the newest estimate in its moving average (1: none).
+    :param estimate_mean: ``"auto"`` (default), ``"running"`` or ``"moving"``
+        (:data:`ESTIMATE_MEANS`): which average of the estimates it acts on.
+    :param estimate_memory: the running mean's length (:data:`ESTIMATE_MEMORY`).
     :param approach_jaw: PSM2's jaw opening (rad) on the way to the grasp.
     :param capture_jaw: PSM2's jaw opening (rad) while it slides onto the goal point
         (:data:`CAPTURE_JAW`: wide, to catch a wire the estimate misplaces).
@@ -180,7 +206,8 @@ class ScriptedPlanner(Policy):
                  settle_fraction: float = SETTLE_STD / 2.5e-3,
                  max_settle_steps: int = MAX_SETTLE_STEPS, verify_fraction: float = 0.8,
                  clearance_gain: float = 1.0, smoothing: str = "kinematic",
-                 estimate_smoothing: float = ESTIMATE_SMOOTHING,
+                 estimate_smoothing: float = ESTIMATE_SMOOTHING, estimate_mean: str = "auto",
+                 estimate_memory: int = ESTIMATE_MEMORY,
                  approach_jaw: float = act.JAW_OPEN,
                  capture_jaw: float = CAPTURE_JAW, ee_filter: str = "none",
                  filter_fraction: float = FILTER_FRACTION,
@@ -220,7 +247,16 @@ class ScriptedPlanner(Policy):
         self.max_settle_steps = int(max_settle_steps)
         self.verify_tol = verify_fraction * self.goal_tolerance
         self.clearance_gain = float(clearance_gain)
+        if estimate_mean not in ESTIMATE_MEANS:
+            raise ValueError(f"estimate_mean must be one of {ESTIMATE_MEANS}, got "
+                             f"{estimate_mean!r}")
+        if isinstance(estimate_memory, bool) or not isinstance(estimate_memory, int) \
+                or estimate_memory < 1:
+            raise ValueError(f"estimate_memory must be an integer >= 1, got "
+                             f"{estimate_memory!r}")
+        self.estimate_mean = estimate_mean
         self._ema = EstimateSmoother(estimate_smoothing)
+        self._running = EstimateSmoother(1.0 / estimate_memory, running=True)
         self.reset()
 
     @classmethod
@@ -278,6 +314,14 @@ class ScriptedPlanner(Policy):
         return self._ema.weight
 
     @property
+    def estimate_running(self) -> bool:
+        """Whether it acts on the running mean of the estimates (:data:`ESTIMATE_MEANS`; with
+        ``"auto"`` this follows the EE filter it was last told about)."""
+        return self.estimate_mean == "running" or (
+            self.estimate_mean == "auto" and self.ee_filter == "none"
+            and self.told_ee_error() > 0.0)
+
+    @property
     def needle_radius(self) -> float:
         return self.planning.needle_radius
 
@@ -294,6 +338,7 @@ class ScriptedPlanner(Policy):
         self.wait = 0
         self.planning.reset()
         self._ema.reset()
+        self._running.reset()
         self.grasp_H_n_e: np.ndarray | None = None
         self.grasp_capture = self.capture_jaw     # the planned grasp's opening on the last leg
         self.last_jaw2 = math.nan
@@ -302,8 +347,9 @@ class ScriptedPlanner(Policy):
         """The arms' relative pose ``H_e1_e2`` the last :meth:`act` acted on (the kinematic
         filter's with ``smoothing="kinematic"``), for the learned policy's inputs."""
         self.estimate: np.ndarray | None = None
-        """The needle estimate ``H_e1_n`` the last :meth:`act` acted on: the moving average
-        (``estimate_smoothing``) when the tracker's estimate was valid, else the prior."""
+        """The needle estimate ``H_e1_n`` the last :meth:`act` acted on: the average of the
+        estimates (:attr:`estimate_running`) when the tracker's estimate was valid, else the
+        prior."""
 
     def status(self) -> dict[str, Any]:
         return {"phase": self.phase, "failed_clamps": self.attempts}
@@ -311,7 +357,9 @@ class ScriptedPlanner(Policy):
     # ------------------------------------------------------------------------ helpers
     def _estimate(self, o: dict[str, np.ndarray]) -> np.ndarray:
         raw = self.planning.needle_estimate(o)
-        return self._ema(raw) if o["est_valid"][0] > 0.5 else raw
+        if o["est_valid"][0] <= 0.5:
+            return raw
+        return self._running(raw) if self.estimate_running else self._ema(raw)
 
     def _margins(self, o: dict[str, np.ndarray], scale: float) -> tuple[float, float]:
         spread = float(o["est_pos_std"][0]) if o["est_valid"][0] > 0.5 else 0.0

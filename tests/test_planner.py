@@ -337,3 +337,77 @@ def test_the_grasps_are_checked_at_the_jaw_they_close_from():
     assert dropped >= 1
     with pytest.raises(ConfigError, match="capture_jaw"):
         env.candidates.replace(capture_jaw=2.0)
+
+
+
+def _rotation(rng):
+    from scipy.spatial.transform import Rotation
+    return Rotation.from_rotvec(rng.normal(0.0, 0.2, 3)).as_matrix()
+
+
+def test_running_estimate_mean_is_the_mean_of_the_estimates():
+    """``running``: the plain mean of the estimates since the reset (positions averaged,
+    rotations by the chordal mean, here scipy's ``Rotation.mean``), a moving average of weight
+    ``w`` once there are ``1 / w``; without it the moving average from the second on."""
+    from scipy.spatial.transform import Rotation
+
+    from policies.base import EstimateSmoother
+    from regrasp_env import geometry as geo
+
+    rng = np.random.default_rng(3)
+    H = [geo.make_transform(_rotation(rng), rng.normal(0.0, 1e-3, 3)) for _ in range(8)]
+    run = EstimateSmoother(0.25, running=True)
+    for n in range(1, 5):                       # 1 / 0.25 = 4 estimates: their mean
+        S = run(H[n - 1])
+        np.testing.assert_allclose(S[:3, 3], np.mean([h[:3, 3] for h in H[:n]], axis=0),
+                                   atol=1e-15)
+        mean = Rotation.from_matrix([h[:3, :3] for h in H[:n]]).mean().as_matrix()
+        np.testing.assert_allclose(S[:3, :3], mean, atol=1e-9)
+    S = run(H[4])                               # the fifth at weight 0.25
+    expect = 0.75 * np.mean([h[:3, 3] for h in H[:4]], axis=0) + 0.25 * H[4][:3, 3]
+    np.testing.assert_allclose(S[:3, 3], expect, atol=1e-15)
+    run.reset()                                 # a new episode: the next estimate alone
+    np.testing.assert_allclose(run(H[5]), H[5], atol=1e-12)
+    ema = EstimateSmoother(0.25)
+    ema(H[0])
+    S = ema(H[1])
+    np.testing.assert_allclose(S[:3, 3], 0.75 * H[0][:3, 3] + 0.25 * H[1][:3, 3], atol=1e-15)
+    with pytest.raises(ValueError, match="running must be True or False"):
+        EstimateSmoother(0.1, running="yes")
+
+
+@pytest.mark.parametrize("ee_filter,ee_mm,mean,running", [
+    ("none", 1, "auto", True), ("kinematic", 1, "auto", False), ("none", 0, "auto", False),
+    ("none", 1, "moving", False), ("kinematic", 1, "running", True)])
+def test_planner_acts_on_the_mean_of_the_estimates_with_raw_detections(ee_filter, ee_mm, mean,
+                                                                        running):
+    """With noisy raw EE detections (``estimate_mean="auto"``) the estimate the planner acts on
+    is the mean of the episode's tracker estimates up to ``estimate_memory`` of them, then a
+    moving average of weight ``1 / estimate_memory``; with the kinematic filter, or without EE
+    noise, the moving average of weight ``estimate_smoothing`` (both recomputed here from the
+    observations)."""
+    from regrasp_env import observation as ob
+
+    env = gym.make("NeedleRegrasp-v0", tracker="cpfrp", keypoint_noise_px=3,
+                   ee_pos_noise_m=ee_mm * 1e-3, ee_rot_noise_rad=math.radians(5 * ee_mm),
+                   ee_filter=ee_filter)
+    planner = load_policy("scripted", env, estimate_mean=mean, estimate_memory=20)
+    assert planner.estimate_running is running
+    obs, _ = env.reset(seed=2)
+    planner.reset()
+    avg = None
+    for n in range(1, 40):
+        o = ob.decode_dict(obs)
+        a = planner.act(obs)
+        assert o["est_valid"][0] > 0.5
+        w = max(1 / 20, 1 / n) if running else (1.0 if n == 1 else 0.1)
+        avg = o["est_pos"] if avg is None else avg + w * (o["est_pos"] - avg)
+        np.testing.assert_allclose(planner.estimate[:3, 3], avg, atol=1e-12)
+        obs, *_ = env.step(a)
+    env.close()
+    for bad, match in (({"estimate_mean": "mean"}, "estimate_mean must be one of"),
+                       ({"estimate_memory": 0}, "estimate_memory must be an integer >= 1"),
+                       ({"estimate_memory": 2.5}, "estimate_memory must be an integer"),
+                       ({"estimate_memory": True}, "estimate_memory must be an integer")):
+        with pytest.raises(ValueError, match=match):
+            load_policy("scripted", env, **bad)
