@@ -38,7 +38,10 @@ point lies within ``tip_margin`` of the finger tips or ``min_clamp_depth`` of th
 squeeze would turn the needle by more than ``max_seat_rotation``. While both arms hold, the
 second clamp slips off if its arm moves relative to the needle, after the clamp, by more than
 ``max_drift_pos`` / ``max_drift_rot``. A finger that penetrates the wire (by more than
-``penetration_tol``) while its arm is not holding the needle is a collision, and so is a contact
+``penetration_tol``) while its arm is not holding the needle is a collision (not the wire that
+slipped out of that jaw, pushed aside, while the fingers shut on it and open again until they
+are clear of it: the needle is not moved aside here, so the reopening fingers pass through
+where it stays), and so is a contact
 between the two tools' collision shapes (:class:`regrasp_env.scene.ToolModel`). When PSM1 opens
 with PSM2 holding, the needle passes to PSM2: a success if PSM2's clamped point is within
 ``goal_tolerance`` of arc length from the goal point, else "missed". PSM1 opening with no other
@@ -488,6 +491,7 @@ class EpisodeState:
     clamp_angle: list = field(default_factory=lambda: [math.nan, math.nan])  # grip lost above
     holds: list = field(default_factory=lambda: [False, False])
     slipped: list = field(default_factory=lambda: [False, False])  # wire slipped out, jaw shut
+    clearing: list = field(default_factory=lambda: [False, False])  # reopening past that wire
     grasp_alpha: list = field(default_factory=lambda: [math.nan, math.nan])
     H_c_n: np.ndarray = field(default_factory=lambda: np.eye(4))  # true needle pose
     grasp_state: np.ndarray = field(default_factory=lambda: np.full(4, np.nan))  # PSM1's grasp
@@ -804,7 +808,8 @@ class GraspJudge:
             return
         if target >= psm.jaw:                        # opening (or holding still)
             if st.slipped[k] and target > 0.0:
-                st.slipped[k] = False                # the jaw opened again: it may retry
+                st.slipped[k] = False                # the jaw opened again: it may retry,
+                st.clearing[k] = True                # its fingers passing the wire pushed aside
             psm.jaw = target
             return
         hit = None
@@ -824,7 +829,7 @@ class GraspJudge:
             psm.jaw = target
             return
         st.holds[k] = True
-        st.slipped[k] = False
+        st.slipped[k] = st.clearing[k] = False
         st.grasp_alpha[k] = clamp.g
         st.H_e_n[k] = clamp.H_e_n
         st.clamp_ref[k] = H_e_n.copy()
@@ -873,7 +878,8 @@ class GraspJudge:
     def check_collision(self, st: EpisodeState, psms: tuple[Psm, ...]) -> None:
         """Fingers of an arm that does not hold the needle penetrating the wire end the
         episode (wire between closing fingers is clamped, not penetrated; wire that slipped out
-        of shut fingers is pushed aside)."""
+        of shut fingers is pushed aside, and stays so while they reopen, until the first step
+        they are clear of it)."""
         if st.over or st.holder is None:
             return
         for k in range(len(psms)):
@@ -885,8 +891,9 @@ class GraspJudge:
             depth = psm.finger_penetration(wire_e, self.wire_radius,
                                            tol=self.config.penetration_tol)
             if depth.max() <= 0.0:
+                st.clearing[k] = False   # the reopened fingers are past the wire
                 continue
-            if st.slipped[k]:            # pushed aside by the shutting fingers
+            if st.slipped[k] or st.clearing[k]:   # pushed aside by the shutting fingers
                 depth = depth[~self._in_jaw_rectangle(psm, wire_e)]
             else:
                 hit = self._contact(psm, H_e_n)

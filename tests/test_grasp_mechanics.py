@@ -218,3 +218,38 @@ def test_a_wire_against_a_finger_at_the_edge_grips_where_the_jaw_is():
         judge.jaw_step(st, psms, 1, OPEN)
     assert psm2.jaw_setpoint == act.JAW_MAX
     assert not st.holds[1] and st.holds[0] and st.holder == 0
+
+
+def test_fingers_reopening_past_a_wire_that_slipped_out_do_not_collide_with_it():
+    """A wire too oblique to seat slips out of the shutting jaw (pushed aside; the needle stays
+    where PSM1 holds it, so the shut fingers overlap where it is). Reopening, the fingers pass
+    back through that place: no collision until they are clear of it; after that a finger in
+    the wire is one again."""
+    judge = GraspJudge(JudgeConfig(), R, RHO)
+    psms, st = _scene(_turn_about_jaw_axis(math.radians(45)))
+    _close(judge, psms, st)
+    assert st.slipped[1] and psms[1].jaw == 0.0
+
+    def depth():
+        wire = judge.wire_in_ee(st.needle_in(psms[1]))
+        return psms[1].finger_penetration(wire, RHO, tol=judge.config.penetration_tol).max()
+
+    overlaps = []
+    while psms[1].jaw < act.JAW_OPEN:
+        judge.jaw_step(st, psms, 1, OPEN)
+        overlaps.append(depth())
+        judge.check_collision(st, psms)
+        assert not st.over, (psms[1].jaw, overlaps[-1])
+    assert max(overlaps[1:]) > 0.3e-3            # opening, the fingers passed through the wire
+    assert overlaps[-1] == 0.0 and not st.clearing[1]
+    # clear of it, the open jaw slides sideways (0.1 mm a step) until a finger meets the wire:
+    # that is a collision again
+    for _ in range(60):
+        psms[1].__init__("psm2", psms[1].H_c_e @ _shift(x=0.1e-3)
+                         @ geo.invert_transform(kin.fk(np.zeros(6))))
+        psms[1].jaw = psms[1].jaw_setpoint = act.JAW_OPEN
+        judge.check_collision(st, psms)
+        if st.over:
+            break
+    assert st.over and st.done_reason == "collision"
+    assert st.failure_detail == "psm2 finger in the wire"
