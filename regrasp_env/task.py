@@ -39,9 +39,10 @@ squeeze would turn the needle by more than ``max_seat_rotation``. While both arm
 second clamp slips off if its arm moves relative to the needle, after the clamp, by more than
 ``max_drift_pos`` / ``max_drift_rot``. A finger that penetrates the wire (by more than
 ``penetration_tol``) while its arm is not holding the needle is a collision (not the wire that
-slipped out of that jaw, pushed aside, while the fingers shut on it and open again until they
-are clear of it: the needle is not moved aside here, so the reopening fingers pass through
-where it stays), and so is a contact
+slipped out of that jaw, pushed aside, while the fingers shut on it and open again, until they
+have stopped opening and are clear of it: the needle springs back to where the other arm holds
+it, which is where it stays here, and the reopening fingers push it aside as the closing ones
+did), and so is a contact
 between the two tools' collision shapes (:class:`regrasp_env.scene.ToolModel`). When PSM1 opens
 with PSM2 holding, the needle passes to PSM2: a success if PSM2's clamped point is within
 ``goal_tolerance`` of arc length from the goal point, else "missed". PSM1 opening with no other
@@ -492,6 +493,7 @@ class EpisodeState:
     holds: list = field(default_factory=lambda: [False, False])
     slipped: list = field(default_factory=lambda: [False, False])  # wire slipped out, jaw shut
     clearing: list = field(default_factory=lambda: [False, False])  # reopening past that wire
+    clearing_jaw: list = field(default_factory=lambda: [0.0, 0.0])  # jaw angle at the last check
     grasp_alpha: list = field(default_factory=lambda: [math.nan, math.nan])
     H_c_n: np.ndarray = field(default_factory=lambda: np.eye(4))  # true needle pose
     grasp_state: np.ndarray = field(default_factory=lambda: np.full(4, np.nan))  # PSM1's grasp
@@ -810,6 +812,7 @@ class GraspJudge:
             if st.slipped[k] and target > 0.0:
                 st.slipped[k] = False                # the jaw opened again: it may retry,
                 st.clearing[k] = True                # its fingers passing the wire pushed aside
+                st.clearing_jaw[k] = psm.jaw
             psm.jaw = target
             return
         hit = None
@@ -878,8 +881,9 @@ class GraspJudge:
     def check_collision(self, st: EpisodeState, psms: tuple[Psm, ...]) -> None:
         """Fingers of an arm that does not hold the needle penetrating the wire end the
         episode (wire between closing fingers is clamped, not penetrated; wire that slipped out
-        of shut fingers is pushed aside, and stays so while they reopen, until the first step
-        they are clear of it)."""
+        of shut fingers is pushed aside, and stays so while they reopen, until they have
+        stopped opening and are clear of it: the wire springs back to where the other arm holds
+        it, and the opening fingers push it aside again as the closing ones did)."""
         if st.over or st.holder is None:
             return
         for k in range(len(psms)):
@@ -890,8 +894,12 @@ class GraspJudge:
             wire_e = self.wire_in_ee(H_e_n)
             depth = psm.finger_penetration(wire_e, self.wire_radius,
                                            tol=self.config.penetration_tol)
+            if st.clearing[k]:           # done once the fingers stopped opening, clear of it
+                opening = psm.jaw > st.clearing_jaw[k]
+                st.clearing_jaw[k] = psm.jaw
+                if depth.max() <= 0.0 and not opening:
+                    st.clearing[k] = False
             if depth.max() <= 0.0:
-                st.clearing[k] = False   # the reopened fingers are past the wire
                 continue
             if st.slipped[k] or st.clearing[k]:   # pushed aside by the shutting fingers
                 depth = depth[~self._in_jaw_rectangle(psm, wire_e)]

@@ -241,7 +241,10 @@ def test_fingers_reopening_past_a_wire_that_slipped_out_do_not_collide_with_it()
         judge.check_collision(st, psms)
         assert not st.over, (psms[1].jaw, overlaps[-1])
     assert max(overlaps[1:]) > 0.3e-3            # opening, the fingers passed through the wire
-    assert overlaps[-1] == 0.0 and not st.clearing[1]
+    assert overlaps[-1] == 0.0 and st.clearing[1]  # clear, but still opening
+    judge.jaw_step(st, psms, 1, 0.0)             # the jaw stays open: done
+    judge.check_collision(st, psms)
+    assert not st.clearing[1] and not st.over
     # clear of it, the open jaw slides sideways (0.1 mm a step) until a finger meets the wire:
     # that is a collision again
     for _ in range(60):
