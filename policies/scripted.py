@@ -5,9 +5,9 @@ the needle estimate, the desired goal, the sensor-noise levels it is told about)
 true needle pose. Every step it first updates its two pieces of memory: the arms' relative pose
 through the kinematic filter of the detections (``smoothing="kinematic"``, the default; the raw
 single-frame pose is the option ``"none"``) and an average of the tracker's estimates: with noisy
-raw EE detections the mean of the episode's last :data:`ESTIMATE_MEMORY`, with the kinematic
-filter's or without EE noise a moving average (``estimate_smoothing``; :data:`ESTIMATE_MEANS`).
-Then, by phase:
+raw EE detections the mean of the episode's estimates (:data:`ESTIMATE_MEMORY`), with the
+kinematic filter's or without EE noise a moving average (``estimate_smoothing``;
+:data:`ESTIMATE_MEANS`). Then, by phase:
 
 1. ``settle``: unless told the EE detections are too noisy for it (``sweep="auto"``:
    :data:`SWEEP_MAX_EE_FRACTION`), first sweep the needle: PSM1's wrist pitches by
@@ -122,7 +122,8 @@ ESTIMATE_SMOOTHING = 0.1
 ESTIMATE_MEANS = ("auto", "running", "moving")
 """``estimate_mean``: how the planner averages the tracker's estimates. ``"moving"``: the moving
 average of weight ``estimate_smoothing``; ``"running"``: the plain mean of the episode's
-estimates, up to the last :data:`ESTIMATE_MEMORY` of them; ``"auto"`` (the default): running
+estimates while there are at most :data:`ESTIMATE_MEMORY`, then a moving average of weight
+``1 / ESTIMATE_MEMORY``; ``"auto"`` (the default): running
 with noisy raw EE detections (``ee_filter="none"``, the paper's setting, and a told EE noise),
 moving with the kinematic filter's or without EE noise."""
 ESTIMATE_MEMORY = 50
@@ -139,7 +140,8 @@ the mean of every estimate since step 10). Measured on seeds 30..89
 well (157 / 126), 20 worse (155 / 104), restarts of the mean no better. Without EE noise
 (cPFrp 179 against 180, PF 128 against 134) and with the kinematic filter (170 against 167,
 155 against 158) no gain: there the estimates improve with time, and ``"auto"`` keeps the moving
-average. Not chosen on Table I's seeds."""
+average. Not chosen on Table I's seeds; measured before the judge's reopening rule
+(:meth:`regrasp_env.task.GraspJudge.check_collision`)."""
 SHUT_ANGLE = 0.02
 """A jaw that stops at or below this angle (rad) holds nothing: a wire between the fingers
 keeps them at least ``2 atan(rho / L)`` (0.039 rad for a 0.2 mm wire at the 10.2 mm tip)
