@@ -141,7 +141,8 @@ well (157 / 126), 20 worse (155 / 104), restarts of the mean no better. Without 
 (cPFrp 179 against 180, PF 128 against 134) and with the kinematic filter (170 against 167,
 155 against 158) no gain: there the estimates improve with time, and ``"auto"`` keeps the moving
 average. Not chosen on Table I's seeds; measured before the judge's reopening rule
-(:meth:`regrasp_env.task.GraspJudge.check_collision`)."""
+(:meth:`regrasp_env.task.GraspJudge.check_collision`); re-run with it, 159 against 152 and 128
+against 112 (p = 0.016, 0.02)."""
 SHUT_ANGLE = 0.02
 """A jaw that stops at or below this angle (rad) holds nothing: a wire between the fingers
 keeps them at least ``2 atan(rho / L)`` (0.039 rad for a 0.2 mm wire at the 10.2 mm tip)
