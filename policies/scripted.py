@@ -250,16 +250,10 @@ class ScriptedPlanner(Policy):
         self.max_settle_steps = int(max_settle_steps)
         self.verify_tol = verify_fraction * self.goal_tolerance
         self.clearance_gain = float(clearance_gain)
-        if estimate_mean not in ESTIMATE_MEANS:
-            raise ValueError(f"estimate_mean must be one of {ESTIMATE_MEANS}, got "
-                             f"{estimate_mean!r}")
-        if isinstance(estimate_memory, bool) or not isinstance(estimate_memory, int) \
-                or estimate_memory < 1:
-            raise ValueError(f"estimate_memory must be an integer >= 1, got "
-                             f"{estimate_memory!r}")
-        self.estimate_mean = estimate_mean
+        self.estimate_mean = cfg.choice(*ESTIMATE_MEANS)("estimate_mean", estimate_mean)
+        memory = cfg.integer(min=1)("estimate_memory", estimate_memory)
         self._ema = EstimateSmoother(estimate_smoothing)
-        self._running = EstimateSmoother(1.0 / estimate_memory, running=True)
+        self._running = EstimateSmoother(1.0 / memory, running=True)
         self.reset()
 
     @classmethod

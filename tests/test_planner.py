@@ -406,7 +406,7 @@ def test_planner_acts_on_the_mean_of_the_estimates_with_raw_detections(ee_filter
         obs, *_ = env.step(a)
     env.close()
     for bad, match in (({"estimate_mean": "mean"}, "estimate_mean must be one of"),
-                       ({"estimate_memory": 0}, "estimate_memory must be an integer >= 1"),
+                       ({"estimate_memory": 0}, "estimate_memory must be >= 1"),
                        ({"estimate_memory": 2.5}, "estimate_memory must be an integer"),
                        ({"estimate_memory": True}, "estimate_memory must be an integer")):
         with pytest.raises(ValueError, match=match):
