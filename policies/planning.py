@@ -36,6 +36,9 @@ from regrasp_env.psm import Psm
 from regrasp_env.scene import ToolModel
 from regrasp_env.task import GraspCandidates, PlanCache, converged, feasible_psm2_grasps
 
+AVOID_PENALTY = 4.0 * math.pi
+"""Added to the ranking cost (a rotation, at most pi) of a candidate to avoid: it comes after
+every other candidate."""
 Decoded = dict[str, np.ndarray]
 """An observation dict split into named entries (:func:`regrasp_env.observation.decode_dict`)."""
 
@@ -97,13 +100,17 @@ class GraspPlanner:
 
     # ------------------------------------------------------------------------ planning
     def plan(self, o: Decoded, H_e1_n: np.ndarray | None = None, wire_margin: float = 0.0,
-             tool_margin: float = 0.0, capture_jaw: float | None = None) -> np.ndarray | None:
+             tool_margin: float = 0.0, capture_jaw: float | None = None,
+             candidates: GraspCandidates | None = None,
+             avoid_axes: np.ndarray | None = None,
+             avoid_cone: float = 0.0) -> np.ndarray | None:
         """A feasible PSM2 grasp ``H_n_e`` at the goal point from the estimate (or ``H_e1_n``),
         or ``None``: reachable, its approach clear of the wire (grown by ``wire_margin``) and
         (with ``tool_clearance``) of PSM1's tool by the candidates' ``min_tool_clearance`` plus
         ``tool_margin``, checked on the robot's own collision model at the arms' bases as
         detected; with ``capture_jaw`` (rad), for a jaw that opens to it on the last leg and
-        closes from it (the candidates' own ``capture_jaw`` otherwise)."""
+        closes from it (the candidates' own ``capture_jaw`` otherwise); ``candidates``: another
+        candidate set than the planner's own."""
         if H_e1_n is None:
             H_e1_n = self.needle_estimate(o)
         H_c_e1 = ob.pose_from(o["ee1_pos"], o["ee1_rot"])
@@ -119,16 +126,23 @@ class GraspPlanner:
                 self._tools = ToolModel((np.eye(4), np.eye(4)))
             self._tools.set_bases(H_c_e1 @ geo.invert_transform(kin.fk(q1)), H_c_b2)
             tools = self._tools
-        cands = self.candidates
+        cands = self.candidates if candidates is None else candidates
         if tool_margin:
             cands = cands.replace(min_tool_clearance=cands.min_tool_clearance + tool_margin)
         if capture_jaw is not None:
             cands = cands.replace(capture_jaw=capture_jaw)
-        found = feasible_psm2_grasps(H_c_e1 @ H_e1_n, self.goal_angle(o),
+        alpha = self.goal_angle(o)
+        bias = None
+        if avoid_axes is not None and len(avoid_axes):
+            axes = geo.params_to_pose(cands.params(alpha), self.needle_radius)[:, :3, 1]
+            near = (axes @ np.asarray(avoid_axes, dtype=float).T).max(axis=1) \
+                > math.cos(avoid_cone)
+            bias = np.where(near, AVOID_PENALTY, 0.0)
+        found = feasible_psm2_grasps(H_c_e1 @ H_e1_n, alpha,
                                      self.needle_radius, self.wire_radius, psm2, H_c_e1, cands,
                                      max_results=1, tools=tools, q1=q1,
                                      jaw1=float(o["jaw1"][0]), wire_margin=wire_margin,
-                                     cache=self._cache)
+                                     cache=self._cache, rank_bias=bias)
         return found[0].H_n_e if found else None
 
     def servo(self, o: Decoded, grasp_H_n_e: np.ndarray, back: float,

@@ -28,7 +28,8 @@ kinematic filter's or without EE noise a moving average (``estimate_smoothing``;
 2. ``plan``: pick a PSM2 grasp at the goal point (:meth:`policies.planning.GraspPlanner.plan`:
    reachable, clear of the wire and of PSM1's tool along the whole approach), with clearances
    that grow with the uncertainty: the estimate's spread and the EE noise it is told about
-   (``clearance_gain``); if nothing fits, smaller margins, then wait and re-plan.
+   (``clearance_gain``); if nothing fits, smaller margins, then wait and re-plan, and once it has
+   waited as long as it settles, also at finer azimuths (:data:`FALLBACK_AZIMUTHS`).
 3. ``approach_far``, ``approach``, ``insert``: servo PSM2 to the far and the near pre-grasp back
    along its jaw axis, jaws open, then onto the goal point with the jaws opened wide
    (:data:`CAPTURE_JAW`; each phase ends when converged or after its budget).
@@ -40,8 +41,9 @@ kinematic filter's or without EE noise a moving average (``estimate_smoothing``;
 6. ``release``: open PSM1's jaws (keeping PSM2's squeezed) until the needle has passed.
 
 After a failed clamp it re-opens (``reopen``), backs off to the near pre-grasp (``back_off``),
-lets the estimate settle again and re-plans, up to ``max_attempts`` attempts in all; after the
-last it holds the needle in PSM1 (``hold``) rather than drop it.
+lets the estimate settle again and re-plans from another approach direction where one fits
+(:data:`AVOID_FAILED_CONE`), up to ``max_attempts`` attempts in all; after the last it holds the
+needle in PSM1 (``hold``) rather than drop it.
 """
 
 from __future__ import annotations
@@ -116,6 +118,28 @@ cPFrp 180 against 178 of 180 without EE noise, 150 against 141 at 1 mm / 5 deg (
 against 127 / 74 / 31; the oracle 60 of 60 in each row either way. 60 deg was tried too (cPFrp
 101 against 95 at 2 mm / 10 deg, before the checks saw the wider jaw). Not chosen on Table I's
 seeds."""
+FALLBACK_AZIMUTHS = 24
+"""When none of PSM2's candidate grasps has fitted (at any margin or opening) for as long as
+the planner waits for the estimate to settle (``max_settle_steps``, :data:`MAX_SETTLE_STEPS`:
+re-plans :data:`REPLAN_WAIT` steps apart), the planner also tries the same candidates at this
+many evenly spaced azimuths (15 deg apart against the default 30): where the goal lies close to
+PSM1's jaw or at the edge of PSM2's reach, only a narrow range of approaches is reachable and
+clear of PSM1, and the coarse set can miss it, so that the episode times out waiting for a plan
+(found in Table I's failures: seed 1 at 1 mm / 5 deg, in three of its five cells). The coarse
+set stays first, so every episode in which it fits in time is unchanged; the wait before the
+finer set is tried is there because a coarse set that does not fit is more often the estimate's
+passing error, which waiting mends (the plan found later, from a better estimate, is the better
+one), than geometry it misses. 0: no fallback."""
+REPLAN_WAIT = 5
+"""Steps the planner holds still before it tries again when no grasp fits."""
+AVOID_FAILED_CONE = math.radians(20.0)
+"""After a failed clamp the next plan avoids PSM2 approach axes within this angle of the failed
+attempts' (a candidate there is taken only when nothing else fits): the estimate the retry plans
+from is nearly the one that failed (its mean changes little in a few steps), so the same approach
+would repeat the same miss, while another approach direction meets the estimate's error from
+another side (a surgeon who missed the needle comes in at another angle). 20 deg covers the
+failed candidate and its nearest neighbours (15 deg away in polar angle; in azimuth 12.5 deg
+away at the 25 deg polar angle, 19 at 40 deg, 24.5 at 55 deg)."""
 EE_FILTERS = ("none", "kinematic")
 ESTIMATE_SMOOTHING = 0.1
 """Weight of the newest tracker estimate in the moving average the policies act on."""
@@ -196,6 +220,10 @@ class ScriptedPlanner(Policy):
     :param sweep_max_ee_fraction: see :data:`SWEEP_MAX_EE_FRACTION`.
     :param sweep_angle: the sweep's amplitude (rad; :data:`SWEEP_ANGLE`).
     :param max_retries: legacy name: ``max_attempts - 1``.
+    :param fallback_azimuths: the finer set of azimuths tried when no candidate has fitted for
+        as long as it waits for the estimate to settle (:data:`FALLBACK_AZIMUTHS`; 0: none).
+    :param avoid_failed: after a failed clamp, plan another approach direction than the failed
+        attempts' where one fits (:data:`AVOID_FAILED_CONE`).
     """
 
     name = "scripted"
@@ -217,7 +245,8 @@ class ScriptedPlanner(Policy):
                  max_filter_settle_steps: int = MAX_FILTER_SETTLE_STEPS,
                  sweep: str = "auto", sweep_angle: float = SWEEP_ANGLE,
                  sweep_max_ee_fraction: float = SWEEP_MAX_EE_FRACTION,
-                 max_retries: int | None = None) -> None:
+                 max_retries: int | None = None,
+                 fallback_azimuths: int = FALLBACK_AZIMUTHS, avoid_failed: bool = True) -> None:
         if ee_filter not in EE_FILTERS:
             raise ValueError(f"ee_filter must be 'none' or 'kinematic', got {ee_filter!r}")
         if not filter_fraction > 0.0:
@@ -239,6 +268,8 @@ class ScriptedPlanner(Policy):
         self.capture_jaw = cfg.in_range(0.0, act.JAW_MAX)("capture_jaw", capture_jaw)
         self.planning = GraspPlanner(needle_radius, wire_radius, box, candidates, pos_tol,
                                      rot_tol, smoothing)
+        self.fallback_azimuths = cfg.integer(min=0)("fallback_azimuths", fallback_azimuths)
+        self.avoid_failed = cfg.boolean("avoid_failed", avoid_failed)
         self.phase_budget = dict(zip(("approach_far", "approach", "insert"), phase_budget,
                                      strict=True))
         self.max_attempts = int(max_attempts if max_retries is None else max_retries + 1)
@@ -340,6 +371,10 @@ class ScriptedPlanner(Policy):
         self.grasp_capture = self.capture_jaw     # the planned grasp's opening on the last leg
         self.last_jaw2 = math.nan
         self.failures: list[str] = []
+        self.failed_axes: list[np.ndarray] = []
+        """PSM2's approach axes (in the needle frame) of the attempts that failed."""
+        self.plan_failures = 0
+        """Re-plans in a row that found no grasp."""
         self.arms: np.ndarray | None = None
         """The arms' relative pose ``H_e1_e2`` the last :meth:`act` acted on (the kinematic
         filter's with ``smoothing="kinematic"``), for the learned policy's inputs."""
@@ -370,22 +405,40 @@ class ScriptedPlanner(Policy):
             return (self.capture_jaw, self.approach_jaw)
         return (self.capture_jaw,)
 
+    def fallback_candidates(self) -> GraspCandidates | None:
+        """The candidates at :attr:`fallback_azimuths` azimuths, or ``None`` when that set is
+        no finer than the planner's own (:data:`FALLBACK_AZIMUTHS`)."""
+        if self.fallback_azimuths <= len(self.cands.thetas):
+            return None
+        thetas = np.linspace(0.0, 2.0 * np.pi, self.fallback_azimuths, endpoint=False)
+        return self.cands.replace(thetas=tuple(float(t) for t in thetas))
+
     def _plan(self, o: dict[str, np.ndarray], H_e1_n: np.ndarray) -> bool:
-        for scale in (1.0, 0.5, 0.0):     # the widest margins first
-            wire_m, tool_m = self._margins(o, scale)
-            for jaw in self.capture_openings():   # at each, the widest capture that fits
-                grasp = self.planning.plan(o, H_e1_n, wire_margin=wire_m, tool_margin=tool_m,
-                                           capture_jaw=jaw)
-                if grasp is not None:
-                    self.grasp_H_n_e, self.grasp_capture = grasp, jaw
-                    return True
-            if wire_m == 0.0:
-                break
+        fallback = (self.fallback_candidates()
+                    if self.plan_failures * REPLAN_WAIT >= self.max_settle_steps else None)
+        avoid = np.array(self.failed_axes) if self.avoid_failed and self.failed_axes else None
+        for cands in (None,) if fallback is None else (None, fallback):   # its own set first
+            for scale in (1.0, 0.5, 0.0):     # the widest margins first
+                wire_m, tool_m = self._margins(o, scale)
+                for jaw in self.capture_openings():   # at each, the widest capture that fits
+                    grasp = self.planning.plan(o, H_e1_n, wire_margin=wire_m,
+                                               tool_margin=tool_m, capture_jaw=jaw,
+                                               candidates=cands, avoid_axes=avoid,
+                                               avoid_cone=AVOID_FAILED_CONE)
+                    if grasp is not None:
+                        self.grasp_H_n_e, self.grasp_capture = grasp, jaw
+                        self.plan_failures = 0
+                        return True
+                if wire_m == 0.0:
+                    break
+        self.plan_failures += 1
         return False
 
     def _fail(self, reason: str) -> None:
         """A clamp attempt failed: reopen, back off, settle, re-plan (or hold after the last)."""
         self.failures.append(reason)
+        if self.grasp_H_n_e is not None:
+            self.failed_axes.append(self.grasp_H_n_e[:3, 1].copy())
         self.attempts += 1
         self.phase, self.phase_steps, self.last_jaw2 = "reopen", 0, math.nan
 
@@ -430,7 +483,7 @@ class ScriptedPlanner(Policy):
                 self.wait -= 1
                 return a
             if not self._plan(o, H_e1_n):
-                self.wait = 5                 # nothing fits now: hold still and try again
+                self.wait = REPLAN_WAIT       # nothing fits now: hold still and try again
                 return a
             self.phase, self.phase_steps = "approach_far", 0
         for phase, back, nxt in (("approach_far", cands.far, "approach"),

@@ -313,7 +313,8 @@ def feasible_psm2_grasps(H_c_n: np.ndarray, alpha: float, radius: float, wire_ra
                          max_results: int | None = None, tools: Any = None,
                          q1: np.ndarray | None = None, jaw1: float = 0.0,
                          wire_margin: float = 0.0,
-                         cache: PlanCache | None = None) -> list[CandidateResult]:
+                         cache: PlanCache | None = None,
+                         rank_bias: np.ndarray | None = None) -> list[CandidateResult]:
     """PSM2 grasps at needle angle ``alpha`` that are reachable (IK, joint limits) for the
     pre-grasp and the grasp, whose open jaws do not penetrate the wire along the approach (the
     transit from PSM2's current pose to the far pre-grasp, :func:`approach_legs`, and the
@@ -333,6 +334,10 @@ def feasible_psm2_grasps(H_c_n: np.ndarray, alpha: float, radius: float, wire_ra
     same scene (the same needle pose, goal, arms' joints and bases): a planner that tries
     several margins and openings in turn pays for each candidate's inverse kinematics, servo
     path and clearance queries once. The result is the same with and without it.
+
+    ``rank_bias`` (one value per candidate of ``cands.params(alpha)``, rad) is added to the
+    rotation cost that orders the candidates (a caller's preference, e.g. against approaches
+    that already failed).
     """
     H_b2_c = psm2.H_base_c if H_b2_c is None else H_b2_c
     params = cands.params(alpha)
@@ -340,6 +345,7 @@ def feasible_psm2_grasps(H_c_n: np.ndarray, alpha: float, radius: float, wire_ra
     H_b_e = H_b2_c @ H_c_n @ H_n_e                       # candidate grasps in PSM2's base frame
     R_now = kin.fk(psm2.q)[:3, :3]                       # current orientation (exact joints)
     cost = geo.rotation_angle(H_b_e[:, :3, :3], R_now)
+    rank = cost if rank_bias is None else cost + np.asarray(rank_bias, dtype=float)
     jaw_len = psm2.jaw_geometry.length
     H_c_e = H_c_n @ H_n_e
     clearance = segment_distances(H_c_e1[:3, 3], H_c_e1[:3, 3] + jaw_len * H_c_e1[:3, 1],
@@ -356,7 +362,7 @@ def feasible_psm2_grasps(H_c_n: np.ndarray, alpha: float, radius: float, wire_ra
                    cands.far, cands.approach, cands.servo_pos_tol, cands.servo_rot_tol,
                    q1, jaw1, *(() if tools is None else (id(tools), *tools.bases)))
     out = []
-    for k in np.argsort(cost):
+    for k in np.argsort(rank):
         if clearance[k] < cands.min_clearance:
             continue
         memo = {} if cache is None else cache.candidate(int(k))
