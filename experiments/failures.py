@@ -10,7 +10,10 @@ episode records' ``policy_phase`` and ``failed_clamps`` (written by
 * per failure reason, its count and the phases the episodes ended in (``insert 30, approach 8``:
   30 collided while PSM2 slid onto the goal point, ...), with how many of them were on a retry;
 * the collisions that were tool against tool (``failure_detail``) rather than a finger in the
-  wire.
+  wire;
+* the tracker's error at the grasp (``error_at_grasp``: the needle relative to PSM1 when PSM2
+  first holds it, else at the episode's end), median position and rotation error of the
+  successes and of each failure reason: whether the failures of a row are the estimate's.
 
 Records without the fields (runs of older versions, policies without a status) count as phase
 ``unrecorded``. :func:`failure_report` returns the markdown, :func:`write_failures` writes it as a
@@ -65,6 +68,29 @@ def row_summary(recs: list[Mapping[str, Any]]) -> dict[str, Any]:
     }
 
 
+def _median(values: list[float]) -> float:
+    v = sorted(values)
+    n = len(v)
+    return v[n // 2] if n % 2 else 0.5 * (v[n // 2 - 1] + v[n // 2])
+
+
+def error_summary(recs: Iterable[Mapping[str, Any]]) -> str:
+    """``"success 0.8 mm / 9 deg (40), collision 2.1 mm / 31 deg (5)"``: the median tracking
+    error at the grasp (needle relative to PSM1) of the successes and of each failure reason
+    (most frequent first), with how many episodes; ``""`` when no record has the error."""
+    groups: dict[str, list[Mapping[str, Any]]] = collections.defaultdict(list)
+    for r in recs:
+        e = r.get("error_at_grasp")
+        if not e or "rel_pos_mm" not in e or "rel_rot_deg" not in e:
+            continue
+        groups["success" if r["success"] else str(r.get("failure_reason") or "timeout")].append(e)
+    order = sorted(groups, key=lambda g: (g != "success", -len(groups[g]), g))
+    return ", ".join(
+        f"{g} {_median([e['rel_pos_mm'] for e in groups[g]]):.1f} mm / "
+        f"{_median([e['rel_rot_deg'] for e in groups[g]]):.0f} deg ({len(groups[g])})"
+        for g in order)
+
+
 def failure_report(grid: Grid, records: Mapping[TaskKey, Mapping[str, Any]]) -> str:
     """The markdown report (see the module docstring), titled like the grid's ``table.md`` and
     ending with the same scene stamp.
@@ -89,7 +115,7 @@ def failure_report(grid: Grid, records: Mapping[TaskKey, Mapping[str, Any]]) -> 
         lines += [f"**sigma_ep = {ep:g} mm, sigma_eo = {eo:g} deg**", "",
                   "| tracker | successes | " + " | ".join(reasons) + " |",
                   "|---|---|" + "---|" * len(reasons)]
-        tools = []
+        tools, errors = [], []
         for label in labels:
             recs = rows.get((label, float(ep), float(eo)), [])
             if not recs:
@@ -105,10 +131,18 @@ def failure_report(grid: Grid, records: Mapping[TaskKey, Mapping[str, Any]]) -> 
             lines.append(f"| {label} | {succ} | " + " | ".join(cells) + " |")
             if s["tool_contacts"]:
                 tools.append(f"{label} {s['tool_contacts']}")
+            err = error_summary(recs) if label != ORACLE_LABEL else ""
+            if err:
+                errors.append(f"{label}: {err}")
         lines.append("")
         lines.append("Collisions of tool against tool (the rest: a finger in the wire): "
                      + (", ".join(tools) if tools else "none") + ".")
         lines.append("")
+        if errors:
+            lines.append("The tracker's error at the grasp (the needle relative to PSM1 when PSM2 "
+                         "first holds it, else at the episode's end; median position / rotation "
+                         "error, episodes): " + "; ".join(errors) + ".")
+            lines.append("")
     scenes = record_scenes(records)
     if scenes:
         lines += [scenes_line(scenes, grid.needle_radius_mm), ""]

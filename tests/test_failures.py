@@ -100,3 +100,34 @@ def test_run_task_records_where_a_short_episode_ended():
     assert rec["success"] is False and rec["failure_reason"] == "timeout"
     assert rec["failure_detail"] is None and rec["failed_clamps"] == 0
     assert rec["policy_phase"] in PHASES[:3]
+
+
+def test_error_at_the_grasp_by_outcome_worked_out_by_hand():
+    """Medians of the needle's error relative to PSM1 per outcome (odd and even counts), the
+    most frequent failure first, records without the error left out, and no line for the
+    oracle or for trackers that report no error."""
+    from experiments.failures import error_summary
+
+    def rec(ok, reason, pos, rot):
+        return {"success": ok, "failure_reason": reason,
+                "error_at_grasp": {"rel_pos_mm": pos, "rel_rot_deg": rot, "grasped": ok}}
+
+    recs = [rec(True, None, 0.5, 4.0), rec(True, None, 1.5, 10.0), rec(True, None, 0.9, 6.0),
+            rec(False, "collision", 2.0, 20.0), rec(False, "collision", 3.0, 40.0),
+            rec(False, "missed", 1.2, 15.0), {"success": False, "failure_reason": "missed"}]
+    assert error_summary(recs) == ("success 0.9 mm / 6 deg (3), collision 2.5 mm / 30 deg (2), "
+                                   "missed 1.2 mm / 15 deg (1)")
+    assert error_summary([{"success": True}]) == ""
+
+    grid = _grid()
+    records = _records(grid, _outcome)
+    for r in records.values():
+        if r["tracker"] == "cpfrp":
+            r["error_at_grasp"] = {"rel_pos_mm": 1.0 if r["success"] else 3.0,
+                                   "rel_rot_deg": 5.0 if r["success"] else 30.0}
+    md = failure_report(grid, records)
+    line = ("The tracker's error at the grasp (the needle relative to PSM1 when PSM2 first holds "
+            "it, else at the episode's end; median position / rotation error, episodes): cpfrp: "
+            "success 1.0 mm / 5 deg (2), collision 3.0 mm / 30 deg (2).")
+    assert md.count(line) == 2
+    assert "pf:" not in md and "oracle:" not in md

@@ -411,3 +411,124 @@ def test_planner_acts_on_the_mean_of_the_estimates_with_raw_detections(ee_filter
                        ({"estimate_memory": True}, "estimate_memory must be an integer")):
         with pytest.raises(ValueError, match=match):
             load_policy("scripted", env, **bad)
+
+
+# ------------------------------------------------------------- fallback azimuths, failed approaches
+def _planned(seed=2, **planner):
+    """An oracle episode without noise run until the planner has planned its first grasp."""
+    env = gym.make("NeedleRegrasp-v0", tracker="oracle", info_level="full")
+    policy = load_policy("scripted", env, **planner)
+    obs, _ = env.reset(seed=seed)
+    policy.reset()
+    for _ in range(100):
+        obs, *_ = env.step(policy.act(obs))
+        if policy.grasp_H_n_e is not None:
+            break
+    assert policy.grasp_H_n_e is not None
+    return env, policy, obs
+
+
+def test_fallback_candidates_are_the_same_at_finer_azimuths():
+    from policies.scripted import FALLBACK_AZIMUTHS, ScriptedPlanner
+
+    p = ScriptedPlanner()
+    fine = p.fallback_candidates()
+    assert fine is not None and len(fine.thetas) == FALLBACK_AZIMUTHS == 24
+    steps = np.diff(np.r_[fine.thetas, 2 * np.pi])
+    np.testing.assert_allclose(steps, np.radians(15.0))
+    np.testing.assert_allclose(fine.thetas[::2], p.cands.thetas)       # the coarse ones among them
+    assert fine.phis == p.cands.phis and fine.d == p.cands.d
+    assert ScriptedPlanner(fallback_azimuths=0).fallback_candidates() is None
+    assert ScriptedPlanner(fallback_azimuths=12).fallback_candidates() is None   # no finer
+    with pytest.raises(ValueError, match="fallback_azimuths"):
+        ScriptedPlanner(fallback_azimuths=-1)
+    with pytest.raises(ValueError, match="avoid_failed"):
+        ScriptedPlanner(avoid_failed="yes")
+
+
+def test_finer_azimuths_are_tried_only_after_waiting_as_long_as_settling():
+    """The coarse set first at every re-plan; the finer one only once the re-plans that found
+    nothing have lasted max_settle_steps (30 steps, 5 apart: from the 7th on)."""
+    from policies.scripted import REPLAN_WAIT, ScriptedPlanner
+
+    p = ScriptedPlanner()
+    tried = []
+
+    def plan(o, H, candidates=None, **kw):
+        tried.append(0 if candidates is None else len(candidates.thetas))
+        return np.eye(4) if candidates is not None else None   # only the finer set fits
+
+    p.planning.plan = plan
+    p._margins = lambda o, scale: (0.0, 0.0)     # one margin; two openings per candidate set
+    first = math.ceil(p.max_settle_steps / REPLAN_WAIT)
+    assert first == 6
+    results = [p._plan({}, np.eye(4)) for _ in range(first + 1)]
+    assert results == [False] * first + [True]
+    assert tried == [0, 0] * first + [0, 0, 24]   # the coarse set (both openings), then the finer
+    assert p.plan_failures == 0                   # a plan found: the count starts again
+    assert not p._plan({}, np.eye(4)) and tried[-2:] == [0, 0]
+
+
+def test_a_retry_plans_another_approach_direction_than_the_failed_one():
+    """After a failed clamp the re-plan's approach axis lies outside the 20 deg cone about the
+    failed one (known geometry: the angle between the two jaw axes); without the rule the
+    planner, from the same estimate and pose, re-plans the very grasp that failed; and a failed
+    direction is still used when it is the only one that fits."""
+    from policies.scripted import AVOID_FAILED_CONE
+    from regrasp_env import observation as ob
+
+    env, policy, obs = _planned()
+    o = ob.decode_dict(obs)
+    H_e1_n = policy.estimate
+    failed = policy.grasp_H_n_e.copy()
+
+    def replan(p):
+        p.grasp_H_n_e = None
+        assert p._plan(o, H_e1_n)
+        return p.grasp_H_n_e
+
+    def angle(a, b):
+        return math.acos(float(np.clip(a[:3, 1] @ b[:3, 1], -1.0, 1.0)))
+
+    np.testing.assert_allclose(replan(policy), failed, atol=1e-12)     # same scene, same plan
+    policy.grasp_H_n_e = failed
+    policy._fail("shut")
+    assert angle(replan(policy), failed) > AVOID_FAILED_CONE
+
+    _, plain, _ = _planned(avoid_failed=False)
+    plain._fail("shut")
+    np.testing.assert_allclose(replan(plain), failed, atol=1e-12)
+
+    # only the failed approach in the candidate set: it is still taken
+    from policies.planning import approach_angles
+
+    theta, phi = approach_angles(failed, policy.planning.goal_angle(o), policy.needle_radius)
+    only = policy.cands.replace(thetas=(theta % (2 * np.pi),), phis=(phi,))
+    _, one, obs3 = _planned(candidates=only, fallback_azimuths=0)
+    first = one.grasp_H_n_e.copy()
+    one._fail("shut")
+    one.grasp_H_n_e = None
+    assert one._plan(ob.decode_dict(obs3), one.estimate)
+    assert angle(one.grasp_H_n_e, first) < 1e-6
+
+
+def test_rank_bias_reorders_the_feasible_grasps_and_keeps_them():
+    """A bias on the cheapest feasible candidate sends it to the end of the list; the set of
+    feasible grasps is the same (the checks do not depend on the order)."""
+    from regrasp_env import task
+
+    env, policy, obs = _planned()
+    u = env.unwrapped
+    psm2 = u.psms[1]
+    H_c_e1 = u.psms[0].H_c_e
+    cands = policy.cands
+    args = (u.H_c_n, u.state.alpha_goal, u.needle_radius, u.wire_radius, psm2, H_c_e1, cands)
+    plain = task.feasible_psm2_grasps(*args)
+    assert len(plain) >= 2
+    first = plain[0].params
+    bias = np.where(np.all(np.isclose(cands.params(u.state.alpha_goal), first), axis=1),
+                    10.0, 0.0)
+    biased = task.feasible_psm2_grasps(*args, rank_bias=bias)
+    np.testing.assert_allclose(biased[-1].params, first)
+    key = sorted(tuple(np.round(r.params, 9)) for r in plain)
+    assert sorted(tuple(np.round(r.params, 9)) for r in biased) == key
