@@ -107,14 +107,29 @@ RESIDUAL_ENTRIES = act.motion(act.PSM2)
 stay the planner's)."""
 
 
-def compose(planner_action: np.ndarray, residual: np.ndarray) -> np.ndarray:
+RESIDUAL_PHASES = ("approach_far", "approach", "insert", "back_off")
+"""The planner's phases in which the residual acts: where the planner moves PSM2 through free
+space or onto the wire. In the others PSM2 holds still as the planner commands (``settle``,
+``hold``: waiting; ``close``, ``verify``, ``release``, ``reopen``: the jaw is on or around the
+wire, where a residual motion would drag the fingers through it; in the Table I grid a PF
+episode's residual reached 0.77 of full scale while PSM2's jaw reopened and pressed a finger into
+the wire). The committed network was trained before this rule; its outputs in these phases are
+dropped."""
+
+
+def compose(planner_action: np.ndarray, residual: np.ndarray,
+            phase: str | None = None) -> np.ndarray:
     """The environment action ``(14,)`` float32: the planner's, with ``RESIDUAL_SCALE`` times
-    the residual's PSM2 motion entries added (clipped to [-1, 1])."""
+    the residual's PSM2 motion entries added (clipped to [-1, 1]); with the planner's ``phase``
+    outside :data:`RESIDUAL_PHASES`, the planner's alone."""
     a = np.array(planner_action, dtype=np.float32)
+    if phase is not None and phase not in RESIDUAL_PHASES:
+        return a
     r = np.asarray(residual, dtype=np.float32)
     a[RESIDUAL_ENTRIES] = np.clip(a[RESIDUAL_ENTRIES] + RESIDUAL_SCALE * r[RESIDUAL_ENTRIES],
                                   -1.0, 1.0)
     return a
+
 
 ESTIMATE_SMOOTHING = SCRIPTED_ESTIMATE_SMOOTHING
 """Weight of the newest tracker estimate in the policy's moving average of it
@@ -286,7 +301,7 @@ class LearnedEnv(gym.Wrapper):
 
     def step(self, action: Any):
         obs, reward, terminated, truncated, info = self.env.step(
-            compose(self.inputs.planner_action, action))
+            compose(self.inputs.planner_action, action, self.inputs.planner.phase))
         return self.inputs(obs), reward, terminated, truncated, info
 
 
@@ -458,7 +473,8 @@ class LearnedPolicy(Policy):
     def act(self, observation: dict[str, np.ndarray]) -> np.ndarray:
         """The planner's action with the network's residual (:func:`compose`)."""
         aug = self.inputs(observation)
-        return compose(self.inputs.planner_action, self.act_augmented(aug))
+        return compose(self.inputs.planner_action, self.act_augmented(aug),
+                       self.inputs.planner.phase)
 
     def act_augmented(self, observation: dict[str, np.ndarray]) -> np.ndarray:
         """The network's residual for an observation already passed through

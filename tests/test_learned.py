@@ -21,6 +21,7 @@ from policies import load_policy
 from policies.learned import (
     AUGMENTED_SIZE,
     DEFAULT_CHECKPOINT,
+    RESIDUAL_PHASES,
     LearnedEnv,
     LearnedPolicy,
     PolicyInputs,
@@ -236,7 +237,7 @@ def test_wrapper_and_policy_inputs_agree(env):
         planned.append(mine["observation"][ob.OBS_SIZE + 2])
         residual = rng.uniform(-1, 1, 14).astype(np.float32)
         obs_w, *_ = wrapped.step(residual)
-        obs, *_ = env.step(compose(inputs.planner_action, residual))
+        obs, *_ = env.step(compose(inputs.planner_action, residual, inputs.planner.phase))
     extra = mine["observation"][ob.OBS_SIZE:]
     assert planned[-1] == 1.0, "the oracle's estimate is exact: a grasp is planned"
     assert np.hypot(extra[3], extra[4]) == pytest.approx(1.0, abs=1e-5)
@@ -251,14 +252,20 @@ def test_policy_action_is_the_planner_action_plus_the_residual(env):
     obs, _ = env.reset(seed=8)
     policy.reset()
     shadow = PolicyInputs.for_env(env)
-    for _ in range(20):
+    phases = set()
+    for _ in range(80):
         a = policy.act(obs)
         aug = shadow(obs)
+        phase = shadow.planner.phase
+        phases.add(phase)
         np.testing.assert_array_equal(a, compose(shadow.planner_action,
-                                                 policy.act_augmented(aug)))
+                                                 policy.act_augmented(aug), phase))
+        if phase not in RESIDUAL_PHASES:          # PSM2 holds still as the planner says
+            np.testing.assert_array_equal(a, shadow.planner_action)
         obs, _, term, trunc, _ = env.step(a)
         if term or trunc:
             break
+    assert phases & set(RESIDUAL_PHASES) and phases - set(RESIDUAL_PHASES)
 
 
 def test_jaw_history_is_the_previous_step(env):

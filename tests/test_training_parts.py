@@ -71,6 +71,22 @@ def test_compose_adds_the_scaled_residual_to_psm2_motion_only():
     np.testing.assert_array_equal(compose(planner, np.zeros(14)), planner)
 
 
+def test_the_residual_acts_only_where_the_planner_moves_psm2():
+    from policies.learned import RESIDUAL_PHASES
+    from policies.scripted import PHASES
+
+    planner = np.linspace(-0.9, 0.9, 14).astype(np.float32)
+    residual = np.full(14, 0.5, dtype=np.float32)
+    assert set(RESIDUAL_PHASES) == {"approach_far", "approach", "insert", "back_off"}
+    for phase in PHASES:
+        a = compose(planner, residual, phase)
+        if phase in RESIDUAL_PHASES:
+            np.testing.assert_array_equal(a, compose(planner, residual))
+            assert not np.array_equal(a, planner)
+        else:                     # waiting, or the jaw on or around the wire: PSM2 holds still
+            np.testing.assert_array_equal(a, planner)
+
+
 # ------------------------------------------------------------------------------ demonstrations
 def test_demonstrations_are_the_planner_acting_alone(demos):
     """Zero residual: the recorded episodes have the lengths and outcomes of the scripted

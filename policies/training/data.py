@@ -125,7 +125,7 @@ def rollout(env: gym.Env, seeds: Iterable[int], learner: LearnedPolicy | None,
                 if noisy and inputs.planner.phase == "approach_far":
                     residual[m2] = np.clip(rng.normal(0.0, noise, 6), -1, 1)
             obs, reward, terminated, truncated, info = env.step(
-                compose(inputs.planner_action, residual))
+                compose(inputs.planner_action, residual, inputs.planner.phase))
             rec["obs"].append(aug)
             rec["label"].append(zero)
             rec["action"].append(residual)
