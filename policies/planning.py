@@ -110,7 +110,9 @@ class GraspPlanner:
         ``tool_margin``, checked on the robot's own collision model at the arms' bases as
         detected; with ``capture_jaw`` (rad), for a jaw that opens to it on the last leg and
         closes from it (the candidates' own ``capture_jaw`` otherwise); ``candidates``: another
-        candidate set than the planner's own."""
+        candidate set than the planner's own. ``avoid_axes`` (k, 3): PSM2 jaw axes in the needle
+        frame to stay away from; candidates whose axis lies within ``avoid_cone`` (rad) of one
+        come after all others (:data:`AVOID_PENALTY`)."""
         if H_e1_n is None:
             H_e1_n = self.needle_estimate(o)
         H_c_e1 = ob.pose_from(o["ee1_pos"], o["ee1_rot"])

@@ -345,7 +345,14 @@ def feasible_psm2_grasps(H_c_n: np.ndarray, alpha: float, radius: float, wire_ra
     H_b_e = H_b2_c @ H_c_n @ H_n_e                       # candidate grasps in PSM2's base frame
     R_now = kin.fk(psm2.q)[:3, :3]                       # current orientation (exact joints)
     cost = geo.rotation_angle(H_b_e[:, :3, :3], R_now)
-    rank = cost if rank_bias is None else cost + np.asarray(rank_bias, dtype=float)
+    if rank_bias is None:
+        rank = cost
+    else:
+        rank_bias = np.asarray(rank_bias, dtype=float)
+        if rank_bias.shape != cost.shape or not np.all(np.isfinite(rank_bias)):
+            raise ValueError(f"rank_bias must hold one finite value per candidate "
+                             f"({cost.shape[0]}), got shape {rank_bias.shape}")
+        rank = cost + rank_bias
     jaw_len = psm2.jaw_geometry.length
     H_c_e = H_c_n @ H_n_e
     clearance = segment_distances(H_c_e1[:3, 3], H_c_e1[:3, 3] + jaw_len * H_c_e1[:3, 1],

@@ -532,3 +532,7 @@ def test_rank_bias_reorders_the_feasible_grasps_and_keeps_them():
     np.testing.assert_allclose(biased[-1].params, first)
     key = sorted(tuple(np.round(r.params, 9)) for r in plain)
     assert sorted(tuple(np.round(r.params, 9)) for r in biased) == key
+    with pytest.raises(ValueError, match="rank_bias must hold one finite value per candidate"):
+        task.feasible_psm2_grasps(*args, rank_bias=bias[:-1])
+    with pytest.raises(ValueError, match="rank_bias"):
+        task.feasible_psm2_grasps(*args, rank_bias=np.where(bias > 0, np.nan, 0.0))
