@@ -27,6 +27,8 @@ import pathlib
 from collections.abc import Iterable, Mapping
 from typing import Any
 
+import numpy as np
+
 from experiments.grid import ORACLE_LABEL, Grid, TaskKey, tracker_label
 from experiments.report import record_scenes, scenes_line, title_details
 from regrasp_env.task import FAILURE_REASONS
@@ -68,12 +70,6 @@ def row_summary(recs: list[Mapping[str, Any]]) -> dict[str, Any]:
     }
 
 
-def _median(values: list[float]) -> float:
-    v = sorted(values)
-    n = len(v)
-    return v[n // 2] if n % 2 else 0.5 * (v[n // 2 - 1] + v[n // 2])
-
-
 def error_summary(recs: Iterable[Mapping[str, Any]]) -> str:
     """``"success 0.8 mm / 9 deg (40), collision 2.1 mm / 31 deg (5)"``: the median tracking
     error at the grasp (needle relative to PSM1) of the successes and of each failure reason
@@ -86,8 +82,8 @@ def error_summary(recs: Iterable[Mapping[str, Any]]) -> str:
         groups["success" if r["success"] else str(r.get("failure_reason") or "timeout")].append(e)
     order = sorted(groups, key=lambda g: (g != "success", -len(groups[g]), g))
     return ", ".join(
-        f"{g} {_median([e['rel_pos_mm'] for e in groups[g]]):.1f} mm / "
-        f"{_median([e['rel_rot_deg'] for e in groups[g]]):.0f} deg ({len(groups[g])})"
+        f"{g} {float(np.median([e['rel_pos_mm'] for e in groups[g]])):.1f} mm / "
+        f"{float(np.median([e['rel_rot_deg'] for e in groups[g]])):.0f} deg ({len(groups[g])})"
         for g in order)
 
 
