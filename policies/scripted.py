@@ -117,7 +117,10 @@ cPFrp 180 against 178 of 180 without EE noise, 150 against 141 at 1 mm / 5 deg (
 0.004), 109 against 95 at 2 mm / 10 deg (p = 0.01; collisions 69 -> 51); PF 134 / 80 / 42
 against 127 / 74 / 31; the oracle 60 of 60 in each row either way. 60 deg was tried too (cPFrp
 101 against 95 at 2 mm / 10 deg, before the checks saw the wider jaw). Not chosen on Table I's
-seeds."""
+seeds. Opening to this width at the near pre-grasp, PSM2 holding still until its jaw is there,
+before the slide (rather than during the slide's first four steps) was measured and left out:
+cPFrp 83 against 83 of 90 at 1 mm / 5 deg and 69 against 72 at 2 mm / 10 deg (seeds 30..59,
+1 / 3 / 5 px, scripted, raw EE detections)."""
 FALLBACK_AZIMUTHS = 24
 """When none of PSM2's candidate grasps has fitted (at any margin or opening) for as long as
 the planner waits for the estimate to settle (``max_settle_steps``, :data:`MAX_SETTLE_STEPS`:
@@ -444,7 +447,16 @@ class ScriptedPlanner(Policy):
 
     def _verified(self, o: dict[str, np.ndarray], H_e1_n: np.ndarray,
                   H_e1_e2: np.ndarray) -> str | None:
-        """``None`` if the clamp looks good, else why not."""
+        """``None`` if the clamp looks good, else why not.
+
+        The servo has just put PSM2's jaw where the estimate places the goal, so the estimated
+        clamped point is near the goal by construction: what this check cannot see is the
+        estimate's own error. The exact jaw angle at rest was also compared with the angle at
+        which the fingers would rest on the estimated wire
+        (:meth:`regrasp_env.task.GraspJudge.rest_angle`: the wire's depth in the jaw and its
+        slant): at 2 mm / 10 deg (cPFrp, Table I's seeds, 1-5 px, scripted) it does not tell the
+        clamps that missed the goal from the good ones (Mann-Whitney p = 0.14; a 0.05 rad
+        threshold rejects 6 of 9 misses and 37 of 110 successes), so it is not used."""
         if float(o["jaw2"][0]) <= SHUT_ANGLE:
             return "shut"
         g, dist = clamped_angle(H_e1_n, H_e1_e2, self.needle_radius, kin.JAW_LENGTH)
