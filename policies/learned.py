@@ -113,8 +113,8 @@ space or onto the wire. In the others PSM2 holds still as the planner commands (
 ``hold``: waiting; ``close``, ``verify``, ``release``, ``reopen``: the jaw is on or around the
 wire, where a residual motion would drag the fingers through it; in the Table I grid a PF
 episode's residual reached 0.77 of full scale while PSM2's jaw reopened and pressed a finger into
-the wire). The committed network was trained before this rule; its outputs in these phases are
-dropped."""
+the wire). Its outputs in these phases are dropped, in training (the demonstrations and
+:class:`LearnedEnv`) and in use alike; the committed network is trained with the rule."""
 
 
 def compose(planner_action: np.ndarray, residual: np.ndarray,
