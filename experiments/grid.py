@@ -161,6 +161,11 @@ class Grid(C.Config):
     keypoints: str = keypoints_field()
     ee_filter: str = ee_filter_field()
     needle_radius_mm: float = needle_radius_field()
+    base_jitter: tuple[float, float] = C.param(
+        (0.0, 0.0), C.sequence(C.nonneg, length=2),
+        "arm bases drawn anew at every reset: (RCM offset [mm] per axis, frame rotation [deg]) "
+        "at most (NeedleRegrasp-v0's base_jitter_pos_m / base_jitter_rot_rad); [0, 0]: the "
+        "fixed rig of the paper's setting")
     oracle_row: bool = C.param(True, C.boolean,
                                "also run the policy with the oracle at every EE-noise level (the "
                                "ceiling of the table; keypoint noise does not reach the oracle)")
@@ -176,6 +181,9 @@ class Grid(C.Config):
             raise C.ConfigError(f"Grid.planner ('planner') sets options of the scripted planner; "
                                 f"it needs policy: scripted, got policy {self.policy!r} (a learned "
                                 f"policy's planner is part of its training)")
+        if self.base_jitter[1] > 45.0:
+            raise C.ConfigError(f"Grid.base_jitter ('base_jitter') rotates the bases by at most "
+                                f"45 deg, got {self.base_jitter[1]:g}")
         labels = [tracker_label(t) for t in self.trackers]
         if len(set(labels)) != len(labels):
             raise C.ConfigError(f"Grid.trackers ('trackers') must have unique labels (a config "
@@ -193,7 +201,9 @@ class Grid(C.Config):
 
     def tasks(self) -> list[Task]:
         """Every episode of the grid, in a fixed order (the :meth:`cells`, then the trial)."""
-        extra = {"planner": C.plain(self.planner)} if self.planner else {}
+        extra: dict[str, Any] = {"planner": C.plain(self.planner)} if self.planner else {}
+        if any(self.base_jitter):
+            extra["base_jitter"] = list(self.base_jitter)
         return [{"tracker": label, "tracker_spec": spec, "ee_pos_noise_mm": ep,
                  "ee_rot_noise_deg": eo, "keypoint_noise_px": kp, "trial": trial,
                  "seed": self.seed + trial, "policy": self.policy,

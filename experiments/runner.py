@@ -87,6 +87,10 @@ def env_kwargs(task: Task) -> dict[str, Any]:
         kwargs["keypoints"] = task["keypoints"]
     if task.get("ee_filter", "none") != "none":
         kwargs["ee_filter"] = task["ee_filter"]
+    if task.get("base_jitter"):
+        pos_mm, rot_deg = task["base_jitter"]
+        kwargs["base_jitter_pos_m"] = pos_mm * 1e-3
+        kwargs["base_jitter_rot_rad"] = math.radians(rot_deg)
     return kwargs
 
 
@@ -105,7 +109,7 @@ def make_env_and_policy(task: Task) -> tuple[Any, Any]:
     key = tuple(task[k] for k in ("tracker_spec", "ee_pos_noise_mm", "ee_rot_noise_deg",
                                   "keypoint_noise_px", "policy", "n_particles", "max_steps",
                                   "keypoints", "ee_filter", "needle_radius_mm")) + (
-        json.dumps(planner, sort_keys=True),)
+        json.dumps(planner, sort_keys=True), json.dumps(task.get("base_jitter")))
     if key not in _ENV_CACHE:
         while len(_ENV_CACHE) >= CACHE_SIZE:
             _, (old_env, _) = _ENV_CACHE.popitem()

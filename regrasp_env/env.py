@@ -48,6 +48,7 @@ from regrasp_env import geometry as geo
 from regrasp_env import observation as ob
 from regrasp_env import render as rd
 from regrasp_env.camera import StereoCamera
+from regrasp_env.config import ConfigError
 from regrasp_env.noise import NoiseModel
 from regrasp_env.perception import Estimator, Measurement, NeedleEstimate, tracking_errors
 from regrasp_env.psm import Psm
@@ -70,6 +71,8 @@ __all__ = ["NeedleRegraspEnv", "Oracle", "EE_FILTERS", "KEYPOINT_MODES"]
 NEEDLE_RADIUS_RANGE = (3.0e-3, 30.0e-3)
 """Needle radii (m) for which reset finds scenes: below 3 mm the two tools cannot both reach
 the short arc without touching; above 30 mm the needle no longer fits the camera's view."""
+BASE_DRAWS = 16
+"""Draws of jittered arm bases per reset before it gives up (``SceneLayout.base_jitter_*``)."""
 REWARD_TYPES = ("sparse", "dense")
 INFO_LEVELS = ("lean", "full")
 
@@ -152,6 +155,15 @@ class NeedleRegraspEnv(gym.Env):
         (:data:`regrasp_env.observation.LAYOUT_WITH_GOAL`); off by default (HER relabels goals).
     :param tool_collisions: judge contacts between the two tools (PyBullet closest points on
         the URDF's collision shapes) as collisions (default ``True``).
+    :param base_jitter_pos_m: if set, overrides ``layout.base_jitter_pos``: every reset moves
+        each arm's remote centre of motion by a uniform offset within this (m) per axis.
+    :param base_jitter_rot_rad: if set, overrides ``layout.base_jitter_rot``: every reset also
+        turns each arm's base frame about a random axis by up to this (rad). Both default to 0
+        (the same rig in every episode, the setting of the paper and of Table I). With the rig
+        fixed, the exact joints determine the arms' relative pose across episodes, so a policy
+        that learns over many episodes can learn the camera-to-arm calibration instead of
+        relying on the detections; jittered bases take that away, as a new setup of the arms
+        does on a real dVRK (``docs/results/rig.md``).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
@@ -168,7 +180,9 @@ class NeedleRegraspEnv(gym.Env):
                  render_overlay: Any = False, ee_filter: str = "none",
                  reward_type: str = "sparse", end_on_failure: bool = False,
                  info_level: str = "lean", goal_in_observation: bool = False,
-                 tool_collisions: bool = True, detector: Any = None) -> None:
+                 tool_collisions: bool = True, detector: Any = None,
+                 base_jitter_pos_m: float | None = None,
+                 base_jitter_rot_rad: float | None = None) -> None:
         super().__init__()
         # ------------------------------------------------------------ validated settings
         self.needle_radius = _check_nonneg("needle_radius", needle_radius, positive=True)
@@ -208,6 +222,16 @@ class NeedleRegraspEnv(gym.Env):
         self.box = box or geo.DEFAULT_BOX
         self.camera = camera or StereoCamera()
         self.layout = layout or SceneLayout()
+        if not isinstance(self.layout, SceneLayout):
+            raise ValueError(f"layout must be a regrasp_env.task.SceneLayout, got {layout!r}")
+        for kwarg, field_name, value in (
+                ("base_jitter_pos_m", "base_jitter_pos", base_jitter_pos_m),
+                ("base_jitter_rot_rad", "base_jitter_rot", base_jitter_rot_rad)):
+            if value is not None:
+                try:
+                    self.layout = self.layout.replace(**{field_name: value})
+                except ConfigError as e:
+                    raise ValueError(f"{kwarg}: {e}") from None
         self.candidates = GraspCandidates()
 
         # ------------------------------------------------------------------------ parts
@@ -320,6 +344,8 @@ class NeedleRegraspEnv(gym.Env):
             raise RuntimeError("environment is closed; make a new one")
         super().reset(seed=seed)
         psm1, psm2 = self.psms
+        if self.layout.jitters_bases:
+            self._place_bases()
         scene = self.sampler.sample(self.np_random, psm1, psm2, self._home_q2)
         clamp = self.judge.rest_angle(psm1, scene.H_e1_n)
         psm1.set_state(scene.q1, clamp, jaw_setpoint=JAW_SETPOINT_MIN)  # squeezing the wire
@@ -338,6 +364,24 @@ class NeedleRegraspEnv(gym.Env):
         obs = self._get_obs()
         self._last_obs = obs
         return obs, self._info(ik_failed=(False, False))
+
+    def _place_bases(self) -> None:
+        """Draw this episode's arm bases (``layout.base_jitter_pos`` / ``base_jitter_rot``) and
+        move the arms, their collision model and PSM2's home there; a draw from which PSM2 cannot
+        reach its home is drawn again."""
+        for _ in range(BASE_DRAWS):
+            H1, H2 = self.layout.jittered_bases(self.camera, self.np_random)
+            self.psms[0].set_base(H1)
+            self.psms[1].set_base(H2)
+            try:
+                self._home_q2 = home_configuration(self.layout, self.camera, self.psms[1])
+            except RuntimeError:
+                continue
+            self.tools.set_bases(H1, H2)
+            self.scene.place_arms()
+            return
+        raise RuntimeError(f"PSM2 reached its home from none of {BASE_DRAWS} jittered bases; "
+                           f"reduce layout.base_jitter_pos / base_jitter_rot")
 
     # ------------------------------------------------------------------------------ step
     def step(self, action):

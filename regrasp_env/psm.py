@@ -49,6 +49,12 @@ class Psm:
         self.jaw_setpoint = 0.0
         self._H_c_e = self.H_c_base @ kin.fk(self.q)
 
+    def set_base(self, H_c_base: np.ndarray) -> None:
+        """Move the remote centre of motion (the joints stay; the tool moves with the base)."""
+        self.H_c_base = np.asarray(H_c_base, dtype=float).copy()
+        self.H_base_c = invert_transform(self.H_c_base)
+        self._H_c_e = self.H_c_base @ kin.fk(self.q)
+
     # ------------------------------------------------------------------------------ state
     def set_state(self, q: np.ndarray, jaw: float, jaw_setpoint: float | None = None) -> None:
         """Joints, the jaw's angle and its controller's set point (default: the angle)."""

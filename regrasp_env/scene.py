@@ -181,6 +181,13 @@ class StereoScene:
             self._sim.load_needle(self.needle_radius, self.wire_radius)
         return self._sim
 
+    def place_arms(self) -> None:
+        """Move the arms' bodies to their bases' poses (after :meth:`Psm.set_base`)."""
+        if self._sim is not None:
+            for psm in self.psms:
+                self._sim.set_pose(psm.name, psm.H_c_base)
+        self._images = None
+
     def sync(self, H_c_n: np.ndarray) -> Sim:
         """Mirror the arms' joints and jaws and the needle pose into the scene; return it."""
         sim = self.sim

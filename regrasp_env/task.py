@@ -131,6 +131,12 @@ class SceneLayout(Config):
     psm1_clamp_clearance: float = param(
         1.5e-3, positive, "PSM1's fingers may touch the wire only within this arc (m) of its "
                           "clamp point")
+    base_jitter_pos: float = param(
+        0.0, nonneg, "half-width (m) of the uniform jitter of each arm's remote centre of motion, "
+                     "drawn at every reset (0: the same rig in every episode)")
+    base_jitter_rot: float = param(
+        0.0, in_range(0.0, math.pi / 4), "largest rotation (rad) of each arm's base frame about "
+                                         "a random axis, drawn at every reset")
     max_reset_tries: int = param(512, integer(min=1), "candidate scenes before reset gives up")
     reset_batch: int = param(16, integer(min=1), "candidate scenes tested together")
 
@@ -138,11 +144,39 @@ class SceneLayout(Config):
         return np.array([0.5 * camera.baseline, 0.0, self.working_distance])
 
     def bases(self, camera: StereoCamera) -> tuple[np.ndarray, np.ndarray]:
+        """The arms' nominal base (remote centre of motion) poses in the camera frame."""
         W = self.center(camera)
         out = []
         for d in (self.psm1_direction, self.psm2_direction):
             rcm = W + self.rcm_distance * _normalize(np.asarray(d, dtype=float))
             out.append(rcm_pose(rcm, W))
+        return out[0], out[1]
+
+    @property
+    def jitters_bases(self) -> bool:
+        """Whether every reset draws new base poses (:meth:`jittered_bases`)."""
+        return self.base_jitter_pos > 0.0 or self.base_jitter_rot > 0.0
+
+    def jittered_bases(self, camera: StereoCamera, rng: np.random.Generator
+                       ) -> tuple[np.ndarray, np.ndarray]:
+        """The nominal bases (:meth:`bases`) moved, each arm independently, by a uniform offset
+        of its remote centre within ``base_jitter_pos`` per axis and a rotation of its frame
+        about a uniformly random axis by an angle uniform in ``[0, base_jitter_rot]``: where the
+        setup joints of a real dVRK place the arms differs from one procedure to the next, and
+        the camera-to-arm calibration is what the detections give (DESIGN Sec. 4). With both at
+        0, the nominal bases and nothing drawn from ``rng``."""
+        nominal = self.bases(camera)
+        if not self.jitters_bases:
+            return nominal
+        out = []
+        for H in nominal:
+            axis = rng.normal(size=3)
+            axis /= np.linalg.norm(axis)
+            R = Rotation.from_rotvec(axis * rng.uniform(0.0, self.base_jitter_rot)).as_matrix()
+            moved = H.copy()
+            moved[:3, :3] = H[:3, :3] @ R                 # about the frame's own RCM
+            moved[:3, 3] += rng.uniform(-self.base_jitter_pos, self.base_jitter_pos, 3)
+            out.append(moved)
         return out[0], out[1]
 
 

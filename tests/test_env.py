@@ -8,6 +8,7 @@ from gymnasium.utils.env_checker import check_env
 import regrasp_env
 from regrasp_env import actions as act
 from regrasp_env import geometry as geo
+from regrasp_env import kinematics as kin
 from regrasp_env import observation as ob
 from regrasp_env.env import NeedleRegraspEnv
 from regrasp_env.sim import Sim
@@ -238,3 +239,102 @@ def test_kinematic_ee_filter():
             e.append(np.linalg.norm(env.measurement.ee_poses[1][:3, 3] - env.psms[1].H_c_e[:3, 3]))
         errs[filt] = np.mean(e[-20:])
     assert errs["kinematic"] < 0.3 * errs["none"]
+
+
+# ------------------------------------------------------------------ jittered arm bases
+JITTER = dict(base_jitter_pos_m=8e-3, base_jitter_rot_rad=0.15)
+
+
+def test_zero_base_jitter_is_the_fixed_rig_and_draws_nothing():
+    """Jitter 0 (explicit) gives the very episodes of the default environment."""
+    a = NeedleRegraspEnv(tracker="oracle", info_level="full")
+    b = NeedleRegraspEnv(tracker="oracle", info_level="full", base_jitter_pos_m=0.0,
+                         base_jitter_rot_rad=0.0)
+    for seed in (0, 3):
+        oa, ia = a.reset(seed=seed)
+        ob_, ib = b.reset(seed=seed)
+        np.testing.assert_array_equal(oa["observation"], ob_["observation"])
+        np.testing.assert_array_equal(ia["needle_pose_c"], ib["needle_pose_c"])
+    nominal = a.layout.bases(a.camera)
+    for psm, H in zip(b.psms, nominal, strict=True):
+        np.testing.assert_array_equal(psm.H_c_base, H)
+
+
+def test_jittered_bases_stay_within_their_bounds_and_follow_the_seed():
+    env = NeedleRegraspEnv(tracker="oracle", **JITTER)
+    nominal = env.layout.bases(env.camera)
+    seen, angles = [], []
+    for seed in range(6):
+        env.reset(seed=seed)
+        for psm, H in zip(env.psms, nominal, strict=True):
+            offset = psm.H_c_base[:3, 3] - H[:3, 3]
+            assert np.all(np.abs(offset) <= JITTER["base_jitter_pos_m"] + 1e-15)
+            angle = geo.rotation_angle(psm.H_c_base[:3, :3], H[:3, :3])
+            assert angle <= JITTER["base_jitter_rot_rad"] + 1e-12
+            angles.append(angle)
+        seen.append(env.psms[1].H_c_base.copy())
+    assert max(angles) > 0.5 * JITTER["base_jitter_rot_rad"]     # the frames do turn
+    # every reset draws its own rig, and the same seed the same one
+    assert min(np.linalg.norm(seen[i][:3, 3] - seen[j][:3, 3])
+               for i in range(6) for j in range(i)) > 1e-5
+    env.reset(seed=2)
+    np.testing.assert_array_equal(env.psms[1].H_c_base, seen[2])
+
+
+def test_with_jittered_bases_the_scene_is_still_a_valid_handover():
+    """Each reset's facts hold on the drawn rig: the truth and the PyBullet bodies follow the
+    bases, PSM2 starts at its home tool pose (fixed relative to W whatever the base), and the
+    joints no longer fix the relative pose of the arms."""
+    env = NeedleRegraspEnv(tracker="oracle", info_level="full", **JITTER)
+    home = env.layout.center(env.camera) + np.asarray(env.layout.psm2_home_offset)
+    rel = {}
+    for seed in range(4):
+        obs, info = env.reset(seed=seed)
+        s = info["true_grasp_state"]
+        H = env.psms[0].H_c_e @ geo.invert_transform(geo.state_to_pose(s, env.needle_radius))
+        np.testing.assert_allclose(info["needle_pose_c"], H, atol=1e-12)
+        np.testing.assert_allclose(env.psms[1].H_c_e[:3, 3], home, atol=1e-6)
+        assert obs["observation"][ob.LAYOUT["visible"]].all()
+        for psm in env.psms:
+            np.testing.assert_allclose(env.sim.link_pose(psm.name, "tool_tip"), psm.H_c_e,
+                                       atol=1e-6)
+        q1, q2 = env.psms[0].q, env.psms[1].q
+        rel[seed] = (q1, q2, geo.invert_transform(env.psms[0].H_c_e) @ env.psms[1].H_c_e)
+    # the same joints on another episode's rig: another relative pose of the arms
+    q1, q2, T = rel[0]
+    other = NeedleRegraspEnv(tracker="oracle", **JITTER)
+    other.reset(seed=1)
+    H1, H2 = other.psms[0].H_c_base, other.psms[1].H_c_base
+    T_other = geo.invert_transform(H1 @ kin.fk(q1)) @ H2 @ kin.fk(q2)
+    assert np.linalg.norm(T_other[:3, 3] - T[:3, 3]) > 1e-3
+    env.close()
+    other.close()
+
+
+@pytest.mark.parametrize("kw, field", [
+    (dict(base_jitter_pos_m=-1e-3), "base_jitter_pos_m"),
+    (dict(base_jitter_pos_m=float("nan")), "base_jitter_pos_m"),
+    (dict(base_jitter_rot_rad=2.0), "base_jitter_rot_rad"),
+    (dict(layout="wide"), "layout"),
+])
+def test_base_jitter_validation_names_the_argument(kw, field):
+    with pytest.raises(ValueError, match=field):
+        NeedleRegraspEnv(**kw)
+
+
+def test_scripted_planner_hands_over_on_a_jittered_rig():
+    """The planner takes the bases from the detections (never from the layout), so a new rig
+    changes nothing for it: the oracle without noise hands over on every drawn rig."""
+    from policies import load_policy
+
+    env = gym.make("NeedleRegrasp-v0", tracker="oracle", end_on_failure=True, **JITTER)
+    pol = load_policy("scripted", env)
+    for seed in range(3):
+        obs, info = env.reset(seed=seed)
+        pol.reset()
+        done = False
+        while not done:
+            obs, _, term, trunc, info = env.step(pol.act(obs))
+            done = term or trunc
+        assert info["is_success"], (seed, info["failure_reason"])
+    env.close()

@@ -70,6 +70,9 @@ def test_tracker_labels():
     ({"n_particles": 0}, "n_particles"),
     ({"keypoints": "drawn"}, "keypoints"),
     ({"needle_radius_mm": 0}, "needle_radius_mm"),
+    ({"base_jitter": [10]}, "base_jitter"),
+    ({"base_jitter": [-1, 0]}, "base_jitter"),
+    ({"base_jitter": [10, 60]}, "base_jitter"),
 ])
 def test_invalid_grids_are_refused_by_key(data, word):
     with pytest.raises(ConfigError, match=word):
@@ -137,3 +140,13 @@ def test_an_unknown_tracker_name_is_refused_with_the_grid():
     with pytest.raises(ConfigError, match="unknown tracker 'cpfrp:maybe'"):
         Grid(trackers=("cpfrp:maybe",))
     Grid(trackers=("oracle", "none", "configs/trackers/cpfrp.yaml"))     # passed through
+
+
+def test_a_jittered_grid_builds_jittered_environments_and_others_stay_as_they_were():
+    kw = _kwargs("cpfrp", base_jitter=(10.0, 10.0))
+    assert kw["base_jitter_pos_m"] == pytest.approx(0.01)
+    assert kw["base_jitter_rot_rad"] == pytest.approx(math.radians(10.0))
+    # a grid without it: the tasks (and so their keys in a stored run) carry no jitter entry
+    plain = Grid(trackers=("cpfrp",), trials=1).tasks()[0]
+    assert "base_jitter" not in plain
+    assert "base_jitter_pos_m" not in _kwargs("cpfrp")

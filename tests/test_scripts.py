@@ -10,7 +10,7 @@ import pytest
 from regrasp_env.task import FAILURE_REASONS
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
-FRONT_ENDS = ("evaluate", "track", "reconstruct", "bench", "compare")
+FRONT_ENDS = ("evaluate", "track", "reconstruct", "bench", "compare", "rig")
 
 
 def _run(*args, check=True):
@@ -62,3 +62,14 @@ def test_bench_json():
         assert res[key] > 0
     # one episode each, on the same seed, ends within the episode length
     assert 1 <= res["policy_steps_scripted"] <= 150 and 1 <= res["policy_steps_learned"] <= 150
+
+
+def test_rig_check_writes_its_table_and_refuses_bad_flags(tmp_path):
+    out = _run("scripts/rig.py", "--episodes", "10", "--steps", "2", "--epochs", "50",
+               "--out", str(tmp_path), "--no-progress")
+    assert "fixed:" in out.stdout and "jittered 10 mm / 10 deg:" in out.stdout
+    table = (tmp_path / "rig.md").read_text()
+    assert table.count("\n| fixed |") == 1 and "| jittered 10 mm / 10 deg |" in table
+    bad = _run("scripts/rig.py", "--jitter-deg", "60", check=False)
+    assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1
+    assert "--jitter-deg" in bad.stderr

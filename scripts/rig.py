@@ -1,0 +1,12 @@
+"""The rig check: what the exact joints reveal of the arms' relative pose across episodes.
+
+Usage: ``python scripts/rig.py --help``. This is a front end only: the command line is
+:mod:`experiments.cli.rig` and the work is done by :mod:`experiments.rig`.
+"""
+
+import sys
+
+from experiments.cli.rig import main
+
+if __name__ == "__main__":
+    sys.exit(main())
