@@ -156,9 +156,11 @@ class NeedleRegraspEnv(gym.Env):
     :param tool_collisions: judge contacts between the two tools (PyBullet closest points on
         the URDF's collision shapes) as collisions (default ``True``).
     :param base_jitter_pos_m: if set, overrides ``layout.base_jitter_pos``: every reset moves
-        each arm's remote centre of motion by a uniform offset within this (m) per axis.
+        each arm's remote centre of motion, and PSM2's home tool tip, by a uniform offset within
+        this (m) per axis.
     :param base_jitter_rot_rad: if set, overrides ``layout.base_jitter_rot``: every reset also
-        turns each arm's base frame about a random axis by up to this (rad). Both default to 0
+        turns each arm's base frame, and PSM2's home tool pose, about a random axis by up to
+        this (rad) (:meth:`regrasp_env.task.SceneLayout.jittered_rig`). Both default to 0
         (the same rig in every episode, the setting of the paper and of Table I). With the rig
         fixed, the exact joints determine the arms' relative pose across episodes, so a policy
         that learns over many episodes can learn the camera-to-arm calibration instead of
@@ -366,22 +368,23 @@ class NeedleRegraspEnv(gym.Env):
         return obs, self._info(ik_failed=(False, False))
 
     def _place_bases(self) -> None:
-        """Draw this episode's arm bases (``layout.base_jitter_pos`` / ``base_jitter_rot``) and
-        move the arms, their collision model and PSM2's home there; a draw from which PSM2 cannot
-        reach its home is drawn again."""
+        """Draw this episode's rig (``layout.base_jitter_pos`` / ``base_jitter_rot``: the arms'
+        bases and PSM2's home tool pose) and move the arms and their collision model there; a
+        draw from which PSM2 cannot reach its home is drawn again."""
         for _ in range(BASE_DRAWS):
-            H1, H2 = self.layout.jittered_bases(self.camera, self.np_random)
+            H1, H2, H_home = self.layout.jittered_rig(self.camera, self.np_random)
             self.psms[0].set_base(H1)
             self.psms[1].set_base(H2)
             try:
-                self._home_q2 = home_configuration(self.layout, self.camera, self.psms[1])
+                self._home_q2 = home_configuration(self.layout, self.camera, self.psms[1],
+                                                   H_home)
             except RuntimeError:
                 continue
             self.tools.set_bases(H1, H2)
             self.scene.place_arms()
             return
-        raise RuntimeError(f"PSM2 reached its home from none of {BASE_DRAWS} jittered bases; "
-                           f"reduce layout.base_jitter_pos / base_jitter_rot")
+        raise RuntimeError(f"PSM2 reached its home in none of {BASE_DRAWS} jittered rigs; "
+                           f"reduce base_jitter_pos_m / base_jitter_rot_rad")
 
     # ------------------------------------------------------------------------------ step
     def step(self, action):

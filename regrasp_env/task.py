@@ -132,11 +132,13 @@ class SceneLayout(Config):
         1.5e-3, positive, "PSM1's fingers may touch the wire only within this arc (m) of its "
                           "clamp point")
     base_jitter_pos: float = param(
-        0.0, nonneg, "half-width (m) of the uniform jitter of each arm's remote centre of motion, "
-                     "drawn at every reset (0: the same rig in every episode)")
+        0.0, nonneg, "half-width (m) of the uniform jitter of each arm's remote centre of motion "
+                     "and of PSM2's home tool tip, drawn at every reset (0: the same rig in "
+                     "every episode)")
     base_jitter_rot: float = param(
-        0.0, in_range(0.0, math.pi / 4), "largest rotation (rad) of each arm's base frame about "
-                                         "a random axis, drawn at every reset")
+        0.0, in_range(0.0, math.pi / 4), "largest rotation (rad) of each arm's base frame and of "
+                                         "PSM2's home tool pose about a random axis, drawn at "
+                                         "every reset")
     max_reset_tries: int = param(512, integer(min=1), "candidate scenes before reset gives up")
     reset_batch: int = param(16, integer(min=1), "candidate scenes tested together")
 
@@ -154,30 +156,35 @@ class SceneLayout(Config):
 
     @property
     def jitters_bases(self) -> bool:
-        """Whether every reset draws new base poses (:meth:`jittered_bases`)."""
+        """Whether every reset draws a new rig (:meth:`jittered_rig`)."""
         return self.base_jitter_pos > 0.0 or self.base_jitter_rot > 0.0
 
-    def jittered_bases(self, camera: StereoCamera, rng: np.random.Generator
-                       ) -> tuple[np.ndarray, np.ndarray]:
-        """The nominal bases (:meth:`bases`) moved, each arm independently, by a uniform offset
-        of its remote centre within ``base_jitter_pos`` per axis and a rotation of its frame
-        about a uniformly random axis by an angle uniform in ``[0, base_jitter_rot]``: where the
-        setup joints of a real dVRK place the arms differs from one procedure to the next, and
-        the camera-to-arm calibration is what the detections give (DESIGN Sec. 4). With both at
-        0, the nominal bases and nothing drawn from ``rng``."""
-        nominal = self.bases(camera)
+    def _jitter(self, H: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """``H`` turned about its own origin by a uniformly random axis and an angle uniform in
+        ``[0, base_jitter_rot]``, then moved by a uniform offset within ``base_jitter_pos`` per
+        axis."""
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        R = Rotation.from_rotvec(axis * rng.uniform(0.0, self.base_jitter_rot)).as_matrix()
+        moved = np.array(H, dtype=float)
+        moved[:3, :3] = moved[:3, :3] @ R
+        moved[:3, 3] += rng.uniform(-self.base_jitter_pos, self.base_jitter_pos, 3)
+        return moved
+
+    def jittered_rig(self, camera: StereoCamera, rng: np.random.Generator
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """One reset's rig: the nominal bases (:meth:`bases`) and PSM2's home tool pose
+        (:func:`home_pose`) each jittered independently (:meth:`_jitter`): where the set-up
+        joints of a real dVRK place the arms, and where PSM2's tool is parked, differ from one
+        procedure to the next, and the camera-to-arm calibration is what the detections give
+        (DESIGN Sec. 4). Returns ``(H_c_b1, H_c_b2, H_c_home)``; with both jitters at 0 the
+        nominal bases, ``None`` for the home (PSM2's nominal one) and nothing drawn from
+        ``rng``."""
+        H1, H2 = self.bases(camera)
         if not self.jitters_bases:
-            return nominal
-        out = []
-        for H in nominal:
-            axis = rng.normal(size=3)
-            axis /= np.linalg.norm(axis)
-            R = Rotation.from_rotvec(axis * rng.uniform(0.0, self.base_jitter_rot)).as_matrix()
-            moved = H.copy()
-            moved[:3, :3] = H[:3, :3] @ R                 # about the frame's own RCM
-            moved[:3, 3] += rng.uniform(-self.base_jitter_pos, self.base_jitter_pos, 3)
-            out.append(moved)
-        return out[0], out[1]
+            return H1, H2, None
+        H1, H2 = self._jitter(H1, rng), self._jitter(H2, rng)
+        return H1, H2, self._jitter(home_pose(self, camera, H2), rng)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -670,16 +677,21 @@ class SceneSampler:
         raise RuntimeError("could not sample a feasible regrasp scene; check the layout")
 
 
-def home_configuration(layout: SceneLayout, camera: StereoCamera, psm2: Psm) -> np.ndarray:
-    """PSM2's home joints: tool tip at ``layout.psm2_home_offset`` from W, jaw axis pointing away
-    from the RCM, level."""
+def home_pose(layout: SceneLayout, camera: StereoCamera, H_c_b2: np.ndarray) -> np.ndarray:
+    """PSM2's nominal home tool pose: tool tip at ``layout.psm2_home_offset`` from W, jaw axis
+    pointing away from the RCM (of the base ``H_c_b2``), level."""
     target = layout.center(camera) + np.asarray(layout.psm2_home_offset)
-    rcm = psm2.H_c_base[:3, 3]
-    y = target - rcm
+    y = target - np.asarray(H_c_b2, dtype=float)[:3, 3]
     y /= np.linalg.norm(y)
     x = np.cross(y, [0.0, 0.0, 1.0])
     x /= np.linalg.norm(x)
-    H = geo.make_transform(np.column_stack([x, y, np.cross(x, y)]), target)
+    return geo.make_transform(np.column_stack([x, y, np.cross(x, y)]), target)
+
+
+def home_configuration(layout: SceneLayout, camera: StereoCamera, psm2: Psm,
+                       H_c_home: np.ndarray | None = None) -> np.ndarray:
+    """PSM2's home joints: at ``H_c_home`` (default: :func:`home_pose` for its base)."""
+    H = home_pose(layout, camera, psm2.H_c_base) if H_c_home is None else H_c_home
     res = psm2.solve(H)
     if not res.success:
         raise RuntimeError(f"PSM2 home pose unreachable: {res.reason}")

@@ -12,6 +12,7 @@ from regrasp_env import kinematics as kin
 from regrasp_env import observation as ob
 from regrasp_env.env import NeedleRegraspEnv
 from regrasp_env.sim import Sim
+from regrasp_env.task import home_pose
 
 
 @pytest.mark.parametrize("env_id", regrasp_env.ENV_IDS)
@@ -283,23 +284,31 @@ def test_jittered_bases_stay_within_their_bounds_and_follow_the_seed():
 
 def test_with_jittered_bases_the_scene_is_still_a_valid_handover():
     """Each reset's facts hold on the drawn rig: the truth and the PyBullet bodies follow the
-    bases, PSM2 starts at its home tool pose (fixed relative to W whatever the base), and the
-    joints no longer fix the relative pose of the arms."""
+    bases, PSM2 starts within the jitter of its nominal home tool pose and at another pose in
+    every episode, and the joints no longer fix the relative pose of the arms."""
     env = NeedleRegraspEnv(tracker="oracle", info_level="full", **JITTER)
-    home = env.layout.center(env.camera) + np.asarray(env.layout.psm2_home_offset)
-    rel = {}
+    rel, homes = {}, []
     for seed in range(4):
         obs, info = env.reset(seed=seed)
         s = info["true_grasp_state"]
         H = env.psms[0].H_c_e @ geo.invert_transform(geo.state_to_pose(s, env.needle_radius))
         np.testing.assert_allclose(info["needle_pose_c"], H, atol=1e-12)
-        np.testing.assert_allclose(env.psms[1].H_c_e[:3, 3], home, atol=1e-6)
+        nominal = home_pose(env.layout, env.camera, env.psms[1].H_c_base)
+        H_home = env.psms[1].H_c_e
+        assert np.all(np.abs(H_home[:3, 3] - nominal[:3, 3])
+                      <= JITTER["base_jitter_pos_m"] + 1e-6)
+        assert geo.rotation_angle(H_home[:3, :3], nominal[:3, :3]) \
+            <= JITTER["base_jitter_rot_rad"] + 1e-6
+        homes.append(H_home[:3, 3].copy())
         assert obs["observation"][ob.LAYOUT["visible"]].all()
         for psm in env.psms:
             np.testing.assert_allclose(env.sim.link_pose(psm.name, "tool_tip"), psm.H_c_e,
                                        atol=1e-6)
         q1, q2 = env.psms[0].q, env.psms[1].q
         rel[seed] = (q1, q2, geo.invert_transform(env.psms[0].H_c_e) @ env.psms[1].H_c_e)
+    # PSM2 is parked elsewhere in every episode (a fixed home would give its camera-frame pose
+    # away to a learner that integrates its exact joints from the start)
+    assert min(np.linalg.norm(homes[i] - homes[j]) for i in range(4) for j in range(i)) > 1e-4
     # the same joints on another episode's rig: another relative pose of the arms
     q1, q2, T = rel[0]
     other = NeedleRegraspEnv(tracker="oracle", **JITTER)
