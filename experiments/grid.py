@@ -163,9 +163,9 @@ class Grid(C.Config):
     needle_radius_mm: float = needle_radius_field()
     base_jitter: tuple[float, float] = C.param(
         (0.0, 0.0), C.sequence(C.nonneg, length=2),
-        "arm bases drawn anew at every reset: (RCM offset [mm] per axis, frame rotation [deg]) "
-        "at most (NeedleRegrasp-v0's base_jitter_pos_m / base_jitter_rot_rad); [0, 0]: the "
-        "fixed rig of the paper's setting")
+        "the rig (arm bases, PSM2's parked tool pose) drawn anew at every reset: (offset [mm] "
+        "per axis, rotation [deg]) at most (NeedleRegrasp-v0's base_jitter_pos_m / "
+        "base_jitter_rot_rad); [0, 0]: the fixed rig of the paper's setting")
     oracle_row: bool = C.param(True, C.boolean,
                                "also run the policy with the oracle at every EE-noise level (the "
                                "ceiling of the table; keypoint noise does not reach the oracle)")

@@ -10,7 +10,7 @@ are all the robot knows (DESIGN Sec. 4). :func:`calibration_probe` measures it: 
 regressed from ``(q1, q2)`` alone onto the true relative position, trained on some episodes and
 tested on others, beside the single-frame detection's error and the spread of the truth.
 
-Nothing here is used by the policies: it is the measurement behind the jitter's default and its
+Nothing here is used by the policies: it is the measurement behind the jitter option and its
 documentation (``docs/results/rig.md``, ``python scripts/rig.py``).
 """
 
@@ -33,7 +33,8 @@ def rms_norm(v: np.ndarray) -> float:
 
 @dataclass(frozen=True)
 class ProbeResult:
-    """Held-out errors (mm, rms per camera axis of PSM1's frame and of the norm)."""
+    """Held-out errors (mm): rms per axis of PSM1's end-effector frame, and the spread (sd) of the
+    truth per axis."""
 
     rig: str
     learned_rms: np.ndarray

@@ -164,7 +164,7 @@ class NeedleRegraspEnv(gym.Env):
         (the same rig in every episode, the setting of the paper and of Table I). With the rig
         fixed, the exact joints determine the arms' relative pose across episodes, so a policy
         that learns over many episodes can learn the camera-to-arm calibration instead of
-        relying on the detections; jittered bases take that away, as a new setup of the arms
+        relying on the detections; a jittered rig takes that away, as a new set-up of the arms
         does on a real dVRK (``docs/results/rig.md``).
     """
 
