@@ -42,3 +42,15 @@ def test_the_joints_give_away_the_fixed_rig_and_not_a_jittered_one():
     assert rig.rms_norm(a.learned_rms) < 0.6 * rig.rms_norm(b.learned_rms)
     fixed.close()
     moved.close()
+
+
+def test_an_interrupted_rig_check_writes_nothing(tmp_path, monkeypatch, capsys):
+    from experiments.cli import rig as cli_rig
+
+    def interrupt(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(rig, "calibration_probe", interrupt)
+    assert cli_rig.main(["--episodes", "2", "--out", str(tmp_path), "--no-progress"]) == 130
+    assert "interrupted: nothing written" in capsys.readouterr().err
+    assert not (tmp_path / "rig.md").exists()

@@ -4,7 +4,8 @@ relative pose across episodes, on the fixed rig and with jittered bases.
     python scripts/rig.py --out docs/results            # fixed rig and 10 mm / 10 deg jitter
     python scripts/rig.py --episodes 100 --json          # quicker; one JSON object
 
-``--out`` receives ``rig.md``.
+``--out`` receives ``rig.md``, written only when both rigs are measured (an interrupted run
+writes nothing and returns 130).
 """
 
 from __future__ import annotations
@@ -59,16 +60,21 @@ def main(argv: list[str] | None = None) -> int:
     results = []
     bar = tqdm(total=len(rigs) * args.episodes, unit="episode", disable=args.no_progress,
                file=sys.stderr)
-    for name, pos, rot in rigs:
-        env = gym.make("NeedleRegrasp-v0", tracker="oracle",
-                       keypoint_noise_px=args.keypoint_noise_px or 0.0,
-                       ee_pos_noise_m=args.ee_pos_noise_mm * 1e-3,
-                       ee_rot_noise_rad=math.radians(args.ee_rot_noise_deg),
-                       base_jitter_pos_m=pos, base_jitter_rot_rad=rot)
-        results.append(rig.calibration_probe(env, name, args.episodes, args.steps, args.seed,
-                                             epochs=args.epochs,
-                                             progress=lambda: bar.update(1)))
-        env.close()
+    try:
+        for name, pos, rot in rigs:
+            env = gym.make("NeedleRegrasp-v0", tracker="oracle",
+                           keypoint_noise_px=args.keypoint_noise_px or 0.0,
+                           ee_pos_noise_m=args.ee_pos_noise_mm * 1e-3,
+                           ee_rot_noise_rad=math.radians(args.ee_rot_noise_deg),
+                           base_jitter_pos_m=pos, base_jitter_rot_rad=rot)
+            results.append(rig.calibration_probe(env, name, args.episodes, args.steps,
+                                                 args.seed, epochs=args.epochs,
+                                                 progress=lambda: bar.update(1)))
+            env.close()
+    except KeyboardInterrupt:
+        bar.close()
+        print("interrupted: nothing written", file=sys.stderr)
+        return 130
     bar.close()
     command = "python scripts/rig.py " + " ".join(shlex.quote(a) for a in (argv or sys.argv[1:]))
     if args.json:
