@@ -134,7 +134,14 @@ finer set is tried is there because a coarse set that does not fit is more often
 passing error, which waiting mends (the plan found later, from a better estimate, is the better
 one), than geometry it misses. 0: no fallback."""
 REPLAN_WAIT = 5
-"""Steps the planner holds still before it tries again when no grasp fits."""
+"""Steps the planner holds still before it tries again when no grasp fits. Where the estimate
+puts the needle so that every approach fails the check against PSM1's tool model, the planner
+waits the episode out (fresh seeds 315 and 316 at 1 mm / 5 deg, in all five keypoint-noise
+cells; the true needle has grasps). Trying the candidates without the tool check after 12
+re-plans without a grasp was measured and left out: scripted, cPFrp, seeds 300..329, 1-5 px,
+148 / 123 / 104 against 148 / 123 / 102 of 150 at 0 / 1 mm / 5 deg / 2 mm / 10 deg (McNemar p =
+1, 1, 0.5): the 11 timeouts at 1 mm / 5 deg became collisions and misses, none a handover; the
+check refuses those approaches rightly."""
 AVOID_FAILED_CONE = math.radians(20.0)
 """After a failed clamp the next plan avoids PSM2 approach axes within this angle of the failed
 attempts' (a candidate there is taken only when nothing else fits): the estimate the retry plans
