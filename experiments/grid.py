@@ -30,6 +30,7 @@ planner is part of what it was trained with). Its tasks carry the options as the
 
 from __future__ import annotations
 
+import math
 import pathlib
 from dataclasses import dataclass
 from typing import Any
@@ -37,6 +38,7 @@ from typing import Any
 from regrasp_env import config as C
 from regrasp_env.geometry import DEFAULT_NEEDLE_RADIUS
 from regrasp_env.noise import PAPER_EE_NOISE_MM_DEG, PAPER_KEYPOINT_NOISE_PX
+from regrasp_env.task import MAX_BASE_JITTER_ROT
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parent.parent
 """The checkout holding this package (named grids and default output directories live here)."""
@@ -181,9 +183,10 @@ class Grid(C.Config):
             raise C.ConfigError(f"Grid.planner ('planner') sets options of the scripted planner; "
                                 f"it needs policy: scripted, got policy {self.policy!r} (a learned "
                                 f"policy's planner is part of its training)")
-        if self.base_jitter[1] > 45.0:
+        if self.base_jitter[1] > math.degrees(MAX_BASE_JITTER_ROT):
             raise C.ConfigError(f"Grid.base_jitter ('base_jitter') rotates the bases by at most "
-                                f"45 deg, got {self.base_jitter[1]:g}")
+                                f"{math.degrees(MAX_BASE_JITTER_ROT):g} deg, got "
+                                f"{self.base_jitter[1]:g}")
         labels = [tracker_label(t) for t in self.trackers]
         if len(set(labels)) != len(labels):
             raise C.ConfigError(f"Grid.trackers ('trackers') must have unique labels (a config "

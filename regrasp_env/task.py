@@ -103,6 +103,9 @@ def rcm_pose(rcm: np.ndarray, target: np.ndarray) -> np.ndarray:
 
 
 _vec3 = sequence(number, length=3)
+MAX_BASE_JITTER_ROT = math.pi / 4
+"""Largest ``SceneLayout.base_jitter_rot`` (rad): a new set-up turns an arm's base by degrees,
+not by more than 45."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -136,9 +139,9 @@ class SceneLayout(Config):
                      "and of PSM2's home tool tip, drawn at every reset (0: the same rig in "
                      "every episode)")
     base_jitter_rot: float = param(
-        0.0, in_range(0.0, math.pi / 4), "largest rotation (rad) of each arm's base frame and of "
-                                         "PSM2's home tool pose about a random axis, drawn at "
-                                         "every reset")
+        0.0, in_range(0.0, MAX_BASE_JITTER_ROT),
+        "largest rotation (rad) of each arm's base frame and of PSM2's home tool pose about a "
+        "random axis, drawn at every reset")
     max_reset_tries: int = param(512, integer(min=1), "candidate scenes before reset gives up")
     reset_batch: int = param(16, integer(min=1), "candidate scenes tested together")
 

@@ -41,8 +41,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = ap.parse_args(argv)
-    if args.jitter_deg > 45.0:
-        ap.error(f"argument --jitter-deg: must be at most 45, got {args.jitter_deg:g}")
+    from regrasp_env.task import MAX_BASE_JITTER_ROT
+
+    if args.jitter_deg > math.degrees(MAX_BASE_JITTER_ROT):
+        ap.error(f"argument --jitter-deg: must be at most "
+                 f"{math.degrees(MAX_BASE_JITTER_ROT):g}, got {args.jitter_deg:g}")
     try:
         if args.out is not None:
             check_writable(pathlib.Path(args.out), OUTPUT_FILES)
