@@ -135,5 +135,3 @@ def markdown(results: list[ProbeResult], ee_pos_mm: float, ee_rot_deg: float,
         *lines,
         "",
     ])
-
-

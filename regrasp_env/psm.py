@@ -41,13 +41,11 @@ class Psm:
 
     def __init__(self, name: str, H_c_base: np.ndarray, jaw: JawGeometry | None = None) -> None:
         self.name = name
-        self.H_c_base = np.asarray(H_c_base, dtype=float)
-        self.H_base_c = invert_transform(self.H_c_base)
         self.jaw_geometry = jaw or JawGeometry()
         self.q = np.zeros(6)
         self.jaw = 0.0
         self.jaw_setpoint = 0.0
-        self._H_c_e = self.H_c_base @ kin.fk(self.q)
+        self.set_base(H_c_base)
 
     def set_base(self, H_c_base: np.ndarray) -> None:
         """Move the remote centre of motion (the joints stay; the tool moves with the base)."""

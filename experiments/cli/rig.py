@@ -79,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
         print("interrupted: nothing written", file=sys.stderr)
         return 130
     bar.close()
-    command = "python scripts/rig.py " + " ".join(shlex.quote(a) for a in (argv or sys.argv[1:]))
+    command = shlex.join(["python", "scripts/rig.py", *(sys.argv[1:] if argv is None else argv)])
     if args.json:
         print(json.dumps({r.rig: {"learned_rms_mm": rig.rms_norm(r.learned_rms),
                                   "detection_rms_mm": rig.rms_norm(r.detection_rms),
@@ -93,5 +93,5 @@ def main(argv: list[str] | None = None) -> int:
         out = pathlib.Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
         (out / "rig.md").write_text(rig.markdown(results, args.ee_pos_noise_mm,
-                                                 args.ee_rot_noise_deg, command.strip()))
+                                                 args.ee_rot_noise_deg, command))
     return 0
