@@ -471,10 +471,13 @@ class LearnedPolicy(Policy):
                           stacklevel=2)
 
     def act(self, observation: dict[str, np.ndarray]) -> np.ndarray:
-        """The planner's action with the network's residual (:func:`compose`)."""
+        """The planner's action with the network's residual (:func:`compose`); in the phases
+        where :func:`compose` leaves the planner's action alone the network is not run."""
         aug = self.inputs(observation)
-        return compose(self.inputs.planner_action, self.act_augmented(aug),
-                       self.inputs.planner.phase)
+        phase = self.inputs.planner.phase
+        if phase not in RESIDUAL_PHASES:
+            return compose(self.inputs.planner_action, np.zeros(act.ACTION_SIZE, np.float32), phase)
+        return compose(self.inputs.planner_action, self.act_augmented(aug), phase)
 
     def act_augmented(self, observation: dict[str, np.ndarray]) -> np.ndarray:
         """The network's residual for an observation already passed through

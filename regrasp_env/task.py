@@ -56,6 +56,7 @@ when PSM2 closed on the wire without a grasp (or held it without a handover), el
 from __future__ import annotations
 
 import math
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -596,6 +597,14 @@ class ResetScene:
     q1: np.ndarray
 
 
+SCENE_CACHE_SIZE = 256
+"""Scenes :meth:`SceneSampler.sample` keeps, the least recently used dropped first (a grid's
+worker resets each of its seeds once per cell; 256 scenes take well under a megabyte)."""
+SCENE_CACHE: OrderedDict[tuple, tuple[ResetScene, dict]] = OrderedDict()
+"""The kept scenes, by everything a draw depends on (:meth:`SceneSampler._cache_key`), with the
+generator's state after the draw."""
+
+
 class SceneSampler:
     """Samples reset scenes (see the module docstring) in batches, cheapest tests first.
 
@@ -626,8 +635,43 @@ class SceneSampler:
                home_q2: np.ndarray) -> ResetScene:
         """A feasible scene; leaves PSM1 at the grasp (jaw 0) and PSM2 at home.
 
+        A pure function of the generator's state and the rig (this sampler's settings, the arms'
+        bases and jaws, PSM2's home, the tool model's bases): a scene drawn before from the same
+        state on the same rig is taken from :data:`SCENE_CACHE` (and the generator left in the
+        state the draw left it in), so the cells of a grid, which reset the same seeds on the
+        same rig, search for each scene once.
+
         :raises RuntimeError: no feasible scene within ``layout.max_reset_tries`` candidates.
         """
+        key = self._cache_key(rng, psm1, psm2, home_q2)
+        kept = SCENE_CACHE.get(key)
+        if kept is None:
+            scene = self._draw(rng, psm1, psm2, home_q2)
+            SCENE_CACHE[key] = (scene, dict(rng.bit_generator.state))
+            while len(SCENE_CACHE) > SCENE_CACHE_SIZE:
+                SCENE_CACHE.popitem(last=False)
+        else:
+            SCENE_CACHE.move_to_end(key)
+            scene, rng.bit_generator.state = kept
+            psm1.set_state(scene.q1, 0.0)       # as the draw leaves the arms
+            psm2.set_state(home_q2, self.layout.psm2_home_jaw)
+        return ResetScene(scene.grasp_state.copy(), scene.H_c_n.copy(), scene.H_e1_n.copy(),
+                          scene.alpha_goal, scene.q1.copy())
+
+    def _cache_key(self, rng: np.random.Generator, psm1: Psm, psm2: Psm,
+                   home_q2: np.ndarray) -> tuple:
+        """Everything :meth:`_draw` depends on: the generator's state, the settings, the rig."""
+        rig = [psm1.H_c_base, psm2.H_c_base, home_q2]
+        if self.tools is not None:
+            rig += list(self.tools.bases)
+        return (repr(rng.bit_generator.state), repr(self.layout), repr(self.box),
+                repr(self.camera), repr(self.candidates), self.needle_radius, self.wire_radius,
+                repr(psm1.jaw_geometry), repr(psm2.jaw_geometry), self.tools is None,
+                *(np.asarray(x, dtype=float).tobytes() for x in rig))
+
+    def _draw(self, rng: np.random.Generator, psm1: Psm, psm2: Psm,
+              home_q2: np.ndarray) -> ResetScene:
+        """The search behind :meth:`sample` (batches of candidate scenes, cheap checks first)."""
         L = self.layout
         center = L.center(self.camera)
         jitter = np.asarray(L.center_jitter)

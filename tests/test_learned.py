@@ -268,6 +268,25 @@ def test_policy_action_is_the_planner_action_plus_the_residual(env):
     assert phases & set(RESIDUAL_PHASES) and phases - set(RESIDUAL_PHASES)
 
 
+def test_network_runs_only_where_its_residual_is_used(env):
+    """Outside the residual phases :func:`compose` discards the network's output, so the policy
+    does not compute it there (the action is the planner's either way, as tested above)."""
+    policy = LearnedPolicy(DEFAULT_CHECKPOINT, env)
+    calls = []
+    network = policy.act_augmented
+    policy.act_augmented = lambda aug: calls.append(1) or network(aug)
+    obs, _ = env.reset(seed=8)
+    policy.reset()
+    used = 0
+    for _ in range(80):
+        obs, _, term, trunc, _ = env.step(policy.act(obs))
+        used += policy.inputs.planner.phase in RESIDUAL_PHASES
+        assert len(calls) == used
+        if term or trunc:
+            break
+    assert 0 < used < 80
+
+
 def test_jaw_history_is_the_previous_step(env):
     inputs = PolicyInputs.for_env(env)
     obs, _ = env.reset(seed=1)
