@@ -605,6 +605,17 @@ SCENE_CACHE: OrderedDict[tuple, tuple[ResetScene, dict]] = OrderedDict()
 generator's state after the draw."""
 
 
+def _exact(value: Any) -> Any:
+    """A hashable copy of a bit generator's state that tells every two states apart (arrays by
+    their bytes: an array's repr follows numpy's print options and may elide its middle, as
+    it would for MT19937's 624-word key)."""
+    if isinstance(value, dict):
+        return tuple((k, _exact(v)) for k, v in sorted(value.items()))
+    if isinstance(value, np.ndarray):
+        return (value.dtype.str, value.shape, value.tobytes())
+    return value
+
+
 class SceneSampler:
     """Samples reset scenes (see the module docstring) in batches, cheapest tests first.
 
@@ -664,7 +675,7 @@ class SceneSampler:
         rig = [psm1.H_c_base, psm2.H_c_base, home_q2]
         if self.tools is not None:
             rig += list(self.tools.bases)
-        return (repr(rng.bit_generator.state), repr(self.layout), repr(self.box),
+        return (_exact(rng.bit_generator.state), repr(self.layout), repr(self.box),
                 repr(self.camera), repr(self.candidates), self.needle_radius, self.wire_radius,
                 repr(psm1.jaw_geometry), repr(psm2.jaw_geometry), self.tools is None,
                 *(np.asarray(x, dtype=float).tobytes() for x in rig))

@@ -94,3 +94,17 @@ def test_other_seeds_search_and_the_cache_is_bounded(cold, monkeypatch):
     assert len(cold) == 3 and len(task.SCENE_CACHE) == 2
     assert _same(_reset(2), scenes[2]) and len(cold) == 3      # kept
     assert _same(_reset(0), scenes[0]) and len(cold) == 4      # dropped, searched again
+
+
+def test_generator_states_are_told_apart_exactly():
+    """Two MT19937 states that differ in one word of their 624-word key are two keys, whatever
+    numpy's print options (under which an array's repr may elide its middle)."""
+    a = np.random.Generator(np.random.MT19937(1)).bit_generator.state
+    b = np.random.Generator(np.random.MT19937(1)).bit_generator.state
+    b["state"]["key"] = b["state"]["key"].copy()
+    b["state"]["key"][300] ^= 1
+    with np.printoptions(threshold=100):
+        assert repr(a) == repr(b)                   # what a repr-based key would confuse
+    assert task._exact(a) != task._exact(b)
+    again = np.random.Generator(np.random.MT19937(1)).bit_generator.state
+    assert task._exact(a) == task._exact(again)
