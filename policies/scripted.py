@@ -107,12 +107,14 @@ CAPTURE_JAW = act.JAW_MAX
 """PSM2's jaw opening (rad) while it slides from the near pre-grasp onto the goal point: the
 tool's full 80 deg, as a surgeon opens the needle driver wide to catch a needle whose place is
 uncertain; the V of the open fingers then takes a wire misplaced by up to ``d sin 40 deg``
-(3.2 mm at the 5 mm grasp depth) against ``d sin 20 deg`` (1.7 mm) at the approach's 40 deg.
+(3.9 mm at the 6 mm grasp depth, :data:`regrasp_env.geometry.GRASP_DEPTH`) against
+``d sin 20 deg`` (2.1 mm) at the approach's 40 deg.
 The approach legs keep :data:`regrasp_env.actions.JAW_OPEN`. The grasp's feasibility checks
 (:func:`regrasp_env.task.feasible_psm2_grasps`) see the last leg and the closing at this
 opening; where no grasp fits it, the plan falls back to the approach's opening
 (:meth:`ScriptedPlanner.capture_openings`). Measured on seeds 30..89 (60 paired trials per
-cell, sigma_n = 1, 3, 5 px, scripted planner, raw EE detections), against 40 deg all the way:
+cell, sigma_n = 1, 3, 5 px, scripted planner, raw EE detections, the grasp depth 5 mm of the
+time), against 40 deg all the way:
 cPFrp 180 against 178 of 180 without EE noise, 150 against 141 at 1 mm / 5 deg (McNemar p =
 0.004), 109 against 95 at 2 mm / 10 deg (p = 0.01; collisions 69 -> 51); PF 134 / 80 / 42
 against 127 / 74 / 31; the oracle 60 of 60 in each row either way. 60 deg was tried too (cPFrp

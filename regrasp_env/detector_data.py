@@ -66,6 +66,9 @@ VISIBLE_RADIUS_PX = 1.5
 """A keypoint is seen when a pixel centre this close (px) to its projection shows the needle
 next to it (the wire is ~2 px wide at the working distance)."""
 
+PSM2_DEPTH = 5.0e-3
+"""Grasp depth (m) of the PSM2 poses drawn near the needle (before backing off): the planner's
+grasp depth when the committed data sets were drawn, kept so that they stay reproducible."""
 _PSMS = ("psm1", "psm2")
 LABEL_NAMES = ("background", "needle", "psm1", "psm2")
 """Values of :attr:`Frames.labels` (0 background, 1 needle, 2 PSM1, 3 PSM2)."""
@@ -298,7 +301,7 @@ class FrameRenderer:
         placed = False
         if rng.random() < v.psm2_near_prob:
             for _ in range(v.psm2_tries):
-                params = [rng.uniform(0.5 * math.pi, 1.5 * math.pi), geo.GRASP_DEPTH,
+                params = [rng.uniform(0.5 * math.pi, 1.5 * math.pi), PSM2_DEPTH,
                           rng.uniform(0.0, 2.0 * math.pi), rng.uniform(*v.psm2_phi)]
                 try:
                     H = H_c_n @ geo.params_to_pose(params, env.needle_radius)

@@ -234,7 +234,7 @@ class NeedleRegraspEnv(gym.Env):
                     self.layout = self.layout.replace(**{field_name: value})
                 except ConfigError as e:
                     raise ValueError(f"{kwarg}: {e}") from None
-        self.candidates = GraspCandidates()
+        self.candidates = GraspCandidates(d=geo.SCENE_GRASP_DEPTH)  # what a scene admits
 
         # ------------------------------------------------------------------------ parts
         H1, H2 = self.layout.bases(self.camera)

@@ -72,9 +72,23 @@ TIP_ANGLE = 0.5 * np.pi
 
 WIRE_RADIUS = 0.2e-3
 """Radius (m) of the needle's wire (its cross-section), the default of the environment."""
-GRASP_DEPTH = 5.0e-3
+GRASP_DEPTH = 6.0e-3
 """Distance (m) from the jaw pivot of the point of the jaw that grasps: PSM2's planned grasps
-use ``d = GRASP_DEPTH`` (inside G's ``d`` range) and ``achieved_goal`` is that point."""
+use ``d = GRASP_DEPTH`` (inside G's ``d`` range) and ``achieved_goal`` is that point. Past the
+middle of the 10.2 mm jaw, toward its distal third where a needle driver holds a needle: with an
+estimate that is off along the approach, a wire nearer than estimated then still sits between the
+fingers instead of being driven into the jaw's crotch (a collision), and one farther is still
+caught before the tips. Chosen on seeds 500..619 (scripted planner, cPFrp, sigma_n = 1, 3, 5 px,
+180 episodes per row and seed block), against the 5 mm of before: raw EE detections at
+2 mm / 10 deg 121 -> 133 (seeds 500..559; 6.5 mm 138, 7 mm 139, 7.5 mm 131, 8 mm 125) and
+125 -> 140 (560..619), at 1 mm / 5 deg 164 -> 169; with the kinematic EE filter at
+2 mm / 10 deg 160 -> 161 (7 mm lost there: misses grow as the grasp point nears the tips),
+without EE noise 172 -> 173. The trade: fewer collisions on the last leg, a few more misses."""
+SCENE_GRASP_DEPTH = 5.0e-3
+"""Depth (m) of the PSM2 grasp a reset scene must admit (:class:`regrasp_env.task.SceneSampler`:
+some PSM2 grasp at the goal at this depth is reachable and clear), which defines the task's
+scenes; the grasp depth the scenes were defined with, kept when :data:`GRASP_DEPTH` moved so
+that every seed still starts the same scene."""
 
 
 # --------------------------------------------------------------------------------------------

@@ -324,9 +324,9 @@ def test_features_reproduce_the_environment_geometry(env):
     tangent_e2 = H12[:3, :3].T @ H1n[:3, :3] @ geo.needle_tangents(alpha)
     np.testing.assert_allclose(f[12:15], goal_e2 * 100, atol=1e-4)
     np.testing.assert_allclose(f[18:21], tangent_e2, atol=1e-4)
-    # target: the planned grasp's pivot sits d = 5 mm from the goal point
+    # target: the planned grasp's pivot sits d = 6 mm (the grasp depth) from the goal point
     target = f[23:26] / 100
-    assert np.linalg.norm(target - goal_e2) == pytest.approx(5e-3, abs=1e-5)
+    assert np.linalg.norm(target - goal_e2) == pytest.approx(6e-3, abs=1e-5)
     R = f[29:38].reshape(3, 3)
     np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-4)
     wrapped.close()
@@ -374,7 +374,7 @@ def test_smoothed_relative_pose_converges_to_the_truth_under_ee_noise():
         # PSM2's grasp point (the achieved goal) moves with the filtered relative pose
         H12 = ob.pose_from(o_s["ee2_in_ee1_pos"], o_s["ee2_in_ee1_rot"])
         np.testing.assert_allclose(out["achieved_goal"][:3],
-                                   H12[:3, 3] + 5e-3 * H12[:3, 1], atol=1e-6)
+                                   H12[:3, 3] + 6e-3 * H12[:3, 1], atol=1e-6)
     raw_late, smooth_late = np.mean(raw_err[20:]), np.mean(smooth_err[20:])
     assert raw_late > 1.0e-3                # two independent 1 mm / 5 deg detections
     assert smooth_late < 0.35 * raw_late    # a mean of 20-40 samples: ~1/sqrt(30) of it

@@ -256,10 +256,10 @@ def test_psm2_slides_onto_the_goal_with_the_jaw_wide_open():
     assert max(jaws["insert"]) == pytest.approx(act.JAW_MAX, abs=1e-6)
     assert min(jaws["insert"]) < act.JAW_OPEN + act.JAW_SPEED + 1e-6    # it opens on the way
     # told to keep the approach's opening, it does; and where no grasp fits the wide fingers
-    # (seed 43: every grasp the 80 deg jaw would close on first touches the wire elsewhere),
+    # (seed 9: every grasp the 80 deg jaw would close on first touches the wire elsewhere),
     # it falls back to the approach's opening instead of waiting out the episode
     assert policy.capture_openings() == (act.JAW_MAX, act.JAW_OPEN)
-    for seed, kw in ((3, {"capture_jaw": act.JAW_OPEN}), (43, {})):
+    for seed, kw in ((3, {"capture_jaw": act.JAW_OPEN}), (9, {})):
         policy = load_policy("scripted", env, **kw)
         obs, _ = env.reset(seed=seed)
         policy.reset()
