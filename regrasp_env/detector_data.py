@@ -69,6 +69,7 @@ next to it (the wire is ~2 px wide at the working distance)."""
 PSM2_DEPTH = 5.0e-3
 """Grasp depth (m) of the PSM2 poses drawn near the needle (before backing off): the planner's
 grasp depth when the committed data sets were drawn, kept so that they stay reproducible."""
+
 _PSMS = ("psm1", "psm2")
 LABEL_NAMES = ("background", "needle", "psm1", "psm2")
 """Values of :attr:`Frames.labels` (0 background, 1 needle, 2 PSM1, 3 PSM2)."""
