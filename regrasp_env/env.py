@@ -234,7 +234,8 @@ class NeedleRegraspEnv(gym.Env):
                     self.layout = self.layout.replace(**{field_name: value})
                 except ConfigError as e:
                     raise ValueError(f"{kwarg}: {e}") from None
-        self.candidates = GraspCandidates(d=geo.SCENE_GRASP_DEPTH)  # what a scene admits
+        # the PSM2 grasps a reset scene must admit (at the scene depth, not the planner's)
+        self.scene_candidates = GraspCandidates(d=geo.SCENE_GRASP_DEPTH)
 
         # ------------------------------------------------------------------------ parts
         H1, H2 = self.layout.bases(self.camera)
@@ -244,7 +245,7 @@ class NeedleRegraspEnv(gym.Env):
         self.sensor = Sensor(self.camera, noise, self.needle_radius, keypoints, ee_filter,
                              scene=self.scene, detector=detector)
         self.sampler = SceneSampler(self.layout, self.box, self.camera, self.needle_radius,
-                                    self.wire_radius, self.candidates,
+                                    self.wire_radius, self.scene_candidates,
                                     tools=self.tools if self.tool_collisions else None)
         self.judge = GraspJudge(judge_cfg, self.needle_radius, self.wire_radius)
         self._home_q2 = home_configuration(self.layout, self.camera, self.psms[1])

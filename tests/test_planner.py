@@ -9,6 +9,11 @@ import pytest
 
 import regrasp_env  # noqa: F401
 from policies import load_policy
+from regrasp_env.task import GraspCandidates
+
+PLANNED = GraspCandidates()
+"""The scripted planner's grasp candidates (at :data:`regrasp_env.geometry.GRASP_DEPTH`; the
+environment's ``scene_candidates`` are the reset's, at the scene depth)."""
 
 
 def _run(env, policy, seed):
@@ -288,7 +293,7 @@ def _leg_hits_the_wire(env, r, jaw):
     probe = EpisodeState(holder=0, holds=[True, False], H_c_n=st.H_c_n, H_e_n=st.H_e_n,
                          clamp_ref=st.clamp_ref)
     H_c_g = st.H_c_n @ r.H_n_e
-    for back in np.arange(env.candidates.approach, -1e-9, -0.5e-3):
+    for back in np.arange(PLANNED.approach, -1e-9, -0.5e-3):
         H = H_c_g.copy()
         H[:3, 3] -= back * H[:3, 1]
         res = psm2.solve(H, q_ref=r.q)
@@ -314,13 +319,13 @@ def test_the_grasps_are_checked_at_the_jaw_they_close_from():
 
     env = NeedleRegraspEnv(info_level="full")
     dropped = 0
-    for seed in range(6):
+    for seed in (*range(6), 33):   # seed 33: the wide capture drops two of its 20 grasps
         env.reset(seed=seed)
         st, (psm1, psm2) = env.state, env.psms
         q2 = psm2.q.copy()
         args = (st.H_c_n, st.alpha_goal, env.needle_radius, env.wire_radius, psm2, psm1.H_c_e)
-        narrow = feasible_psm2_grasps(*args, env.candidates)
-        wide = feasible_psm2_grasps(*args, env.candidates.replace(capture_jaw=act.JAW_MAX))
+        narrow = feasible_psm2_grasps(*args, PLANNED)
+        wide = feasible_psm2_grasps(*args, PLANNED.replace(capture_jaw=act.JAW_MAX))
         keys = {tuple(np.round(r.params, 6)) for r in wide}
         assert keys <= {tuple(np.round(r.params, 6)) for r in narrow}
         for r in narrow:
@@ -336,7 +341,7 @@ def test_the_grasps_are_checked_at_the_jaw_they_close_from():
             psm2.set_state(q2, act.JAW_OPEN)
     assert dropped >= 1
     with pytest.raises(ConfigError, match="capture_jaw"):
-        env.candidates.replace(capture_jaw=2.0)
+        PLANNED.replace(capture_jaw=2.0)
 
 
 

@@ -332,7 +332,7 @@ def test_the_plan_cache_gives_the_grasps_found_without_it():
         st, (psm1, psm2) = env.state, env.psms
         args = (st.H_c_n, st.alpha_goal, env.needle_radius, env.wire_radius, psm2, psm1.H_c_e)
         for margin, jaw in calls:
-            cands = env.candidates.replace(capture_jaw=jaw)
+            cands = env.scene_candidates.replace(capture_jaw=jaw)
             kw = dict(max_results=2, tools=env.tools, q1=psm1.q, jaw1=psm1.jaw,
                       wire_margin=margin)
             plain = feasible_psm2_grasps(*args, cands, **kw)
@@ -374,10 +374,10 @@ def test_the_approach_clearance_checked_backwards_decides_as_walked_forwards():
     for seed in range(3):
         env.reset(seed=seed)
         st, (psm1, psm2) = env.state, env.psms
-        H_n_e = geo.params_to_pose(env.candidates.params(st.alpha_goal), env.needle_radius)
+        H_n_e = geo.params_to_pose(env.scene_candidates.params(st.alpha_goal), env.needle_radius)
         H_b_e = psm2.H_base_c @ st.H_c_n @ H_n_e
         for jaw in (None, act.JAW_MAX):
-            cands = env.candidates.replace(capture_jaw=jaw)
+            cands = env.scene_candidates.replace(capture_jaw=jaw)
             for H in H_b_e[::3]:
                 legs = approach_legs(kin.fk(psm2.q), H, cands)
                 ours = _approach_clear(env.tools, psm1.q, psm1.jaw, psm2.q, legs, cands)
@@ -408,7 +408,7 @@ def test_the_backward_clearance_check_refuses_a_contact_anywhere_on_the_way():
     env = NeedleRegraspEnv(info_level="full")
     env.reset(seed=0)
     st, (psm1, psm2) = env.state, env.psms
-    cands = env.candidates.replace(capture_jaw=act.JAW_MAX)
+    cands = env.scene_candidates.replace(capture_jaw=act.JAW_MAX)
     found = feasible_psm2_grasps(st.H_c_n, st.alpha_goal, env.needle_radius, env.wire_radius,
                                  psm2, psm1.H_c_e, cands, max_results=1)
     legs = approach_legs(kin.fk(psm2.q), psm2.H_base_c @ st.H_c_n @ found[0].H_n_e, cands)
