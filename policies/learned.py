@@ -4,11 +4,12 @@ The policy is the closed-loop scripted planner (:class:`policies.scripted.Script
 which settles, plans, approaches, closes, verifies the clamp and retries) plus a learned
 correction of PSM2's motion (residual policy learning, Silver et al. 2018; Johannink et al.
 2019): the action is the planner's, with ``RESIDUAL_SCALE`` times the network's output added to
-PSM2's six motion entries (:func:`compose`). The network is an SB3 ``MultiInputPolicy`` (a TD3
-actor, deterministic) trained by :mod:`policies.training` with TD3 from the planner's
-demonstrations; its output layer starts at zero, so the untrained policy *is* the planner and
-RL can only move it from there. Three parts are applied identically in training
-(:class:`LearnedEnv`, a gym wrapper) and in :meth:`LearnedPolicy.act` (both run
+PSM2's six motion entries, bounded by a fraction of the planner's own command (:func:`compose`,
+:data:`RESIDUAL_BOUND`). The network is an SB3 ``MultiInputPolicy`` (a TD3 actor,
+deterministic) trained by :mod:`policies.training` with TD3 from the planner's demonstrations;
+its output layer starts at zero, so the untrained policy *is* the planner and RL can only move
+it from there. Three parts are applied identically in training (:class:`LearnedEnv`, a gym
+wrapper) and in :meth:`LearnedPolicy.act` (both run
 :class:`PolicyInputs`):
 
 1. **Its own inputs** (:class:`PolicyInputs`), appended to ``observation["observation"]``
@@ -117,17 +118,37 @@ the wire). Its outputs in these phases are dropped, in training (the demonstrati
 :class:`LearnedEnv`) and in use alike; the committed network is trained with the rule."""
 
 
+RESIDUAL_BOUND = 0.5
+"""The residual's share of the planner's own command: in each of PSM2's two motion groups
+(translation, rotation) the added correction ``RESIDUAL_SCALE * r`` is shortened, where needed,
+to this fraction of the norm of the planner's command in that group (:func:`compose`). Why: the
+planner servoes PSM2 to each waypoint with a command proportional to the remaining error, and a
+residual that does not vanish there holds PSM2 short of the waypoint wherever it balances that
+command (traced with the unbounded residual, fresh seed 403, 2 mm / 10 deg EE noise, kinematic
+EE filter: near the far pre-grasp the residual was exactly opposite the planner's command, cosine
+-1.00, for 24 steps, and the episode ran out of time). Bounded, the correction vanishes where the
+planner's command does, so the planner's convergence is kept, and below 1 it can never reverse
+the planner's motion; 0.5 leaves it half the planner's speed to steer with."""
+
+
 def compose(planner_action: np.ndarray, residual: np.ndarray,
             phase: str | None = None) -> np.ndarray:
     """The environment action ``(14,)`` float32: the planner's, with ``RESIDUAL_SCALE`` times
-    the residual's PSM2 motion entries added (clipped to [-1, 1]); with the planner's ``phase``
-    outside :data:`RESIDUAL_PHASES`, the planner's alone."""
+    the residual's PSM2 motion entries added, each motion group's correction bounded by
+    :data:`RESIDUAL_BOUND` times the planner's command in that group, clipped to [-1, 1]; with
+    the planner's ``phase`` outside :data:`RESIDUAL_PHASES`, the planner's alone."""
     a = np.array(planner_action, dtype=np.float32)
     if phase is not None and phase not in RESIDUAL_PHASES:
         return a
     r = np.asarray(residual, dtype=np.float32)
-    a[RESIDUAL_ENTRIES] = np.clip(a[RESIDUAL_ENTRIES] + RESIDUAL_SCALE * r[RESIDUAL_ENTRIES],
-                                  -1.0, 1.0)
+    planned = a[RESIDUAL_ENTRIES]
+    add = RESIDUAL_SCALE * r[RESIDUAL_ENTRIES]
+    for group in (slice(0, 3), slice(3, 6)):           # translation, rotation
+        limit = RESIDUAL_BOUND * float(np.linalg.norm(planned[group]))
+        norm = float(np.linalg.norm(add[group]))
+        if norm > limit:
+            add[group] *= limit / norm
+    a[RESIDUAL_ENTRIES] = np.clip(planned + add, -1.0, 1.0)
     return a
 
 

@@ -11,7 +11,13 @@ from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 import regrasp_env  # noqa: F401
-from policies.learned import AUGMENTED_SIZE, RESIDUAL_SCALE, LearnedPolicy, compose
+from policies.learned import (
+    AUGMENTED_SIZE,
+    RESIDUAL_BOUND,
+    RESIDUAL_SCALE,
+    LearnedPolicy,
+    compose,
+)
 from policies.scripted import ScriptedPlanner
 from policies.training import (
     AbsorbingFailure,
@@ -60,15 +66,46 @@ def _planner_episode(seed):
 # ------------------------------------------------------------------------------ residual
 def test_compose_adds_the_scaled_residual_to_psm2_motion_only():
     planner = np.linspace(-0.9, 0.9, 14).astype(np.float32)
-    residual = np.full(14, 1.0, dtype=np.float32)
+    residual = np.zeros(14, dtype=np.float32)
+    residual[7:13] = [0.2, -0.1, 0.3, -0.2, 0.1, 0.3]  # well inside the bound in both groups
+    residual[:7] = residual[13] = 1.0                    # entries the residual does not correct
     a = compose(planner, residual)
     assert a.dtype == np.float32
     np.testing.assert_array_equal(a[:7], planner[:7])            # PSM1 and its jaw
     assert a[13] == planner[13]                                   # PSM2's jaw
-    np.testing.assert_allclose(a[7:13], np.minimum(planner[7:13] + RESIDUAL_SCALE, 1.0),
+    np.testing.assert_allclose(a[7:13], planner[7:13] + RESIDUAL_SCALE * residual[7:13],
                                rtol=0, atol=1e-7)
-    assert a[12] == 1.0 and a[7] == pytest.approx(planner[7] + 0.3)   # clipped, not clipped
+    big = np.array([1.0, 1.0, 1.0, 0.0, 0.0, 0.0], dtype=np.float32)
+    near_edge = planner.copy()
+    near_edge[7:13] = [0.95, 0.9, 0.9, 0.0, 0.0, 0.0]
+    a = compose(near_edge, np.r_[np.zeros(7), big, 0.0])
+    assert a[7] == 1.0 and np.all(a[10:13] == 0.0)               # clipped; no rotation to add
     np.testing.assert_array_equal(compose(planner, np.zeros(14)), planner)
+
+
+def test_the_residual_is_bounded_by_the_planners_own_command():
+    """In each motion group the correction is at most RESIDUAL_BOUND of the planner's command:
+    where the planner's command vanishes (PSM2 at its waypoint) the residual vanishes, and the
+    corrected command never points against the planner's."""
+    rng = np.random.default_rng(7)
+    for _ in range(200):
+        planner = rng.uniform(-1, 1, 14).astype(np.float32) * rng.choice([0.02, 0.3, 1.0])
+        residual = rng.uniform(-1, 1, 14).astype(np.float32)
+        a = compose(planner, residual)
+        for group in (slice(7, 10), slice(10, 13)):
+            p, d = planner[group], a[group] - planner[group]
+            assert np.linalg.norm(d) <= RESIDUAL_BOUND * np.linalg.norm(p) + 1e-6
+            assert float(a[group] @ p) > 0.0 or not np.any(p)
+    # a correction larger than the bound keeps its direction and is cut to the bound
+    planner = np.zeros(14, dtype=np.float32)
+    planner[7:10] = [0.3, 0.0, 0.4]                                 # norm 0.5
+    residual = np.zeros(14, dtype=np.float32)
+    residual[7:10] = [0.0, 1.0, 0.0]                                # 0.3 added, bound 0.25
+    residual[10:13] = [1.0, 1.0, 1.0]                               # no planned rotation
+    a = compose(planner, residual)
+    np.testing.assert_allclose(a[7:10], [0.3, RESIDUAL_BOUND * 0.5, 0.4], rtol=0, atol=1e-7)
+    np.testing.assert_array_equal(a[10:13], 0.0)
+    np.testing.assert_array_equal(compose(np.zeros(14), residual), np.zeros(14))
 
 
 def test_the_residual_acts_only_where_the_planner_moves_psm2():
