@@ -141,14 +141,13 @@ def compose(planner_action: np.ndarray, residual: np.ndarray,
     if phase is not None and phase not in RESIDUAL_PHASES:
         return a
     r = np.asarray(residual, dtype=np.float32)
-    planned = a[RESIDUAL_ENTRIES]
-    add = RESIDUAL_SCALE * r[RESIDUAL_ENTRIES]
-    for group in (slice(0, 3), slice(3, 6)):           # translation, rotation
-        limit = RESIDUAL_BOUND * float(np.linalg.norm(planned[group]))
-        norm = float(np.linalg.norm(add[group]))
+    for group in (act.translation(act.PSM2), act.rotation(act.PSM2)):   # RESIDUAL_ENTRIES
+        add = RESIDUAL_SCALE * r[group]
+        limit = RESIDUAL_BOUND * float(np.linalg.norm(a[group]))
+        norm = float(np.linalg.norm(add))
         if norm > limit:
-            add[group] *= limit / norm
-    a[RESIDUAL_ENTRIES] = np.clip(planned + add, -1.0, 1.0)
+            add *= limit / norm
+        a[group] = np.clip(a[group] + add, -1.0, 1.0)
     return a
 
 
