@@ -26,13 +26,15 @@ Per step and tracker a *row* holds the step, the four tracking errors
 (:func:`regrasp_env.perception.tracking_errors` in display units,
 :data:`experiments.metrics.DISPLAY_ERROR_KEYS`: camera-frame position (mm) and orientation (deg)
 of the needle, paper Eq. (20), and the same for the needle pose relative to PSM1's end-effector,
-what regrasping needs), ``feasible`` and ``recovered`` (the estimate's flags) and ``ms`` (the update
-time); :func:`run_experiment` adds the tracker, trial, seed and noise level. Outputs
+what regrasping needs), the errors of the *mean* of the relative estimates so far
+(:data:`MEAN_ERROR_KEYS`: frames 1..k, the first left out as in the summaries; positions averaged,
+rotations by their chordal mean), ``feasible`` and ``recovered`` (the estimate's flags) and ``ms``
+(the update time); :func:`run_experiment` adds the tracker, trial, seed and noise level. Outputs
 (:func:`write_reports`): ``steps.csv`` (the rows), ``summary.md`` (:func:`summarize`: per tracker
-and noise level, mean +- std over trials of each trial's mean error, first frame excluded),
-``errors.png``; with a slip (:attr:`TrackingConfig.slip_step`: the needle slips in PSM1's jaws to
-a new grasp), ``slip.md`` with the steps each tracker needs to re-acquire the needle
-(:func:`slip_result`).
+and noise level, mean +- std over trials of each trial's mean error, first frame excluded, and
+of the error of each trial's mean estimate at its last frame), ``errors.png``; with a slip
+(:attr:`TrackingConfig.slip_step`: the needle slips in PSM1's jaws to a new grasp), ``slip.md``
+with the steps each tracker needs to re-acquire the needle (:func:`slip_result`).
 """
 
 from __future__ import annotations
@@ -61,7 +63,7 @@ from experiments.grid import (
 from experiments.metrics import DISPLAY_ERROR_KEYS, ERROR_TITLES, to_display_units
 from regrasp_env import config as C
 from regrasp_env.camera import StereoCamera
-from regrasp_env.geometry import GraspBox
+from regrasp_env.geometry import GraspBox, project_to_so3, rotation_angle
 from regrasp_env.noise import PAPER_EE_NOISE_MM_DEG, PAPER_KEYPOINT_NOISE_PX
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -346,6 +348,34 @@ def build_tracker(label: str, recording: Recording, n_particles: int | None) -> 
                         box=recording.box, **overrides)
 
 
+MEAN_ERROR_KEYS: tuple[str, ...] = ("mean_rel_pos_mm", "mean_rel_rot_deg")
+"""Row keys of the errors (mm, deg) of the mean of the tracker's relative estimates over frames
+1..k (:func:`mean_pose`; frame 0's own estimate at k = 0) against the relative truth: what a
+consumer that averages the estimates (as the scripted planner does with raw EE detections) can
+reach. Errors that come and go with the frames' noise average out of it; an error the tracker
+keeps for the whole trial (a bias, a wrong mode) does not. Meaningful for a static grasp, i.e.
+without a slip."""
+
+
+def mean_pose(H) -> np.ndarray:
+    """The mean of poses ``(n, 4, 4)``: positions averaged, rotations by their chordal mean
+    (:func:`regrasp_env.geometry.project_to_so3` of the averaged matrices)."""
+    H = np.asarray(H, dtype=float)
+    if H.ndim != 3 or H.shape[1:] != (4, 4) or len(H) == 0:
+        raise ValueError(f"poses must have shape (n, 4, 4) with n >= 1, got {H.shape}")
+    out = np.eye(4)
+    out[:3, :3] = project_to_so3(H[:, :3, :3].mean(axis=0))
+    out[:3, 3] = H[:, :3, 3].mean(axis=0)
+    return out
+
+
+def _mean_errors(H_mean: np.ndarray, H_rel_true: np.ndarray) -> dict[str, float]:
+    """:data:`MEAN_ERROR_KEYS` of a mean relative pose against the relative truth."""
+    return {"mean_rel_pos_mm": 1e3 * float(np.linalg.norm(H_mean[:3, 3] - H_rel_true[:3, 3])),
+            "mean_rel_rot_deg": math.degrees(float(rotation_angle(H_mean[:3, :3],
+                                                                  H_rel_true[:3, :3])))}
+
+
 def run_tracker(name: str, recording: Recording, seed: int, n_particles: int | None) -> list[Row]:
     """Replay a recording to a fresh tracker; one row per frame (see the module docstring).
 
@@ -359,14 +389,19 @@ def run_tracker(name: str, recording: Recording, seed: int, n_particles: int | N
     tracker = build_tracker(name, recording, n_particles)
     rng = np.random.default_rng([seed, 11])
     rows = []
+    rel_estimates: list[np.ndarray] = []     # frames 1..k (frame 0 alone at k = 0)
     for k, (frame, (H_true, H_rel_true)) in enumerate(
             zip(recording.frames, recording.truth, strict=True)):
         t0 = time.perf_counter()
         est = tracker.reset(frame, rng) if k == 0 else tracker.update(frame)
         ms = 1e3 * (time.perf_counter() - t0)
         errors = tracking_errors(est, H_true, H_rel_true, frame.H_c_e)
-        rows.append({"step": k, **to_display_units(errors), "feasible": bool(est.feasible),
-                     "recovered": bool(est.recovered), "ms": ms})
+        if k == 1:
+            rel_estimates.clear()
+        rel_estimates.append(est.H_e_n)
+        rows.append({"step": k, **to_display_units(errors),
+                     **_mean_errors(mean_pose(rel_estimates), H_rel_true),
+                     "feasible": bool(est.feasible), "recovered": bool(est.recovered), "ms": ms})
     return rows
 
 
@@ -486,8 +521,10 @@ def summarize(rows: Sequence[Row], trackers: Sequence[str], levels: Sequence[Lev
     :param trackers: tracker names to summarize.
     :param levels: noise levels to summarize.
     :return: ``{(tracker, sigma_ep, sigma_eo, sigma_n): {key: (mean, std), "feasible": share}}``
-        for the :data:`~experiments.metrics.DISPLAY_ERROR_KEYS` and ``ms``; levels without rows
-        left out.
+        for the :data:`~experiments.metrics.DISPLAY_ERROR_KEYS` and ``ms``, and for the
+        :data:`MEAN_ERROR_KEYS` (over trials of their value at the trial's last frame: the error
+        of the mean of all its estimates; rows without them, the reference's, left out); levels
+        without rows left out.
     """
     out = {}
     for name in trackers:
@@ -504,6 +541,10 @@ def summarize(rows: Sequence[Row], trackers: Sequence[str], levels: Sequence[Lev
                 means = [np.median([x[key] for x in v]) if key == "ms"
                          else np.mean([x[key] for x in v[1:]]) for v in per_trial.values()]
                 stats[key] = (float(np.mean(means)), float(np.std(means)))
+            for key in MEAN_ERROR_KEYS:      # the trial's mean estimate at its last frame
+                last = [v[-1][key] for v in per_trial.values() if key in v[-1]]
+                if last:
+                    stats[key] = (float(np.mean(last)), float(np.std(last)))
             stats["feasible"] = float(np.mean([x["feasible"] for v in per_trial.values()
                                                for x in v]))
             cell = (name, *lvl)
@@ -569,6 +610,8 @@ def markdown(summary: Summary, cfg: TrackingConfig) -> str:
                     cells.append("-" if s is None else f"{s[key][0]:.2f} +- {s[key][1]:.2f}")
                 lines.append(f"| {name} | " + " | ".join(cells) + " |")
             lines.append("")
+        if cfg.slip_step is None:     # the mean of the estimates: a static grasp only
+            lines += _mean_tables(summary, cfg, ep, eo, kps)
     lines += ["**update time per stereo frame (ms, median) and share of feasible estimates**", "",
               "| tracker | ms/frame | feasible |", "|---|---|---|"]
     for name in cfg.rows():
@@ -578,6 +621,31 @@ def markdown(summary: Summary, cfg: TrackingConfig) -> str:
                          f"{np.mean([s['feasible'] for s in ss]):.2f} |")
     lines += ["", trial_scenes_line(cfg)]
     return "\n".join(lines) + "\n"
+
+
+MEAN_ERROR_TITLES: dict[str, str] = {
+    "mean_rel_pos_mm": "position error relative to the EE of the trial's mean estimate (mm)",
+    "mean_rel_rot_deg": "orientation error relative to the EE of the trial's mean estimate (deg)",
+}
+
+
+def _mean_tables(summary: Summary, cfg: TrackingConfig, ep: float, eo: float,
+                 kps: Sequence[float]) -> list[str]:
+    """The lines of the two tables of :data:`MEAN_ERROR_KEYS` for one EE-noise level."""
+    lines: list[str] = []
+    for key in MEAN_ERROR_KEYS:
+        lines += [f"**{MEAN_ERROR_TITLES[key]}, frames 1-{cfg.steps - 1} averaged; EE noise "
+                  f"{ep:g} mm, {eo:g} deg**", "",
+                  "| tracker | " + " | ".join(f"sigma_n {k:g} px" for k in kps) + " |",
+                  "|---|" + "---|" * len(kps)]
+        for name in cfg.rows():
+            cells = []
+            for kp in kps:
+                s = summary.get((name, ep, eo, kp), {}).get(key)
+                cells.append("-" if s is None else f"{s[0]:.2f} +- {s[1]:.2f}")
+            lines.append(f"| {name} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return lines
 
 
 _PLOT_LABELS = {"pos_mm": "position error (mm)", "rot_deg": "orientation error (deg)",
@@ -646,13 +714,15 @@ def slip_markdown(slips: Sequence[dict[str, Any]], cfg: TrackingConfig) -> str:
 
 
 def write_steps_csv(path: pathlib.Path, rows: Sequence[Row]) -> None:
-    """``steps.csv``: one line per row, columns in the rows' key order.
+    """``steps.csv``: one line per row, columns in the rows' key order (a column a row lacks,
+    such as the reference row's :data:`MEAN_ERROR_KEYS`, left empty).
 
     :param path: the file to write.
     :param rows: :attr:`TrackingResult.rows` (not empty).
     """
+    fields = list(dict.fromkeys(k for r in rows for k in r))   # every row's keys, in order
     with open(path, "w", newline="", encoding="utf-8") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0].keys()))
+        w = csv.DictWriter(fh, fieldnames=fields, restval="")
         w.writeheader()
         w.writerows(rows)
 

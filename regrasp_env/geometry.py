@@ -83,7 +83,13 @@ caught before the tips. Chosen on seeds 500..619 (scripted planner, cPFrp, sigma
 2 mm / 10 deg 121 -> 133 (seeds 500..559; 6.5 mm 138, 7 mm 139, 7.5 mm 131, 8 mm 125) and
 125 -> 140 (560..619), at 1 mm / 5 deg 164 -> 169; with the kinematic EE filter at
 2 mm / 10 deg 160 -> 161 (7 mm lost there: misses grow as the grasp point nears the tips),
-without EE noise 172 -> 173. The trade: fewer collisions on the last leg, a few more misses."""
+without EE noise 172 -> 173. The trade: fewer collisions on the last leg, a few more misses.
+A deeper grasp only where the estimate is least sure (raw EE detections with EE noise) was
+checked on seeds 680..739 (scripted planner, 1 / 3 / 5 px, 180 episodes per row, this constant
+set to 6.5 and 7 mm): cPFrp 168 / 169 / 170 of 180 at 1 mm / 5 deg and 141 / 139 / 136 at
+2 mm / 10 deg for 6 / 6.5 / 7 mm (unreachable 7 -> 12, 13 there), PF 91 / 97 / 95 and
+63 / 69 / 71, the oracle 60 of 60 in each row (59 at 7 mm, 2 mm / 10 deg): no gain for cPFrp,
+so one depth stays."""
 SCENE_GRASP_DEPTH = 5.0e-3
 """Depth (m) of the PSM2 grasp a reset scene must admit (:class:`regrasp_env.task.SceneSampler`:
 some PSM2 grasp at the goal at this depth is reachable and clear), which defines the task's

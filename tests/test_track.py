@@ -13,8 +13,10 @@ from experiments.metrics import DISPLAY_ERROR_KEYS
 from experiments.tracking import (
     EE_LEVELS,
     KEYPOINT_LEVELS,
+    MEAN_ERROR_KEYS,
     TrackingConfig,
     build_tracker,
+    mean_pose,
     reacquisition_steps,
     record_sequence,
     run_experiment,
@@ -58,9 +60,76 @@ def test_tracker_rows_carry_the_display_unit_errors():
     rec = record_sequence(1, 3, 1.0, 0.0, 0.0)
     rows = run_tracker("cpfrp", rec, 1, 100)
     assert len(rows) == 4
-    assert list(rows[0]) == ["step", *DISPLAY_ERROR_KEYS, "feasible", "recovered", "ms"]
+    assert list(rows[0]) == ["step", *DISPLAY_ERROR_KEYS, *MEAN_ERROR_KEYS, "feasible",
+                             "recovered", "ms"]
     # errors of a tracked needle are a fraction of its 5.4 mm radius in mm, and degrees
     assert all(0.0 <= r["rel_pos_mm"] < 20.0 and 0.0 <= r["rel_rot_deg"] <= 180.0 for r in rows)
+
+
+def _pose(R, t):
+    H = np.eye(4)
+    H[:3, :3], H[:3, 3] = R, t
+    return H
+
+
+def test_mean_pose_cancels_symmetric_errors_and_keeps_a_shared_offset():
+    R = geo.exp_so3(np.array([0.3, -0.8, 0.5]))
+    t = np.array([1e-3, -4e-3, 6e-3])
+    # errors of opposite sign, in position and as rotations about one axis, cancel exactly:
+    # the chordal mean of R Rot_y(+a) and R Rot_y(-a) is R (diag(cos a, 1, cos a) projects to I)
+    d = np.array([2e-3, -1e-3, 0.5e-3])
+    poses = [_pose(R @ geo.rot_y(a), t + s * d) for a, s in ((0.6, 1.0), (-0.6, -1.0))]
+    np.testing.assert_allclose(mean_pose(poses), _pose(R, t), atol=1e-12)
+    # an offset every estimate shares stays whole in the mean
+    shared = [_pose(R @ geo.rot_y(0.2), t + d + s * np.array([0.0, 0.0, 1e-3]))
+              for s in (1.0, -1.0, 0.5, -0.5)]
+    H = mean_pose(shared)
+    np.testing.assert_allclose(H[:3, 3], t + d, atol=1e-15)
+    assert geo.rotation_angle(H[:3, :3], R) == pytest.approx(0.2, abs=1e-12)
+    with pytest.raises(ValueError, match=r"\(n, 4, 4\)"):
+        mean_pose(np.zeros((0, 4, 4)))
+
+
+def test_the_mean_estimate_is_no_farther_than_the_estimates_on_average():
+    """The rows' error of the mean of the relative estimates (frames 1..k) against the rows'
+    own per-frame errors: |mean of e_i| <= mean of |e_i| (the triangle inequality) for the
+    position, and equality at frames 0 and 1 (the mean of one estimate; frame 0 is left out of
+    the means from frame 1 on)."""
+    rec = record_sequence(2, 30, 2.0, 2.0, 10.0)
+    rows = run_tracker("cpfrp", rec, 2, 300)
+    assert rows[0]["mean_rel_pos_mm"] == pytest.approx(rows[0]["rel_pos_mm"], rel=1e-9)
+    assert rows[0]["mean_rel_rot_deg"] == pytest.approx(rows[0]["rel_rot_deg"], rel=1e-6)
+    for k in range(1, len(rows)):
+        per_frame = np.mean([r["rel_pos_mm"] for r in rows[1:k + 1]])
+        assert rows[k]["mean_rel_pos_mm"] <= per_frame + 1e-9
+    assert rows[1]["mean_rel_pos_mm"] == pytest.approx(rows[1]["rel_pos_mm"], rel=1e-9)
+
+
+def test_summary_and_report_of_the_mean_estimate():
+    """Per cell, mean and std over trials of the last frame's mean-estimate error; the
+    reference row (poses not kept) has none; the tables are left out with a slip."""
+    def rows(trial, last):
+        return [{"tracker": "cpfrp", "trial": trial, "ee_pos_noise_mm": 0.0,
+                 "ee_rot_noise_deg": 0.0, "keypoint_noise_px": 1.0, "step": k, "ms": 1.0,
+                 "feasible": True, **dict.fromkeys(DISPLAY_ERROR_KEYS, 1.0),
+                 "mean_rel_pos_mm": 9.0 if k < 2 else last, "mean_rel_rot_deg": 2 * last}
+                for k in range(3)]
+    ref = [{**r, "tracker": "reference"} for r in rows(0, 1.0)]
+    for r in ref:
+        del r["mean_rel_pos_mm"], r["mean_rel_rot_deg"]
+    all_rows = rows(0, 1.0) + rows(1, 3.0) + ref
+    summary = summarize(all_rows, ("cpfrp", "reference"), [(0.0, 0.0, 1.0)])
+    assert summary[("cpfrp", 0.0, 0.0, 1.0)]["mean_rel_pos_mm"] == (2.0, 1.0)
+    assert summary[("cpfrp", 0.0, 0.0, 1.0)]["mean_rel_rot_deg"] == (4.0, 2.0)
+    assert "mean_rel_pos_mm" not in summary[("reference", 0.0, 0.0, 1.0)]
+    cfg = TrackingConfig(trackers=("cpfrp",), trials=2, steps=2, keypoint_noise_px=(1.0,),
+                         reference=True)
+    text = tracking.markdown(summary, cfg)
+    assert "relative to the EE of the trial's mean estimate (mm), frames 1-1 averaged" in text
+    assert "| cpfrp | 2.00 +- 1.00 |" in text and "| reference | - |" in text
+    slip = TrackingConfig(trackers=("cpfrp",), trials=2, steps=8, keypoint_noise_px=(1.0,),
+                          slip_step=4)
+    assert "mean estimate" not in tracking.markdown(summary, slip)
 
 
 def test_reacquisition_steps():
