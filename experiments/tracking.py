@@ -634,7 +634,7 @@ def _mean_tables(summary: Summary, cfg: TrackingConfig, ep: float, eo: float,
     """The lines of the two tables of :data:`MEAN_ERROR_KEYS` for one EE-noise level."""
     lines: list[str] = []
     for key in MEAN_ERROR_KEYS:
-        lines += [f"**{MEAN_ERROR_TITLES[key]}, frames 1-{cfg.steps - 1} averaged; EE noise "
+        lines += [f"**{MEAN_ERROR_TITLES[key]}, frames 1-{cfg.steps} averaged; EE noise "
                   f"{ep:g} mm, {eo:g} deg**", "",
                   "| tracker | " + " | ".join(f"sigma_n {k:g} px" for k in kps) + " |",
                   "|---|" + "---|" * len(kps)]

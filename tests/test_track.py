@@ -125,7 +125,7 @@ def test_summary_and_report_of_the_mean_estimate():
     cfg = TrackingConfig(trackers=("cpfrp",), trials=2, steps=2, keypoint_noise_px=(1.0,),
                          reference=True)
     text = tracking.markdown(summary, cfg)
-    assert "relative to the EE of the trial's mean estimate (mm), frames 1-1 averaged" in text
+    assert "relative to the EE of the trial's mean estimate (mm), frames 1-2 averaged" in text
     assert "| cpfrp | 2.00 +- 1.00 |" in text and "| reference | - |" in text
     slip = TrackingConfig(trackers=("cpfrp",), trials=2, steps=8, keypoint_noise_px=(1.0,),
                           slip_step=4)
