@@ -350,23 +350,52 @@ def build_tracker(label: str, recording: Recording, n_particles: int | None) -> 
 
 MEAN_ERROR_KEYS: tuple[str, ...] = ("mean_rel_pos_mm", "mean_rel_rot_deg")
 """Row keys of the errors (mm, deg) of the mean of the tracker's relative estimates over frames
-1..k (:func:`mean_pose`; frame 0's own estimate at k = 0) against the relative truth: what a
+1..k (:class:`PoseMean`; frame 0's own estimate at k = 0) against the relative truth: what a
 consumer that averages the estimates (as the scripted planner does with raw EE detections) can
 reach. Errors that come and go with the frames' noise average out of it; an error the tracker
 keeps for the whole trial (a bias, a wrong mode) does not. Meaningful for a static grasp, i.e.
 without a slip."""
 
 
+class PoseMean:
+    """Running mean of poses: positions averaged, rotations by their chordal mean
+    (:func:`regrasp_env.geometry.project_to_so3` of the averaged matrices); constant work per
+    pose added."""
+
+    def __init__(self) -> None:
+        self.clear()
+
+    def clear(self) -> None:
+        """Forget every pose added."""
+        self.n = 0
+        self._pos = np.zeros(3)
+        self._rot = np.zeros((3, 3))
+
+    def add(self, H: np.ndarray) -> None:
+        """Add one pose ``(4, 4)``."""
+        self._pos += H[:3, 3]
+        self._rot += H[:3, :3]
+        self.n += 1
+
+    def mean(self) -> np.ndarray:
+        """The mean pose ``(4, 4)`` of the poses added (at least one)."""
+        if self.n == 0:
+            raise ValueError("the mean of no poses is undefined: add one first")
+        out = np.eye(4)
+        out[:3, :3] = project_to_so3(self._rot / self.n)
+        out[:3, 3] = self._pos / self.n
+        return out
+
+
 def mean_pose(H) -> np.ndarray:
-    """The mean of poses ``(n, 4, 4)``: positions averaged, rotations by their chordal mean
-    (:func:`regrasp_env.geometry.project_to_so3` of the averaged matrices)."""
+    """The mean of poses ``(n, 4, 4)`` (:class:`PoseMean`)."""
     H = np.asarray(H, dtype=float)
     if H.ndim != 3 or H.shape[1:] != (4, 4) or len(H) == 0:
         raise ValueError(f"poses must have shape (n, 4, 4) with n >= 1, got {H.shape}")
-    out = np.eye(4)
-    out[:3, :3] = project_to_so3(H[:, :3, :3].mean(axis=0))
-    out[:3, 3] = H[:, :3, 3].mean(axis=0)
-    return out
+    m = PoseMean()
+    for h in H:
+        m.add(h)
+    return m.mean()
 
 
 def _mean_errors(H_mean: np.ndarray, H_rel_true: np.ndarray) -> dict[str, float]:
@@ -389,7 +418,7 @@ def run_tracker(name: str, recording: Recording, seed: int, n_particles: int | N
     tracker = build_tracker(name, recording, n_particles)
     rng = np.random.default_rng([seed, 11])
     rows = []
-    rel_estimates: list[np.ndarray] = []     # frames 1..k (frame 0 alone at k = 0)
+    rel_mean = PoseMean()             # of frames 1..k (frame 0 alone at k = 0)
     for k, (frame, (H_true, H_rel_true)) in enumerate(
             zip(recording.frames, recording.truth, strict=True)):
         t0 = time.perf_counter()
@@ -397,10 +426,10 @@ def run_tracker(name: str, recording: Recording, seed: int, n_particles: int | N
         ms = 1e3 * (time.perf_counter() - t0)
         errors = tracking_errors(est, H_true, H_rel_true, frame.H_c_e)
         if k == 1:
-            rel_estimates.clear()
-        rel_estimates.append(est.H_e_n)
+            rel_mean.clear()
+        rel_mean.add(est.H_e_n)
         rows.append({"step": k, **to_display_units(errors),
-                     **_mean_errors(mean_pose(rel_estimates), H_rel_true),
+                     **_mean_errors(rel_mean.mean(), H_rel_true),
                      "feasible": bool(est.feasible), "recovered": bool(est.recovered), "ms": ms})
     return rows
 
