@@ -61,9 +61,10 @@ from experiments.grid import (
     seed_field,
 )
 from experiments.metrics import DISPLAY_ERROR_KEYS, ERROR_TITLES, to_display_units
+from policies.base import EstimateSmoother
 from regrasp_env import config as C
 from regrasp_env.camera import StereoCamera
-from regrasp_env.geometry import GraspBox, project_to_so3, rotation_angle
+from regrasp_env.geometry import GraspBox, rotation_angle
 from regrasp_env.noise import PAPER_EE_NOISE_MM_DEG, PAPER_KEYPOINT_NOISE_PX
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -350,52 +351,30 @@ def build_tracker(label: str, recording: Recording, n_particles: int | None) -> 
 
 MEAN_ERROR_KEYS: tuple[str, ...] = ("mean_rel_pos_mm", "mean_rel_rot_deg")
 """Row keys of the errors (mm, deg) of the mean of the tracker's relative estimates over frames
-1..k (:class:`PoseMean`; frame 0's own estimate at k = 0) against the relative truth: what a
+1..k (:func:`running_mean`; frame 0's own estimate at k = 0) against the relative truth: what a
 consumer that averages the estimates (as the scripted planner does with raw EE detections) can
 reach. Errors that come and go with the frames' noise average out of it; an error the tracker
 keeps for the whole trial (a bias, a wrong mode) does not. Meaningful for a static grasp, i.e.
 without a slip."""
 
 
-class PoseMean:
-    """Running mean of poses: positions averaged, rotations by their chordal mean
-    (:func:`regrasp_env.geometry.project_to_so3` of the averaged matrices); constant work per
-    pose added."""
-
-    def __init__(self) -> None:
-        self.clear()
-
-    def clear(self) -> None:
-        """Forget every pose added."""
-        self.n = 0
-        self._pos = np.zeros(3)
-        self._rot = np.zeros((3, 3))
-
-    def add(self, H: np.ndarray) -> None:
-        """Add one pose ``(4, 4)``."""
-        self._pos += H[:3, 3]
-        self._rot += H[:3, :3]
-        self.n += 1
-
-    def mean(self) -> np.ndarray:
-        """The mean pose ``(4, 4)`` of the poses added (at least one)."""
-        if self.n == 0:
-            raise ValueError("the mean of no poses is undefined: add one first")
-        out = np.eye(4)
-        out[:3, :3] = project_to_so3(self._rot / self.n)
-        out[:3, 3] = self._pos / self.n
-        return out
+def running_mean(n: int) -> EstimateSmoother:
+    """The plain running mean of up to ``n`` poses: the policies' own estimate average
+    (:class:`policies.base.EstimateSmoother`, the scripted planner's with raw EE detections)
+    with a weight of ``max(1 / n, 1 / k)`` for the ``k``-th pose, i.e. ``1 / k``: positions
+    averaged, rotations by the chordal mean of the averaged matrices."""
+    return EstimateSmoother(1.0 / max(int(n), 1), running=True)
 
 
 def mean_pose(H) -> np.ndarray:
-    """The mean of poses ``(n, 4, 4)`` (:class:`PoseMean`)."""
+    """The mean of poses ``(n, 4, 4)`` (:func:`running_mean`)."""
     H = np.asarray(H, dtype=float)
     if H.ndim != 3 or H.shape[1:] != (4, 4) or len(H) == 0:
         raise ValueError(f"poses must have shape (n, 4, 4) with n >= 1, got {H.shape}")
-    m = PoseMean()
+    m = running_mean(len(H))
     for h in H:
-        m.add(h)
-    return m.mean()
+        out = m(h)
+    return out
 
 
 def _mean_errors(H_mean: np.ndarray, H_rel_true: np.ndarray) -> dict[str, float]:
@@ -418,7 +397,7 @@ def run_tracker(name: str, recording: Recording, seed: int, n_particles: int | N
     tracker = build_tracker(name, recording, n_particles)
     rng = np.random.default_rng([seed, 11])
     rows = []
-    rel_mean = PoseMean()             # of frames 1..k (frame 0 alone at k = 0)
+    rel_mean = running_mean(len(recording.frames))    # of frames 1..k (frame 0 alone at k = 0)
     for k, (frame, (H_true, H_rel_true)) in enumerate(
             zip(recording.frames, recording.truth, strict=True)):
         t0 = time.perf_counter()
@@ -426,10 +405,9 @@ def run_tracker(name: str, recording: Recording, seed: int, n_particles: int | N
         ms = 1e3 * (time.perf_counter() - t0)
         errors = tracking_errors(est, H_true, H_rel_true, frame.H_c_e)
         if k == 1:
-            rel_mean.clear()
-        rel_mean.add(est.H_e_n)
+            rel_mean.reset()
         rows.append({"step": k, **to_display_units(errors),
-                     **_mean_errors(rel_mean.mean(), H_rel_true),
+                     **_mean_errors(rel_mean(est.H_e_n), H_rel_true),
                      "feasible": bool(est.feasible), "recovered": bool(est.recovered), "ms": ms})
     return rows
 
@@ -628,19 +606,13 @@ def markdown(summary: Summary, cfg: TrackingConfig) -> str:
     ee_levels = sorted({lvl[:2] for lvl in levels})
     kps = sorted({lvl[2] for lvl in levels})
     for ep, eo in ee_levels:
-        for key in DISPLAY_ERROR_KEYS:
-            lines += [f"**{ERROR_TITLES[key]}; EE noise {ep:g} mm, {eo:g} deg**", "",
-                      "| tracker | " + " | ".join(f"sigma_n {k:g} px" for k in kps) + " |",
-                      "|---|" + "---|" * len(kps)]
-            for name in cfg.rows():
-                cells = []
-                for kp in kps:
-                    s = summary.get((name, ep, eo, kp))
-                    cells.append("-" if s is None else f"{s[key][0]:.2f} +- {s[key][1]:.2f}")
-                lines.append(f"| {name} | " + " | ".join(cells) + " |")
-            lines.append("")
+        tables = [(key, ERROR_TITLES[key]) for key in DISPLAY_ERROR_KEYS]
         if cfg.slip_step is None:     # the mean of the estimates: a static grasp only
-            lines += _mean_tables(summary, cfg, ep, eo, kps)
+            tables += [(key, f"{MEAN_ERROR_TITLES[key]}, frames 1-{cfg.steps} averaged")
+                       for key in MEAN_ERROR_KEYS]
+        for key, title in tables:
+            lines += _level_table(summary, cfg, key, f"{title}; EE noise {ep:g} mm, {eo:g} deg",
+                                  (ep, eo), kps)
     lines += ["**update time per stereo frame (ms, median) and share of feasible estimates**", "",
               "| tracker | ms/frame | feasible |", "|---|---|---|"]
     for name in cfg.rows():
@@ -658,23 +630,20 @@ MEAN_ERROR_TITLES: dict[str, str] = {
 }
 
 
-def _mean_tables(summary: Summary, cfg: TrackingConfig, ep: float, eo: float,
-                 kps: Sequence[float]) -> list[str]:
-    """The lines of the two tables of :data:`MEAN_ERROR_KEYS` for one EE-noise level."""
-    lines: list[str] = []
-    for key in MEAN_ERROR_KEYS:
-        lines += [f"**{MEAN_ERROR_TITLES[key]}, frames 1-{cfg.steps} averaged; EE noise "
-                  f"{ep:g} mm, {eo:g} deg**", "",
-                  "| tracker | " + " | ".join(f"sigma_n {k:g} px" for k in kps) + " |",
-                  "|---|" + "---|" * len(kps)]
-        for name in cfg.rows():
-            cells = []
-            for kp in kps:
-                s = summary.get((name, ep, eo, kp), {}).get(key)
-                cells.append("-" if s is None else f"{s[0]:.2f} +- {s[1]:.2f}")
-            lines.append(f"| {name} | " + " | ".join(cells) + " |")
-        lines.append("")
-    return lines
+def _level_table(summary: Summary, cfg: TrackingConfig, key: str, title: str,
+                 ee: tuple[float, float], kps: Sequence[float]) -> list[str]:
+    """The lines of one table of ``summary.md``: trackers x keypoint noise at EE-noise level
+    ``ee``, each cell ``key``'s mean +- std ("-" where the cell or the key is missing)."""
+    lines = [f"**{title}**", "",
+             "| tracker | " + " | ".join(f"sigma_n {k:g} px" for k in kps) + " |",
+             "|---|" + "---|" * len(kps)]
+    for name in cfg.rows():
+        cells = []
+        for kp in kps:
+            s = summary.get((name, *ee, kp), {}).get(key)
+            cells.append("-" if s is None else f"{s[0]:.2f} +- {s[1]:.2f}")
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return lines + [""]
 
 
 _PLOT_LABELS = {"pos_mm": "position error (mm)", "rot_deg": "orientation error (deg)",

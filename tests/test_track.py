@@ -88,15 +88,13 @@ def test_mean_pose_cancels_symmetric_errors_and_keeps_a_shared_offset():
     assert geo.rotation_angle(H[:3, :3], R) == pytest.approx(0.2, abs=1e-12)
     with pytest.raises(ValueError, match=r"\(n, 4, 4\)"):
         mean_pose(np.zeros((0, 4, 4)))
-    # the running mean the rows use: cleared, it forgets what it was given
-    running = tracking.PoseMean()
-    with pytest.raises(ValueError, match="no poses"):
-        running.mean()
-    running.add(_pose(R, t + 5 * d))
-    running.clear()
+    # the running mean the rows use: reset, it forgets what it was given
+    running = tracking.running_mean(10)
+    running(_pose(R, t + 5 * d))
+    running.reset()
     for H in poses:
-        running.add(H)
-    np.testing.assert_allclose(running.mean(), _pose(R, t), atol=1e-12)
+        out = running(H)
+    np.testing.assert_allclose(out, _pose(R, t), atol=1e-12)
 
 
 def test_the_mean_estimate_is_no_farther_than_the_estimates_on_average():
