@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from policies.base import run_episode as play_episode
 from regrasp_env import geometry as geo
 from regrasp_env.perception import Measurement, NeedleEstimate
 
@@ -98,14 +99,7 @@ def run_episode(env: Any, policy: Any, seed: int, kind: str, level: float) -> di
     oracle corrupted by ``(kind, level)``; returns success, failure reason and steps."""
     base = env.unwrapped
     base.set_tracker(OffsetOracle(base, kind, level, error_direction(seed)))
-    obs, info = env.reset(seed=int(seed))
-    policy.reset()
-    steps = 0
-    while True:
-        obs, _, terminated, truncated, info = env.step(policy.act(obs))
-        steps += 1
-        if terminated or truncated:
-            break
+    info, steps = play_episode(policy, env, seed)
     return {"success": bool(info["is_success"]), "failure_reason": info.get("failure_reason"),
             "steps": steps}
 

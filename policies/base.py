@@ -36,6 +36,21 @@ class Policy(ABC):
         return {}
 
 
+def run_episode(policy: Any, env: Any, seed: int) -> tuple[dict[str, Any], int]:
+    """One episode of ``policy`` (``reset``, then ``act`` each step) on ``env`` from
+    ``env.reset(seed=seed)``, until it terminates or is truncated.
+
+    :return: the last step's ``info`` and the number of steps.
+    """
+    obs, info = env.reset(seed=int(seed))
+    policy.reset()
+    steps = 0
+    while True:
+        obs, _, terminated, truncated, info = env.step(policy.act(obs))
+        steps += 1
+        if terminated or truncated:
+            return info, steps
+
 class ArmsRelativeFilter:
     """PSM2's pose in PSM1's end-effector frame, filtered through the exact kinematics.
 

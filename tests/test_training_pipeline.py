@@ -109,8 +109,8 @@ def test_tiny_training_run_saves_reloads_and_acts(tmp_path, env, capsys):
     assert train_main(_tiny_argv(out, 200, seed=3)) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert summary["rl_timesteps"] == 200 and not summary["interrupted"]
-    for name in ("model.zip", "last_model.zip", "config.yaml", "meta.json", "log.csv",
-                 "curve.png"):
+    for name in ("model.zip", "last_model.zip", "bc_model.zip", "config.yaml", "meta.json",
+                 "log.csv", "curve.png"):
         assert (out / name).is_file(), name
     meta = json.loads((out / "meta.json").read_text())
     assert meta["seed"] == 3 and "--total-timesteps 200" in meta["command"]
@@ -130,6 +130,13 @@ def test_tiny_training_run_saves_reloads_and_acts(tmp_path, env, capsys):
     assert meta["gradient_steps"] == 200 and meta["stages"]["rl"]["gradient_steps"] == 200
     assert rows[0]["critic_loss"] == "" and rows[0]["bc_loss"] != ""
     assert all(float(r["critic_loss"]) > 0 and r["actor_loss"] != "" for r in rows[1:])
+    # the paired comparison with the first (bc) row: none in it; in the others, counts of the
+    # one evaluation episode that add up with the success counts
+    assert rows[0]["gained"] == rows[0]["lost"] == rows[0]["mcnemar_p"] == ""
+    for r in rows[1:]:
+        gained, lost = int(r["gained"]), int(r["lost"])
+        assert int(r["successes"]) - int(rows[0]["successes"]) == gained - lost
+        assert 0.0 < float(r["mcnemar_p"]) <= 1.0
     steps = [int(r["env_steps"]) for r in rows]
     assert steps[0] == meta["stages"]["demos"]["transitions"]
     assert steps[2] - steps[1] == 100 and steps[1] - steps[0] == 100
@@ -141,6 +148,46 @@ def test_tiny_training_run_saves_reloads_and_acts(tmp_path, env, capsys):
     np.testing.assert_array_equal(_actions(env, out / "last_model.zip"),
                                   _actions(env, tmp_path / "copy.zip"))
     assert (out / "model.zip").stat().st_size < 1e6
+
+
+class _Recorder:
+    """What :meth:`pipeline.Run.record` reads of a run, with ``evaluate`` replaced by the given
+    per-episode outcomes, one list per call."""
+
+    def __init__(self, monkeypatch, tmp_path, outcomes):
+        calls = iter(outcomes)
+
+        def fake_evaluate(policy, env, seeds):
+            o = next(calls)
+            return {"success_rate": sum(o) / len(o), "successes": sum(o), "episodes": len(o),
+                    "mean_steps": 50.0, "outcomes": list(o)}
+
+        monkeypatch.setattr(pipeline, "evaluate", fake_evaluate)
+        monkeypatch.setattr(pipeline, "save_model", lambda model, path: None)
+        model = type("M", (), {"policy": None, "n_updates": 0})()
+        self.run = pipeline.Run(
+            cfg=load_train_config(ROOT / "configs" / "train" / "tiny.yaml"), env_id="x",
+            out=tmp_path, raw_env=None, eval_env=None, venv=None, model=model, rng=None,
+            meta={"evaluations": []}, log=pipeline.CsvLog(tmp_path / "log.csv"), t_start=0.0)
+
+
+def test_each_evaluation_is_paired_with_the_first(monkeypatch, tmp_path):
+    """gained / lost / McNemar p against the first evaluation's episodes: 6 episodes only the
+    second succeeds in and none the reverse give p = 2 * 0.5**6; a third evaluation that swaps
+    two of each gives 2 / 2 and p = 1; the first row has none."""
+    ref = [False] * 6 + [True] * 4
+    third = [True, True] + [False] * 4 + [False, False, True, True]
+    rec = _Recorder(monkeypatch, tmp_path, [ref, [True] * 10, third])
+    for stage in ("bc", "rl", "rl"):
+        rec.run.record(stage)
+    with open(tmp_path / "log.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [(r["gained"], r["lost"]) for r in rows] == [("", ""), ("6", "0"), ("2", "2")]
+    assert rows[0]["mcnemar_p"] == ""
+    assert float(rows[1]["mcnemar_p"]) == pytest.approx(2 * 0.5 ** 6)
+    assert float(rows[2]["mcnemar_p"]) == 1.0
+    # the reference stays the first evaluation, not the previous one
+    assert rec.run.reference == ref
 
 
 @pytest.mark.slow

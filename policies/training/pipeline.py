@@ -16,7 +16,11 @@ the records):
 Without demonstrations (``demo_episodes = 0``) stages 1-2 give way to one evaluation of the
 untrained policy (:func:`initial_evaluation`). Every stage ends with an evaluation on the fixed
 seeds ``eval_seed + i`` (:meth:`Run.record`: a row of ``log.csv``; the best evaluation so far,
-ties to the later, is saved as ``model.zip``); RL evaluates every ``eval_freq`` steps.
+ties to the later, is saved as ``model.zip``); RL evaluates every ``eval_freq`` steps. The first
+evaluation (behaviour cloning's: the planner itself; without demonstrations the untrained
+policy's) is the reference of every later one: each row gives the episodes it succeeds in and the
+reference fails (``gained``), the reverse (``lost``) and McNemar's exact p on those pairs, so
+that an RL gain is read as a paired test on the same episodes, not as two rates side by side.
 
 Random streams (so that a run is reproducible from ``seed``): SB3's ``set_random_seed(seed)``
 (Python, numpy and torch global state: network initialisation, replay sampling, target noise),
@@ -25,12 +29,13 @@ the cloning minibatches, and fixed episode seeds for every stage but RL (one see
 the environment's stream).
 
 Outputs in ``out``: ``model.zip`` (an SB3 zip without replay buffer and optimiser moments),
-``last_model.zip``, ``config.yaml`` (the resolved config keyed by env id, loadable as a training
-config), ``meta.json`` (command, seed, library versions, seeds used, stage timings and outcomes,
-every evaluation), ``log.csv`` and ``curve.png`` (:mod:`policies.training.records`). Nothing is
-written before the environments and the model exist, so a configuration the environment refuses
-leaves ``out`` untouched. A ``KeyboardInterrupt`` stops the current stage and saves what exists
-(``meta["interrupted"]``).
+``last_model.zip``, ``bc_model.zip`` (the behaviour-cloned policy, the reference the RL phase
+must beat; with demonstrations), ``config.yaml`` (the resolved config keyed by env id, loadable
+as a training config), ``meta.json`` (command, seed, library versions, seeds used, stage
+timings and outcomes, every evaluation), ``log.csv`` and ``curve.png``
+(:mod:`policies.training.records`). Nothing is written before the environments and the model
+exist, so a configuration the environment refuses leaves ``out`` untouched. A
+``KeyboardInterrupt`` stops the current stage and saves what exists (``meta["interrupted"]``).
 """
 
 from __future__ import annotations
@@ -53,7 +58,9 @@ from stable_baselines3.common.utils import set_random_seed
 from stable_baselines3.common.vec_env import DummyVecEnv
 from tqdm import tqdm
 
+from experiments.stats import mcnemar_exact
 from policies.learned import LearnedPolicy
+from policies.training.compare import episode_outcome
 from policies.training.config import DEFAULT_ENV_ID, TrainConfig
 from policies.training.data import Episodes, behaviour_clone, prefill, rollout
 from policies.training.records import CsvLog, json_default, library_versions, plot_curve
@@ -71,29 +78,24 @@ def evaluate(policy: BasePolicy, env: gym.Env, seeds: Iterable[int]) -> dict[str
     :param policy: the SB3 policy (set to eval mode).
     :param env: the raw environment.
     :param seeds: one reset seed per episode.
-    :return: ``success_rate``, ``successes``, ``episodes``, ``mean_steps`` and the count of each
-        failure reason.
+    :return: ``success_rate``, ``successes``, ``episodes``, ``mean_steps``, the count of each
+        failure reason, and ``outcomes`` (the success of each episode, in the order of ``seeds``).
     """
     pol = LearnedPolicy(env=env, sb3_policy=policy)
     policy.set_training_mode(False)
-    succ, steps, reasons = 0, [], Counter[str]()
+    outcomes: list[bool] = []
+    steps: list[int] = []
+    reasons = Counter[str]()
     for seed in seeds:
-        obs, info = env.reset(seed=int(seed))
-        pol.reset()
-        n = 0
-        while True:
-            obs, _, terminated, truncated, info = env.step(pol.act(obs))
-            n += 1
-            if terminated or truncated:
-                break
+        ok, reason, n = episode_outcome(pol, env, seed)
         steps.append(n)
-        if info["is_success"]:
-            succ += 1
-        else:
-            reasons[info["failure_reason"] or "timeout"] += 1
-    k = len(steps)
+        outcomes.append(ok)
+        if not ok:
+            reasons[reason] += 1
+    k, succ = len(steps), sum(outcomes)
     return {"success_rate": succ / k, "successes": succ, "episodes": k,
-            "mean_steps": float(np.mean(steps)), **{r: reasons.get(r, 0) for r in FAILURE_REASONS}}
+            "mean_steps": float(np.mean(steps)), **{r: reasons.get(r, 0) for r in FAILURE_REASONS},
+            "outcomes": outcomes}
 
 
 @dataclass
@@ -118,6 +120,7 @@ class Run:
     data: Episodes = field(default_factory=Episodes)
     env_steps: int = 0
     best: float = -1.0
+    reference: list[bool] | None = None
 
     @property
     def eval_seeds(self) -> range:
@@ -134,13 +137,21 @@ class Run:
 
     def record(self, stage: str, **extra: Any) -> dict[str, Any]:
         """Evaluate the current policy; add the row to ``log.csv`` and ``meta``; save it as
-        ``model.zip`` if it is the best so far (ties to the later).
+        ``model.zip`` if it is the best so far (ties to the later). The first evaluation becomes
+        the reference; a later row gets ``gained``, ``lost`` and ``mcnemar_p`` against it.
 
         :param stage: the stage label of the row.
         :param extra: further columns (``rl_steps``, losses).
-        :return: the evaluation (:func:`evaluate`).
+        :return: the evaluation (:func:`evaluate`, without ``outcomes``).
         """
         res = evaluate(self.model.policy, self.eval_env, self.eval_seeds)
+        outcomes = res.pop("outcomes")
+        if self.reference is None:
+            self.reference = outcomes
+        else:
+            test = mcnemar_exact(outcomes, self.reference)
+            extra = {"gained": test["only_first"], "lost": test["only_second"],
+                     "mcnemar_p": test["p_value"], **extra}
         row = {"stage": stage, "env_steps": self.env_steps,
                "gradient_steps": self.model.n_updates,
                "wall_s": time.perf_counter() - self.t_start, **res, **extra}
@@ -224,12 +235,14 @@ def _clone(run: Run, epochs: int, lr: float, desc: str) -> float:
 
 
 def behaviour_cloning(run: Run) -> None:
-    """Stage 2: ``bc_epochs`` of behaviour cloning on the demonstrations; then evaluate."""
+    """Stage 2: ``bc_epochs`` of behaviour cloning on the demonstrations; then evaluate and save
+    the cloned policy as ``bc_model.zip``."""
     t0 = time.perf_counter()
     loss = _clone(run, run.cfg.bc_epochs, run.cfg.bc_learning_rate, "behaviour cloning")
     run.meta["stages"]["bc"] = {"epochs": run.cfg.bc_epochs, "loss": loss,
                                 "seconds": time.perf_counter() - t0}
     run.record("bc", bc_loss=loss)
+    save_model(run.model, run.out / "bc_model.zip")
 
 
 def initial_evaluation(run: Run) -> None:

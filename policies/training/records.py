@@ -3,9 +3,12 @@
 ``log.csv`` has one row per evaluation (:data:`LOG_FIELDS`): the stage (``init``, ``bc``,
 ``rl``), RL steps, environment steps so far (demonstrations + RL), gradient
 steps of TD3 (:attr:`policies.training.td3bc.TD3BC.n_updates`), wall time, the evaluation's
-success rate, successes, episodes, mean episode length and the count of each failure reason, and
-the mean losses since the previous row. Floats are rounded to 6 decimals; a missing or NaN value
-is an empty cell. ``curve.png`` plots the success rate over environment steps.
+success rate, successes, episodes, mean episode length and the count of each failure reason, the
+paired comparison with the first row on the same episodes (``gained``: episodes this evaluation
+succeeds in and the first failed, ``lost``: the reverse, ``mcnemar_p``: McNemar's exact
+two-sided p; empty in the first row), and the mean losses since the previous row. Floats are
+rounded to 6 decimals; a missing or NaN value is an empty cell. ``curve.png`` plots the success
+rate over environment steps and states the last row's paired comparison.
 """
 
 from __future__ import annotations
@@ -21,8 +24,8 @@ import numpy as np
 from regrasp_env.task import FAILURE_REASONS
 
 LOG_FIELDS = ("stage", "rl_steps", "env_steps", "gradient_steps", "wall_s", "success_rate",
-              "successes", "episodes", "mean_steps", *FAILURE_REASONS, "bc_loss",
-              "critic_loss", "actor_loss")
+              "successes", "episodes", "mean_steps", *FAILURE_REASONS, "gained", "lost",
+              "mcnemar_p", "bc_loss", "critic_loss", "actor_loss")
 """The columns of ``log.csv``."""
 
 
@@ -51,7 +54,8 @@ class CsvLog:
 
 def plot_curve(log_path: pathlib.Path, png_path: pathlib.Path, title: str = "") -> None:
     """Plot the success rate of each row of ``log.csv`` over environment steps (nothing when
-    there is no row)."""
+    there is no row); with more than one row, a note gives the last row's episodes gained and
+    lost against the first and McNemar's p."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -75,6 +79,12 @@ def plot_curve(log_path: pathlib.Path, png_path: pathlib.Path, title: str = "") 
     ax.set_ylim(-0.02, 1.02)
     ax.grid(alpha=0.3)
     ax.legend(loc="lower right")
+    if len(rows) > 1 and rows[-1].get("gained", "") != "":
+        last, first = rows[-1], rows[0]
+        ax.text(0.02, 0.04, f"last evaluation against the first ({first['stage']}), same "
+                f"episodes:\n+{last['gained']} / -{last['lost']}, McNemar p = "
+                f"{float(last['mcnemar_p']):.2g}", transform=ax.transAxes, fontsize=8,
+                va="bottom")
     if title:
         ax.set_title(title, fontsize=9)
     fig.tight_layout()
