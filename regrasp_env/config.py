@@ -213,6 +213,12 @@ class FrozenDict(dict):
     def __deepcopy__(self, memo: dict) -> FrozenDict:
         return self
 
+    def __reduce__(self) -> tuple[type[FrozenDict], tuple[dict[str, Any]]]:
+        """Pickled as its items, rebuilt by the constructor (pickle's default for a dict
+        subclass sets the items one by one, which the mapping refuses): configs pass to worker
+        processes."""
+        return (FrozenDict, (dict(self),))
+
 
 def plain(value: Any) -> Any:
     """``value`` with tuples as lists and read-only mappings as dicts (YAML/JSON-serialisable)."""

@@ -110,6 +110,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         try:
             episodes = run_paired(args.checkpoints, cfg, seeds, jobs=args.jobs,
                                   on_episode=lambda ep: bar.update(1))
+        except (ValueError, TypeError) as exc:  # the environment refuses the config
+            bar.close()
+            return error(f"the environment of {shown}: " + " ".join(str(exc).split()))
         except KeyboardInterrupt as exc:
             episodes = getattr(exc, "episodes", [])
             title += f", interrupted after {len(episodes)} of {len(seeds)} episodes"

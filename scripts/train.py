@@ -13,7 +13,9 @@ prints. Configs are YAML keyed by environment id with a ``default`` section; ``-
 (values as YAML, ``env_kwargs.NAME=value``) and the flags below override the file.
 
 Outputs in ``--out`` (default ``runs/residual_<tracker>_seed<seed>``): ``model.zip`` (the best
-evaluation), ``last_model.zip``, ``config.yaml``, ``meta.json``, ``log.csv`` and ``curve.png``.
+evaluation), ``last_model.zip``, ``bc_model.zip`` (the behaviour-cloned policy), ``config.yaml``,
+``meta.json``, ``log.csv`` (every evaluation, paired with the first on the same episodes) and
+``curve.png``. ``scripts/compare_checkpoints.py`` compares checkpoints on fresh episodes.
 Ctrl-C stops the current stage and saves what exists (exit code 130). A bad config, key or value
 is one line on stderr naming the file or flag and the key, exit code 2, and nothing is written.
 The last line on stdout is a JSON summary of the run.

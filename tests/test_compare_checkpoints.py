@@ -52,6 +52,17 @@ def test_bad_input_is_one_line_exit_2(tmp_path, capsys, case):
     assert captured.out == "" and not out.exists()
 
 
+@pytest.mark.parametrize("jobs", [1, 2])
+def test_a_config_the_environment_refuses_is_one_line(tmp_path, capsys, jobs):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("default:\n  env_kwargs: {bogus_option: 1}\n")
+    code = cli([str(DEFAULT_CHECKPOINT), "--config", str(bad), "--episodes", "2", "--jobs",
+                str(jobs), "--no-progress"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1
+    assert "bad.yaml" in err[0] and "bogus_option" in err[0]
+
+
 def _episodes(rows):
     return [compare.Episode(seed=i, variant=v, success=s, reason=tuple("" if x else "missed"
                                                                        for x in s),
@@ -89,7 +100,11 @@ def test_a_checkpoint_against_itself_gains_and_loses_nothing(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_worker_processes_give_the_episodes_of_one_process():
-    cfg = load_train_config(TINY).replace(max_episode_steps=40)
+    """On the committed checkpoint's own conditions (a mixture: its config, with read-only
+    mappings, passes to the workers)."""
+    cfg = load_train_config(DEFAULT_CHECKPOINT.parent / "config.yaml").replace(
+        max_episode_steps=40)
+    assert cfg.variants
     seeds = [3, 4, 5]
     one = compare.run_paired([DEFAULT_CHECKPOINT], cfg, seeds, jobs=1)
     two = compare.run_paired([DEFAULT_CHECKPOINT], cfg, seeds, jobs=2)

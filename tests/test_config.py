@@ -94,3 +94,16 @@ def test_values_are_immutable():
     assert hash(d) == hash(Demo(extra={"a": 1}))
     with pytest.raises(TypeError, match="immutable"):
         C.param([1], None, "mutable default")
+
+
+def test_configs_pickle_with_their_read_only_mappings():
+    """A config passes to a worker process: pickled and loaded it is equal, and its (nested)
+    mappings are still read-only."""
+    import pickle
+
+    d = Demo(extra={"a": 1, "inner": {"b": [1, 2]}})
+    back = pickle.loads(pickle.dumps(d))
+    assert back == d and back.extra == {"a": 1, "inner": {"b": [1, 2]}}
+    assert isinstance(back.extra, C.FrozenDict)
+    with pytest.raises(TypeError):
+        back.extra["c"] = 3

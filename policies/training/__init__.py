@@ -16,7 +16,9 @@ Modules: :mod:`~policies.training.config` (:class:`TrainConfig`, the files
 cloning, replay-buffer prefill), :mod:`~policies.training.td3bc`,
 :mod:`~policies.training.wrappers` (:class:`AbsorbingFailure`, :class:`EnvVariants` for training
 over several conditions), :mod:`~policies.training.pipeline` (the stages and :func:`train`),
-:mod:`~policies.training.records` (``log.csv``, ``curve.png``, ``meta.json``).
+:mod:`~policies.training.records` (``log.csv``, ``curve.png``, ``meta.json``),
+:mod:`~policies.training.compare` (checkpoints on the same fresh episodes, paired;
+``scripts/compare_checkpoints.py``).
 ``scripts/train.py`` is the command line::
 
     python scripts/train.py --config configs/train/residual_noisy.yaml --out runs/noisy

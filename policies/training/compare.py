@@ -76,6 +76,16 @@ def _run(seed: int) -> Episode:
                    reason=tuple(o[1] for o in out), steps=tuple(o[2] for o in out))
 
 
+def _run_in_worker(task: tuple[int, tuple[Sequence[str], TrainConfig, str]]) -> Episode:
+    """A worker's task: its first builds the process's state, inside the task, so that an
+    error there reaches the parent (an initializer's error would make the pool respawn its
+    workers for ever)."""
+    seed, setup = task
+    if "env" not in _STATE:
+        _init(*setup)
+    return _run(seed)
+
+
 def check_checkpoints(checkpoints: Sequence[str | pathlib.Path]) -> list[str]:
     """The checkpoint files (a ``.zip`` or a run directory each), each loaded once to check it.
 
@@ -123,10 +133,14 @@ def run_paired(checkpoints: Sequence[str | pathlib.Path], cfg: TrainConfig, seed
                 _STATE.clear()
         else:
             import multiprocessing as mp
+            import pickle
 
+            setup = (files, cfg, env_id)
+            pickle.loads(pickle.dumps(setup))  # what the workers receive must load there
             ctx = mp.get_context("spawn")  # a fresh PyBullet client per worker process
-            with ctx.Pool(jobs, initializer=_init, initargs=(files, cfg, env_id)) as pool:
-                for ep in pool.imap_unordered(_run, [int(s) for s in seeds], chunksize=4):
+            with ctx.Pool(jobs) as pool:
+                tasks = [(int(s), setup) for s in seeds]
+                for ep in pool.imap_unordered(_run_in_worker, tasks, chunksize=4):
                     take(ep)
     except KeyboardInterrupt as exc:
         exc.episodes = [done[s] for s in seeds if s in done]  # type: ignore[attr-defined]
