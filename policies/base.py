@@ -51,6 +51,7 @@ def run_episode(policy: Any, env: Any, seed: int) -> tuple[dict[str, Any], int]:
         if terminated or truncated:
             return info, steps
 
+
 class ArmsRelativeFilter:
     """PSM2's pose in PSM1's end-effector frame, filtered through the exact kinematics.
 
