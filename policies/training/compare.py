@@ -124,12 +124,14 @@ def run_paired(checkpoints: Sequence[str | pathlib.Path], cfg: TrainConfig, seed
 
     try:
         if jobs <= 1 or len(seeds) <= 1:
-            _init(files, cfg, env_id)
             try:
+                _init(files, cfg, env_id)
                 for s in seeds:
                     take(_run(s))
             finally:
-                _STATE.pop("env").close()
+                env = _STATE.pop("env", None)
+                if env is not None:
+                    env.close()
                 _STATE.clear()
         else:
             import multiprocessing as mp
