@@ -52,6 +52,17 @@ def run_episode(policy: Any, env: Any, seed: int) -> tuple[dict[str, Any], int]:
             return info, steps
 
 
+def episode_outcome(policy: Any, env: Any, seed: int) -> tuple[bool, str, int]:
+    """One episode (:func:`run_episode`) as its outcome.
+
+    :return: success, the failure reason (``""`` on success, ``"timeout"`` when the episode ran
+        out of steps without one) and the number of steps.
+    """
+    info, n = run_episode(policy, env, seed)
+    ok = bool(info["is_success"])
+    return ok, ("" if ok else (info["failure_reason"] or "timeout")), n
+
+
 class ArmsRelativeFilter:
     """PSM2's pose in PSM1's end-effector frame, filtered through the exact kinematics.
 

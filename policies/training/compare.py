@@ -23,23 +23,10 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-import gymnasium as gym
-
 from experiments.stats import mcnemar_exact
-from policies.base import run_episode
+from policies.base import episode_outcome
 from policies.training.config import DEFAULT_ENV_ID, TrainConfig
 from policies.training.wrappers import EnvVariants, make_raw_env
-
-
-def episode_outcome(policy: Any, env: gym.Env, seed: int) -> tuple[bool, str, int]:
-    """One deterministic episode of a policy (:func:`policies.base.run_episode`).
-
-    :return: success, the failure reason (``""`` on success, ``"timeout"`` when the episode ran
-        out of steps without one) and the number of steps.
-    """
-    info, n = run_episode(policy, env, seed)
-    ok = bool(info["is_success"])
-    return ok, ("" if ok else (info["failure_reason"] or "timeout")), n
 
 
 @dataclass(frozen=True)
@@ -112,9 +99,12 @@ def run_paired(checkpoints: Sequence[str | pathlib.Path], cfg: TrainConfig, seed
     :return: the episodes in the order of ``seeds``; on ``KeyboardInterrupt`` the ones that
         ended (every checkpoint's run of each), and the exception propagates with them as
         its ``episodes`` attribute.
-    :raises FileNotFoundError, ValueError: a checkpoint that is missing or not one.
+    :raises FileNotFoundError, ValueError: a checkpoint that is missing or not one (loading it
+        is the check; :func:`check_checkpoints` checks them before any episode runs).
     """
-    files = check_checkpoints(checkpoints)
+    from policies.learned import resolve_checkpoint
+
+    files = [str(resolve_checkpoint(c)) for c in checkpoints]
     done: dict[int, Episode] = {}
 
     def take(ep: Episode) -> None:
@@ -220,4 +210,4 @@ def write_csv(path: pathlib.Path, episodes: Sequence[Episode], names: Sequence[s
                                                        e.steps[i])]])
 
 
-__all__ = ["Episode", "check_checkpoints", "episode_outcome", "report", "run_paired", "write_csv"]
+__all__ = ["Episode", "check_checkpoints", "report", "run_paired", "write_csv"]

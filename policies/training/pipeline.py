@@ -59,8 +59,8 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 from tqdm import tqdm
 
 from experiments.stats import mcnemar_exact
+from policies.base import episode_outcome
 from policies.learned import LearnedPolicy
-from policies.training.compare import episode_outcome
 from policies.training.config import DEFAULT_ENV_ID, TrainConfig
 from policies.training.data import Episodes, behaviour_clone, prefill, rollout
 from policies.training.records import CsvLog, json_default, library_versions, plot_curve
