@@ -12,10 +12,15 @@ keys: :class:`policies.training.config.TrainConfig`); this script parses the com
 prints. Configs are YAML keyed by environment id with a ``default`` section; ``--set key=value``
 (values as YAML, ``env_kwargs.NAME=value``) and the flags below override the file.
 
-Outputs in ``--out`` (default ``runs/residual_<tracker>_seed<seed>``): ``model.zip`` (the best
-evaluation), ``last_model.zip``, ``bc_model.zip`` (the behaviour-cloned policy), ``config.yaml``,
-``meta.json``, ``log.csv`` (every evaluation, paired with the first on the same episodes) and
-``curve.png``. ``scripts/compare_checkpoints.py`` compares checkpoints on fresh episodes.
+Outputs in ``--out`` (default ``runs/residual_<tracker>_seed<seed>``): ``model.zip`` (the policy
+the run ships: the best evaluation if it is behaviour cloning's, else the best RL evaluation only
+if it beats behaviour cloning on ``confirm_episodes`` fresh paired episodes, McNemar's exact
+p < ``confirm_alpha``, and behaviour cloning's otherwise), ``last_model.zip``, ``bc_model.zip``
+(the behaviour-cloned policy), ``rl_model.zip``, ``confirm.md``, ``confirm.csv`` (the fresh
+check's RL candidate, report and episodes), ``config.yaml``, ``meta.json``, ``log.csv`` (every
+evaluation, paired with the first on the same episodes) and ``curve.png``. ``--jobs N`` runs the
+fresh check in N worker processes (the same episodes). ``scripts/compare_checkpoints.py``
+compares any checkpoints on fresh episodes.
 Ctrl-C stops the current stage and saves what exists (exit code 130). A bad config, key or value
 is one line on stderr naming the file or flag and the key, exit code 2, and nothing is written.
 The last line on stdout is a JSON summary of the run.
@@ -52,6 +57,9 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="override any config key (repeatable; env_kwargs.NAME=VALUE)")
     ap.add_argument("--out", help="output directory (default: runs/residual_<tracker>_seed<seed>)")
+    ap.add_argument("--jobs", type=int, default=1,
+                    help="worker processes of the fresh check of RL against behaviour cloning "
+                         "(default 1; the same episodes)")
     ap.add_argument("--no-progress", action="store_true", help="no progress bars")
     return ap.parse_args(argv)
 
@@ -85,6 +93,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
 
+    if args.jobs < 1:
+        return error(ValueError(f"--jobs must be at least 1, got {args.jobs}"))
     try:
         cfg = resolve(args)
     except ConfigError as exc:
@@ -94,7 +104,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     command = shlex.join(["python", "scripts/train.py", *argv_list])
     try:
         meta = train(cfg, out, args.env_id, command, progress=not args.no_progress,
-                     echo=lambda msg: tqdm.write(msg, file=sys.stderr))
+                     echo=lambda msg: tqdm.write(msg, file=sys.stderr), jobs=args.jobs)
     except (ValueError, FileNotFoundError, ImportError) as exc:  # ConfigError is a ValueError
         return error(exc)
     best = meta.get("best", {})
@@ -102,7 +112,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                       "total_env_steps": meta["total_env_steps"],
                       "rl_timesteps": meta["rl_timesteps"],
                       "best_eval_success": best.get("success_rate"),
-                      "best_stage": best.get("stage"), "interrupted": meta["interrupted"]}))
+                      "best_stage": best.get("stage"), "ships": meta.get("ships"),
+                      "interrupted": meta["interrupted"]}))
     return 130 if meta["interrupted"] else 0
 
 

@@ -158,6 +158,16 @@ def test_checks_between_fields():
     with pytest.raises(ConfigError, match="clip_return needs gamma < 1"):
         TrainConfig(gamma=1.0)
     assert TrainConfig(gamma=1.0, clip_return=False).gamma == 1.0
+    # the fresh check's seeds must be fresh: touching the evaluation or demonstration range by
+    # one seed is refused, one seed past it is not, and no check means no constraint
+    with pytest.raises(ConfigError, match=r"confirm_seed: .* 500099\.\.500198 overlap the eval "
+                                          r"seeds 500000\.\.500099"):
+        TrainConfig(confirm_seed=500099, confirm_episodes=100)
+    with pytest.raises(ConfigError, match=r"overlap the demo seeds 100000\.\.100399"):
+        TrainConfig(confirm_seed=99901, confirm_episodes=100)
+    assert TrainConfig(confirm_seed=500100, confirm_episodes=100).confirm_seed == 500100
+    assert TrainConfig(confirm_seed=99900, confirm_episodes=100).confirm_seed == 99900
+    assert TrainConfig(confirm_seed=500000, confirm_episodes=0).confirm_episodes == 0
     assert override_layer("env_kwargs.keypoint_noise_px=2") == (
         "--set env_kwargs.keypoint_noise_px", {"env_kwargs": {"keypoint_noise_px": 2}})
     assert file_layers(ROOT / "configs" / "train" / "residual.yaml", "Unlisted-v0")[1][1] == {}

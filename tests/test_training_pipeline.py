@@ -2,6 +2,7 @@
 nothing written; a tiny training run saves, reloads and acts; Ctrl-C saves what exists."""
 
 import csv
+import dataclasses
 import json
 import pathlib
 import runpy
@@ -56,11 +57,14 @@ def _bad_inputs(tmp_path):
         "bad_flag": (["--seed", "-1"], ["--seed", "'seed'"]),
         "env_refuses": (["--set", "env_kwargs.bogus=1"], ["training environment", "bogus"]),
         "nothing": (["--set", "demo_episodes=0", "--total-timesteps", "0"], ["nothing to train"]),
+        "bad_jobs": (["--jobs", "0"], ["--jobs must be at least 1"]),
+        "stale_check": (["--set", "confirm_seed=500050"], ["confirm_seed", "eval seeds"]),
     }
 
 
 @pytest.mark.parametrize("case", ["malformed", "unknown_key", "missing_file", "bad_set",
-                                  "unknown_set", "bad_flag", "env_refuses", "nothing"])
+                                  "unknown_set", "bad_flag", "env_refuses", "nothing",
+                                  "bad_jobs", "stale_check"])
 def test_bad_input_is_one_line_exit_2_nothing_written(tmp_path, capsys, case):
     argv, needles = _bad_inputs(tmp_path)[case]
     out = tmp_path / "out"
@@ -91,7 +95,7 @@ def test_default_config_is_found_from_any_directory(tmp_path, monkeypatch):
 # --------------------------------------------------------------------- tiny training run
 TINY = ["demo_episodes=3", "bc_epochs=2", "net_arch=[16, 16]", "buffer_size=4000", "batch_size=32",
         "eval_freq=100", "eval_episodes=1", "critic_pretrain_steps=20",
-        "critic_warmup_steps=20", "max_episode_steps=60"]
+        "critic_warmup_steps=20", "max_episode_steps=60", "confirm_episodes=2"]
 
 
 def _tiny_argv(out, timesteps, seed=None):
@@ -141,6 +145,18 @@ def test_tiny_training_run_saves_reloads_and_acts(tmp_path, env, capsys):
     assert steps[0] == meta["stages"]["demos"]["transitions"]
     assert steps[2] - steps[1] == 100 and steps[1] - steps[0] == 100
     assert isinstance(load_policy(str(out / "model.zip"), env), LearnedPolicy)
+    # two fresh episodes cannot make any gain significant (p >= 0.5), so model.zip is behaviour
+    # cloning's whether the check ran (an RL evaluation was the best) or not (bc's was)
+    conf = meta["confirmation"]
+    assert meta["ships"] == "bc"
+    if conf["ran"]:
+        assert conf["episodes"] == 2 and conf["ships"] == "bc" and conf["mcnemar_p"] >= 0.5
+        for name in ("rl_model.zip", "confirm.md", "confirm.csv"):
+            assert (out / name).is_file(), name
+    else:
+        assert meta["best"]["stage"] == "bc" and "bc's" in conf["why"]
+    np.testing.assert_array_equal(_actions(env, out / "model.zip"),
+                                  _actions(env, out / "bc_model.zip"))
     acts = _actions(env, out / "model.zip")
     assert len(acts) and np.all(np.isfinite(acts)) and np.all(np.abs(acts) <= 1.0)
     # the saved policy is the trained one: a copy acts identically
@@ -188,6 +204,107 @@ def test_each_evaluation_is_paired_with_the_first(monkeypatch, tmp_path):
     assert float(rows[2]["mcnemar_p"]) == 1.0
     # the reference stays the first evaluation, not the previous one
     assert rec.run.reference == ref
+
+
+@pytest.mark.parametrize("gained, lost, ships", [
+    (6, 0, "rl"),   # p = 2 * 0.5**6 = 0.031 < 0.05
+    (5, 0, "bc"),   # p = 0.0625: not significant
+    (16, 4, "rl"),  # p = 0.012
+    (0, 6, "bc"),   # significant, the wrong way
+    (3, 3, "bc"),
+])
+def test_the_fresh_check_ships_rl_only_on_a_significant_gain(gained, lost, ships):
+    bc = [False] * gained + [True] * lost + [True] * 10 + [False] * 5
+    rl = [True] * gained + [False] * lost + [True] * 10 + [False] * 5
+    d = pipeline.confirm_decision(rl, bc, 0.05)
+    assert (d["ships"], d["gained"], d["lost"]) == (ships, gained, lost)
+    if (gained, lost) == (6, 0):
+        assert d["mcnemar_p"] == pytest.approx(2 * 0.5 ** 6)
+
+
+def _fake_episodes(bc, rl):
+    from policies.training.compare import Episode
+
+    return [Episode(seed=700000 + i, variant=0, success=(b, r), reason=("" if b else "missed",
+                    "" if r else "collision"), steps=(50, 50)) for i, (b, r) in
+            enumerate(zip(bc, rl, strict=True))]
+
+
+@pytest.mark.parametrize("rl_wins", [True, False])
+def test_the_fresh_check_replaces_model_zip_unless_rl_passes(monkeypatch, tmp_path, rl_wins):
+    """The stage on files standing for the checkpoints: an RL best evaluation is kept as
+    rl_model.zip; model.zip stays it after 8 gained / 0 lost and becomes bc_model.zip after
+    4 / 2; the report and episodes are written; the fresh seeds are the config's."""
+    bc = [False] * 8 + [True] * 20 if rl_wins else [False] * 4 + [True] * 2 + [True] * 22
+    rl = [True] * 28 if rl_wins else [True] * 4 + [False] * 2 + [True] * 22
+    seen = {}
+
+    def fake_run_paired(checkpoints, cfg, seeds, jobs=1, env_id="", on_episode=None):
+        seen.update(checkpoints=[pathlib.Path(c).name for c in checkpoints], seeds=seeds,
+                    jobs=jobs)
+        return _fake_episodes(bc, rl)
+
+    monkeypatch.setattr(pipeline, "run_paired", fake_run_paired)
+    rec = _Recorder(monkeypatch, tmp_path, [])
+    run = rec.run
+    run.cfg = dataclasses.replace(run.cfg, confirm_episodes=28, confirm_seed=700000)
+    run.jobs = 2
+    run.progress = False
+    (tmp_path / "bc_model.zip").write_bytes(b"bc")
+    (tmp_path / "model.zip").write_bytes(b"rl")
+    run.meta["best"] = {"stage": "rl", "rl_steps": 20000}
+    pipeline.confirmation(run)
+    assert seen == {"checkpoints": ["bc_model.zip", "rl_model.zip"],
+                    "seeds": range(700000, 700028), "jobs": 2}
+    assert (tmp_path / "rl_model.zip").read_bytes() == b"rl"
+    assert (tmp_path / "model.zip").read_bytes() == (b"rl" if rl_wins else b"bc")
+    conf = run.meta["confirmation"]
+    assert conf["ran"] and conf["ships"] == ("rl" if rl_wins else "bc")
+    assert (conf["gained"], conf["lost"]) == ((8, 0) if rl_wins else (4, 2))
+    assert conf["bc_successes"] == sum(bc) and conf["rl_successes"] == sum(rl)
+    assert ("RL ships" if rl_wins else "BC ships") in (tmp_path / "confirm.md").read_text()
+    note = pipeline.confirmation_note(conf)
+    assert ("+8 /\n-0" if rl_wins else "+4 /\n-2") in note
+    assert note.endswith("model.zip = RL" if rl_wins else "model.zip = BC")
+    with open(tmp_path / "confirm.csv") as f:
+        assert len(list(csv.DictReader(f))) == 28
+
+
+def test_an_interrupted_fresh_check_leaves_the_best_evaluation(monkeypatch, tmp_path):
+    def interrupt(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(pipeline, "run_paired", interrupt)
+    rec = _Recorder(monkeypatch, tmp_path, [])
+    rec.run.progress = False
+    (tmp_path / "bc_model.zip").write_bytes(b"bc")
+    (tmp_path / "model.zip").write_bytes(b"rl")
+    rec.run.meta["best"] = {"stage": "rl"}
+    with pytest.raises(KeyboardInterrupt):
+        pipeline.confirmation(rec.run)
+    conf = rec.run.meta["confirmation"]
+    assert not conf["ran"] and conf["why"].startswith("interrupted")
+    assert (tmp_path / "model.zip").read_bytes() == b"rl"
+    assert not (tmp_path / "confirm.md").exists()
+
+
+def test_the_fresh_check_runs_only_for_an_rl_best(monkeypatch, tmp_path):
+    def fail(*args, **kwargs):
+        raise AssertionError("no check expected")
+
+    monkeypatch.setattr(pipeline, "run_paired", fail)
+    rec = _Recorder(monkeypatch, tmp_path, [])
+    (tmp_path / "bc_model.zip").write_bytes(b"bc")
+    (tmp_path / "model.zip").write_bytes(b"bc")
+    rec.run.meta["best"] = {"stage": "bc"}
+    pipeline.confirmation(rec.run)
+    assert not rec.run.meta["confirmation"]["ran"]
+    assert not (tmp_path / "rl_model.zip").exists()
+    rec.run.meta["best"] = {"stage": "rl"}
+    rec.run.cfg = dataclasses.replace(rec.run.cfg, confirm_episodes=0)
+    pipeline.confirmation(rec.run)
+    assert rec.run.meta["confirmation"]["why"] == "confirm_episodes is 0"
+    assert (tmp_path / "model.zip").read_bytes() == b"bc"
 
 
 @pytest.mark.slow

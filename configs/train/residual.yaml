@@ -44,5 +44,10 @@ default:
   eval_freq: 5000
   eval_episodes: 100
   eval_seed: 500000
+  # the fresh check: the best RL evaluation ships as model.zip only if it beats behaviour
+  # cloning on these paired episodes (more gained than lost, McNemar p < confirm_alpha)
+  confirm_episodes: 500
+  confirm_seed: 700000
+  confirm_alpha: 0.05
 
 NeedleRegrasp-v0: {}

@@ -13,5 +13,6 @@ default:
   critic_pretrain_steps: 100
   eval_freq: 300
   eval_episodes: 4
+  confirm_episodes: 4
 
 NeedleRegrasp-v0: {}

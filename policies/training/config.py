@@ -173,11 +173,28 @@ class TrainConfig(Config):
     eval_freq: int = param(5000, _int1, "RL steps between evaluations")
     eval_episodes: int = param(100, _int1, "episodes per evaluation (seeds eval_seed + i)")
     eval_seed: int = param(500000, _int0, "seed of the first evaluation episode")
+    # the fresh check of the RL phase against behaviour cloning
+    confirm_episodes: int = param(
+        500, _int0, "fresh paired episodes (seeds confirm_seed + i) on which the best RL "
+                    "evaluation must beat behaviour cloning to become model.zip (0: no check, "
+                    "model.zip is the best evaluation)")
+    confirm_seed: int = param(700000, _int0, "seed of the first episode of the fresh check")
+    confirm_alpha: float = param(0.05, in_range(1e-6, 1.0),
+                                 "the RL policy ships if it gains more episodes than it loses "
+                                 "and McNemar's exact p is below this")
 
     def __post_init__(self) -> None:
         super().__post_init__()
         if self.demo_episodes == 0 and self.total_timesteps == 0:
             raise ConfigError("nothing to train: demo_episodes and total_timesteps are both 0")
+        for name, first, n in (("demo", self.demo_seed, self.demo_episodes),
+                               ("eval", self.eval_seed, self.eval_episodes)):
+            if self.confirm_episodes and n and (first < self.confirm_seed + self.confirm_episodes
+                                                and self.confirm_seed < first + n):
+                raise ConfigError(
+                    f"confirm_seed: the fresh check's seeds {self.confirm_seed}.."
+                    f"{self.confirm_seed + self.confirm_episodes - 1} overlap the {name} seeds "
+                    f"{first}..{first + n - 1}; its episodes must be ones the training never saw")
         if self.clip_return and self.gamma >= 1.0:
             raise ConfigError("clip_return needs gamma < 1 (the returns are clipped to "
                               "[-1/(1-gamma), 0]); got gamma 1")

@@ -11,16 +11,24 @@ the records):
    this stage's evaluation is the planner's own success rate, the reference RL must beat);
 3. :func:`reinforcement`: TD3 (:class:`~policies.training.td3bc.TD3BC`, a replay buffer
    pre-filled with every transition so far), the critic pre-trained on that buffer, the TD3+BC
-   actor loss pulling the residual toward zero where the critic sees no gain.
+   actor loss pulling the residual toward zero where the critic sees no gain;
+4. :func:`confirmation`: the fresh check. The best evaluation is chosen on the same 100
+   episodes it is scored on, so a gain of two or three episodes there is mostly the choice
+   itself. When an RL evaluation is the best, it and behaviour cloning run ``confirm_episodes``
+   fresh paired episodes (seeds ``confirm_seed + i``, :func:`policies.training.compare.run_paired`)
+   and the RL policy stays ``model.zip`` only if it gains more episodes than it loses there
+   with McNemar's exact p below ``confirm_alpha``; otherwise ``model.zip`` becomes the
+   behaviour-cloned policy. The RL candidate is kept as ``rl_model.zip`` either way.
 
 Without demonstrations (``demo_episodes = 0``) stages 1-2 give way to one evaluation of the
 untrained policy (:func:`initial_evaluation`). Every stage ends with an evaluation on the fixed
 seeds ``eval_seed + i`` (:meth:`Run.record`: a row of ``log.csv``; the best evaluation so far,
-ties to the later, is saved as ``model.zip``); RL evaluates every ``eval_freq`` steps. The first
-evaluation (behaviour cloning's: the planner itself; without demonstrations the untrained
-policy's) is the reference of every later one: each row gives the episodes it succeeds in and the
-reference fails (``gained``), the reverse (``lost``) and McNemar's exact p on those pairs, so
-that an RL gain is read as a paired test on the same episodes, not as two rates side by side.
+ties to the later, is saved as ``model.zip``, which the fresh check may replace); RL evaluates
+every ``eval_freq`` steps. The first evaluation (behaviour cloning's: the planner itself;
+without demonstrations the untrained policy's) is the reference of every later one: each row
+gives the episodes it succeeds in and the reference fails (``gained``), the reverse (``lost``)
+and McNemar's exact p on those pairs, so that an RL gain is read as a paired test on the same
+episodes, not as two rates side by side.
 
 Random streams (so that a run is reproducible from ``seed``): SB3's ``set_random_seed(seed)``
 (Python, numpy and torch global state: network initialisation, replay sampling, target noise),
@@ -28,24 +36,29 @@ a ``numpy`` generator ``default_rng(seed)`` for the exploration noise of the dem
 the cloning minibatches, and fixed episode seeds for every stage but RL (one seeded reset, then
 the environment's stream).
 
-Outputs in ``out``: ``model.zip`` (an SB3 zip without replay buffer and optimiser moments),
-``last_model.zip``, ``bc_model.zip`` (the behaviour-cloned policy, the reference the RL phase
-must beat; with demonstrations), ``config.yaml`` (the resolved config keyed by env id, loadable
-as a training config), ``meta.json`` (command, seed, library versions, seeds used, stage
-timings and outcomes, every evaluation), ``log.csv`` and ``curve.png``
-(:mod:`policies.training.records`). Nothing is written before the environments and the model
-exist, so a configuration the environment refuses leaves ``out`` untouched. A
-``KeyboardInterrupt`` stops the current stage and saves what exists (``meta["interrupted"]``).
+Outputs in ``out``: ``model.zip`` (the policy the run ships: an SB3 zip without replay buffer
+and optimiser moments), ``last_model.zip``, ``bc_model.zip`` (the behaviour-cloned policy, the
+reference the RL phase must beat; with demonstrations), ``rl_model.zip``, ``confirm.md`` and
+``confirm.csv`` (the fresh check's candidate, report and episodes; when it ran),
+``config.yaml`` (the resolved config keyed by env id, loadable as a training config),
+``meta.json`` (command, seed, library versions, seeds used, stage timings and outcomes, every
+evaluation, the fresh check, ``ships``: the stage ``model.zip`` comes from), ``log.csv`` and
+``curve.png`` (:mod:`policies.training.records`). Nothing is written before the environments
+and the model exist, so a configuration the environment refuses leaves ``out`` untouched. A
+``KeyboardInterrupt`` stops the current stage and saves what exists (``meta["interrupted"]``;
+interrupted during the fresh check, ``model.zip`` stays the best evaluation and
+``meta["confirmation"]`` says the check did not finish).
 """
 
 from __future__ import annotations
 
 import json
 import pathlib
+import shutil
 import sys
 import time
 from collections import Counter
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -61,6 +74,7 @@ from tqdm import tqdm
 from experiments.stats import mcnemar_exact
 from policies.base import episode_outcome
 from policies.learned import LearnedPolicy
+from policies.training.compare import Episode, report, run_paired, write_csv
 from policies.training.config import DEFAULT_ENV_ID, TrainConfig
 from policies.training.data import Episodes, behaviour_clone, prefill, rollout
 from policies.training.records import CsvLog, json_default, library_versions, plot_curve
@@ -117,6 +131,7 @@ class Run:
     t_start: float
     progress: bool = True
     echo: Callable[[str], None] | None = None
+    jobs: int = 1
     data: Episodes = field(default_factory=Episodes)
     env_steps: int = 0
     best: float = -1.0
@@ -306,6 +321,76 @@ def reinforcement(run: Run) -> None:
         run.record("rl", rl_steps=model.num_timesteps, **model.dump_losses())
 
 
+def confirm_decision(rl: Sequence[bool], bc: Sequence[bool], alpha: float) -> dict[str, Any]:
+    """The rule of the fresh check: the RL policy ships only if, on the same episodes, it
+    succeeds in more of those that behaviour cloning fails than the reverse, and McNemar's exact
+    test on those discordant episodes gives ``p < alpha``.
+
+    :param rl: the RL candidate's success in each episode.
+    :param bc: behaviour cloning's, on the same episodes.
+    :param alpha: the significance level (``confirm_alpha``).
+    :return: ``ships`` (``"rl"`` or ``"bc"``), ``gained``, ``lost``, ``mcnemar_p``, ``alpha``.
+    """
+    test = mcnemar_exact(rl, bc)
+    gained, lost, p = test["only_first"], test["only_second"], test["p_value"]
+    ships = "rl" if gained > lost and p < alpha else "bc"
+    return {"ships": ships, "gained": gained, "lost": lost, "mcnemar_p": p, "alpha": alpha}
+
+
+def confirmation(run: Run) -> None:
+    """Stage 4, the fresh check (module docstring): nothing unless ``confirm_episodes`` > 0,
+    there were demonstrations and an RL evaluation is the best; then ``rl_model.zip``,
+    ``confirm.md``, ``confirm.csv``, ``meta["confirmation"]``, and ``model.zip`` replaced by
+    ``bc_model.zip`` unless the RL candidate passes :func:`confirm_decision`."""
+    c, out = run.cfg, run.out
+    best = run.meta.get("best", {})
+    if c.confirm_episodes <= 0 or not (out / "bc_model.zip").is_file():
+        why = ("confirm_episodes is 0" if c.confirm_episodes <= 0
+               else "no behaviour-cloned policy (no demonstrations)")
+        run.meta["confirmation"] = {"ran": False, "why": why}
+        return
+    if best.get("stage") != "rl":
+        run.meta["confirmation"] = {"ran": False, "why": f"the best evaluation is "
+                                    f"{best.get('stage')}'s, not an RL one"}
+        return
+    t0 = time.perf_counter()
+    shutil.copyfile(out / "model.zip", out / "rl_model.zip")
+    seeds = range(c.confirm_seed, c.confirm_seed + c.confirm_episodes)
+    run.meta["confirmation"] = {"ran": False, "why": "interrupted: model.zip is the best "
+                                "evaluation", "seeds": [seeds[0], seeds[-1]]}
+    with run.bar(len(seeds), "fresh check (BC, RL)", "ep") as b:
+        episodes: list[Episode] = run_paired(
+            [out / "bc_model.zip", out / "rl_model.zip"], c, seeds, jobs=run.jobs,
+            env_id=run.env_id, on_episode=lambda _: b.update(1))
+    decision = confirm_decision([e.success[1] for e in episodes],
+                                [e.success[0] for e in episodes], c.confirm_alpha)
+    if decision["ships"] == "bc":
+        shutil.copyfile(out / "bc_model.zip", out / "model.zip")
+    title = (f"Fresh check of the RL candidate ({best.get('rl_steps')} RL steps) against "
+             f"behaviour cloning: {decision['ships'].upper()} ships")
+    (out / "confirm.md").write_text(report(episodes, ["BC", "RL"], c.env_specs(), title))
+    write_csv(out / "confirm.csv", episodes, ["BC", "RL"])
+    conf = {"ran": True, "seeds": [seeds[0], seeds[-1]], "episodes": len(episodes),
+            "candidate": {"stage": "rl", "rl_steps": best.get("rl_steps")},
+            "bc_successes": sum(e.success[0] for e in episodes),
+            "rl_successes": sum(e.success[1] for e in episodes), **decision,
+            "seconds": time.perf_counter() - t0}
+    run.meta["confirmation"] = conf
+    run.say(f"[fresh check] {conf['episodes']} episodes: BC {conf['bc_successes']}, RL "
+            f"{conf['rl_successes']} (+{conf['gained']} -{conf['lost']}, McNemar p "
+            f"{conf['mcnemar_p']:.2g}): model.zip is "
+            f"{'the RL policy' if conf['ships'] == 'rl' else 'behaviour cloning'}")
+
+
+def confirmation_note(conf: dict[str, Any]) -> str:
+    """The fresh check's outcome in two lines for ``curve.png`` (empty if it did not run)."""
+    if not conf.get("ran"):
+        return ""
+    return (f"fresh check, {conf['episodes']} other episodes: RL +{conf['gained']} /\n"
+            f"-{conf['lost']} against BC, McNemar p = {conf['mcnemar_p']:.2g}: "
+            f"model.zip = {'RL' if conf['ships'] == 'rl' else 'BC'}")
+
+
 def finish(run: Run) -> None:
     """Save ``last_model.zip`` (and ``model.zip`` if no evaluation saved one), ``meta.json``
     and ``curve.png``; close the environments."""
@@ -317,15 +402,18 @@ def finish(run: Run) -> None:
     save_model(run.model, run.out / "last_model.zip")
     if not (run.out / "model.zip").exists():
         save_model(run.model, run.out / "model.zip")
+    conf = meta.get("confirmation", {})
+    meta["ships"] = conf.get("ships") or meta.get("best", {}).get("stage")
     (run.out / "meta.json").write_text(json.dumps(meta, indent=1, default=json_default))
     plot_curve(run.out / "log.csv", run.out / "curve.png",
-               f"{run.env_id}, tracker {run.cfg.tracker}, seed {run.cfg.seed}")
+               f"{run.env_id}, tracker {run.cfg.tracker}, seed {run.cfg.seed}",
+               confirmation_note(conf))
     run.close()
 
 
 def train(cfg: TrainConfig, out: str | pathlib.Path, env_id: str = DEFAULT_ENV_ID,
           command: str = "", progress: bool = True,
-          echo: Callable[[str], None] | None = None) -> dict[str, Any]:
+          echo: Callable[[str], None] | None = None, jobs: int = 1) -> dict[str, Any]:
     """Run every stage; write the artefacts into ``out``.
 
     :param cfg: the training config.
@@ -334,14 +422,16 @@ def train(cfg: TrainConfig, out: str | pathlib.Path, env_id: str = DEFAULT_ENV_I
     :param command: the command line, recorded in ``meta.json``.
     :param progress: show progress bars on stderr.
     :param echo: receives one line per evaluation (and the interruption notice).
+    :param jobs: worker processes of the fresh check (its episodes do not depend on it).
     :return: ``meta`` (as written to ``meta.json``).
     :raises ConfigError: the environment refuses the configuration (nothing written).
     """
     run = setup(cfg, env_id, pathlib.Path(out), command, progress, echo)
+    run.jobs = jobs
     stages: list[tuple[str, Callable[[Run], None]]] = (
         [("demos", demonstrations), ("bc", behaviour_cloning)]
         if cfg.demo_episodes else [("setup", initial_evaluation)])
-    stages.append(("rl", reinforcement))
+    stages += [("rl", reinforcement), ("confirm", confirmation)]
     stage = "setup"
     try:
         for name, run_stage in stages:
@@ -356,5 +446,6 @@ def train(cfg: TrainConfig, out: str | pathlib.Path, env_id: str = DEFAULT_ENV_I
     return run.meta
 
 
-__all__ = ["ALGORITHM", "Run", "behaviour_cloning", "demonstrations", "evaluate",
-           "finish", "initial_evaluation", "reinforcement", "setup", "train"]
+__all__ = ["ALGORITHM", "Run", "behaviour_cloning", "confirm_decision", "confirmation",
+           "confirmation_note", "demonstrations", "evaluate", "finish", "initial_evaluation",
+           "reinforcement", "setup", "train"]

@@ -52,10 +52,12 @@ class CsvLog:
             csv.DictWriter(f, LOG_FIELDS).writerow(row)
 
 
-def plot_curve(log_path: pathlib.Path, png_path: pathlib.Path, title: str = "") -> None:
+def plot_curve(log_path: pathlib.Path, png_path: pathlib.Path, title: str = "",
+               note: str = "") -> None:
     """Plot the success rate of each row of ``log.csv`` over environment steps (nothing when
     there is no row); with more than one row, a note gives the last row's episodes gained and
-    lost against the first and McNemar's p."""
+    lost against the first and McNemar's p; ``note`` (the fresh check's outcome) goes below
+    it."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -81,10 +83,11 @@ def plot_curve(log_path: pathlib.Path, png_path: pathlib.Path, title: str = "") 
     ax.legend(loc="lower right")
     if len(rows) > 1 and rows[-1].get("gained", "") != "":
         last, first = rows[-1], rows[0]
-        ax.text(0.02, 0.04, f"last evaluation against the first ({first['stage']}), same "
+        text = (f"last evaluation against the first ({first['stage']}), same "
                 f"episodes:\n+{last['gained']} / -{last['lost']}, McNemar p = "
-                f"{float(last['mcnemar_p']):.2g}", transform=ax.transAxes, fontsize=8,
-                va="bottom")
+                f"{float(last['mcnemar_p']):.2g}")
+        ax.text(0.02, 0.04, text + (f"\n{note}" if note else ""), transform=ax.transAxes,
+                fontsize=8, va="bottom")
     if title:
         ax.set_title(title, fontsize=9)
     fig.tight_layout()

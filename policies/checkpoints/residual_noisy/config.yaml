@@ -160,3 +160,6 @@ NeedleRegrasp-v0:
   eval_freq: 5000
   eval_episodes: 100
   eval_seed: 500000
+  confirm_episodes: 500
+  confirm_seed: 700000
+  confirm_alpha: 0.05
