@@ -253,6 +253,7 @@ def test_the_fresh_check_replaces_model_zip_unless_rl_passes(monkeypatch, tmp_pa
     (tmp_path / "bc_model.zip").write_bytes(b"bc")
     (tmp_path / "model.zip").write_bytes(b"rl")
     run.meta["best"] = {"stage": "rl", "rl_steps": 20000}
+    run.meta["stages"] = {"bc": {}}
     pipeline.confirmation(run)
     assert seen == {"checkpoints": ["bc_model.zip", "rl_model.zip"],
                     "seeds": range(700000, 700028), "jobs": 2}
@@ -280,6 +281,7 @@ def test_an_interrupted_fresh_check_leaves_the_best_evaluation(monkeypatch, tmp_
     (tmp_path / "bc_model.zip").write_bytes(b"bc")
     (tmp_path / "model.zip").write_bytes(b"rl")
     rec.run.meta["best"] = {"stage": "rl"}
+    rec.run.meta["stages"] = {"bc": {}}
     with pytest.raises(KeyboardInterrupt):
         pipeline.confirmation(rec.run)
     conf = rec.run.meta["confirmation"]
@@ -297,9 +299,16 @@ def test_the_fresh_check_runs_only_for_an_rl_best(monkeypatch, tmp_path):
     (tmp_path / "bc_model.zip").write_bytes(b"bc")
     (tmp_path / "model.zip").write_bytes(b"bc")
     rec.run.meta["best"] = {"stage": "bc"}
+    rec.run.meta["stages"] = {"bc": {}}
     pipeline.confirmation(rec.run)
     assert not rec.run.meta["confirmation"]["ran"]
     assert not (tmp_path / "rl_model.zip").exists()
+    # an RL best without this run's behaviour cloning (bc_model.zip left by an earlier run)
+    rec.run.meta["best"] = {"stage": "rl"}
+    rec.run.meta["stages"] = {}
+    pipeline.confirmation(rec.run)
+    assert "no behaviour-cloned policy" in rec.run.meta["confirmation"]["why"]
+    rec.run.meta["stages"] = {"bc": {}}
     rec.run.meta["best"] = {"stage": "rl"}
     rec.run.cfg = dataclasses.replace(rec.run.cfg, confirm_episodes=0)
     pipeline.confirmation(rec.run)

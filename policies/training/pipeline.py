@@ -344,7 +344,9 @@ def confirmation(run: Run) -> None:
     ``bc_model.zip`` unless the RL candidate passes :func:`confirm_decision`."""
     c, out = run.cfg, run.out
     best = run.meta.get("best", {})
-    if c.confirm_episodes <= 0 or not (out / "bc_model.zip").is_file():
+    # this run's behaviour cloning, not a bc_model.zip an earlier run left in ``out``
+    cloned = "bc" in run.meta.get("stages", {}) and (out / "bc_model.zip").is_file()
+    if c.confirm_episodes <= 0 or not cloned:
         why = ("confirm_episodes is 0" if c.confirm_episodes <= 0
                else "no behaviour-cloned policy (no demonstrations)")
         run.meta["confirmation"] = {"ran": False, "why": why}
