@@ -20,7 +20,9 @@ p < ``confirm_alpha``, and behaviour cloning's otherwise), ``last_model.zip``, `
 check's RL candidate, report and episodes), ``config.yaml``, ``meta.json``, ``log.csv`` (every
 evaluation, paired with the first on the same episodes) and ``curve.png``. ``--jobs N`` runs the
 fresh check in N worker processes (the same episodes). ``scripts/compare_checkpoints.py``
-compares any checkpoints on fresh episodes.
+compares any checkpoints on fresh episodes. An ``--out`` that holds an earlier run's outputs is
+refused (one line naming them) unless ``--overwrite`` is given, which deletes them first (so that
+none of them passes as this run's).
 Ctrl-C stops the current stage and saves what exists (exit code 130). A bad config, key or value
 is one line on stderr naming the file or flag and the key, exit code 2, and nothing is written.
 The last line on stdout is a JSON summary of the run.
@@ -60,6 +62,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--jobs", type=int, default=1,
                     help="worker processes of the fresh check of RL against behaviour cloning "
                          "(default 1; the same episodes)")
+    ap.add_argument("--overwrite", action="store_true",
+                    help="replace an earlier run's outputs in --out (they are deleted first)")
     ap.add_argument("--no-progress", action="store_true", help="no progress bars")
     return ap.parse_args(argv)
 
@@ -87,7 +91,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from tqdm import tqdm
 
     from policies.training.config import ConfigError
-    from policies.training.pipeline import train
+    from policies.training.pipeline import EarlierRun, train
 
     def error(exc: BaseException) -> int:
         print(f"error: {exc}", file=sys.stderr)
@@ -104,7 +108,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     command = shlex.join(["python", "scripts/train.py", *argv_list])
     try:
         meta = train(cfg, out, args.env_id, command, progress=not args.no_progress,
-                     echo=lambda msg: tqdm.write(msg, file=sys.stderr), jobs=args.jobs)
+                     echo=lambda msg: tqdm.write(msg, file=sys.stderr), jobs=args.jobs,
+                     overwrite=args.overwrite)
+    except EarlierRun as exc:
+        return error(ValueError(f"--out {exc.out} holds an earlier training run "
+                                f"({', '.join(exc.files)}); choose another --out, or pass "
+                                f"--overwrite to replace it"))
     except (ValueError, FileNotFoundError, ImportError) as exc:  # ConfigError is a ValueError
         return error(exc)
     best = meta.get("best", {})

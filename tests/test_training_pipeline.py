@@ -107,6 +107,51 @@ def _tiny_argv(out, timesteps, seed=None):
     return argv
 
 
+def test_an_earlier_run_in_out_is_refused_and_left_as_it_was(tmp_path, capsys):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "model.zip").write_bytes(b"earlier model")
+    (out / "notes.txt").write_text("the user's")
+    assert train_main(_tiny_argv(out, 100)) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: --out ")
+    for needle in (str(out), "model.zip", "--overwrite"):
+        assert needle in err[0]
+    assert sorted(p.name for p in out.iterdir()) == ["model.zip", "notes.txt"]
+    assert (out / "model.zip").read_bytes() == b"earlier model"
+
+
+@pytest.mark.slow
+def test_overwrite_leaves_no_file_of_the_earlier_run(tmp_path, monkeypatch, capsys):
+    """With --overwrite, an earlier run's outputs are deleted before this run writes: a run
+    interrupted before its first evaluation does not pass the earlier model.zip off as its own,
+    and the earlier fresh check's files do not stay beside a run that made none. Files that are
+    not the trainer's are kept."""
+    out = tmp_path / "run"
+    out.mkdir()
+    earlier = {"model.zip": b"earlier", "rl_model.zip": b"earlier", "confirm.md": b"BC ships",
+               "confirm.csv": b"seed", "meta.json": b"{}"}
+    for name, data in earlier.items():
+        (out / name).write_bytes(data)
+    (out / "notes.txt").write_text("the user's")
+
+    def interrupt(run):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(pipeline, "demonstrations", interrupt)
+    assert train_main([*_tiny_argv(out, 100), "--overwrite"]) == 130
+    err = capsys.readouterr().err
+    assert "replaced an earlier run's outputs" in err
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["interrupted_in"] == "demos"
+    assert sorted(meta["replaced"]) == sorted(earlier)
+    for name in ("rl_model.zip", "confirm.md", "confirm.csv"):
+        assert not (out / name).exists(), name
+    assert (out / "notes.txt").read_text() == "the user's"
+    assert (out / "model.zip").read_bytes() != b"earlier"
+    LearnedPolicy(out / "model.zip")       # this run's (untrained) network, a real checkpoint
+
+
 @pytest.mark.slow
 def test_tiny_training_run_saves_reloads_and_acts(tmp_path, env, capsys):
     out = tmp_path / "run"

@@ -5,7 +5,7 @@
 # levels, and six with the kinematically filtered EE detections (--ee-filter kinematic: the
 # oracle, PF and cPFrp at 3 px, both EE-noise levels). Each variant sets a tracker and env_kwargs
 # over the ones here.
-#   python scripts/train.py --config configs/train/residual_noisy.yaml --out policies/checkpoints/residual_noisy
+#   python scripts/train.py --config configs/train/residual_noisy.yaml --out policies/checkpoints/residual_noisy --overwrite
 default:
   tracker: cpfrp
   variants:

@@ -48,6 +48,12 @@ and the model exist, so a configuration the environment refuses leaves ``out`` u
 ``KeyboardInterrupt`` stops the current stage and saves what exists (``meta["interrupted"]``;
 interrupted during the fresh check, ``model.zip`` stays the best evaluation and
 ``meta["confirmation"]`` says the check did not finish).
+
+A directory that holds an earlier run's outputs (any of :data:`OUTPUTS`) is refused
+(:class:`EarlierRun`, before anything is built) unless ``overwrite`` is given; then those files
+are deleted once the environments and the model exist, so that none of them (a ``model.zip``
+the run would otherwise leave in place if interrupted before its first evaluation, an
+``rl_model.zip`` or ``confirm.md`` of a check this run does not make) passes as this run's.
 """
 
 from __future__ import annotations
@@ -81,6 +87,25 @@ from policies.training.records import CsvLog, json_default, library_versions, pl
 from policies.training.td3bc import TD3BC, build_model, save_model
 from policies.training.wrappers import make_raw_env, make_train_env
 from regrasp_env.task import FAILURE_REASONS
+
+OUTPUTS = ("model.zip", "last_model.zip", "bc_model.zip", "rl_model.zip", "confirm.md",
+           "confirm.csv", "config.yaml", "meta.json", "log.csv", "curve.png")
+"""The files a training run writes into its output directory."""
+
+
+class EarlierRun(FileExistsError):
+    """The output directory holds an earlier training run's outputs (``files``)."""
+
+    def __init__(self, out: pathlib.Path, files: Sequence[str]) -> None:
+        self.out, self.files = out, tuple(files)
+        super().__init__(f"{out} holds an earlier training run ({', '.join(self.files)}); "
+                         f"choose another output directory or overwrite it")
+
+
+def earlier_outputs(out: pathlib.Path) -> list[str]:
+    """The names of :data:`OUTPUTS` that exist in ``out``."""
+    return [name for name in OUTPUTS if (out / name).exists()]
+
 
 ALGORITHM = ("residual TD3 (TD3+BC actor loss toward the zero residual) on the closed-loop "
              "scripted planner, the replay buffer pre-filled with the planner's demonstrations")
@@ -188,12 +213,19 @@ class Run:
 
 
 def setup(cfg: TrainConfig, env_id: str, out: pathlib.Path, command: str, progress: bool = True,
-          echo: Callable[[str], None] | None = None) -> Run:
+          echo: Callable[[str], None] | None = None, overwrite: bool = False) -> Run:
     """Seed, make the environments and the model, then create ``out`` with
     ``config.yaml`` and the header of ``log.csv``.
 
+    :param overwrite: delete an earlier run's outputs in ``out`` (after the environments and
+        the model exist) instead of refusing the directory.
+    :raises EarlierRun: ``out`` holds an earlier run's outputs and not ``overwrite`` (``out``
+        untouched).
     :raises ConfigError: the environment refuses the configuration (``out`` untouched).
     """
+    earlier = earlier_outputs(out)
+    if earlier and not overwrite:
+        raise EarlierRun(out, earlier)
     th.set_num_threads(1)
     set_random_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
@@ -209,6 +241,8 @@ def setup(cfg: TrainConfig, env_id: str, out: pathlib.Path, command: str, progre
             env.close()
         raise
     raw_env, eval_env, venv = envs
+    for name in earlier:
+        (out / name).unlink()
     out.mkdir(parents=True, exist_ok=True)
     cfg.save_yaml(out / "config.yaml", env_id)
     c = cfg
@@ -220,9 +254,14 @@ def setup(cfg: TrainConfig, env_id: str, out: pathlib.Path, command: str, progre
         "seeds_used": {"demos": [c.demo_seed, c.demo_seed + c.demo_episodes - 1],
                        "rl": f"one seeded reset (seed {c.seed}), then the env's stream"},
     }
-    return Run(cfg=cfg, env_id=env_id, out=out, raw_env=raw_env, eval_env=eval_env, venv=venv,
+    if earlier:
+        meta["replaced"] = earlier
+    run = Run(cfg=cfg, env_id=env_id, out=out, raw_env=raw_env, eval_env=eval_env, venv=venv,
                model=model, rng=rng, meta=meta, log=CsvLog(out / "log.csv"),
                t_start=t_start, progress=progress, echo=echo)
+    if earlier:
+        run.say(f"replaced an earlier run's outputs in {out}: {', '.join(earlier)}")
+    return run
 
 
 # ---------------------------------------------------------------------------- stages
@@ -415,7 +454,8 @@ def finish(run: Run) -> None:
 
 def train(cfg: TrainConfig, out: str | pathlib.Path, env_id: str = DEFAULT_ENV_ID,
           command: str = "", progress: bool = True,
-          echo: Callable[[str], None] | None = None, jobs: int = 1) -> dict[str, Any]:
+          echo: Callable[[str], None] | None = None, jobs: int = 1,
+          overwrite: bool = False) -> dict[str, Any]:
     """Run every stage; write the artefacts into ``out``.
 
     :param cfg: the training config.
@@ -425,10 +465,12 @@ def train(cfg: TrainConfig, out: str | pathlib.Path, env_id: str = DEFAULT_ENV_I
     :param progress: show progress bars on stderr.
     :param echo: receives one line per evaluation (and the interruption notice).
     :param jobs: worker processes of the fresh check (its episodes do not depend on it).
+    :param overwrite: replace an earlier run's outputs in ``out`` (else :class:`EarlierRun`).
     :return: ``meta`` (as written to ``meta.json``).
+    :raises EarlierRun: ``out`` holds an earlier run and not ``overwrite`` (nothing written).
     :raises ConfigError: the environment refuses the configuration (nothing written).
     """
-    run = setup(cfg, env_id, pathlib.Path(out), command, progress, echo)
+    run = setup(cfg, env_id, pathlib.Path(out), command, progress, echo, overwrite)
     run.jobs = jobs
     stages: list[tuple[str, Callable[[Run], None]]] = (
         [("demos", demonstrations), ("bc", behaviour_cloning)]
@@ -448,6 +490,6 @@ def train(cfg: TrainConfig, out: str | pathlib.Path, env_id: str = DEFAULT_ENV_I
     return run.meta
 
 
-__all__ = ["ALGORITHM", "Run", "behaviour_cloning", "confirm_decision", "confirmation",
-           "confirmation_note", "demonstrations", "evaluate", "finish", "initial_evaluation",
-           "reinforcement", "setup", "train"]
+__all__ = ["ALGORITHM", "OUTPUTS", "EarlierRun", "Run", "behaviour_cloning", "confirm_decision",
+           "confirmation", "confirmation_note", "demonstrations", "earlier_outputs", "evaluate",
+           "finish", "initial_evaluation", "reinforcement", "setup", "train"]
