@@ -26,7 +26,15 @@ Recipe (:func:`train`, every number a field of :class:`DetectorTrainConfig`)
 Outputs in the run directory: ``model.pt`` (:func:`regrasp_env.detector.save_checkpoint`),
 ``config.yaml`` (this config), ``meta.json`` (command, seeds, library versions, timings, dataset
 and validation figures), ``log.csv`` (one row per epoch), ``curve.png`` and ``examples.png``
-(validation detections, good and bad).
+(validation detections, good and bad). A directory that holds an earlier run's outputs (any of
+:data:`OUTPUTS`) is refused unless ``overwrite`` is given; then they are deleted once the frames
+are rendered, before this run writes, so no file of the earlier run passes as this run's.
+
+Interruption (Ctrl-C, ``KeyboardInterrupt``): while rendering, nothing is written (an earlier
+run's files stay) and the interruption propagates; during training, after at least one epoch,
+the run stops and finishes with the best epoch so far (threshold, checkpoint, records, with
+``meta["interrupted"]`` naming the epoch it stopped in); before the first epoch has ended,
+``log.csv`` is removed and the interruption propagates.
 """
 
 from __future__ import annotations
@@ -60,6 +68,9 @@ from regrasp_env.config import (
     unit_interval,
 )
 from regrasp_env.detector_data import Appearance, Frames, SceneVariation, photometric
+
+OUTPUTS = ("model.pt", "config.yaml", "meta.json", "log.csv", "curve.png", "examples.png")
+"""The files a training run writes into its directory."""
 
 LOG_FIELDS = ("epoch", "wall_s", "loss", "val_median_px", "val_p95_px", "val_frac_over_5px",
               "val_miss_rate", "val_swap_rate", "val_score", "lr")
@@ -272,20 +283,34 @@ def _bar(total: int, desc: str, unit: str, progress: bool):
     return tqdm(total=total, desc=desc, unit=unit, disable=not progress, dynamic_ncols=True)
 
 
+def earlier_outputs(out: str | os.PathLike) -> list[str]:
+    """The names of :data:`OUTPUTS` that exist in ``out``."""
+    return [name for name in OUTPUTS if (pathlib.Path(out) / name).exists()]
+
+
 def train(cfg: DetectorTrainConfig, out: str | os.PathLike, command: str = "",
-          progress: bool = True, say: Say | None = None) -> dict[str, Any]:
+          progress: bool = True, say: Say | None = None,
+          overwrite: bool = False) -> dict[str, Any]:
     """Train a detector (see the module docstring) into the directory ``out``; returns the
     ``meta.json`` content.
 
     :param cfg: the training config.
-    :param out: the run directory (created; existing files in it are replaced).
+    :param out: the run directory (created).
     :param command: the command line that started the run (recorded).
     :param progress: show progress bars.
     :param say: where to print stage messages (default: nowhere).
+    :param overwrite: replace an earlier run's outputs in ``out`` (deleted before this run
+        writes) instead of refusing the directory.
+    :raises FileExistsError: ``out`` holds an earlier run's outputs and not ``overwrite``
+        (nothing done).
+    :raises KeyboardInterrupt: interrupted before the first epoch ended (module docstring).
     """
     say = say or (lambda _msg: None)
     out = pathlib.Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    earlier = earlier_outputs(out)
+    if earlier and not overwrite:
+        raise FileExistsError(f"{out} holds an earlier detector training run "
+                              f"({', '.join(earlier)})")
     t_start = time.perf_counter()
     torch.set_num_threads(cfg.torch_threads)
     torch.manual_seed(cfg.seed)
@@ -327,10 +352,17 @@ def train(cfg: DetectorTrainConfig, out: str | os.PathLike, command: str = "",
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=cfg.epochs * steps_per_epoch)
     rows: list[dict[str, Any]] = []
     best: dict[str, Any] = {"score": -math.inf}
+    out.mkdir(parents=True, exist_ok=True)
+    for name in earlier_outputs(out):
+        (out / name).unlink()
+    if earlier:
+        say(f"replaced an earlier run's outputs in {out}: {', '.join(earlier)}")
+    interrupted: int | None = None
     with open(out / "log.csv", "w", newline="") as fh:
         csv.DictWriter(fh, LOG_FIELDS).writeheader()
     t0 = time.perf_counter()
     bar = _bar(cfg.epochs * steps_per_epoch, "train", "batch", progress)
+    epoch = 0
     try:
         for epoch in range(1, cfg.epochs + 1):
             net.train()
@@ -368,6 +400,13 @@ def train(cfg: DetectorTrainConfig, out: str | os.PathLike, command: str = "",
             if score > best["score"]:
                 best = {"score": score, "epoch": epoch,
                         "state": {k: v.detach().clone() for k, v in net.state_dict().items()}}
+    except KeyboardInterrupt:
+        interrupted = epoch
+        if "state" not in best:
+            (out / "log.csv").unlink()
+            raise
+        say(f"interrupted in epoch {epoch}: finishing with the best of the {len(rows)} "
+            f"epochs done (epoch {best['epoch']})")
     finally:
         bar.close()
     timings["train_s"] = time.perf_counter() - t0
@@ -403,10 +442,14 @@ def train(cfg: DetectorTrainConfig, out: str | os.PathLike, command: str = "",
                  "val_frames": len(val_frames)},
         "timings_s": timings,
     }
+    if interrupted is not None:
+        meta["interrupted"] = {"epoch": interrupted, "epochs_done": len(rows)}
+    if earlier:
+        meta["replaced"] = earlier
     with open(out / "meta.json", "w") as fh:
         json.dump(meta, fh, indent=1, default=_json_default)
     return meta
 
 
-__all__ = ["DetectorTrainConfig", "LOG_FIELDS", "apply_overrides", "heatmap_loss",
-           "library_versions", "make_batch", "needle_crop", "train"]
+__all__ = ["DetectorTrainConfig", "LOG_FIELDS", "OUTPUTS", "apply_overrides", "earlier_outputs",
+           "heatmap_loss", "library_versions", "make_batch", "needle_crop", "train"]

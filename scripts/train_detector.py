@@ -11,9 +11,12 @@ The library is :mod:`regrasp_env.detector_training` (the recipe and every key:
 and prints. ``--set KEY=VALUE`` (the value as YAML; nested keys with dots) and the flags override
 the config file. Outputs in ``--out`` (default ``runs/detector_seed<seed>``): ``model.pt``,
 ``config.yaml``, ``meta.json``, ``log.csv``, ``curve.png``, ``examples.png``; the committed
-checkpoint is such a directory (``regrasp_env/checkpoints/detector``). A bad config, key or
-value is one line on stderr naming it, exit code 2, and nothing is written. The last line on
-stdout is a JSON summary of the run.
+checkpoint is such a directory (``regrasp_env/checkpoints/detector``). An ``--out`` that holds
+an earlier run's outputs is refused unless ``--overwrite`` is given (which deletes them before the
+run writes). A bad config, key or value is one line on stderr naming it, exit code 2, and nothing
+is written. Ctrl-C during training finishes with the best epoch so far (exit code 130); before
+the first epoch has ended it saves nothing (one line, exit code 130). The last line on stdout is
+a JSON summary of the run.
 """
 
 from __future__ import annotations
@@ -37,6 +40,8 @@ def parse_args(argv: list[str] | None):
     ap.add_argument("--epochs", type=cli.positive_int, help="override epochs")
     ap.add_argument("--seed", type=cli.nonneg_int, help="override seed")
     ap.add_argument("--out", help="output directory (default: runs/detector_seed<seed>)")
+    ap.add_argument("--overwrite", action="store_true",
+                    help="replace an earlier run's outputs in --out (deleted before it writes)")
     ap.add_argument("--no-progress", action="store_true", help="no progress bars")
     return ap.parse_args(argv)
 
@@ -44,7 +49,12 @@ def parse_args(argv: list[str] | None):
 def main(argv: list[str] | None = None) -> int:
     """Parse, train, print; return the exit code."""
     args = parse_args(argv)
-    from regrasp_env.detector_training import DetectorTrainConfig, apply_overrides, train
+    from regrasp_env.detector_training import (
+        DetectorTrainConfig,
+        apply_overrides,
+        earlier_outputs,
+        train,
+    )
 
     try:
         cfg = (DetectorTrainConfig.from_yaml(args.config) if args.config
@@ -57,21 +67,34 @@ def main(argv: list[str] | None = None) -> int:
         out = pathlib.Path(args.out or f"runs/detector_seed{cfg.seed}")
         if out.exists() and not out.is_dir():
             raise ValueError(f"--out {out}: exists and is not a directory")
+        earlier = earlier_outputs(out)
+        if earlier and not args.overwrite:
+            raise ValueError(f"--out {out} holds an earlier detector training run "
+                             f"({', '.join(earlier)}); choose another --out, or pass "
+                             f"--overwrite to replace it")
     except ValueError as exc:
         return cli.fail(exc)
     command = "python scripts/train_detector.py " + shlex.join(sys.argv[1:] if argv is None
                                                                else argv)
     print(f"training the keypoint detector into {out} ({cfg.n_train} frames, "
           f"{cfg.epochs} epochs)", flush=True)
-    meta = train(cfg, out, command=command.strip(), progress=not args.no_progress,
-                 say=lambda msg: print(msg, flush=True))
+    try:
+        meta = train(cfg, out, command=command.strip(), progress=not args.no_progress,
+                     say=lambda msg: print(msg, flush=True), overwrite=args.overwrite)
+    except KeyboardInterrupt:
+        partial = earlier_outputs(out)
+        print("interrupted before the first epoch ended: nothing saved" if not partial else
+              f"interrupted while saving: {out} holds an incomplete run ({', '.join(partial)})",
+              file=sys.stderr)
+        return 130
     val = meta["validation"]
     print(json.dumps({"out": str(out), "best_epoch": meta["best_epoch"],
                       "threshold": meta["threshold"], "median_px": val["median_px"],
                       "p95_px": val["p95_px"], "miss_rate": val["miss_rate"],
                       "swap_rate": val["swap_rate"], "minutes": meta["timings_s"]["total_s"] / 60,
-                      "checkpoint_bytes": meta["checkpoint_bytes"]}))
-    return 0
+                      "checkpoint_bytes": meta["checkpoint_bytes"],
+                      "interrupted": "interrupted" in meta}))
+    return 130 if "interrupted" in meta else 0
 
 
 if __name__ == "__main__":

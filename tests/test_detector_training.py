@@ -14,6 +14,7 @@ import pytest
 from regrasp_env import detector as det
 from regrasp_env import detector_data as dd
 from regrasp_env import detector_eval as ev
+from regrasp_env import detector_training as dt
 from regrasp_env import render as rd
 from regrasp_env.config import ConfigError
 from regrasp_env.detector_training import (
@@ -211,6 +212,69 @@ def test_tiny_training_run_writes_a_loadable_checkpoint(tmp_path):
     assert uv.shape == (2, 5, 2) and vis.shape == conf.shape == (2, 5)
 
 
+def _tiny(epochs):
+    return DetectorTrainConfig(n_train=6, n_val=3, epochs=epochs, batch_size=4, crop=64,
+                               net=det.DetectorConfig(channels=(8, 8, 8, 8)))
+
+
+def _interrupt_at(monkeypatch, call):
+    """Make the ``call``-th loss evaluation raise KeyboardInterrupt (the tiny config has 3
+    batches per epoch: call 4 is epoch 2's first)."""
+    calls = []
+    loss = dt.heatmap_loss
+
+    def interrupting(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == call:
+            raise KeyboardInterrupt
+        return loss(*args, **kwargs)
+
+    monkeypatch.setattr(dt, "heatmap_loss", interrupting)
+
+
+@pytest.mark.slow
+def test_interrupted_training_finishes_with_the_best_epoch_and_replaces_the_earlier_run(
+        tmp_path, monkeypatch):
+    earlier = {"model.pt": b"earlier", "meta.json": b"{}", "examples.png": b"earlier"}
+    for name, data in earlier.items():
+        (tmp_path / name).write_bytes(data)
+    (tmp_path / "notes.txt").write_text("the user's")
+    with pytest.raises(FileExistsError, match="model.pt"):
+        train(_tiny(2), tmp_path, progress=False)
+    assert (tmp_path / "model.pt").read_bytes() == b"earlier"
+    _interrupt_at(monkeypatch, 4)
+    meta = train(_tiny(2), tmp_path, progress=False, overwrite=True)
+    assert meta["interrupted"] == {"epoch": 2, "epochs_done": 1} and meta["best_epoch"] == 1
+    assert sorted(meta["replaced"]) == sorted(earlier)
+    assert json.loads((tmp_path / "meta.json").read_text())["interrupted"]["epoch"] == 2
+    assert (tmp_path / "examples.png").read_bytes() != b"earlier"
+    assert (tmp_path / "notes.txt").read_text() == "the user's"
+    assert len((tmp_path / "log.csv").read_text().splitlines()) == 2    # header, epoch 1
+    assert det.load_detector(tmp_path).threshold == meta["threshold"]
+
+
+@pytest.mark.slow
+def test_interrupted_first_epoch_saves_nothing(tmp_path, monkeypatch):
+    _interrupt_at(monkeypatch, 2)
+    with pytest.raises(KeyboardInterrupt):
+        train(_tiny(2), tmp_path / "run", progress=False)
+    assert list((tmp_path / "run").iterdir()) == []
+
+
+def test_the_script_reports_an_interruption_before_the_first_epoch(tmp_path, monkeypatch,
+                                                                   capsys):
+    import runpy
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(dt, "train", interrupted)
+    main = runpy.run_path(str(ROOT / "scripts" / "train_detector.py"), run_name="cli")["main"]
+    assert main(["--out", str(tmp_path / "run"), "--no-progress"]) == 130
+    assert capsys.readouterr().err.strip().splitlines() == [
+        "interrupted before the first epoch ended: nothing saved"]
+
+
 # ------------------------------------------------------------------------------ scripts
 def _run(*args, check=True):
     return subprocess.run([sys.executable, *args], capture_output=True, text=True, cwd=ROOT,
@@ -229,6 +293,12 @@ def test_bad_input_is_one_line(tmp_path):
                str(tmp_path / "r"), check=False)
     assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1
     assert "nope" in out.stderr and not (tmp_path / "r").exists()
+    (tmp_path / "earlier").mkdir()
+    (tmp_path / "earlier" / "model.pt").write_bytes(b"earlier")
+    out = _run("scripts/train_detector.py", "--out", str(tmp_path / "earlier"), check=False)
+    assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1
+    assert "model.pt" in out.stderr and "--overwrite" in out.stderr
+    assert (tmp_path / "earlier" / "model.pt").read_bytes() == b"earlier"
     out = _run("scripts/eval_detector.py", "--checkpoint", str(tmp_path / "missing.pt"),
                check=False)
     assert out.returncode == 2 and out.stderr.strip().splitlines() == [

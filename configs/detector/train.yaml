@@ -1,7 +1,7 @@
 # Training recipe of the needle-keypoint detector (keypoints="detector"): the fields of
 # regrasp_env.detector_training.DetectorTrainConfig, equal to its defaults (a test checks this).
 # The committed checkpoint regrasp_env/checkpoints/detector/ was trained with them:
-#   python scripts/train_detector.py --out regrasp_env/checkpoints/detector
+#   python scripts/train_detector.py --out regrasp_env/checkpoints/detector --overwrite
 n_train: 4000
 n_val: 200
 train_seed: 100000
