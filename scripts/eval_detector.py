@@ -61,42 +61,45 @@ def main(argv: list[str] | None = None) -> int:
     from regrasp_env import detector_data as dd
     from regrasp_env import detector_eval as ev
 
-    progress = not args.no_progress and not args.json
-    seeds = range(args.seed, args.seed + args.frames)
-    moved = dd.SceneVariation(hide_tools_prob=0.0)
-    plain = dd.SceneVariation(psm1_move_prob=0.0, psm2_near_prob=0.0, psm2_home_shift=0.0,
-                              hide_tools_prob=0.0)
-    bare = dd.SceneVariation(hide_tools_prob=1.0)
-    sets = {
-        "tools in view": dd.render_frames(seeds, variation=moved, labels=True,
-                                          progress=progress, desc="tools in view"),
-        "reset frames": dd.render_frames(seeds, variation=plain, labels=True,
-                                         progress=progress, desc="reset frames"),
-    }
-    if args.episodes:
-        from policies import load_policy
-        from regrasp_env.env import NeedleRegraspEnv
+    try:
+        progress = not args.no_progress and not args.json
+        seeds = range(args.seed, args.seed + args.frames)
+        moved = dd.SceneVariation(hide_tools_prob=0.0)
+        plain = dd.SceneVariation(psm1_move_prob=0.0, psm2_near_prob=0.0, psm2_home_shift=0.0,
+                                  hide_tools_prob=0.0)
+        bare = dd.SceneVariation(hide_tools_prob=1.0)
+        sets = {
+            "tools in view": dd.render_frames(seeds, variation=moved, labels=True,
+                                              progress=progress, desc="tools in view"),
+            "reset frames": dd.render_frames(seeds, variation=plain, labels=True,
+                                             progress=progress, desc="reset frames"),
+        }
+        if args.episodes:
+            from policies import load_policy
+            from regrasp_env.env import NeedleRegraspEnv
 
-        env = NeedleRegraspEnv(tracker="oracle")
-        sets["scripted episodes"] = dd.episode_frames(
-            env, load_policy("scripted", env), range(args.seed, args.seed + args.episodes),
-            every=args.every, keep_labels=True, progress=progress)
-        env.close()
-    sets["tools out of view"] = dd.render_frames(seeds, variation=bare, labels=True,
-                                                 progress=progress, desc="tools out of view")
-    sets["randomised look, tools in view"] = dd.render_frames(
-        seeds, dd.Appearance(), variation=moved, labels=True, progress=progress,
-        desc="randomised look")
-    results = ev.evaluate_sets(detector, sets)
-    if detector.config.arc_fit and detector.config.max_along_std_px is not None:
-        # what the along-wire check costs and buys: the same frames, every body point reported
-        unchecked = detector.replace(max_along_std_px=None)
-        for name in ("tools in view", "scripted episodes"):
-            if name in sets:
-                results[f"{name}, without the along-wire check"] = ev.accuracy(
-                    ev.detect_frames(unchecked, sets[name]), sets[name])
-    timing = ev.time_detector(detector, sets["tools in view"].images)
-    timing["load_average_1min"] = os.getloadavg()[0]
+            env = NeedleRegraspEnv(tracker="oracle")
+            sets["scripted episodes"] = dd.episode_frames(
+                env, load_policy("scripted", env), range(args.seed, args.seed + args.episodes),
+                every=args.every, keep_labels=True, progress=progress)
+            env.close()
+        sets["tools out of view"] = dd.render_frames(seeds, variation=bare, labels=True,
+                                                     progress=progress, desc="tools out of view")
+        sets["randomised look, tools in view"] = dd.render_frames(
+            seeds, dd.Appearance(), variation=moved, labels=True, progress=progress,
+            desc="randomised look")
+        results = ev.evaluate_sets(detector, sets)
+        if detector.config.arc_fit and detector.config.max_along_std_px is not None:
+            # what the along-wire check costs and buys: the same frames, every body point reported
+            unchecked = detector.replace(max_along_std_px=None)
+            for name in ("tools in view", "scripted episodes"):
+                if name in sets:
+                    results[f"{name}, without the along-wire check"] = ev.accuracy(
+                        ev.detect_frames(unchecked, sets[name]), sets[name])
+        timing = ev.time_detector(detector, sets["tools in view"].images)
+        timing["load_average_1min"] = os.getloadavg()[0]
+    except KeyboardInterrupt:
+        return cli.interrupted()
     command = "python scripts/eval_detector.py " + shlex.join(sys.argv[1:] if argv is None
                                                               else argv)
     if out is not None:

@@ -73,3 +73,59 @@ def test_rig_check_writes_its_table_and_refuses_bad_flags(tmp_path):
     bad = _run("scripts/rig.py", "--jitter-deg", "60", check=False)
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1
     assert "--jitter-deg" in bad.stderr
+
+
+def _interrupt(*args, **kwargs):
+    raise KeyboardInterrupt
+
+
+@pytest.mark.parametrize("name", ["track", "reconstruct", "bench", "eval_detector", "rollout",
+                                  "plain_sb3"])
+def test_ctrl_c_in_a_run_that_writes_at_the_end_is_one_line_and_130(name, tmp_path,
+                                                                      monkeypatch, capsys):
+    """Ctrl-C while the work runs (its entry point made to raise): exit code 130, one line on
+    stderr, and nothing in the output directory."""
+    import runpy
+
+    import experiments.benchmark
+    import experiments.cli.track
+    import experiments.reconstruction
+    import regrasp_env.detector_data
+
+    out = tmp_path / "out"
+    if name == "track":
+        monkeypatch.setattr(experiments.cli.track, "run_experiment", _interrupt)
+        main, argv = experiments.cli.track.main, ["--quick", "--out", str(out), "--no-progress"]
+    elif name == "reconstruct":
+        from experiments.cli import reconstruct
+
+        monkeypatch.setattr(experiments.reconstruction, "run_reconstruction", _interrupt)
+        main, argv = reconstruct.main, ["--out", str(out)]
+    elif name == "rollout":
+        import experiments.rollout
+        from experiments.cli import rollout
+
+        monkeypatch.setattr(experiments.rollout, "record_rollout", _interrupt)
+        main, argv = rollout.main, ["--tracker", "oracle", "--out", str(out / "r.gif")]
+    elif name == "plain_sb3":
+        import experiments.plain_sb3
+        from experiments.cli import plain_sb3
+
+        monkeypatch.setattr(experiments.plain_sb3, "run", _interrupt)
+        main, argv = plain_sb3.main, ["--steps", "10", "--no-progress"]
+    elif name == "bench":
+        from experiments.cli import bench
+
+        monkeypatch.setattr(experiments.benchmark, "run_benchmarks", _interrupt)
+        main, argv = bench.main, []
+    else:
+        monkeypatch.setattr(regrasp_env.detector_data, "render_frames", _interrupt)
+        main = runpy.run_path(str(ROOT / "scripts" / "eval_detector.py"), run_name="cli")["main"]
+        argv = ["--out", str(out), "--no-progress"]
+    try:
+        code = main(argv)
+    except KeyboardInterrupt:
+        pytest.fail(f"Ctrl-C in {name} escaped as a traceback")
+    assert code == 130
+    assert capsys.readouterr().err.strip().splitlines() == ["interrupted: nothing written"]
+    assert not out.exists() or list(out.iterdir()) == []

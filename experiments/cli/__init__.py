@@ -7,6 +7,10 @@ line on stderr naming the flag or the file, and return code 2, before anything i
 * :class:`Parser` reports argparse errors (a bad value of a flag) in one line;
 * the flag types below check numbers where they are parsed;
 * :func:`fail` prints any other problem (an invalid config file, an unusable output directory).
+
+Ctrl-C during a run that writes its outputs at the end is one line, ``interrupted: nothing
+written``, and return code 130 (:func:`interrupted`); the grid, the training and the rollout,
+which save as they go, say what they kept.
 """
 
 from __future__ import annotations
@@ -15,7 +19,7 @@ import argparse
 import math
 import sys
 from collections.abc import Callable
-from typing import NoReturn, TypeVar
+from typing import Any, NoReturn, TypeVar
 
 from experiments.store import StoreError
 
@@ -42,6 +46,16 @@ def fail(exc: BaseException | str) -> int:
     text = "; ".join(line.strip() for line in str(exc).splitlines() if line.strip())
     print(f"error: {text or type(exc).__name__}", file=sys.stderr)
     return 2
+
+
+def interrupted(*bars: Any) -> int:
+    """Close the progress ``bars`` (``None`` allowed), print ``interrupted: nothing written`` on
+    stderr and return 130 (the shell's code for Ctrl-C)."""
+    for bar in bars:
+        if bar is not None:
+            bar.close()
+    print("interrupted: nothing written", file=sys.stderr)
+    return 130
 
 
 def flag_type(parse: Callable[[str], T], ok: Callable[[T], bool], what: str) -> Callable[[str], T]:

@@ -49,11 +49,15 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     from experiments.benchmark import run_benchmarks
 
-    out = run_benchmarks(args.steps, args.resets, args.tracker_frames, args.renders,
-                         args.rendered_steps, args.full_grid, args.grid_policy,
-                         args.trackers_only, args.tracker_numpy, args.reference,
-                         args.tracker_clock, detector_frames=args.detector_frames,
-                         policy_episodes=args.policy_episodes, policies_only=args.policies_only)
+    try:
+        out = run_benchmarks(args.steps, args.resets, args.tracker_frames, args.renders,
+                             args.rendered_steps, args.full_grid, args.grid_policy,
+                             args.trackers_only, args.tracker_numpy, args.reference,
+                             args.tracker_clock, detector_frames=args.detector_frames,
+                             policy_episodes=args.policy_episodes,
+                             policies_only=args.policies_only)
+    except KeyboardInterrupt:
+        return cli.interrupted()
     if args.json:
         print(json.dumps(out))
         return 0

@@ -39,9 +39,7 @@ def main(argv: list[str] | None = None) -> int:
         bar.close()
         return cli.fail(exc)
     except KeyboardInterrupt:
-        bar.close()
-        print("interrupted", file=sys.stderr)
-        return 130
+        return cli.interrupted(bar)
     bar.close()
     print(json.dumps(result))
     return 0

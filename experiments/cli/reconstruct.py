@@ -65,8 +65,11 @@ def main(argv: list[str] | None = None) -> int:
         out.mkdir(parents=True, exist_ok=True)
     except cli.USAGE_ERRORS as exc:
         return cli.fail(exc)
-    path, summary = run_reconstruction(cfg, out, args.per_episode,
-                                       log=lambda msg: print(msg, file=sys.stderr))
+    try:
+        path, summary = run_reconstruction(cfg, out, args.per_episode,
+                                           log=lambda msg: print(msg, file=sys.stderr))
+    except KeyboardInterrupt:
+        return cli.interrupted()
     if args.json:
         print(json.dumps({"figure": str(path), "episodes": summary}))
         return 0

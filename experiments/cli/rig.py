@@ -75,9 +75,7 @@ def main(argv: list[str] | None = None) -> int:
                                                  progress=lambda: bar.update(1)))
             env.close()
     except KeyboardInterrupt:
-        bar.close()
-        print("interrupted: nothing written", file=sys.stderr)
-        return 130
+        return cli.interrupted(bar)
     bar.close()
     command = shlex.join(["python", "scripts/rig.py", *(sys.argv[1:] if argv is None else argv)])
     if args.json:

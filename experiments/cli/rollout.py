@@ -16,7 +16,6 @@ from __future__ import annotations
 import json
 import math
 import pathlib
-import sys
 import time
 
 from experiments import cli
@@ -84,8 +83,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         result = ro.record_rollout(env, policy, args.seed, title)
     except KeyboardInterrupt:
-        print("interrupted: nothing written", file=sys.stderr)
-        return 130
+        return cli.interrupted()
     finally:
         env.close()
     try:

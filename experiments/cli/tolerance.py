@@ -99,9 +99,7 @@ def main(argv: list[str] | None = None) -> int:
                                      lambda env: load_policy(args.policy, env), levels,
                                      args.episodes, args.seed, progress=bar.update)
     except KeyboardInterrupt:
-        bar.close()
-        print("interrupted: nothing written", file=sys.stderr)
-        return 130
+        return cli.interrupted(bar)
     bar.close()
     title = (f"Tolerance curve: policy {args.policy}, oracle estimate with a fixed error, "
              f"{args.episodes} paired trials per level (seeds {args.seed}.."

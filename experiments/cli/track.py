@@ -169,7 +169,10 @@ def main(argv: list[str] | None = None) -> int:
 
         bar = tqdm(total=len(cfg.levels()) * cfg.trials * len(cfg.rows()),
                    desc="tracker runs", unit="run", file=sys.stderr)
-    result = run_experiment(cfg, on_run=None if bar is None else lambda: bar.update(1))
+    try:
+        result = run_experiment(cfg, on_run=None if bar is None else lambda: bar.update(1))
+    except KeyboardInterrupt:
+        return cli.interrupted(bar)
     if bar is not None:
         bar.close()
     text, slip_text = write_reports(out, cfg, result)
