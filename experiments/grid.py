@@ -42,7 +42,17 @@ from regrasp_env.task import MAX_BASE_JITTER_ROT
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parent.parent
 """The checkout holding this package (named grids and default output directories live here)."""
-GRID_DIR = REPO_ROOT / "configs" / "experiments"
+
+
+def _grid_dir() -> pathlib.Path:
+    """The source checkout's ``configs/experiments``, else (an installed wheel) the package data
+    ``experiments.configs`` beside this module, which holds the same files."""
+    source = REPO_ROOT / "configs" / "experiments"
+    packaged = pathlib.Path(__file__).resolve().parent / "configs"
+    return source if source.is_dir() or not packaged.is_dir() else packaged
+
+
+GRID_DIR = _grid_dir()
 """Where :func:`load_grid` looks up grids given by name."""
 
 DEFAULT_NEEDLE_RADIUS_MM = round(DEFAULT_NEEDLE_RADIUS * 1e3, 9)

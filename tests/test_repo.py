@@ -1,8 +1,13 @@
 """Repository hygiene: the README's commands, CI, packaging."""
 
+import os
 import pathlib
+import shutil
 import subprocess
 import sys
+import zipfile
+
+import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 
@@ -49,3 +54,43 @@ def test_no_machine_paths_in_tracked_sources():
         text = path.read_text(errors="ignore")
         for bad in (str(ROOT), "/" + "work" + "/", "/" + "root" + "/"):
             assert bad not in text, f"{path} names a machine path {bad!r}"
+
+
+@pytest.mark.slow
+def test_a_built_wheel_holds_the_data_and_finds_the_named_grids(tmp_path):
+    """The wheel of the tracked sources holds every named grid, tracker config, committed
+    checkpoint and the PSM model; unpacked away from any checkout, ``load_grid`` finds the named
+    grids in it (the package data, not the source tree's ``configs/``)."""
+    src = tmp_path / "src"
+    tracked = [p for p in _tracked_files() if p.is_file()]
+    for path in tracked:
+        dest = src / path.relative_to(ROOT)
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(path, dest)
+    res = subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "-w",
+                          str(tmp_path / "dist"), str(src)], capture_output=True, text=True,
+                         timeout=600)
+    if res.returncode != 0 and "No matching distribution" in res.stderr:
+        pytest.skip("no package index to build the wheel with")
+    assert res.returncode == 0, res.stderr[-2000:]
+    (wheel,) = (tmp_path / "dist").glob("*.whl")
+    names = set(zipfile.ZipFile(wheel).namelist())
+    rel = [p.relative_to(ROOT) for p in tracked]
+    expected = {f"experiments/configs/{p.name}" for p in rel
+                if p.parts[:2] == ("configs", "experiments") and p.suffix == ".yaml"}
+    expected |= {f"trackers/configs/{p.name}" for p in rel
+                 if p.parts[:2] == ("configs", "trackers") and p.suffix == ".yaml"}
+    assert len(expected) >= 10
+    expected |= {"policies/checkpoints/residual_noisy/model.zip",
+                 "regrasp_env/checkpoints/detector/model.pt", "regrasp_env/urdf/psm.urdf"}
+    assert expected <= names, sorted(expected - names)
+    site = tmp_path / "site"
+    zipfile.ZipFile(wheel).extractall(site)
+    code = ("import experiments.grid as g; print(g.GRID_DIR); "
+            "print(len(g.load_grid('quick').tasks()), g.load_grid('paper').name)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         cwd=tmp_path, env={**os.environ, "PYTHONPATH": str(site)},
+                         timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    lines = out.stdout.strip().splitlines()
+    assert lines[-2] == str(site / "experiments" / "configs") and lines[-1] == "30 paper"
