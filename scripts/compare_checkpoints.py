@@ -80,6 +80,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
     from tqdm import tqdm
 
+    from experiments.store import StoreError, check_writable
     from policies.training.compare import check_checkpoints, report, run_paired, write_csv
     from policies.training.config import load_train_config
 
@@ -98,7 +99,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         cfg_path = _config_file(args)
         cfg = load_train_config(cfg_path)
         check_checkpoints(args.checkpoints)
-    except (ValueError, FileNotFoundError) as exc:  # ConfigError is a ValueError
+        if args.out:
+            check_writable(pathlib.Path(args.out), ["compare.md", "episodes.csv"])
+    except (ValueError, FileNotFoundError, StoreError) as exc:  # ConfigError is a ValueError
         return error(" ".join(str(exc).split()))
 
     seeds = range(args.seed, args.seed + args.episodes)

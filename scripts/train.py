@@ -90,6 +90,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
     from tqdm import tqdm
 
+    from experiments.store import StoreError, check_writable
     from policies.training.config import ConfigError
     from policies.training.pipeline import EarlierRun, train
 
@@ -104,6 +105,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ConfigError as exc:
         return error(exc)
     out = pathlib.Path(args.out or f"runs/residual_{cfg.tracker_label}_seed{cfg.seed}")
+    try:
+        check_writable(out)
+    except StoreError as exc:
+        return error(exc)
     argv_list = sys.argv[1:] if argv is None else list(argv)
     command = shlex.join(["python", "scripts/train.py", *argv_list])
     try:

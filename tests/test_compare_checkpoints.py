@@ -52,6 +52,16 @@ def test_bad_input_is_one_line_exit_2(tmp_path, capsys, case):
     assert captured.out == "" and not out.exists()
 
 
+def test_an_out_that_is_a_file_is_refused_before_any_episode(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(compare, "run_paired", lambda *a, **k: pytest.fail("episodes ran"))
+    out = tmp_path / "notes.txt"
+    out.write_text("the user's")
+    assert cli([str(DEFAULT_CHECKPOINT), "--no-progress", "--out", str(out)]) == 2
+    assert capsys.readouterr().err.strip().splitlines() == [
+        f"error: output directory {out}: {out} exists and is not a directory"]
+    assert out.read_text() == "the user's"
+
+
 @pytest.mark.parametrize("jobs", [1, 2])
 def test_a_config_the_environment_refuses_is_one_line(tmp_path, capsys, jobs):
     bad = tmp_path / "bad.yaml"

@@ -119,6 +119,12 @@ def test_an_earlier_run_in_out_is_refused_and_left_as_it_was(tmp_path, capsys):
         assert needle in err[0]
     assert sorted(p.name for p in out.iterdir()) == ["model.zip", "notes.txt"]
     assert (out / "model.zip").read_bytes() == b"earlier model"
+    # a file where the directory should be
+    assert train_main(_tiny_argv(out / "notes.txt", 100)) == 2
+    assert capsys.readouterr().err.strip().splitlines() == [
+        f"error: output directory {out / 'notes.txt'}: {out / 'notes.txt'} exists and is not "
+        f"a directory"]
+    assert (out / "notes.txt").read_text() == "the user's"
 
 
 @pytest.mark.slow
