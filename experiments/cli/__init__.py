@@ -9,8 +9,9 @@ line on stderr naming the flag or the file, and return code 2, before anything i
 * :func:`fail` prints any other problem (an invalid config file, an unusable output directory).
 
 Ctrl-C during a run that writes its outputs at the end is one line, ``interrupted: nothing
-written``, and return code 130 (:func:`interrupted`); the grid, the training and the rollout,
-which save as they go, say what they kept.
+written``, and return code 130 (:func:`interrupted`); the grid (which keeps the episodes that
+ended), the trainings and ``compare_checkpoints.py`` (which finish with what they have) say what
+they kept.
 """
 
 from __future__ import annotations
