@@ -55,6 +55,15 @@ def _grid_dir() -> pathlib.Path:
 GRID_DIR = _grid_dir()
 """Where :func:`load_grid` looks up grids given by name."""
 
+
+def default_runs_dir() -> pathlib.Path:
+    """Where the command lines write when given no ``--out``: the checkout's ``runs/`` (whatever
+    the working directory), or, for an installed package, ``runs/`` in the working directory
+    (never inside the installation)."""
+    if (REPO_ROOT / "configs" / "experiments").is_dir():
+        return REPO_ROOT / "runs"
+    return pathlib.Path("runs")
+
 DEFAULT_NEEDLE_RADIUS_MM = round(DEFAULT_NEEDLE_RADIUS * 1e3, 9)
 """The environment's default needle radius (mm), 5.4 (the paper's simulation)."""
 

@@ -5,7 +5,7 @@ import pathlib
 
 import pytest
 
-from experiments.grid import GRID_DIR, Grid, load_grid, task_key, tracker_label
+from experiments.grid import GRID_DIR, Grid, default_runs_dir, load_grid, task_key, tracker_label
 from regrasp_env.config import ConfigError
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
@@ -15,6 +15,11 @@ GRID_FILES = sorted((ROOT / "configs" / "experiments").glob("*.yaml"))
 def test_grid_dir_is_the_repos():
     assert GRID_DIR == ROOT / "configs" / "experiments"
     assert {p.stem for p in GRID_FILES} >= {"paper", "quick"}
+
+
+def test_default_runs_dir_is_the_checkouts_from_any_directory(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert default_runs_dir() == ROOT / "runs"
 
 
 @pytest.mark.parametrize("path", GRID_FILES, ids=[p.stem for p in GRID_FILES])

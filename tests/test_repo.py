@@ -60,7 +60,8 @@ def test_no_machine_paths_in_tracked_sources():
 def test_a_built_wheel_holds_the_data_and_finds_the_named_grids(tmp_path):
     """The wheel of the tracked sources holds every named grid, tracker config, committed
     checkpoint and the PSM model; unpacked away from any checkout, ``load_grid`` finds the named
-    grids in it (the package data, not the source tree's ``configs/``)."""
+    grids in it (the package data, not the source tree's ``configs/``), and the command lines'
+    default output directory is the working directory's ``runs/``."""
     src = tmp_path / "src"
     tracked = [p for p in _tracked_files() if p.is_file()]
     for path in tracked:
@@ -86,7 +87,7 @@ def test_a_built_wheel_holds_the_data_and_finds_the_named_grids(tmp_path):
     assert expected <= names, sorted(expected - names)
     site = tmp_path / "site"
     zipfile.ZipFile(wheel).extractall(site)
-    code = ("import experiments.grid as g; print(g.GRID_DIR); "
+    code = ("import experiments.grid as g; print(g.default_runs_dir()); print(g.GRID_DIR); "
             "print(len(g.load_grid('quick').tasks()), g.load_grid('paper').name)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          cwd=tmp_path, env={**os.environ, "PYTHONPATH": str(site)},
@@ -94,3 +95,4 @@ def test_a_built_wheel_holds_the_data_and_finds_the_named_grids(tmp_path):
     assert out.returncode == 0, out.stderr[-2000:]
     lines = out.stdout.strip().splitlines()
     assert lines[-2] == str(site / "experiments" / "configs") and lines[-1] == "30 paper"
+    assert lines[-3] == "runs"       # the working directory's, not inside the installation

@@ -14,6 +14,7 @@ refused. Problems are one line on stderr and return code 2, before anything is w
 from __future__ import annotations
 
 import pathlib
+import sys
 
 from experiments import cli
 from experiments.compare import compare, describe, load_run, markdown, plot
@@ -47,3 +48,7 @@ def main(argv: list[str] | None = None) -> int:
         (args.out / "compare.md").write_text(text, encoding="utf-8")
         plot(args.out / "compare.png", result)
     return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -33,7 +33,7 @@ from typing import Any
 
 from experiments import cli
 from experiments.failures import write_failures
-from experiments.grid import REPO_ROOT, Grid, grid_path, task_key
+from experiments.grid import Grid, default_runs_dir, grid_path, task_key
 from experiments.report import REPORT_FILES, single_cell, summarize, write_reports
 from experiments.runner import check_backend, check_setup, run_tasks, scene_mismatch
 from experiments.store import EpisodeStore, check_writable
@@ -154,7 +154,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         grid, source = grid_from_args(args)
         out = pathlib.Path(args.out) if args.out else (
-            None if single else REPO_ROOT / "runs" / grid.name)
+            None if single else default_runs_dir() / grid.name)
         if out is not None:
             check_writable(out, STORE_FILES + REPORT_FILES)
         check_backend(args.backend)

@@ -43,3 +43,7 @@ def main(argv: list[str] | None = None) -> int:
     bar.close()
     print(json.dumps(result))
     return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

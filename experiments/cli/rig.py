@@ -93,3 +93,7 @@ def main(argv: list[str] | None = None) -> int:
         (out / "rig.md").write_text(rig.markdown(results, args.ee_pos_noise_mm,
                                                  args.ee_rot_noise_deg, command))
     return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

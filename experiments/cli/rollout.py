@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 import math
 import pathlib
+import sys
 import time
 
 from experiments import cli
@@ -97,3 +98,7 @@ def main(argv: list[str] | None = None) -> int:
     print(json.dumps({**result.summary(), "out": str(out),
                       "seconds": round(time.perf_counter() - t0, 1)}))
     return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

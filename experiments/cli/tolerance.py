@@ -122,3 +122,6 @@ def main(argv: list[str] | None = None) -> int:
               + (f"; written to {out}" if out else ""))
     return 0
 
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -28,7 +28,7 @@ import pathlib
 import sys
 
 from experiments import cli
-from experiments.grid import DEFAULT_NEEDLE_RADIUS_MM, REPO_ROOT
+from experiments.grid import DEFAULT_NEEDLE_RADIUS_MM, default_runs_dir
 from experiments.runner import check_needle_radius
 from experiments.store import check_writable
 from experiments.tracking import (
@@ -151,7 +151,7 @@ def main(argv: list[str] | None = None) -> int:
     """Run the tracking experiment the command line asks for; return the exit code."""
     args = parse_args(argv)
     cfg: TrackingConfig = args.config
-    out = pathlib.Path(args.out) if args.out else REPO_ROOT / "runs" / (
+    out = pathlib.Path(args.out) if args.out else default_runs_dir() / (
         "track_quick" if args.quick else "track")
     try:
         check_writable(out, OUTPUT_FILES)
