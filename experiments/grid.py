@@ -41,7 +41,9 @@ from regrasp_env.noise import PAPER_EE_NOISE_MM_DEG, PAPER_KEYPOINT_NOISE_PX
 from regrasp_env.task import MAX_BASE_JITTER_ROT
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parent.parent
-"""The checkout holding this package (named grids and default output directories live here)."""
+"""The checkout holding this package, where the named grids and the default output directory
+live (:data:`GRID_DIR`, :func:`default_runs_dir`); for an installed package the directory it is
+installed in, which has neither."""
 
 
 def _grid_dir() -> pathlib.Path:
