@@ -81,9 +81,10 @@ TASK_FIELDS: tuple[str, ...] = (
     "needle_radius_mm")
 """The keys of a task; every episode record repeats them."""
 
-OPTIONAL_TASK_FIELDS: tuple[str, ...] = ("planner",)
+OPTIONAL_TASK_FIELDS: tuple[str, ...] = ("planner", "tracker_modules")
 """Keys a task (and its records) has only when the grid sets them: ``planner``, the scripted
-planner's options (a plain dict)."""
+planner's options (a plain dict); ``tracker_modules``, the modules that register the user's
+trackers (imported wherever the task's environment is made)."""
 
 PLANNER_FROM_ENV = ("needle_radius", "wire_radius", "box", "candidates", "goal_tolerance",
                     "ee_noise", "ee_filter", "max_retries")
@@ -175,6 +176,11 @@ class Grid(C.Config):
                           "policy: learned, scripted, or the path of a learned checkpoint")
     trackers: tuple[str, ...] = C.param(("pf", "cpfrp"), C.sequence(C.string, min_length=1),
                                         "tracker names or tracker config paths")
+    tracker_modules: tuple[str, ...] = C.param(
+        (), C.sequence(C.string),
+        "modules that register trackers of your own (trackers.registry.register_tracker): dotted "
+        "names on the Python path or .py files (relative to the working directory), imported "
+        "before the trackers are looked up and in every worker process")
     ee_noise: tuple[tuple[float, float], ...] = ee_noise_field(PAPER_EE_NOISE_MM_DEG)
     keypoint_noise_px: tuple[float, ...] = keypoint_noise_field(PAPER_KEYPOINT_NOISE_PX)
     trials: int = C.param(30, C.integer(min=1), "trials (episodes) per cell")
@@ -198,6 +204,12 @@ class Grid(C.Config):
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        from trackers.registry import load_tracker_modules
+
+        try:
+            load_tracker_modules(self.tracker_modules)
+        except ValueError as exc:
+            raise C.ConfigError(f"Grid.tracker_modules ('tracker_modules'): {exc}") from None
         for t in self.trackers:
             tracker_name(t)     # an unknown name or suffix is refused here, naming it
         if self.planner and self.policy.lower() != "scripted":
@@ -228,6 +240,8 @@ class Grid(C.Config):
         extra: dict[str, Any] = {"planner": C.plain(self.planner)} if self.planner else {}
         if any(self.base_jitter):
             extra["base_jitter"] = list(self.base_jitter)
+        if self.tracker_modules:
+            extra["tracker_modules"] = list(self.tracker_modules)
         return [{"tracker": label, "tracker_spec": spec, "ee_pos_noise_mm": ep,
                  "ee_rot_noise_deg": eo, "keypoint_noise_px": kp, "trial": trial,
                  "seed": self.seed + trial, "policy": self.policy,

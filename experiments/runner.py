@@ -104,7 +104,9 @@ def make_env_and_policy(task: Task) -> tuple[Any, Any]:
 
     import regrasp_env  # noqa: F401  (registers the environment)
     from policies import load_policy
+    from trackers.registry import load_tracker_modules
 
+    load_tracker_modules(task.get("tracker_modules") or ())   # a user's trackers, once each
     planner = dict(task.get("planner") or {})
     key = tuple(task[k] for k in ("tracker_spec", "ee_pos_noise_mm", "ee_rot_noise_deg",
                                   "keypoint_noise_px", "policy", "n_particles", "max_steps",

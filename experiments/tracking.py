@@ -106,12 +106,13 @@ def tracker_spec(label: str, where: str = "tracker") -> tuple[str, bool]:
     :return: ``(name, told)``.
     :raises ConfigError: an unknown name or suffix.
     """
-    from trackers import NAMED_CONFIGS, TRACKER_CONFIGS
+    from trackers.registry import NAMED_CONFIGS, config_names
 
+    names = config_names()      # the registry now: a user's registered trackers included
     name, sep, suffix = str(label).partition(":")
-    if name not in TRACKER_CONFIGS or (sep and suffix not in (TOLD, UNTOLD)):
+    if name not in names or (sep and suffix not in (TOLD, UNTOLD)):
         raise C.ConfigError(f"{where}: unknown tracker {label!r}; choose from "
-                            f"{list(TRACKER_CONFIGS)}, optionally with ':{TOLD}' or ':{UNTOLD}'")
+                            f"{list(names)}, optionally with ':{TOLD}' or ':{UNTOLD}'")
     return name, (suffix == TOLD if sep else name in NAMED_CONFIGS)
 
 
@@ -151,6 +152,10 @@ class TrackingConfig(C.Config):
     trackers: tuple[str, ...] = C.param(TRACKER_ORDER, C.sequence(C.string, min_length=1),
                                         "tracker rows: names of trackers.TRACKER_CONFIGS, "
                                         "optionally ':told' or ':untold' (the noise)")
+    tracker_modules: tuple[str, ...] = C.param(
+        (), C.sequence(C.string),
+        "modules that register trackers of your own (dotted names or .py files), imported "
+        "before the rows are looked up")
     trials: int = C.param(20, C.integer(min=1), "trials per noise level")
     steps: int = C.param(100, C.integer(min=2), "steps per trial")
     keypoint_noise_px: tuple[float, ...] = keypoint_noise_field(KEYPOINT_LEVELS)
@@ -170,6 +175,13 @@ class TrackingConfig(C.Config):
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        from trackers.registry import load_tracker_modules
+
+        try:
+            load_tracker_modules(self.tracker_modules)
+        except ValueError as exc:
+            raise C.ConfigError(f"TrackingConfig.tracker_modules ('tracker_modules'): {exc}") \
+                from None
         for label in self.trackers:
             tracker_spec(label, "TrackingConfig.trackers ('trackers')")
         if len(set(self.trackers)) != len(self.trackers):

@@ -32,6 +32,7 @@ from trackers.registry import (
     config_class,
     config_names,
     load_config,
+    load_tracker_modules,
     make_tracker,
     register_tracker,
     tracker_class,
@@ -51,5 +52,5 @@ __all__ = [
     "TRACKERS", "TRACKER_CONFIGS", "NAMED_CONFIGS", "Tracker", "make_tracker", "register_tracker",
     "tracker_class", "config_class", "tracker_names", "config_names", "TrackerConfig", "PFConfig",
     "CPFrpConfig", "CHFrpConfig", "CPFrjConfig",
-    "CHFrjConfig", "load_config", "PF", "CPFrp", "CHFrp", "CPFrj", "CHFrj",
+    "CHFrjConfig", "load_config", "load_tracker_modules", "PF", "CPFrp", "CHFrp", "CPFrj", "CHFrj",
 ]

@@ -11,6 +11,12 @@ touches one place: its own module (imported by ``trackers/__init__.py``)::
         name = "mine"
         config_class = MyConfig          # a TrackerConfig subclass with method = "mine"
 
+Trackers of your own: a module that registers a tracker (its class with a ``TrackerConfig``
+subclass whose ``method`` is the tracker's name) makes it known everywhere once imported;
+:func:`load_tracker_modules` imports such modules by dotted name or from a ``.py`` file, once
+each (the evaluation grid's ``tracker_modules`` and ``--tracker-module`` use it, in every worker
+process).
+
 Named configurations: a name that is not a method but resolves to a committed YAML file under
 ``configs/trackers/`` (:data:`NAMED_CONFIGS`, e.g. ``'cpfrp_tuned'``: cPFrp with the options
 beyond the paper; ``'cpfrp_robust'``: cPFrp with the outlier-tolerant likelihood), accepted
@@ -24,10 +30,15 @@ beside the table it reads: the import graph is ``base -> registry -> config`` wi
 
 from __future__ import annotations
 
+import importlib
+import importlib.util
 import os
-from collections.abc import Mapping
+import sys
+import zlib
+from collections.abc import Iterable, Mapping
 from importlib import resources
 from pathlib import Path
+from types import ModuleType
 from typing import TYPE_CHECKING, Any
 
 from regrasp_env.config import ConfigError, read_yaml
@@ -87,6 +98,51 @@ def register_tracker(cls: type[Tracker]) -> type[Tracker]:
                          f"({_REGISTRY[name].__name__} and {cls.__name__})")
     _REGISTRY[name] = cls
     return cls
+
+
+_LOADED: dict[str, ModuleType] = {}
+"""The modules :func:`load_tracker_modules` imported, by dotted name or resolved file path."""
+
+
+def load_tracker_modules(specs: Iterable[str]) -> list[ModuleType]:
+    """Import modules that register trackers of the user's own (:func:`register_tracker`), once
+    each, so that their names work wherever a tracker name does.
+
+    :param specs: dotted module names importable from ``sys.path``, or paths of ``.py`` files
+        (relative to the working directory).
+    :return: the modules, in order.
+    :raises ValueError: a module that cannot be imported (a missing file or module, an error
+        while it runs, a tracker it registers wrongly), naming it and the reason.
+    """
+    out = []
+    for spec in specs:
+        text = str(spec)
+        path = Path(text).expanduser().resolve() if text.endswith(".py") else None
+        key = str(path) if path is not None else text
+        if key in _LOADED:
+            out.append(_LOADED[key])
+            continue
+        name = text
+        try:
+            if path is None:
+                module = importlib.import_module(text)
+            else:
+                if not path.is_file():
+                    raise FileNotFoundError(f"no such file {path}")
+                name = f"_tracker_module_{path.stem}_{zlib.crc32(key.encode()):08x}"
+                found = importlib.util.spec_from_file_location(name, path)
+                if found is None or found.loader is None:
+                    raise ImportError(f"cannot load {path} as a module")
+                module = importlib.util.module_from_spec(found)
+                sys.modules[name] = module
+                found.loader.exec_module(module)
+        except Exception as exc:
+            if path is not None:
+                sys.modules.pop(name, None)
+            raise ValueError(f"tracker module {text!r}: {type(exc).__name__}: {exc}") from None
+        _LOADED[key] = module
+        out.append(module)
+    return out
 
 
 def tracker_names() -> tuple[str, ...]:

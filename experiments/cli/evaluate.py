@@ -10,6 +10,8 @@ Grid (trackers x end-effector noise x keypoint noise x trials), resumable, into 
     python scripts/evaluate.py --grid paper --out runs/paper --jobs 2
     python scripts/evaluate.py --grid paper --out runs/abl \\
         --tracker-config configs/trackers/cpfrp.yaml --tracker-config my_cpfrp_500.yaml
+    python scripts/evaluate.py --grid paper --out runs/mine --tracker-module my_tracker.py \
+        --tracker mine                                        # a tracker of your own
 
 Trial ``i`` uses seed ``seed + i`` in every cell, so every tracker (and noise level) is run on the
 same initial scenes and noise streams: comparisons are paired. ``--out DIR`` receives
@@ -72,6 +74,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--quick", action="store_true", help="the small 'quick' grid")
     ap.add_argument("--tracker-config", action="append", default=None, metavar="PATH",
                     help="a tracker config (repeatable); replaces the grid's trackers")
+    ap.add_argument("--tracker-module", action="append", default=None, metavar="MODULE",
+                    help="a module that registers a tracker of your own (a dotted name or a "
+                         ".py file; repeatable), imported before --tracker / the grid's "
+                         "trackers are looked up and in every worker")
     ap.add_argument("--out", default=None, help="output directory (grid mode)")
     ap.add_argument("--jobs", type=cli.positive_int, default=1,
                     help="worker processes (default 1, serial)")
@@ -106,6 +112,8 @@ def grid_from_args(args: argparse.Namespace) -> tuple[Grid, str]:
         kw["trackers"] = (args.tracker,)
     if args.tracker_config:
         kw["trackers"] = tuple(args.tracker_config)
+    if args.tracker_module:
+        kw["tracker_modules"] = tuple(grid.tracker_modules) + tuple(args.tracker_module)
     if args.episodes is not None:
         kw["trials"] = args.episodes
     if args.seed is not None:

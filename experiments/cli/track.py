@@ -44,6 +44,7 @@ from experiments.tracking import (
     tracker_spec,
     write_reports,
 )
+from trackers.registry import load_tracker_modules
 
 field_of_view = cli.flag_type(float, lambda v: 0.0 < v < 180.0,
                               "a field of view strictly between 0 and 180 deg")
@@ -97,6 +98,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--ee-filter", choices=("none", "kinematic"), default="none",
                     help="EE detections raw (default) or filtered through the kinematics")
     cli.add_needle_radius(ap)
+    ap.add_argument("--tracker-module", action="append", default=[], metavar="MODULE",
+                    help="a module that registers a tracker of your own (a dotted name or a .py "
+                         "file; repeatable), imported before --trackers is read")
     ap.add_argument("--quick", action="store_true", help="a small run (seconds)")
     ap.add_argument("--out", default=None, help="output directory (default runs/track)")
     ap.add_argument("--no-progress", action="store_true")
@@ -108,6 +112,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         args.trials, args.steps = min(args.trials, QUICK_TRIALS), min(args.steps, QUICK_STEPS)
         kps = QUICK_KEYPOINT_LEVELS if kps is None else kps
         args.n_particles = QUICK_PARTICLES if args.n_particles is None else args.n_particles
+    try:
+        load_tracker_modules(args.tracker_module)
+    except ValueError as exc:
+        ap.error(f"argument --tracker-module: {exc}")
     names = [t.strip().lower() for t in args.trackers.split(",") if t.strip()]
     if not names:
         ap.error("argument --trackers: no tracker named")
@@ -135,7 +143,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         ap.error(f"argument --reference: not with {flag}: {problem}")
     try:
         args.config = TrackingConfig(
-            trackers=tuple(names), trials=args.trials, steps=args.steps,
+            trackers=tuple(names), tracker_modules=tuple(args.tracker_module),
+            trials=args.trials, steps=args.steps,
             keypoint_noise_px=kps, ee_noise=ee_levels,
             n_particles=args.n_particles, seed=args.seed, slip_step=args.slip,
             keypoints=args.keypoints, ee_filter=args.ee_filter,
