@@ -141,6 +141,27 @@ def n_particles_field(default: int | None) -> Any:
                    "particles per tracker (null: each config's own)")
 
 
+def tracker_modules_field() -> Any:
+    """Config field: modules that register trackers of the user's own."""
+    return C.param((), C.sequence(C.string),
+                   "modules that register trackers of your own (trackers.register_tracker): "
+                   "dotted names on the Python path or .py files (relative to the working "
+                   "directory), imported before the trackers are looked up")
+
+
+def import_tracker_modules(where: str, modules: tuple[str, ...]) -> None:
+    """Import ``modules`` (:func:`trackers.registry.load_tracker_modules`).
+
+    :raises ConfigError: one that cannot be imported, named with ``where``.
+    """
+    from trackers.registry import load_tracker_modules
+
+    try:
+        load_tracker_modules(modules)
+    except ValueError as exc:
+        raise C.ConfigError(f"{where}: {exc}") from None
+
+
 def seed_field() -> Any:
     """Config field: the seed of trial (episode) 0; trial ``i`` uses ``seed + i``."""
     return C.param(0, C.integer(min=0), "seed of trial 0; trial i uses seed + i")
@@ -176,11 +197,7 @@ class Grid(C.Config):
                           "policy: learned, scripted, or the path of a learned checkpoint")
     trackers: tuple[str, ...] = C.param(("pf", "cpfrp"), C.sequence(C.string, min_length=1),
                                         "tracker names or tracker config paths")
-    tracker_modules: tuple[str, ...] = C.param(
-        (), C.sequence(C.string),
-        "modules that register trackers of your own (trackers.registry.register_tracker): dotted "
-        "names on the Python path or .py files (relative to the working directory), imported "
-        "before the trackers are looked up and in every worker process")
+    tracker_modules: tuple[str, ...] = tracker_modules_field()
     ee_noise: tuple[tuple[float, float], ...] = ee_noise_field(PAPER_EE_NOISE_MM_DEG)
     keypoint_noise_px: tuple[float, ...] = keypoint_noise_field(PAPER_KEYPOINT_NOISE_PX)
     trials: int = C.param(30, C.integer(min=1), "trials (episodes) per cell")
@@ -204,12 +221,9 @@ class Grid(C.Config):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        from trackers.registry import load_tracker_modules
-
-        try:
-            load_tracker_modules(self.tracker_modules)
-        except ValueError as exc:
-            raise C.ConfigError(f"Grid.tracker_modules ('tracker_modules'): {exc}") from None
+        # a user's trackers, before their names are checked (every task carries them too, so
+        # that each worker process imports them where it makes the task's environment)
+        import_tracker_modules("Grid.tracker_modules ('tracker_modules')", self.tracker_modules)
         for t in self.trackers:
             tracker_name(t)     # an unknown name or suffix is refused here, naming it
         if self.planner and self.policy.lower() != "scripted":

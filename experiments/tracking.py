@@ -54,11 +54,13 @@ from experiments.grid import (
     DEFAULT_NEEDLE_RADIUS_MM,
     ee_filter_field,
     ee_noise_field,
+    import_tracker_modules,
     keypoint_noise_field,
     keypoints_field,
     n_particles_field,
     needle_radius_field,
     seed_field,
+    tracker_modules_field,
 )
 from experiments.metrics import DISPLAY_ERROR_KEYS, ERROR_TITLES, to_display_units
 from policies.base import EstimateSmoother
@@ -152,10 +154,7 @@ class TrackingConfig(C.Config):
     trackers: tuple[str, ...] = C.param(TRACKER_ORDER, C.sequence(C.string, min_length=1),
                                         "tracker rows: names of trackers.TRACKER_CONFIGS, "
                                         "optionally ':told' or ':untold' (the noise)")
-    tracker_modules: tuple[str, ...] = C.param(
-        (), C.sequence(C.string),
-        "modules that register trackers of your own (dotted names or .py files), imported "
-        "before the rows are looked up")
+    tracker_modules: tuple[str, ...] = tracker_modules_field()
     trials: int = C.param(20, C.integer(min=1), "trials per noise level")
     steps: int = C.param(100, C.integer(min=2), "steps per trial")
     keypoint_noise_px: tuple[float, ...] = keypoint_noise_field(KEYPOINT_LEVELS)
@@ -175,13 +174,8 @@ class TrackingConfig(C.Config):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        from trackers.registry import load_tracker_modules
-
-        try:
-            load_tracker_modules(self.tracker_modules)
-        except ValueError as exc:
-            raise C.ConfigError(f"TrackingConfig.tracker_modules ('tracker_modules'): {exc}") \
-                from None
+        import_tracker_modules("TrackingConfig.tracker_modules ('tracker_modules')",
+                               self.tracker_modules)
         for label in self.trackers:
             tracker_spec(label, "TrackingConfig.trackers ('trackers')")
         if len(set(self.trackers)) != len(self.trackers):

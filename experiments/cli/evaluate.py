@@ -10,7 +10,7 @@ Grid (trackers x end-effector noise x keypoint noise x trials), resumable, into 
     python scripts/evaluate.py --grid paper --out runs/paper --jobs 2
     python scripts/evaluate.py --grid paper --out runs/abl \\
         --tracker-config configs/trackers/cpfrp.yaml --tracker-config my_cpfrp_500.yaml
-    python scripts/evaluate.py --grid paper --out runs/mine --tracker-module my_tracker.py \
+    python scripts/evaluate.py --grid paper --out runs/mine --tracker-module my_tracker.py \\
         --tracker mine                                        # a tracker of your own
 
 Trial ``i`` uses seed ``seed + i`` in every cell, so every tracker (and noise level) is run on the
