@@ -2,8 +2,10 @@
 ``tracker_modules``, ``--tracker-module``) in this process and in every worker, refused in one
 line when the module cannot be imported."""
 
+import importlib
 import json
 import os
+import sys
 
 import pytest
 
@@ -49,12 +51,18 @@ class UsersTracker(CPFrp):
 
 @pytest.fixture(scope="module")
 def user_module(tmp_path_factory):
-    """The user's module file (registered once per test process) and the log it writes."""
+    """The user's module file and the log it writes; imported here by name, as a user's script
+    would (its tracker is registered once per test process)."""
     root = tmp_path_factory.mktemp("users")
     log = root / "log.txt"
     path = root / "users_tracker.py"
     path.write_text(USER_MODULE.format(log=str(log)))
-    return path, log
+    sys.path.insert(0, str(root))
+    try:
+        importlib.import_module("users_tracker")
+        yield path, log
+    finally:
+        sys.path.remove(str(root))
 
 
 def _events(log):
@@ -64,9 +72,9 @@ def _events(log):
 def test_the_module_is_imported_once_under_any_spelling(user_module, monkeypatch):
     path, log = user_module
     monkeypatch.chdir(path.parent)
-    (first,) = load_tracker_modules([str(path)])
-    again = load_tracker_modules(["users_tracker.py", str(path)])
-    assert again == [first, first]
+    (first,) = load_tracker_modules([str(path)])     # the file of a module imported by name
+    again = load_tracker_modules(["users_tracker.py", str(path), "users_tracker"])
+    assert first is sys.modules["users_tracker"] and again == [first, first, first]
     assert tracker_class("users_cpfrp").__name__ == "UsersTracker"
     assert _events(log).count(["import", str(os.getpid())]) == 1
 

@@ -119,6 +119,12 @@ def load_tracker_modules(specs: Iterable[str]) -> list[ModuleType]:
         text = str(spec)
         path = Path(text).expanduser().resolve() if text.endswith(".py") else None
         key = str(path) if path is not None else text
+        if key not in _LOADED and path is not None:     # imported by name already (a script's
+            for mod in list(sys.modules.values()):       # own import): the same module
+                file = getattr(mod, "__file__", None)
+                if file and Path(file).resolve() == path:
+                    _LOADED[key] = mod
+                    break
         if key in _LOADED:
             out.append(_LOADED[key])
             continue
