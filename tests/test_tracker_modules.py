@@ -57,12 +57,10 @@ def user_module(tmp_path_factory):
     log = root / "log.txt"
     path = root / "users_tracker.py"
     path.write_text(USER_MODULE.format(log=str(log)))
-    sys.path.insert(0, str(root))
-    try:
+    with pytest.MonkeyPatch.context() as patch:
+        patch.syspath_prepend(str(root))
         importlib.import_module("users_tracker")
         yield path, log
-    finally:
-        sys.path.remove(str(root))
 
 
 def _events(log):
