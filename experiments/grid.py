@@ -46,25 +46,22 @@ live (:data:`GRID_DIR`, :func:`default_runs_dir`); for an installed package the 
 installed in, which has neither."""
 
 
-def _grid_dir() -> pathlib.Path:
-    """The source checkout's ``configs/experiments``, else (an installed wheel) the package data
-    ``experiments.configs`` beside this module, which holds the same files."""
-    source = REPO_ROOT / "configs" / "experiments"
-    packaged = pathlib.Path(__file__).resolve().parent / "configs"
-    return source if source.is_dir() or not packaged.is_dir() else packaged
+IN_CHECKOUT = (REPO_ROOT / "configs" / "experiments").is_dir()
+"""Whether this package runs from a source checkout (else from an installation, a wheel)."""
 
-
-GRID_DIR = _grid_dir()
-"""Where :func:`load_grid` looks up grids given by name."""
+GRID_DIR = (REPO_ROOT / "configs" / "experiments" if IN_CHECKOUT
+            else pathlib.Path(__file__).resolve().parent / "configs")
+"""Where :func:`load_grid` looks up grids given by name: the checkout's ``configs/experiments``,
+or in an installation the package data ``experiments.configs`` beside this module (the same
+files)."""
 
 
 def default_runs_dir() -> pathlib.Path:
     """Where the command lines write when given no ``--out``: the checkout's ``runs/`` (whatever
     the working directory), or, for an installed package, ``runs/`` in the working directory
     (never inside the installation)."""
-    if (REPO_ROOT / "configs" / "experiments").is_dir():
-        return REPO_ROOT / "runs"
-    return pathlib.Path("runs")
+    return REPO_ROOT / "runs" if IN_CHECKOUT else pathlib.Path("runs")
+
 
 DEFAULT_NEEDLE_RADIUS_MM = round(DEFAULT_NEEDLE_RADIUS * 1e3, 9)
 """The environment's default needle radius (mm), 5.4 (the paper's simulation)."""
