@@ -1,24 +1,23 @@
-"""scripts/compare_checkpoints.py and policies.training.compare: bad input is one line and exit
-code 2; a checkpoint against itself gains and loses nothing; the report's counts and McNemar p
-on hand-made episodes; worker processes give the episodes one process gives; Ctrl-C reports the
-episodes that ended."""
+"""The checkpoint comparison's command line (experiments.cli.compare_checkpoints) and
+policies.training.compare: bad input is one line and exit code 2; a checkpoint against itself gains
+and loses nothing; the report's counts and McNemar p on hand-made episodes; worker processes give
+the episodes one process gives; Ctrl-C reports the episodes that ended."""
 
 import csv
 import pathlib
-import runpy
 
 import pytest
 
+from experiments.cli import compare_checkpoints as compare_cli
 from policies.learned import DEFAULT_CHECKPOINT
 from policies.training import compare, load_train_config
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
-SCRIPT = ROOT / "scripts" / "compare_checkpoints.py"
 TINY = ROOT / "configs" / "train" / "tiny.yaml"
 
 
 def cli(argv):
-    return runpy.run_path(str(SCRIPT), run_name="compare_cli")["main"](argv)
+    return compare_cli.main(argv)
 
 
 def _bad(tmp_path):

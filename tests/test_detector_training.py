@@ -263,13 +263,12 @@ def test_interrupted_first_epoch_saves_nothing(tmp_path, monkeypatch):
 
 def test_the_script_reports_an_interruption_before_the_first_epoch(tmp_path, monkeypatch,
                                                                    capsys):
-    import runpy
+    from experiments.cli.train_detector import main
 
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
 
     monkeypatch.setattr(dt, "train", interrupted)
-    main = runpy.run_path(str(ROOT / "scripts" / "train_detector.py"), run_name="cli")["main"]
     assert main(["--out", str(tmp_path / "run"), "--no-progress"]) == 130
     assert capsys.readouterr().err.strip().splitlines() == [
         "interrupted before the first epoch ended: nothing saved"]

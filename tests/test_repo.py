@@ -58,10 +58,11 @@ def test_no_machine_paths_in_tracked_sources():
 
 @pytest.mark.slow
 def test_a_built_wheel_holds_the_data_and_finds_the_named_grids(tmp_path):
-    """The wheel of the tracked sources holds every named grid, tracker config, committed
-    checkpoint and the PSM model; unpacked away from any checkout, ``load_grid`` finds the named
-    grids in it (the package data, not the source tree's ``configs/``), and the command lines'
-    default output directory is the working directory's ``runs/``."""
+    """The wheel of the tracked sources holds every named grid, tracker and training config,
+    committed checkpoint and the PSM model; unpacked away from any checkout, ``load_grid`` finds
+    the named grids in it and the trainer its configs (the package data, not the source tree's
+    ``configs/``), the command lines' default output directory is the working directory's
+    ``runs/``, a run's record names the command as a module, and the trainer runs as one."""
     src = tmp_path / "src"
     tracked = [p for p in _tracked_files() if p.is_file()]
     for path in tracked:
@@ -81,13 +82,18 @@ def test_a_built_wheel_holds_the_data_and_finds_the_named_grids(tmp_path):
                 if p.parts[:2] == ("configs", "experiments") and p.suffix == ".yaml"}
     expected |= {f"trackers/configs/{p.name}" for p in rel
                  if p.parts[:2] == ("configs", "trackers") and p.suffix == ".yaml"}
-    assert len(expected) >= 10
+    expected |= {f"policies/training/configs/{p.name}" for p in rel
+                 if p.parts[:2] == ("configs", "train") and p.suffix == ".yaml"}
+    assert len(expected) >= 10 and "policies/training/configs/tiny.yaml" in expected
     expected |= {"policies/checkpoints/residual_noisy/model.zip",
                  "regrasp_env/checkpoints/detector/model.pt", "regrasp_env/urdf/psm.urdf"}
     assert expected <= names, sorted(expected - names)
     site = tmp_path / "site"
     zipfile.ZipFile(wheel).extractall(site)
-    code = ("import experiments.grid as g; print(g.default_runs_dir()); print(g.GRID_DIR); "
+    code = ("import experiments.grid as g; from experiments import cli; "
+            "import policies.training.config as tc; "
+            "print(tc.config_file('configs/train/tiny.yaml')); print(cli.command_line('train', "
+            "['--config', 'tiny'])); print(g.default_runs_dir()); print(g.GRID_DIR); "
             "print(len(g.load_grid('quick').tasks()), g.load_grid('paper').name)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          cwd=tmp_path, env={**os.environ, "PYTHONPATH": str(site)},
@@ -96,3 +102,13 @@ def test_a_built_wheel_holds_the_data_and_finds_the_named_grids(tmp_path):
     lines = out.stdout.strip().splitlines()
     assert lines[-2] == str(site / "experiments" / "configs") and lines[-1] == "30 paper"
     assert lines[-3] == "runs"       # the working directory's, not inside the installation
+    assert lines[-4] == "python -m experiments.cli.train --config tiny"   # no scripts/ here
+    assert lines[-5] == str(site / "policies" / "training" / "configs" / "tiny.yaml")
+    # the trainer's command line runs from the installation and reads the packaged config (a
+    # run with nothing to train: refused in one line once the config has loaded)
+    out = subprocess.run([sys.executable, "-m", "experiments.cli.train", "--config", "tiny",
+                          "--set", "demo_episodes=0", "--total-timesteps", "0", "--out", "o"],
+                         capture_output=True, text=True, cwd=tmp_path,
+                         env={**os.environ, "PYTHONPATH": str(site)}, timeout=300)
+    assert out.returncode == 2 and "nothing to train" in out.stderr, out.stderr[-2000:]
+    assert len(out.stderr.strip().splitlines()) == 1 and not (tmp_path / "o").exists()

@@ -10,7 +10,11 @@ import pytest
 from regrasp_env.task import FAILURE_REASONS
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
-FRONT_ENDS = ("evaluate", "track", "reconstruct", "bench", "compare", "rig")
+FRONT_ENDS = ("evaluate", "track", "reconstruct", "bench", "compare", "rig", "tolerance",
+              "rollout", "plain_sb3", "train", "compare_checkpoints", "train_detector",
+              "eval_detector")
+CLI_MODULES = sorted(p.stem for p in (ROOT / "experiments" / "cli").glob("*.py")
+                     if p.stem != "__init__")
 
 
 def _run(*args, check=True):
@@ -24,6 +28,35 @@ def test_front_ends_are_thin_and_have_help(name):
     assert len(path.read_text().splitlines()) <= 250
     out = _run(f"scripts/{name}.py", "--help")
     assert out.stdout.startswith("usage:")
+
+
+def test_every_command_line_has_a_front_end_and_runs_as_a_module(tmp_path):
+    """Each ``experiments.cli`` module has its ``scripts/`` front end (and the front ends are
+    exactly these), and runs as ``python -m experiments.cli.NAME`` (what an installed package
+    has): ``--help`` prints its usage and exits 0. One interpreter runs them all, as ``-m``
+    does (``runpy.run_module`` as ``__main__``), from a directory outside the checkout."""
+    assert sorted(FRONT_ENDS) == CLI_MODULES
+    scripts = sorted(p.stem for p in (ROOT / "scripts").glob("*.py"))
+    assert sorted([*CLI_MODULES, "make_psm_urdf"]) == scripts
+    code = (
+        "import contextlib, io, json, runpy, sys\n"
+        "res = {}\n"
+        f"for name in {CLI_MODULES!r}:\n"
+        "    sys.argv = [name + '.py', '--help']\n"
+        "    buf = io.StringIO()\n"
+        "    try:\n"
+        "        with contextlib.redirect_stdout(buf):\n"
+        "            runpy.run_module('experiments.cli.' + name, run_name='__main__')\n"
+        "        res[name] = ('no exit', buf.getvalue())\n"
+        "    except SystemExit as exc:\n"
+        "        res[name] = (exc.code, buf.getvalue())\n"
+        "print(json.dumps(res))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         cwd=tmp_path, check=True, timeout=300)
+    res = json.loads(out.stdout.strip().splitlines()[-1])
+    for name in CLI_MODULES:
+        code_, text = res[name]
+        assert code_ in (0, None) and text.startswith("usage:"), (name, res[name])
 
 
 def test_evaluate_json_single_cell():

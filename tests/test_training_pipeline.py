@@ -1,11 +1,11 @@
-"""The pipeline end to end through scripts/train.py: bad input is one line and exit code 2 with
-nothing written; a tiny training run saves, reloads and acts; Ctrl-C saves what exists."""
+"""The pipeline end to end through its command line (experiments.cli.train, scripts/train.py): bad
+input is one line and exit code 2 with nothing written; a tiny training run saves, reloads and acts;
+Ctrl-C saves what exists."""
 
 import csv
 import dataclasses
 import json
 import pathlib
-import runpy
 import shutil
 import subprocess
 import sys
@@ -15,17 +15,19 @@ import numpy as np
 import pytest
 
 import regrasp_env  # noqa: F401
+from experiments.cli import train as train_cli
 from policies import load_policy
 from policies.learned import LearnedPolicy
 from policies.training import load_train_config, pipeline, rollout
+from policies.training.config import CONFIG_DIR, config_file
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 SCRIPT = ROOT / "scripts" / "train.py"
 
 
 def train_main(argv):
-    """``main`` of scripts/train.py, run in this process (the script is not a module)."""
-    return runpy.run_path(str(SCRIPT), run_name="train_cli")["main"](argv)
+    """The command line's ``main``, run in this process."""
+    return train_cli.main(argv)
 
 
 @pytest.fixture(scope="module")
@@ -52,6 +54,8 @@ def _bad_inputs(tmp_path):
         "malformed": (["--config", str(malformed)], [str(malformed), "not valid YAML"]),
         "unknown_key": (["--config", str(unknown)], [str(unknown), "'bc_epoch'"]),
         "missing_file": (["--config", str(tmp_path / "nope.yaml")], ["nope.yaml: no such file"]),
+        "unknown_name": (["--config", "nosuch"], ["--config nosuch: no such file",
+                                                  "built-in configs: residual, residual_noisy"]),
         "bad_set": (["--set", "batch_size=0"], ["--set batch_size", "'batch_size'"]),
         "unknown_set": (["--set", "bogus=1"], ["--set bogus", "'bogus'"]),
         "bad_flag": (["--seed", "-1"], ["--seed", "'seed'"]),
@@ -62,7 +66,8 @@ def _bad_inputs(tmp_path):
     }
 
 
-@pytest.mark.parametrize("case", ["malformed", "unknown_key", "missing_file", "bad_set",
+@pytest.mark.parametrize("case", ["malformed", "unknown_key", "missing_file", "unknown_name",
+                                  "bad_set",
                                   "unknown_set", "bad_flag", "env_refuses", "nothing",
                                   "bad_jobs", "stale_check"])
 def test_bad_input_is_one_line_exit_2_nothing_written(tmp_path, capsys, case):
@@ -77,9 +82,11 @@ def test_bad_input_is_one_line_exit_2_nothing_written(tmp_path, capsys, case):
 
 
 @pytest.mark.slow
-def test_bad_input_from_the_shell_has_no_traceback(tmp_path):
+@pytest.mark.parametrize("how", [[str(SCRIPT)], ["-m", "experiments.cli.train"]],
+                         ids=["script", "module"])
+def test_bad_input_from_the_shell_has_no_traceback(tmp_path, how):
     argv, _ = _bad_inputs(tmp_path)["unknown_key"]
-    res = subprocess.run([sys.executable, str(SCRIPT), *argv, "--out", str(tmp_path / "o")],
+    res = subprocess.run([sys.executable, *how, *argv, "--out", str(tmp_path / "o")],
                          capture_output=True, text=True, cwd=tmp_path, timeout=300)
     assert res.returncode == 2 and res.stdout == ""
     assert len(res.stderr.strip().splitlines()) == 1 and "Traceback" not in res.stderr
@@ -87,9 +94,24 @@ def test_bad_input_from_the_shell_has_no_traceback(tmp_path):
 
 def test_default_config_is_found_from_any_directory(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    args = runpy.run_path(str(SCRIPT), run_name="train_cli")
-    cfg = args["resolve"](args["parse_args"](["--seed", "5"]))
+    cfg = train_cli.resolve(train_cli.parse_args(["--seed", "5"]))
     assert cfg.seed == 5 and cfg.bc_epochs == 3
+
+
+def test_built_in_configs_by_name_and_by_checkout_path(tmp_path, monkeypatch):
+    """``--config tiny``, ``tiny.yaml`` and ``configs/train/tiny.yaml`` from another directory
+    all mean the built-in file; a file of the user's of the same name wins; an unknown name is
+    one line listing the built-in configs, with nothing written."""
+    monkeypatch.chdir(tmp_path)
+    tiny = CONFIG_DIR / "tiny.yaml"
+    assert tiny == ROOT / "configs" / "train" / "tiny.yaml" and tiny.is_file()
+    for arg in ("tiny", "tiny.yaml", "configs/train/tiny.yaml"):
+        assert config_file(arg) == tiny
+        assert train_cli.resolve(train_cli.parse_args(["--config", arg])).demo_episodes == 6
+    (tmp_path / "tiny.yaml").write_text("default:\n  demo_episodes: 2\n")
+    assert config_file("tiny.yaml") == pathlib.Path("tiny.yaml")
+    assert train_cli.resolve(train_cli.parse_args(["--config", "tiny.yaml"])).demo_episodes == 2
+    assert config_file("elsewhere/tiny.yaml") == pathlib.Path("elsewhere/tiny.yaml")
 
 
 # --------------------------------------------------------------------- tiny training run

@@ -1,4 +1,5 @@
-"""Command lines of the experiments (``scripts/*.py`` call these ``main`` functions).
+"""Command lines of the experiments, the trainers and the detector (``scripts/*.py`` call these
+``main`` functions; each also runs as ``python -m experiments.cli.NAME``).
 
 Each module has ``main(argv: list[str] | None) -> int``: argument parsing and printing only, the
 work is done by the library modules of :mod:`experiments`. Every problem with the input is one
@@ -18,8 +19,9 @@ from __future__ import annotations
 
 import argparse
 import math
+import shlex
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any, NoReturn, TypeVar
 
 from experiments.store import StoreError
@@ -57,6 +59,22 @@ def interrupted(*bars: Any) -> int:
             bar.close()
     print("interrupted: nothing written", file=sys.stderr)
     return 130
+
+
+def command_line(name: str, argv: Sequence[str] | None) -> str:
+    """How to run a command line again, for a run's record: ``python scripts/NAME.py ARGS`` in a
+    checkout, ``python -m experiments.cli.NAME ARGS`` in an installation (which has no
+    ``scripts/``).
+
+    :param name: the command line's module name in this package (``"train"``).
+    :param argv: its arguments (``None``: the process's, ``sys.argv[1:]``).
+    """
+    from experiments.grid import IN_CHECKOUT
+
+    args = list(sys.argv[1:] if argv is None else argv)
+    head = ["python", f"scripts/{name}.py"] if IN_CHECKOUT else [
+        "python", "-m", f"experiments.cli.{name}"]
+    return shlex.join([*head, *args])
 
 
 def flag_type(parse: Callable[[str], T], ok: Callable[[T], bool], what: str) -> Callable[[str], T]:

@@ -19,7 +19,8 @@ over several conditions), :mod:`~policies.training.pipeline` (the stages and :fu
 :mod:`~policies.training.records` (``log.csv``, ``curve.png``, ``meta.json``),
 :mod:`~policies.training.compare` (checkpoints on the same fresh episodes, paired;
 ``scripts/compare_checkpoints.py``).
-``scripts/train.py`` is the command line::
+The command line is :mod:`experiments.cli.train` (``scripts/train.py``, or
+``python -m experiments.cli.train`` from an installed package)::
 
     python scripts/train.py --config configs/train/residual_noisy.yaml --out runs/noisy
 

@@ -11,7 +11,7 @@ choose ``model.zip``; this is the check on fresh ones.
 
 :func:`run_paired` runs the episodes (serial or in spawned worker processes, one environment
 and every checkpoint loaded once per process); :func:`report` writes the markdown summary.
-``scripts/compare_checkpoints.py`` is the command line.
+The command line is :mod:`experiments.cli.compare_checkpoints` (``scripts/compare_checkpoints.py``).
 """
 
 from __future__ import annotations

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import pathlib
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -63,6 +64,39 @@ DEFAULT_ENV_ID = "NeedleRegrasp-v0"
 
 DEFAULT_NEEDLE_RADIUS_MM = round(geo.DEFAULT_NEEDLE_RADIUS * 1e3, 9)
 """The environment's default needle radius in mm (5.4, the paper's simulation)."""
+
+
+_CHECKOUT_CONFIGS = pathlib.Path(__file__).resolve().parents[2] / "configs" / "train"
+CONFIG_DIR = (_CHECKOUT_CONFIGS if _CHECKOUT_CONFIGS.is_dir()
+              else pathlib.Path(__file__).resolve().parent / "configs")
+"""Where the built-in training configs are (``residual``, ``residual_noisy``, ``tiny``): a
+checkout's ``configs/train``, or in an installation the package data
+``policies.training.configs`` beside this module (the same files)."""
+
+
+def config_file(name_or_path: str | os.PathLike) -> pathlib.Path:
+    """The training config file a command line's ``--config`` means.
+
+    An existing file is itself; else a built-in config (:data:`CONFIG_DIR`) given by name
+    (``tiny``, ``residual_noisy.yaml``) or by its path in a checkout
+    (``configs/train/tiny.yaml``, which then works from any directory and from an installed
+    package). Any other path is returned as given (reading it then says that there is no such
+    file).
+    """
+    path = pathlib.Path(name_or_path)
+    if path.is_file():
+        return path
+    if len(path.parts) == 1 or path.parts[-3:-1] == ("configs", "train"):
+        name = path.name if path.suffix else f"{path.name}.yaml"
+        if (CONFIG_DIR / name).is_file():
+            return CONFIG_DIR / name
+    return path
+
+
+def builtin_configs() -> list[str]:
+    """The names of the built-in training configs (:data:`CONFIG_DIR`)."""
+    return sorted(p.stem for p in CONFIG_DIR.glob("*.yaml"))
+
 
 Layer = tuple[str, Mapping[str, Any]]
 """One layer of a configuration: where it comes from (for messages) and its keys."""
@@ -349,6 +383,6 @@ def load_train_config(path: str | os.PathLike, env_id: str = DEFAULT_ENV_ID) -> 
     return TrainConfig.from_yaml(path, env_id)
 
 
-__all__ = ["DEFAULT_ENV_ID", "DEFAULT_NEEDLE_RADIUS_MM", "ConfigError", "FrozenDict",
-           "TrainConfig", "file_layers", "load_train_config", "override_layer",
-           "resolve_config"]
+__all__ = ["CONFIG_DIR", "DEFAULT_ENV_ID", "DEFAULT_NEEDLE_RADIUS_MM", "ConfigError",
+           "FrozenDict", "TrainConfig", "builtin_configs", "config_file", "file_layers",
+           "load_train_config", "override_layer", "resolve_config"]
