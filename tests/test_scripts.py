@@ -162,3 +162,18 @@ def test_ctrl_c_in_a_run_that_writes_at_the_end_is_one_line_and_130(name, tmp_pa
     assert code == 130
     assert capsys.readouterr().err.strip().splitlines() == ["interrupted: nothing written"]
     assert not out.exists() or list(out.iterdir()) == []
+
+
+def test_a_runs_record_names_the_command_as_it_was_run(monkeypatch):
+    """``experiments.cli.command_line``: run as a module, the record says ``python -m``; run as
+    the checkout's script, or called with its arguments, it names the script (in a checkout);
+    arguments are quoted for the shell."""
+    from experiments import cli
+
+    module_file = ROOT / "experiments" / "cli" / "train.py"
+    monkeypatch.setattr(sys, "argv", [str(module_file), "--out", "runs/a b"])
+    assert cli.command_line("train", None) == "python -m experiments.cli.train --out 'runs/a b'"
+    monkeypatch.setattr(sys, "argv", ["scripts/train.py", "--out", "x"])
+    assert cli.command_line("train", None) == "python scripts/train.py --out x"
+    monkeypatch.setattr(sys, "argv", [str(module_file)])
+    assert cli.command_line("train", ["--seed", "3"]) == "python scripts/train.py --seed 3"

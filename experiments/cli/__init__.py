@@ -62,20 +62,24 @@ def interrupted(*bars: Any) -> int:
 
 
 def command_line(name: str, argv: Sequence[str] | None) -> str:
-    """How to run a command line again, for a run's record: ``python scripts/NAME.py ARGS`` in a
-    checkout, ``python -m experiments.cli.NAME ARGS`` in an installation (which has no
-    ``scripts/``).
+    """How to run a command line again, for a run's record: ``python -m experiments.cli.NAME
+    ARGS`` when it was run so (``sys.argv[0]`` is this package's module) or outside a checkout
+    (an installation has no ``scripts/``), else ``python scripts/NAME.py ARGS``.
 
     :param name: the command line's module name in this package (``"train"``).
     :param argv: its arguments (``None``: the process's, ``sys.argv[1:]``).
     """
+    import pathlib
+
     from experiments.grid import IN_CHECKOUT
 
     args = list(sys.argv[1:] if argv is None else argv)
-    head = ["python", f"scripts/{name}.py"] if IN_CHECKOUT else [
+    module_file = pathlib.Path(__file__).resolve().parent / f"{name}.py"
+    as_module = argv is None and bool(sys.argv) and (
+        pathlib.Path(sys.argv[0]).resolve() == module_file)
+    head = ["python", f"scripts/{name}.py"] if IN_CHECKOUT and not as_module else [
         "python", "-m", f"experiments.cli.{name}"]
     return shlex.join([*head, *args])
-
 
 def flag_type(parse: Callable[[str], T], ok: Callable[[T], bool], what: str) -> Callable[[str], T]:
     """An argparse ``type=``: ``parse`` the text, and accept it only if ``ok`` (else the error
