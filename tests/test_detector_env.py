@@ -124,7 +124,7 @@ def _run(*args):
 def test_eval_script_writes_the_report(tmp_path):
     out = _run("scripts/eval_detector.py", "--frames", "3", "--episodes", "1", "--every", "20",
                "--out", str(tmp_path), "--json")
-    res = json.loads(out.stdout)
+    res = json.loads(out.stdout, parse_constant=lambda c: pytest.fail(f"{c} is not JSON"))
     assert {"tools in view", "reset frames", "scripted episodes",
             "tools out of view"} <= set(res["results"])
     assert res["timing"]["median_ms"] > 0

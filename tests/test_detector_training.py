@@ -204,12 +204,33 @@ def test_tiny_training_run_writes_a_loadable_checkpoint(tmp_path):
                  "examples.png"):
         assert (tmp_path / name).is_file(), name
     assert meta["command"] == "pytest" and "torch" in meta["versions"]
-    assert json.loads((tmp_path / "meta.json").read_text())["best_epoch"] == 1
+    assert _strict_json(tmp_path / "meta.json")["best_epoch"] == 1
     d = det.load_detector(tmp_path)
     assert d.threshold == meta["threshold"] and d.config.channels == (8, 8, 8, 8)
     assert DetectorTrainConfig.from_yaml(tmp_path / "config.yaml") == cfg
     uv, vis, conf = d.detect(np.zeros((2, 256, 256, 3), np.uint8))
     assert uv.shape == (2, 5, 2) and vis.shape == conf.shape == (2, 5)
+
+
+def _strict_json(path):
+    """The file as JSON, refusing ``NaN`` and ``Infinity`` (not JSON; strict readers fail)."""
+
+    def refuse(name):
+        raise ValueError(f"{path}: {name} is not JSON")
+
+    return json.loads(path.read_text(), parse_constant=refuse)
+
+
+def test_json_ready_writes_undefined_metrics_as_null():
+    from regrasp_env.detector_training import json_ready
+
+    meta = {"median_px": math.nan, "p95": np.float64(np.inf), "rates": [1.0, -math.inf],
+            "nested": {"n": np.int64(3), "a": np.array([0.5, np.nan])}, "name": "x"}
+    text = json.dumps(json_ready(meta))
+    assert json.loads(text, parse_constant=lambda c: pytest.fail(c)) == {
+        "median_px": None, "p95": None, "rates": [1.0, None],
+        "nested": {"n": 3, "a": [0.5, None]}, "name": "x"}
+    assert meta["median_px"] != meta["median_px"]      # the original is left as it was
 
 
 def _tiny(epochs):

@@ -109,7 +109,9 @@ def main(argv: list[str] | None = None) -> int:
         text = ev.report(results, timing, detector, command, figure.name)
         (out / "detector.md").write_text(text)
     if args.json:
-        print(json.dumps({"results": results, "timing": timing}))
+        from regrasp_env.detector_training import json_ready
+
+        print(json.dumps(json_ready({"results": results, "timing": timing})))
         return 0
     print(ev.markdown_table(results))
     print(f"detect(): median {timing['median_ms']:.2f} ms per stereo pair "
