@@ -280,9 +280,49 @@ def tracker_label(spec: str) -> str:
     return s.lower()
 
 
+TOLD, UNTOLD = "told", "untold"
+"""Suffixes of a row label (``"cpfrp_tuned:untold"``): the tracker is told the recording's noise
+or not (:func:`tracker_spec`)."""
+
+
+def tracker_spec(label: str, where: str = "tracker") -> tuple[str, bool]:
+    """The tracker configuration a row label names, and whether it is told the noise.
+
+    :param label: ``NAME`` (any of :data:`trackers.TRACKER_CONFIGS`) or
+        ``NAME:told`` / ``NAME:untold``. Without a suffix, named configurations
+        (:data:`trackers.NAMED_CONFIGS`, e.g. ``cpfrp_tuned``, whose ``sigma_o`` and
+        EE-noise model read the told noise) are told and the paper's methods are not.
+    :param where: what the label came from, for the error.
+    :return: ``(name, told)``.
+    :raises ConfigError: an unknown name or suffix.
+    """
+    from trackers.registry import NAMED_CONFIGS, config_names
+
+    names = config_names()      # the registry now: a user's registered trackers included
+    name, sep, suffix = str(label).partition(":")
+    if name not in names or (sep and suffix not in (TOLD, UNTOLD)):
+        raise C.ConfigError(f"{where}: unknown tracker {label!r}; choose from "
+                            f"{list(names)}, optionally with ':{TOLD}' or ':{UNTOLD}'")
+    return name, (suffix == TOLD if sep else name in NAMED_CONFIGS)
+
+
+def told_noise(name: str, ee_pos_noise_mm: float, ee_rot_noise_deg: float,
+               keypoint_noise_px: float) -> dict[str, float]:
+    """The overrides that tell tracker configuration ``name`` the noise it will see:
+    ``keypoint_noise_px`` = sigma_n (at 0 px the config's ``sigma_o_min``, the smallest value a
+    told ``sigma_o`` takes anyway), ``ee_pos_noise_m`` = sigma_ep, ``ee_rot_noise_rad`` =
+    sigma_eo. The tracking experiment (:func:`experiments.tracking.build_tracker`) and the
+    evaluation grids (:func:`experiments.runner.env_kwargs`) both use it."""
+    from trackers import load_config
+
+    return {"keypoint_noise_px": max(keypoint_noise_px, load_config(name).sigma_o_min),
+            "ee_pos_noise_m": ee_pos_noise_mm * 1e-3,
+            "ee_rot_noise_rad": math.radians(ee_rot_noise_deg)}
+
+
 def tracker_name(spec: Any) -> tuple[str | None, bool]:
     """The tracker configuration a grid's tracker entry names, and whether it is told the noise
-    (:func:`experiments.tracking.tracker_spec`: named configurations such as ``cpfrp_tuned`` are
+    (:func:`tracker_spec`: named configurations such as ``cpfrp_tuned`` are
     told unless written ``NAME:untold``, the paper's methods are not unless ``NAME:told``).
 
     :return: ``(name, told)``; ``(None, False)`` for ``None``, ``"none"``, ``"oracle"`` and
@@ -292,8 +332,6 @@ def tracker_name(spec: Any) -> tuple[str | None, bool]:
     s = None if spec is None else str(spec)
     if s is None or s.lower() in ("none", "oracle") or s.endswith(CONFIG_SUFFIXES):
         return None, False
-    from experiments.tracking import tracker_spec
-
     return tracker_spec(s.lower(), "grid tracker")
 
 

@@ -39,7 +39,14 @@ from typing import Any
 
 import numpy as np
 
-from experiments.grid import OPTIONAL_TASK_FIELDS, TASK_FIELDS, Grid, Task, tracker_name
+from experiments.grid import (
+    OPTIONAL_TASK_FIELDS,
+    TASK_FIELDS,
+    Grid,
+    Task,
+    told_noise,
+    tracker_name,
+)
 from experiments.metrics import to_display_units
 from experiments.report import initial_scene
 from regrasp_env.config import ConfigError
@@ -77,8 +84,6 @@ def env_kwargs(task: Task) -> dict[str, Any]:
     if name is not None:
         kwargs["tracker"] = name
         if told:      # told the cell's noise, as in the tracking experiment
-            from experiments.tracking import told_noise
-
             overrides.update(told_noise(name, task["ee_pos_noise_mm"], task["ee_rot_noise_deg"],
                                         task["keypoint_noise_px"]))
     if overrides:

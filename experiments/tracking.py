@@ -60,7 +60,9 @@ from experiments.grid import (
     n_particles_field,
     needle_radius_field,
     seed_field,
+    told_noise,
     tracker_modules_field,
+    tracker_spec,
 )
 from experiments.metrics import DISPLAY_ERROR_KEYS, ERROR_TITLES, to_display_units
 from policies.base import EstimateSmoother
@@ -80,9 +82,6 @@ KEYPOINT_LEVELS: tuple[float, ...] = PAPER_KEYPOINT_NOISE_PX
 """The paper's keypoint noise levels ``sigma_n`` (px)."""
 REFERENCE = "reference"
 """The label of the batch-posterior row (:func:`run_reference`)."""
-TOLD, UNTOLD = "told", "untold"
-"""Suffixes of a row label (``"cpfrp_tuned:untold"``): the tracker is told the recording's noise
-or not (:func:`tracker_spec`)."""
 
 Row = dict[str, Any]
 Level = tuple[float, float, float]
@@ -95,41 +94,6 @@ def _fov(where: str, value: Any) -> float:
     if not 0.0 < v < 180.0:
         raise C.ConfigError(f"{where} must lie strictly between 0 and 180 deg, got {v:g}")
     return v
-
-
-def tracker_spec(label: str, where: str = "tracker") -> tuple[str, bool]:
-    """The tracker configuration a row label names, and whether it is told the noise.
-
-    :param label: ``NAME`` (any of :data:`trackers.TRACKER_CONFIGS`) or
-        ``NAME:told`` / ``NAME:untold``. Without a suffix, named configurations
-        (:data:`trackers.NAMED_CONFIGS`, e.g. ``cpfrp_tuned``, whose ``sigma_o`` and
-        EE-noise model read the told noise) are told and the paper's methods are not.
-    :param where: what the label came from, for the error.
-    :return: ``(name, told)``.
-    :raises ConfigError: an unknown name or suffix.
-    """
-    from trackers.registry import NAMED_CONFIGS, config_names
-
-    names = config_names()      # the registry now: a user's registered trackers included
-    name, sep, suffix = str(label).partition(":")
-    if name not in names or (sep and suffix not in (TOLD, UNTOLD)):
-        raise C.ConfigError(f"{where}: unknown tracker {label!r}; choose from "
-                            f"{list(names)}, optionally with ':{TOLD}' or ':{UNTOLD}'")
-    return name, (suffix == TOLD if sep else name in NAMED_CONFIGS)
-
-
-def told_noise(name: str, ee_pos_noise_mm: float, ee_rot_noise_deg: float,
-               keypoint_noise_px: float) -> dict[str, float]:
-    """The overrides that tell tracker configuration ``name`` the noise it will see:
-    ``keypoint_noise_px`` = sigma_n (at 0 px the config's ``sigma_o_min``, the smallest value a
-    told ``sigma_o`` takes anyway), ``ee_pos_noise_m`` = sigma_ep, ``ee_rot_noise_rad`` =
-    sigma_eo. The tracking experiment (:func:`build_tracker`) and the evaluation grids
-    (:func:`experiments.runner.env_kwargs`) both use it."""
-    from trackers import load_config
-
-    return {"keypoint_noise_px": max(keypoint_noise_px, load_config(name).sigma_o_min),
-            "ee_pos_noise_m": ee_pos_noise_mm * 1e-3,
-            "ee_rot_noise_rad": math.radians(ee_rot_noise_deg)}
 
 
 def reference_problem(ee_noise: Sequence[tuple[float, float]], slip_step: int | None,
