@@ -1,4 +1,4 @@
-# A tiny training run (about 35 s on 2 CPU cores): the whole pipeline of residual.yaml on
+# A tiny training run (10-35 s on 2 CPU cores): the whole pipeline of residual.yaml on
 # the oracle with few episodes and steps, to check an installation or a change.
 #   python scripts/train.py --config configs/train/tiny.yaml --out runs/tiny
 default:
