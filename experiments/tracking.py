@@ -9,18 +9,18 @@ uses seed ``seed + i``; the trajectory and the tracker draw from generators deri
 (``[seed, 7]`` and ``[seed, 11]``), never from the environment's stream.
 
 Rows (:attr:`TrackingConfig.trackers`) name a method (``"cpfrp"``) or a named configuration
-(``"cpfrp_tuned"``, any of :data:`trackers.TRACKER_CONFIGS`), optionally with a suffix
-``":told"`` or ``":untold"`` (:func:`tracker_spec`). A tracker that is *told* the noise is built
-with the recording's noise levels (:func:`build_tracker`: ``keypoint_noise_px`` = sigma_n,
+(``"cpfrp_tuned"``, any of :data:`trackers.TRACKER_CONFIGS`), optionally with a suffix ``":told"``
+or ``":untold"`` (:func:`experiments.grid.tracker_spec`). A tracker that is *told* the noise is
+built with the recording's noise levels (:func:`build_tracker`: ``keypoint_noise_px`` = sigma_n,
 ``ee_pos_noise_m`` = sigma_ep, ``ee_rot_noise_rad`` = sigma_eo); named configurations are told
 unless ``":untold"`` (then e.g. ``cpfrp_tuned`` estimates ``sigma_o`` online and takes the EE
 detections as exact), the paper's methods are not unless ``":told"``. With
-:attr:`TrackingConfig.reference`, the ``reference`` row is the batch posterior of the static
-grasp on the same detections (:func:`run_reference`, :mod:`trackers.reference`): the data's
-limit, summarised like the trackers; it is only that for a static grasp seen through exact EE
-detections, so it is refused with EE noise or a slip. :attr:`TrackingConfig.camera_fov_deg`
-replaces the default camera (31.8 deg) by ``StereoCamera.from_fov``, in the recording
-environment and so in every tracker and the reference.
+:attr:`TrackingConfig.reference`, the ``reference`` row is the batch posterior of the static grasp
+on the same detections (:func:`run_reference`, :mod:`trackers.reference`): the data's limit,
+summarised like the trackers; it is only that for a static grasp seen through exact EE detections,
+so it is refused with EE noise or a slip. :attr:`TrackingConfig.camera_fov_deg` replaces the default
+camera (31.8 deg) by ``StereoCamera.from_fov``, in the recording environment and so in every tracker
+and the reference.
 
 Per step and tracker a *row* holds the step, the four tracking errors
 (:func:`regrasp_env.perception.tracking_errors` in display units,
@@ -300,10 +300,10 @@ def check_camera(cfg: TrackingConfig) -> None:
 
 
 def build_tracker(label: str, recording: Recording, n_particles: int | None) -> Tracker:
-    """A fresh tracker for a row label (:func:`tracker_spec`) on the recording's camera, needle
-    and box; told the recording's noise if the label says so.
+    """A fresh tracker for a row label (:func:`experiments.grid.tracker_spec`) on the
+    recording's camera, needle and box; told the recording's noise if the label says so.
 
-    Told: the overrides of :func:`told_noise`.
+    Told: the overrides of :func:`experiments.grid.told_noise`.
 
     :param label: row label (``"pf"``, ``"cpfrp_tuned"``, ``"cpfrp_tuned:untold"``, ...).
     :param recording: the trial's :func:`record_sequence`.

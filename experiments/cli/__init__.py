@@ -2,8 +2,10 @@
 ``main`` functions; each also runs as ``python -m experiments.cli.NAME``).
 
 Each module has ``main(argv: list[str] | None) -> int``: argument parsing and printing only, the
-work is done by the library modules of :mod:`experiments`. Every problem with the input is one
-line on stderr naming the flag or the file, and return code 2, before anything is written:
+work is done by the library modules (:mod:`experiments`; :mod:`policies.training` for the policy's
+trainer, :mod:`regrasp_env.detector_training` and ``detector_eval`` for the detector's). Every
+problem with the input is one line on stderr naming the flag or the file, and return code 2,
+before anything is written:
 
 * :class:`Parser` reports argparse errors (a bad value of a flag) in one line;
 * the flag types below check numbers where they are parsed;
@@ -80,6 +82,7 @@ def command_line(name: str, argv: Sequence[str] | None) -> str:
     head = ["python", f"scripts/{name}.py"] if IN_CHECKOUT and not as_module else [
         "python", "-m", f"experiments.cli.{name}"]
     return shlex.join([*head, *args])
+
 
 def flag_type(parse: Callable[[str], T], ok: Callable[[T], bool], what: str) -> Callable[[str], T]:
     """An argparse ``type=``: ``parse`` the text, and accept it only if ``ok`` (else the error

@@ -38,8 +38,9 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
                                                    "the first is the reference")
     ap.add_argument("--names", help="comma-separated names, one per checkpoint (default: the "
                                     "file or directory names)")
-    ap.add_argument("--config", help="training config whose conditions the episodes run in "
-                                     "(default: config.yaml beside the first checkpoint)")
+    ap.add_argument("--config", help="training config whose conditions the episodes run in: a "
+                                     "file or a built-in name (residual, residual_noisy, tiny; "
+                                     "default: config.yaml beside the first checkpoint)")
     ap.add_argument("--episodes", type=int, default=1000, help="episodes (default %(default)s)")
     ap.add_argument("--seed", type=int, default=DEFAULT_SEED,
                     help="seed of the first episode (default %(default)s)")

@@ -9,7 +9,7 @@
 
 ``--trackers`` takes methods and named configurations (``trackers.TRACKER_CONFIGS``); a named
 configuration (``cpfrp_tuned``) is told the recording's noise unless written ``NAME:untold``, a
-method is not unless written ``NAME:told`` (:func:`experiments.tracking.tracker_spec`).
+method is not unless written ``NAME:told`` (:func:`experiments.grid.tracker_spec`).
 ``--reference`` adds the batch posterior of the static grasp (the data's limit; refused with
 ``--ee-noise`` or ``--slip``, where it is none). ``--camera-fov-deg`` records with a camera of that
 horizontal field of view (the default camera's is 31.8 deg), which every tracker then uses.
