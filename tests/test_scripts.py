@@ -14,7 +14,7 @@ FRONT_ENDS = ("evaluate", "track", "reconstruct", "bench", "compare", "rig", "to
               "rollout", "plain_sb3", "train", "compare_checkpoints", "train_detector",
               "eval_detector")
 CLI_MODULES = sorted(p.stem for p in (ROOT / "experiments" / "cli").glob("*.py")
-                     if p.stem != "__init__")
+                     if p.stem not in ("__init__", "__main__"))
 
 
 def _run(*args, check=True):
@@ -57,6 +57,23 @@ def test_every_command_line_has_a_front_end_and_runs_as_a_module(tmp_path):
     for name in CLI_MODULES:
         code_, text = res[name]
         assert code_ in (0, None) and text.startswith("usage:"), (name, res[name])
+
+
+def test_the_package_lists_its_command_lines(tmp_path):
+    """``python -m experiments.cli`` lists every command line (its list cannot drift from the
+    modules); an argument is one line and exit code 2."""
+    from experiments.cli.__main__ import COMMANDS
+
+    assert sorted(COMMANDS) == CLI_MODULES
+    out = subprocess.run([sys.executable, "-m", "experiments.cli"], capture_output=True,
+                         text=True, cwd=tmp_path, check=True, timeout=120)
+    assert out.stdout.startswith("usage: python -m experiments.cli.NAME")
+    listed = [line.split()[0] for line in out.stdout.splitlines() if line.startswith("  ")]
+    assert sorted(listed) == CLI_MODULES
+    bad = subprocess.run([sys.executable, "-m", "experiments.cli", "train"], capture_output=True,
+                         text=True, cwd=tmp_path, timeout=120)
+    assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1
+    assert "run python -m experiments.cli.train" in bad.stderr
 
 
 def test_evaluate_json_single_cell():
