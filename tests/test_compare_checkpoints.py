@@ -108,6 +108,27 @@ def test_a_checkpoint_against_itself_gains_and_loses_nothing(tmp_path, capsys):
 
 
 @pytest.mark.slow
+def test_learned_names_the_committed_checkpoint_and_its_conditions(tmp_path, capsys,
+                                                                   monkeypatch):
+    """``learned`` is the committed run directory (its config.yaml the default conditions, its
+    name in the report ``learned``), from any working directory."""
+    seen = {}
+
+    def record(checkpoints, cfg, seeds, **kwargs):
+        seen.update(checkpoints=list(checkpoints), cfg=cfg, seeds=list(seeds))
+        return []
+
+    monkeypatch.setattr(compare, "run_paired", record)
+    monkeypatch.chdir(tmp_path)
+    assert cli(["learned", str(DEFAULT_CHECKPOINT), "--episodes", "3", "--no-progress"]) == 0
+    assert seen["checkpoints"] == [str(DEFAULT_CHECKPOINT.parent), str(DEFAULT_CHECKPOINT)]
+    assert seen["cfg"] == load_train_config(DEFAULT_CHECKPOINT.parent / "config.yaml")
+    assert "Paired evaluation: learned, residual_noisy/model" in capsys.readouterr().out
+    (tmp_path / "learned").mkdir()                # a directory of the user's of that name wins
+    assert cli(["learned", "--episodes", "1", "--no-progress"]) == 2
+    assert "no config.yaml beside learned" in capsys.readouterr().err
+
+
 def test_worker_processes_give_the_episodes_of_one_process():
     """On the committed checkpoint's own conditions (a mixture: its config, with read-only
     mappings, passes to the workers)."""

@@ -5,7 +5,8 @@ conditions: is the RL phase better than the behaviour cloning it started from?
         policies/checkpoints/residual_noisy --names BC,RL --episodes 1000 --jobs 2
     python -m experiments.cli.compare_checkpoints runs/a runs/b --config residual_noisy
 
-Every checkpoint (a ``.zip`` or a run directory of ``scripts/train.py``) runs the same episodes,
+Every checkpoint (a ``.zip``, a run directory of ``scripts/train.py``, or ``learned``: the
+committed policy's run directory, wherever the package is installed) runs the same episodes,
 one reset seed each (``--seed``, ``--seed + 1``, ...): the same condition of the config's mixture,
 scene and noise. The report gives each one's successes, mean steps and failures, each one after
 the first against the first (episodes gained and lost, McNemar's exact p, the step difference
@@ -34,8 +35,9 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(prog="compare_checkpoints.py",
                                  description="Paired evaluation of learned-policy checkpoints "
                                              "on the same fresh episodes.")
-    ap.add_argument("checkpoints", nargs="+", help="checkpoint .zip files or run directories; "
-                                                   "the first is the reference")
+    ap.add_argument("checkpoints", nargs="+", help="checkpoint .zip files or run directories "
+                                                   "(learned: the committed one); the first is "
+                                                   "the reference")
     ap.add_argument("--names", help="comma-separated names, one per checkpoint (default: the "
                                     "file or directory names)")
     ap.add_argument("--config", help="training config whose conditions the episodes run in: a "
@@ -50,11 +52,28 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     return ap.parse_args(argv)
 
 
+LEARNED = "learned"
+"""The checkpoint argument that names the committed policy (its run directory,
+``policies.learned.DEFAULT_CHECKPOINT``'s), as ``--policy learned`` does elsewhere."""
+
+
+def _checkpoint_paths(checkpoints: Sequence[str]) -> list[str]:
+    """The arguments with ``learned`` (when no such file or directory exists) replaced by the
+    committed policy's run directory."""
+    from policies.learned import DEFAULT_CHECKPOINT
+
+    return [str(DEFAULT_CHECKPOINT.parent) if c == LEARNED and not pathlib.Path(c).exists()
+            else c for c in checkpoints]
+
+
 def _names(args: argparse.Namespace) -> list[str]:
     if args.names is None:
         out = []
         for c in args.checkpoints:
             p = pathlib.Path(c)
+            if c == LEARNED and not p.exists():
+                out.append(LEARNED)
+                continue
             out.append(p.name if p.is_dir() else (p.parent.name + "/" + p.stem))
         return out
     names = [n.strip() for n in args.names.split(",")]
@@ -72,7 +91,7 @@ def _config_file(args: argparse.Namespace) -> pathlib.Path:
             raise FileNotFoundError(f"--config {args.config}: no such file (built-in configs: "
                                     f"{', '.join(builtin_configs())})")
         return path
-    first = pathlib.Path(args.checkpoints[0])
+    first = pathlib.Path(_checkpoint_paths(args.checkpoints)[0])
     run_dir = first if first.is_dir() else first.parent
     path = run_dir / "config.yaml"
     if not path.is_file():
@@ -102,7 +121,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         names = _names(args)
         cfg_path = _config_file(args)
         cfg = load_train_config(cfg_path)
-        check_checkpoints(args.checkpoints)
+        checkpoints = _checkpoint_paths(args.checkpoints)
+        check_checkpoints(checkpoints)
         if args.out:
             check_writable(pathlib.Path(args.out), ["compare.md", "episodes.csv"])
     except (ValueError, FileNotFoundError, StoreError) as exc:  # ConfigError is a ValueError
@@ -115,7 +135,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     with tqdm(total=len(seeds), desc="episodes", unit="ep", file=sys.stderr,
               disable=args.no_progress, dynamic_ncols=True) as bar:
         try:
-            episodes = run_paired(args.checkpoints, cfg, seeds, jobs=args.jobs,
+            episodes = run_paired(checkpoints, cfg, seeds, jobs=args.jobs,
                                   on_episode=lambda ep: bar.update(1))
         except (ValueError, TypeError) as exc:  # the environment refuses the config
             bar.close()
