@@ -323,3 +323,25 @@ def test_bad_input_is_one_line(tmp_path):
                check=False)
     assert out.returncode == 2 and out.stderr.strip().splitlines() == [
         f"error: detector checkpoint not found: {tmp_path / 'missing.pt'}"]
+
+
+@pytest.mark.parametrize("name", ["train_detector", "eval_detector"])
+def test_an_out_under_a_file_is_refused_in_one_line_before_any_work(tmp_path, monkeypatch, capsys,
+                                                                    name):
+    """Both detector command lines check ``--out`` as the other command lines do
+    (:func:`experiments.store.check_writable`): a file in its path is one line, exit code 2,
+    before any frame is rendered."""
+    import importlib
+
+    from regrasp_env import detector_data as dd
+
+    monkeypatch.setattr(dd, "render_frames", lambda *a, **k: pytest.fail("frames rendered"))
+    monkeypatch.setattr(dt, "train", lambda *a, **k: pytest.fail("training started"))
+    blocker = tmp_path / "notes.txt"
+    blocker.write_text("the user's")
+    out = blocker / "run"
+    main = importlib.import_module(f"experiments.cli.{name}").main
+    assert main(["--out", str(out), "--no-progress"]) == 2
+    assert capsys.readouterr().err.strip().splitlines() == [
+        f"error: output directory {out}: {blocker} exists and is not a directory"]
+    assert blocker.read_text() == "the user's"

@@ -22,6 +22,7 @@ import pathlib
 import sys
 
 from experiments import cli
+from experiments.store import StoreError, check_writable
 
 
 def parse_args(argv: list[str] | None):
@@ -54,9 +55,9 @@ def main(argv: list[str] | None = None) -> int:
         overrides = {} if args.threshold is None else {"threshold": args.threshold}
         detector = det.load_detector(args.checkpoint, **overrides)
         out = pathlib.Path(args.out) if args.out else None
-        if out is not None and out.exists() and not out.is_dir():
-            raise ValueError(f"--out {out}: exists and is not a directory")
-    except (ValueError, OSError) as exc:
+        if out is not None:
+            check_writable(out, ["detector.md", "detector.png"])
+    except (ValueError, OSError, StoreError) as exc:
         return cli.fail(exc)
     from regrasp_env import detector_data as dd
     from regrasp_env import detector_eval as ev

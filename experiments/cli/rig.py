@@ -13,7 +13,6 @@ from __future__ import annotations
 import json
 import math
 import pathlib
-import shlex
 import sys
 
 from experiments import cli
@@ -77,7 +76,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         return cli.interrupted(bar)
     bar.close()
-    command = shlex.join(["python", "scripts/rig.py", *(sys.argv[1:] if argv is None else argv)])
+    command = cli.command_line("rig", argv)
     if args.json:
         print(json.dumps({r.rig: {"learned_rms_mm": rig.rms_norm(r.learned_rms),
                                   "detection_rms_mm": rig.rms_norm(r.detection_rms),

@@ -27,6 +27,7 @@ import pathlib
 import sys
 
 from experiments import cli
+from experiments.store import StoreError, check_writable
 
 
 def parse_args(argv: list[str] | None):
@@ -72,14 +73,13 @@ def main(argv: list[str] | None = None) -> int:
             from experiments.grid import default_runs_dir
 
             out = default_runs_dir() / f"detector_seed{cfg.seed}"
-        if out.exists() and not out.is_dir():
-            raise ValueError(f"--out {out}: exists and is not a directory")
+        check_writable(out)
         earlier = earlier_outputs(out)
         if earlier and not args.overwrite:
             raise ValueError(f"--out {out} holds an earlier detector training run "
                              f"({', '.join(earlier)}); choose another --out, or pass "
                              f"--overwrite to replace it")
-    except ValueError as exc:
+    except (ValueError, StoreError) as exc:
         return cli.fail(exc)
     command = cli.command_line("train_detector", argv)
     print(f"training the keypoint detector into {out} ({cfg.n_train} frames, "
