@@ -231,6 +231,25 @@ def plain(value: Any) -> Any:
     return value
 
 
+def json_ready(obj: Any) -> Any:
+    """``obj`` with every number that is not finite (a metric with nothing to measure: the median
+    error of a detector that found no point, the loss of a training stage that made no update)
+    as ``None``, so that the JSON written is standard (``null``; ``NaN`` is not JSON, and strict
+    readers refuse it). Lists, tuples and mappings are copied (mappings as dicts); NumPy scalars
+    and arrays become Python numbers and lists; anything else is returned as it is."""
+    if isinstance(obj, Mapping):
+        return {k: json_ready(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_ready(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return json_ready(obj.tolist())
+    if isinstance(obj, np.generic):
+        obj = obj.item()
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
 # ------------------------------------------------------------------------------ the base class
 C = TypeVar("C", bound="Config")
 

@@ -61,6 +61,7 @@ from regrasp_env.config import (
     Config,
     ConfigError,
     integer,
+    json_ready,
     nonneg,
     param,
     parse_yaml,
@@ -273,24 +274,6 @@ def _json_default(o: Any) -> Any:
     return str(o)
 
 
-def json_ready(obj: Any) -> Any:
-    """``obj`` with every number that is not finite (a metric with nothing to measure: the median
-    error of a detector that found no point) as ``None``, so that the JSON written is standard
-    (``null``; ``NaN`` is not JSON, and strict readers refuse it). Lists, tuples and dicts are
-    copied; NumPy scalars and arrays become Python numbers and lists."""
-    if isinstance(obj, dict):
-        return {k: json_ready(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [json_ready(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return json_ready(obj.tolist())
-    if isinstance(obj, np.generic):
-        obj = obj.item()
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    return obj
-
-
 # ------------------------------------------------------------------------------ training
 Say = Callable[[str], None]
 
@@ -470,4 +453,4 @@ def train(cfg: DetectorTrainConfig, out: str | os.PathLike, command: str = "",
 
 
 __all__ = ["DetectorTrainConfig", "LOG_FIELDS", "OUTPUTS", "apply_overrides", "earlier_outputs",
-           "heatmap_loss", "json_ready", "library_versions", "make_batch", "needle_crop", "train"]
+           "heatmap_loss", "library_versions", "make_batch", "needle_crop", "train"]

@@ -222,7 +222,7 @@ def _strict_json(path):
 
 
 def test_json_ready_writes_undefined_metrics_as_null():
-    from regrasp_env.detector_training import json_ready
+    from regrasp_env.config import json_ready
 
     meta = {"median_px": math.nan, "p95": np.float64(np.inf), "rates": [1.0, -math.inf],
             "nested": {"n": np.int64(3), "a": np.array([0.5, np.nan])}, "name": "x"}

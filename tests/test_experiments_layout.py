@@ -29,3 +29,33 @@ def test_packaged():
 @pytest.mark.parametrize("path", PY_FILES, ids=[p.name for p in PY_FILES])
 def test_no_import_path_manipulation(path):
     assert "sys." + "path" not in path.read_text()
+
+
+CLI_FILES = sorted((ROOT / "experiments" / "cli").glob("*.py"))
+
+
+@pytest.mark.parametrize("path", CLI_FILES, ids=[p.name for p in CLI_FILES])
+def test_json_output_goes_through_print_json(path):
+    """A command line's ``--json`` output is printed by ``cli.print_json`` (standard JSON), never
+    by ``json.dumps`` of its own, which writes ``NaN`` for a metric with nothing to measure."""
+    if path.name != "__init__.py":
+        assert "json.dumps(" not in path.read_text(), path.name
+
+
+def test_print_json_is_one_line_of_standard_json(capsys):
+    import json
+
+    import numpy as np
+
+    from experiments import cli
+
+    cli.print_json({"rate": float("nan"), "p": np.float64(0.5), "n": np.int64(3),
+                    "errors": np.array([1.0, np.inf]), "runs": (1, -float("inf")), "name": "x"})
+    out = capsys.readouterr().out
+    assert out.count("\n") == 1
+
+    def refuse(name):
+        raise AssertionError(f"{name} is not JSON")
+
+    assert json.loads(out, parse_constant=refuse) == {
+        "rate": None, "p": 0.5, "n": 3, "errors": [1.0, None], "runs": [1, None], "name": "x"}

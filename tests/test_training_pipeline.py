@@ -181,6 +181,22 @@ def test_overwrite_leaves_no_file_of_the_earlier_run(tmp_path, monkeypatch, caps
 
 
 @pytest.mark.slow
+def test_a_stage_without_updates_is_recorded_as_null_in_standard_json(tmp_path, capsys):
+    """With ``bc_epochs=0`` behaviour cloning has no loss: ``meta.json`` records ``null`` (it
+    wrote ``NaN``, which is not JSON; strict readers such as ``jq`` refuse it)."""
+    out = tmp_path / "run"
+    argv = [a if a != "bc_epochs=2" else "bc_epochs=0" for a in _tiny_argv(out, 20)]
+    assert train_main(argv) == 0
+    capsys.readouterr()
+
+    def refuse(name):
+        raise AssertionError(f"meta.json holds {name}, which is not JSON")
+
+    meta = json.loads((out / "meta.json").read_text(), parse_constant=refuse)
+    assert meta["stages"]["bc"]["epochs"] == 0 and meta["stages"]["bc"]["loss"] is None
+    assert meta["evaluations"][0]["stage"] == "bc" and meta["evaluations"][0]["bc_loss"] is None
+
+
 def test_tiny_training_run_saves_reloads_and_acts(tmp_path, env, capsys):
     out = tmp_path / "run"
     assert train_main(_tiny_argv(out, 200, seed=3)) == 0

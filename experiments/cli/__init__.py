@@ -11,6 +11,9 @@ before anything is written:
 * the flag types below check numbers where they are parsed;
 * :func:`fail` prints any other problem (an invalid config file, an unusable output directory).
 
+A ``--json`` output is one line of standard JSON (:func:`print_json`: a number that is not
+finite is ``null``).
+
 Ctrl-C during a run that writes its outputs at the end is one line, ``interrupted: nothing
 written``, and return code 130 (:func:`interrupted`); the grid (which keeps the episodes that
 ended), the trainings and ``compare_checkpoints.py`` (which finish with what they have) say what
@@ -20,6 +23,7 @@ they kept.
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import shlex
 import sys
@@ -61,6 +65,14 @@ def interrupted(*bars: Any) -> int:
             bar.close()
     print("interrupted: nothing written", file=sys.stderr)
     return 130
+
+
+def print_json(obj: Any) -> None:
+    """Print ``obj`` as one line of standard JSON: numbers that are not finite as ``null``
+    (:func:`regrasp_env.config.json_ready`; ``NaN`` is not JSON), NumPy values as numbers."""
+    from regrasp_env.config import json_ready
+
+    print(json.dumps(json_ready(obj)))
 
 
 def command_line(name: str, argv: Sequence[str] | None) -> str:

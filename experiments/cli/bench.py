@@ -7,7 +7,6 @@ figures; asserts nothing.
 
 from __future__ import annotations
 
-import json
 import sys
 
 from experiments import cli
@@ -59,7 +58,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         return cli.interrupted()
     if args.json:
-        print(json.dumps(out))
+        cli.print_json(out)
         return 0
     for k, v in out.items():
         if k == "tracker_table":

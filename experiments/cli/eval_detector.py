@@ -16,7 +16,6 @@ line on stderr, exit code 2.
 
 from __future__ import annotations
 
-import json
 import os
 import pathlib
 import sys
@@ -110,9 +109,7 @@ def main(argv: list[str] | None = None) -> int:
         text = ev.report(results, timing, detector, command, figure.name)
         (out / "detector.md").write_text(text)
     if args.json:
-        from regrasp_env.detector_training import json_ready
-
-        print(json.dumps(json_ready({"results": results, "timing": timing})))
+        cli.print_json({"results": results, "timing": timing})
         return 0
     print(ev.markdown_table(results))
     print(f"detect(): median {timing['median_ms']:.2f} ms per stereo pair "

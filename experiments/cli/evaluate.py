@@ -27,7 +27,6 @@ the first episode runs; a problem is one line on stderr and return code 2.
 from __future__ import annotations
 
 import argparse
-import json
 import pathlib
 import sys
 import time
@@ -137,7 +136,7 @@ def grid_from_args(args: argparse.Namespace) -> tuple[Grid, str]:
 
 def _print_single(result: dict[str, Any], as_json: bool) -> None:
     if as_json:
-        print(json.dumps(result))
+        cli.print_json(result)
         return
     lo, hi = result["wilson95"]
     print(f"policy {result['policy']}, tracker {result['tracker']}, noise: "

@@ -9,7 +9,6 @@ training episodes' mean length.
 
 from __future__ import annotations
 
-import json
 import sys
 
 from experiments import cli
@@ -41,7 +40,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         return cli.interrupted(bar)
     bar.close()
-    print(json.dumps(result))
+    cli.print_json(result)
     return 0
 
 

@@ -13,7 +13,6 @@ the errors (``--json``: one JSON object).
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -71,7 +70,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         return cli.interrupted()
     if args.json:
-        print(json.dumps({"figure": str(path), "episodes": summary}))
+        cli.print_json({"figure": str(path), "episodes": summary})
         return 0
     for row in summary:
         parts = [f"seed {row['seed']}:"]

@@ -10,7 +10,6 @@ writes nothing and returns 130).
 
 from __future__ import annotations
 
-import json
 import math
 import pathlib
 import sys
@@ -78,9 +77,9 @@ def main(argv: list[str] | None = None) -> int:
     bar.close()
     command = cli.command_line("rig", argv)
     if args.json:
-        print(json.dumps({r.rig: {"learned_rms_mm": rig.rms_norm(r.learned_rms),
-                                  "detection_rms_mm": rig.rms_norm(r.detection_rms),
-                                  "spread_mm": rig.rms_norm(r.spread)} for r in results}))
+        cli.print_json({r.rig: {"learned_rms_mm": rig.rms_norm(r.learned_rms),
+                                "detection_rms_mm": rig.rms_norm(r.detection_rms),
+                                "spread_mm": rig.rms_norm(r.spread)} for r in results})
     else:
         for r in results:
             print(f"{r.rig}: learned from the joints {rig.rms_norm(r.learned_rms):.2f} mm rms, "

@@ -13,7 +13,6 @@ line on stdout is a JSON summary of the episode.
 
 from __future__ import annotations
 
-import json
 import math
 import pathlib
 import sys
@@ -95,8 +94,8 @@ def main(argv: list[str] | None = None) -> int:
             ro.write_still(pathlib.Path(args.still), result.frames[k])
     except OSError as exc:
         return cli.fail(exc)
-    print(json.dumps({**result.summary(), "out": str(out),
-                      "seconds": round(time.perf_counter() - t0, 1)}))
+    cli.print_json({**result.summary(), "out": str(out),
+                    "seconds": round(time.perf_counter() - t0, 1)})
     return 0
 
 

@@ -13,7 +13,6 @@ Trial ``i`` uses seed ``seed + i`` at every level and draws its error direction 
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import pathlib
 import sys
@@ -115,7 +114,7 @@ def main(argv: list[str] | None = None) -> int:
         tol.write_csv(out / "results.csv", result)
         tol.plot(out / "tolerance.png", result, title)
     if args.json:
-        print(json.dumps(tol.summary(result)))
+        cli.print_json(tol.summary(result))
     else:
         print(tol.markdown(result, title))
         print(f"{total} episodes in {time.perf_counter() - t0:.1f} s"

@@ -35,7 +35,6 @@ The last line on stdout is a JSON summary of the run.
 from __future__ import annotations
 
 import argparse
-import json
 import pathlib
 import sys
 from collections.abc import Sequence
@@ -139,12 +138,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ValueError, FileNotFoundError, ImportError) as exc:  # ConfigError is a ValueError
         return error(exc)
     best = meta.get("best", {})
-    print(json.dumps({"out": str(out), "wall_seconds": round(meta["wall_seconds"], 1),
-                      "total_env_steps": meta["total_env_steps"],
-                      "rl_timesteps": meta["rl_timesteps"],
-                      "best_eval_success": best.get("success_rate"),
-                      "best_stage": best.get("stage"), "ships": meta.get("ships"),
-                      "interrupted": meta["interrupted"]}))
+    cli.print_json({"out": str(out), "wall_seconds": round(meta["wall_seconds"], 1),
+                    "total_env_steps": meta["total_env_steps"],
+                    "rl_timesteps": meta["rl_timesteps"],
+                    "best_eval_success": best.get("success_rate"),
+                    "best_stage": best.get("stage"), "ships": meta.get("ships"),
+                    "interrupted": meta["interrupted"]})
     return 130 if meta["interrupted"] else 0
 
 

@@ -22,7 +22,6 @@ nothing (one line, exit code 130). The last line on stdout is a JSON summary of 
 
 from __future__ import annotations
 
-import json
 import pathlib
 import sys
 
@@ -55,7 +54,6 @@ def main(argv: list[str] | None = None) -> int:
         DetectorTrainConfig,
         apply_overrides,
         earlier_outputs,
-        json_ready,
         train,
     )
 
@@ -94,12 +92,12 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
         return 130
     val = meta["validation"]
-    print(json.dumps(json_ready({"out": str(out), "best_epoch": meta["best_epoch"],
-                      "threshold": meta["threshold"], "median_px": val["median_px"],
-                      "p95_px": val["p95_px"], "miss_rate": val["miss_rate"],
-                      "swap_rate": val["swap_rate"], "minutes": meta["timings_s"]["total_s"] / 60,
-                      "checkpoint_bytes": meta["checkpoint_bytes"],
-                      "interrupted": "interrupted" in meta})))
+    cli.print_json({"out": str(out), "best_epoch": meta["best_epoch"],
+                    "threshold": meta["threshold"], "median_px": val["median_px"],
+                    "p95_px": val["p95_px"], "miss_rate": val["miss_rate"],
+                    "swap_rate": val["swap_rate"], "minutes": meta["timings_s"]["total_s"] / 60,
+                    "checkpoint_bytes": meta["checkpoint_bytes"],
+                    "interrupted": "interrupted" in meta})
     return 130 if "interrupted" in meta else 0
 
 

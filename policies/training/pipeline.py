@@ -86,6 +86,7 @@ from policies.training.data import Episodes, behaviour_clone, prefill, rollout
 from policies.training.records import CsvLog, json_default, library_versions, plot_curve
 from policies.training.td3bc import TD3BC, build_model, save_model
 from policies.training.wrappers import make_raw_env, make_train_env
+from regrasp_env.config import json_ready
 from regrasp_env.task import FAILURE_REASONS
 
 OUTPUTS = ("model.zip", "last_model.zip", "bc_model.zip", "rl_model.zip", "confirm.md",
@@ -445,7 +446,8 @@ def finish(run: Run) -> None:
         save_model(run.model, run.out / "model.zip")
     conf = meta.get("confirmation", {})
     meta["ships"] = conf.get("ships") or meta.get("best", {}).get("stage")
-    (run.out / "meta.json").write_text(json.dumps(meta, indent=1, default=json_default))
+    (run.out / "meta.json").write_text(json.dumps(json_ready(meta), indent=1,
+                                                  default=json_default))
     plot_curve(run.out / "log.csv", run.out / "curve.png",
                f"{run.env_id}, tracker {run.cfg.tracker}, seed {run.cfg.seed}",
                confirmation_note(conf))
