@@ -31,6 +31,7 @@ from collections.abc import Callable, Sequence
 from typing import Any, NoReturn, TypeVar
 
 from experiments.store import StoreError
+from regrasp_env.config import json_ready
 
 T = TypeVar("T")
 
@@ -70,8 +71,6 @@ def interrupted(*bars: Any) -> int:
 def print_json(obj: Any) -> None:
     """Print ``obj`` as one line of standard JSON: numbers that are not finite as ``null``
     (:func:`regrasp_env.config.json_ready`; ``NaN`` is not JSON), NumPy values as numbers."""
-    from regrasp_env.config import json_ready
-
     print(json.dumps(json_ready(obj)))
 
 
