@@ -28,6 +28,8 @@ import pathlib
 import sys
 from collections.abc import Sequence
 
+from experiments import cli
+
 DEFAULT_SEED = 600000
 
 
@@ -107,10 +109,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     from policies.training.compare import check_checkpoints, report, run_paired, write_csv
     from policies.training.config import load_train_config
 
-    def error(message: str) -> int:
-        print(f"error: {message}", file=sys.stderr)
-        return 2
-
     try:
         if args.episodes < 1:
             raise ValueError(f"--episodes {args.episodes}: must be at least 1")
@@ -126,7 +124,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.out:
             check_writable(pathlib.Path(args.out), ["compare.md", "episodes.csv"])
     except (ValueError, FileNotFoundError, StoreError) as exc:  # ConfigError is a ValueError
-        return error(" ".join(str(exc).split()))
+        return cli.fail(" ".join(str(exc).split()))
 
     seeds = range(args.seed, args.seed + args.episodes)
     shown = args.config or str(cfg_path)  # as given (the default: beside the checkpoint)
@@ -139,7 +137,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                                   on_episode=lambda ep: bar.update(1))
         except (ValueError, TypeError) as exc:  # the environment refuses the config
             bar.close()
-            return error(f"the environment of {shown}: " + " ".join(str(exc).split()))
+            return cli.fail(f"the environment of {shown}: " + " ".join(str(exc).split()))
         except KeyboardInterrupt as exc:
             episodes = getattr(exc, "episodes", [])
             title += f", interrupted after {len(episodes)} of {len(seeds)} episodes"

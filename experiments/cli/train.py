@@ -106,16 +106,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     from policies.training.config import ConfigError
     from policies.training.pipeline import EarlierRun, train
 
-    def error(exc: BaseException) -> int:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-
     if args.jobs < 1:
-        return error(ValueError(f"--jobs must be at least 1, got {args.jobs}"))
+        return cli.fail(f"--jobs must be at least 1, got {args.jobs}")
     try:
         cfg = resolve(args)
     except ConfigError as exc:
-        return error(exc)
+        return cli.fail(exc)
     if args.out:
         out = pathlib.Path(args.out)
     else:
@@ -125,18 +121,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         check_writable(out)
     except StoreError as exc:
-        return error(exc)
+        return cli.fail(exc)
     command = cli.command_line("train", argv)
     try:
         meta = train(cfg, out, args.env_id, command, progress=not args.no_progress,
                      echo=lambda msg: tqdm.write(msg, file=sys.stderr), jobs=args.jobs,
                      overwrite=args.overwrite)
     except EarlierRun as exc:
-        return error(ValueError(f"--out {exc.out} holds an earlier training run "
-                                f"({', '.join(exc.files)}); choose another --out, or pass "
-                                f"--overwrite to replace it"))
+        return cli.fail(f"--out {exc.out} holds an earlier training run "
+                        f"({', '.join(exc.files)}); choose another --out, or pass "
+                        f"--overwrite to replace it")
     except (ValueError, FileNotFoundError, ImportError) as exc:  # ConfigError is a ValueError
-        return error(exc)
+        return cli.fail(exc)
     best = meta.get("best", {})
     cli.print_json({"out": str(out), "wall_seconds": round(meta["wall_seconds"], 1),
                     "total_env_steps": meta["total_env_steps"],
