@@ -194,3 +194,16 @@ def test_a_runs_record_names_the_command_as_it_was_run(monkeypatch):
     assert cli.command_line("train", None) == "python scripts/train.py --out x"
     monkeypatch.setattr(sys, "argv", [str(module_file)])
     assert cli.command_line("train", ["--seed", "3"]) == "python scripts/train.py --seed 3"
+
+
+@pytest.mark.parametrize("script, flag", [("train", "--seed"), ("compare_checkpoints",
+                                                                 "--episodes")])
+def test_a_bad_flag_value_of_the_trainer_and_the_comparison_is_one_line(script, flag):
+    """The policy trainer and the checkpoint comparison parse their flags with ``cli.Parser`` as
+    the other command lines do: a value that is not a number is one line naming the flag, exit 2
+    (they printed argparse's usage block and the error, five lines)."""
+    args = [flag, "x"] if script == "train" else ["learned", flag, "x"]
+    out = _run(f"scripts/{script}.py", *args, check=False)
+    assert out.returncode == 2
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and f"argument {flag}: invalid int value: 'x'" in lines[0], lines

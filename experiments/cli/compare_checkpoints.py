@@ -34,9 +34,9 @@ DEFAULT_SEED = 600000
 
 
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
-    ap = argparse.ArgumentParser(prog="compare_checkpoints.py",
-                                 description="Paired evaluation of learned-policy checkpoints "
-                                             "on the same fresh episodes.")
+    ap = cli.Parser(prog="compare_checkpoints.py",
+                    description="Paired evaluation of learned-policy checkpoints on the same "
+                                "fresh episodes.")
     ap.add_argument("checkpoints", nargs="+", help="checkpoint .zip files or run directories "
                                                    "(learned: the committed one); the first is "
                                                    "the reference")

@@ -47,9 +47,9 @@ DEFAULT_CONFIG = "configs/train/residual.yaml"
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     from policies.training.config import DEFAULT_ENV_ID
 
-    ap = argparse.ArgumentParser(prog="train.py",
-                                 description="Train the learned regrasp policy (a TD3 residual "
-                                             "on the scripted planner) on NeedleRegrasp-v0.")
+    ap = cli.Parser(prog="train.py",
+                    description="Train the learned regrasp policy (a TD3 residual on the "
+                                "scripted planner) on NeedleRegrasp-v0.")
     ap.add_argument("--config", default=DEFAULT_CONFIG,
                     help="hyperparameter YAML keyed by env id, or a built-in config by name "
                          "(residual, residual_noisy, tiny; default: %(default)s)")
