@@ -50,6 +50,7 @@ from experiments.grid import (
 from experiments.metrics import to_display_units
 from experiments.report import initial_scene
 from regrasp_env.config import ConfigError
+from regrasp_env.perception import TrackerError
 
 Record = dict[str, Any]
 """One finished episode (see the module docstring)."""
@@ -126,29 +127,44 @@ def make_env_and_policy(task: Task) -> tuple[Any, Any]:
     return _ENV_CACHE[key]
 
 
+def episode_name(task: Task) -> str:
+    """A task in a few words: tracker, noise levels, EE filter, policy, seed."""
+    return (f"tracker {task['tracker']}, sigma_n {task['keypoint_noise_px']:g} px, EE noise "
+            f"{task['ee_pos_noise_mm']:g} mm / {task['ee_rot_noise_deg']:g} deg, ee_filter "
+            f"{task['ee_filter']}, policy {task['policy']}, seed {task['seed']}")
+
+
 def run_task(task: Task) -> Record:
     """Run one episode and return its record (a pure function of the task).
 
     :param task: a task of :meth:`experiments.grid.Grid.tasks`.
+    :raises regrasp_env.perception.TrackerError: the tracker returned an unusable estimate (the
+        message names the episode).
     """
     env, policy = make_env_and_policy(task)
-    obs, info = env.reset(seed=task["seed"])
+    try:
+        obs, info = env.reset(seed=task["seed"])
+    except TrackerError as exc:
+        raise TrackerError(f"{exc} (episode: {episode_name(task)})") from None
     scene = initial_scene(info)
     policy.reset()
     t0 = time.perf_counter()
     steps = 0
     at_grasp = None
     errors = []
-    while True:
-        obs, reward, term, trunc, info = env.step(policy.act(obs))
-        steps += 1
-        err = info.get("tracking_error")
-        if err is not None:
-            errors.append(err)
-            if at_grasp is None and info["holds"][1]:
-                at_grasp = err
-        if term or trunc:
-            break
+    try:
+        while True:
+            obs, reward, term, trunc, info = env.step(policy.act(obs))
+            steps += 1
+            err = info.get("tracking_error")
+            if err is not None:
+                errors.append(err)
+                if at_grasp is None and info["holds"][1]:
+                    at_grasp = err
+            if term or trunc:
+                break
+    except TrackerError as exc:   # name the episode, so that it can be replayed alone
+        raise TrackerError(f"{exc} (episode: {episode_name(task)})") from None
     seconds = time.perf_counter() - t0
     reason = None if info["is_success"] else (info.get("failure_reason") or "timeout")
     rec: Record = {k: task[k] for k in TASK_FIELDS + OPTIONAL_TASK_FIELDS if k in task}

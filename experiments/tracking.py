@@ -361,8 +361,9 @@ def run_tracker(name: str, recording: Recording, seed: int, n_particles: int | N
     :param recording: the trial's :func:`record_sequence`.
     :param seed: the trial's seed; the tracker's generator is ``[seed, 11]``.
     :param n_particles: particles (``None``: the config's own).
+    :raises regrasp_env.perception.TrackerError: the tracker returned an unusable estimate.
     """
-    from regrasp_env.perception import tracking_errors
+    from regrasp_env.perception import TrackerError, check_estimate, tracking_errors
 
     tracker = build_tracker(name, recording, n_particles)
     rng = np.random.default_rng([seed, 11])
@@ -373,6 +374,10 @@ def run_tracker(name: str, recording: Recording, seed: int, n_particles: int | N
         t0 = time.perf_counter()
         est = tracker.reset(frame, rng) if k == 0 else tracker.update(frame)
         ms = 1e3 * (time.perf_counter() - t0)
+        try:
+            check_estimate(est, name, k)
+        except TrackerError as exc:
+            raise TrackerError(f"{exc} (trial seed {seed})") from None
         errors = tracking_errors(est, H_true, H_rel_true, frame.H_c_e)
         if k == 1:
             rel_mean.reset()

@@ -50,7 +50,13 @@ from regrasp_env import render as rd
 from regrasp_env.camera import StereoCamera
 from regrasp_env.config import ConfigError
 from regrasp_env.noise import NoiseModel
-from regrasp_env.perception import Estimator, Measurement, NeedleEstimate, tracking_errors
+from regrasp_env.perception import (
+    Estimator,
+    Measurement,
+    NeedleEstimate,
+    check_estimate,
+    tracking_errors,
+)
 from regrasp_env.psm import Psm
 from regrasp_env.scene import StereoScene, ToolModel
 from regrasp_env.sensor import EE_FILTERS, KEYPOINT_MODES, Sensor
@@ -116,7 +122,9 @@ class NeedleRegraspEnv(gym.Env):
     :param ee_rot_noise_rad: ``sigma_eo`` (rad).
     :param tracker: ``None`` (estimate block zero, flagged invalid), ``"oracle"`` (true relative
         pose), or an :class:`~regrasp_env.perception.Estimator` (a tracker, as the tracker
-        wrapper installs it).
+        wrapper installs it). Every estimate it returns is checked
+        (:func:`regrasp_env.perception.check_estimate`): ``reset`` and ``step`` raise
+        :class:`~regrasp_env.perception.TrackerError` on one that is not a finite rigid pose.
     :param max_episode_steps: episode length; the registered env adds a ``TimeLimit`` of the same.
     :param goal_tolerance: success tolerance (m of arc) between PSM2's grasp and the goal point
         (:attr:`regrasp_env.task.JudgeConfig.goal_tolerance`; overrides ``judge``'s).
@@ -361,7 +369,8 @@ class NeedleRegraspEnv(gym.Env):
         self._measurement = self._sense()
         if self.estimator is not None:
             est_rng = np.random.default_rng(int(self.np_random.integers(0, 2**63 - 1)))
-            self._estimate = self.estimator.reset(self._measurement, est_rng)
+            self._estimate = check_estimate(self.estimator.reset(self._measurement, est_rng),
+                                            self.tracker_name, 0)
         else:
             self._estimate = None
         obs = self._get_obs()
@@ -411,7 +420,8 @@ class NeedleRegraspEnv(gym.Env):
             self._judge(a)
             self._measurement = self._sense()
             if self.estimator is not None:
-                self._estimate = self.estimator.update(self._measurement)
+                self._estimate = check_estimate(self.estimator.update(self._measurement),
+                                                self.tracker_name, st.steps)
             obs = self._get_obs()
             self._last_obs = obs
         if st.steps >= self.max_episode_steps and not st.over:

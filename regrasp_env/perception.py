@@ -19,6 +19,11 @@ two types are the only ones that cross the boundary between the environment and 
     flags of the filter step. The policy sees a fixed-length summary of it
     (:func:`regrasp_env.observation.estimate_block`).
 
+:func:`check_estimate` is the environment's check of every estimate a tracker returns (a
+:class:`TrackerError` naming the tracker and the frame when it is not a finite rigid pose with
+finite spread: a tracker whose arithmetic broke, or one that averaged rotation matrices, would
+otherwise reach the policy as NaN or a sheared "rotation").
+
 :func:`tracking_errors` compares an estimate with the truth; its keys (:data:`ERROR_KEYS`, SI
 units) are the one naming scheme of tracking errors (tables convert units at the edge).
 
@@ -186,6 +191,70 @@ class NeedleEstimate:
             out[name] = np.array(v, dtype=float) if isinstance(v, np.ndarray) else v
         out["info"] = dict(self.info)
         return out
+
+
+class TrackerError(RuntimeError):
+    """A tracker returned an estimate the environment cannot use (:func:`check_estimate`)."""
+
+
+RIGID_TOL = 1e-6
+"""Largest deviation of an estimate's rotation block from orthonormality (``|R^T R - I|``, max
+entry) and of its last row from ``(0, 0, 0, 1)`` that :func:`check_estimate` accepts: float
+round-off of composed rigid transforms is ~1e-15; a weighted mean of rotation matrices (a
+classic averaging slip) is off by 1e-3 or more."""
+
+
+def _pose_problem(H: Any, name: str) -> str | None:
+    try:
+        H = np.asarray(H, dtype=float)
+    except (TypeError, ValueError):
+        return f"{name} is not numeric"
+    if H.shape != (4, 4):
+        return f"{name} has shape {H.shape}, not (4, 4)"
+    if not np.isfinite(H).all():
+        return f"{name} contains NaN or inf"
+    R = H[:3, :3]
+    off = max(float(np.abs(R.T @ R - np.eye(3)).max()),
+              float(np.abs(H[3] - (0.0, 0.0, 0.0, 1.0)).max()))
+    if off > RIGID_TOL or np.linalg.det(R) < 0.0:
+        return f"{name} is not a rigid transform (off by {off:.2g}; a rotation block must be " \
+               f"orthonormal with determinant +1)"
+    return None
+
+
+def check_estimate(estimate: Any, tracker: str, frame: int) -> NeedleEstimate:
+    """Return ``estimate`` if the environment can use it, else raise :class:`TrackerError`.
+
+    Usable: a :class:`NeedleEstimate` whose ``H_e_n`` (and ``H_c_n`` unless ``None``) is a
+    finite rigid transform (within :data:`RIGID_TOL`) and whose ``pos_std``, ``rot_std``,
+    ``ess`` and ``state_unit`` (unless ``None``) are finite.
+
+    :param estimate: what the tracker's ``reset`` or ``update`` returned.
+    :param tracker: the tracker's name, for the message.
+    :param frame: 0 for ``reset``, else the step of the episode.
+    :raises TrackerError: one line naming the tracker, the frame and every problem found.
+    """
+    where = f"tracker {tracker!r} at {'reset' if frame == 0 else f'step {frame}'}"
+    if not isinstance(estimate, NeedleEstimate):
+        raise TrackerError(f"{where} returned {type(estimate).__name__}, not a "
+                           f"regrasp_env.perception.NeedleEstimate")
+    problems = [_pose_problem(estimate.H_e_n, "H_e_n")]
+    if estimate.H_c_n is not None:
+        problems.append(_pose_problem(estimate.H_c_n, "H_c_n"))
+    for name in ("pos_std", "rot_std", "ess", "state_unit"):
+        value = getattr(estimate, name)
+        if value is None and name == "state_unit":
+            continue
+        try:
+            finite = bool(np.isfinite(np.asarray(value, dtype=float)).all())
+        except (TypeError, ValueError):
+            finite = False
+        if not finite:
+            problems.append(f"{name} is not finite ({value!r})")
+    found = [p for p in problems if p]
+    if found:
+        raise TrackerError(f"{where} returned an unusable estimate: {'; '.join(found)}")
+    return estimate
 
 
 class Estimator(Protocol):

@@ -38,6 +38,7 @@ from experiments.grid import Grid, default_runs_dir, grid_path, task_key
 from experiments.report import REPORT_FILES, single_cell, summarize, write_reports
 from experiments.runner import check_backend, check_setup, run_tasks, scene_mismatch
 from experiments.store import EpisodeStore, check_writable
+from regrasp_env.perception import TrackerError
 
 STORE_FILES = ("episodes.jsonl", "grid.json")
 
@@ -207,6 +208,14 @@ def main(argv: list[str] | None = None) -> int:
         log(f"interrupted: {len(records)} episodes are saved"
             + (f" in {store.path}; rerun the same command to resume" if store else ""))
         return 130
+    except TrackerError as exc:   # a tracker of the user's that broke: stop, keep the episodes
+        if bar is not None:
+            bar.close()
+        saved = "" if store is None else (
+            f"; {len(records)} finished episode{'' if len(records) == 1 else 's'} saved in "
+            f"{store.path} (the same command resumes once the tracker is fixed)")
+        cli.fail(f"{exc}{saved}")
+        return 1
     if bar is not None:
         bar.close()
     elapsed = time.perf_counter() - t0

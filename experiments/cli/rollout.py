@@ -20,6 +20,7 @@ import time
 
 from experiments import cli
 from experiments.store import check_writable
+from regrasp_env.perception import TrackerError
 
 
 def parse_args(argv: list[str] | None = None):
@@ -84,6 +85,9 @@ def main(argv: list[str] | None = None) -> int:
         result = ro.record_rollout(env, policy, args.seed, title)
     except KeyboardInterrupt:
         return cli.interrupted()
+    except TrackerError as exc:
+        cli.fail(f"{exc}; nothing written")
+        return 1
     finally:
         env.close()
     try:

@@ -44,6 +44,7 @@ from experiments.tracking import (
     tracker_spec,
     write_reports,
 )
+from regrasp_env.perception import TrackerError
 from trackers.registry import load_tracker_modules
 
 field_of_view = cli.flag_type(float, lambda v: 0.0 < v < 180.0,
@@ -182,6 +183,11 @@ def main(argv: list[str] | None = None) -> int:
         result = run_experiment(cfg, on_run=None if bar is None else lambda: bar.update(1))
     except KeyboardInterrupt:
         return cli.interrupted(bar)
+    except TrackerError as exc:   # a tracker of the user's that broke
+        if bar is not None:
+            bar.close()
+        cli.fail(f"{exc}; nothing written")
+        return 1
     if bar is not None:
         bar.close()
     text, slip_text = write_reports(out, cfg, result)
