@@ -24,7 +24,24 @@ from typing import Any
 import numpy as np
 
 VIDEO_SUFFIXES = (".gif", ".mp4")
-"""The video formats :func:`write_video` writes (anything else: a directory of PNGs)."""
+"""The video formats :func:`write_video` writes (a path without a media suffix: a directory of
+PNGs)."""
+
+OTHER_MEDIA_SUFFIXES = (".avi", ".mov", ".mkv", ".webm", ".wmv", ".m4v", ".mpg", ".mpeg",
+                        ".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".apng")
+"""Suffixes of videos and images :func:`write_video` does not write: an output path ending in
+one is refused (:func:`check_video_path`) rather than made a directory of that name."""
+
+
+def check_video_path(path: pathlib.Path, flag: str = "--out") -> None:
+    """Refuse an output path that names a media file of a format not written here.
+
+    :raises ValueError: ``path`` ends in one of :data:`OTHER_MEDIA_SUFFIXES`.
+    """
+    suffix = pathlib.Path(path).suffix.lower()
+    if suffix in OTHER_MEDIA_SUFFIXES:
+        raise ValueError(f"{flag} {path}: {suffix} is not written here; use .gif or .mp4 for a "
+                         f"video, or a path without a suffix for a directory of PNG frames")
 SCALE = 2
 """The left image (256 px) is enlarged this many times."""
 PANEL_HEIGHT = 150
@@ -158,12 +175,16 @@ def record_rollout(env: Any, policy: Any, seed: int, title: str = "") -> Rollout
 
 def write_video(path: pathlib.Path, frames: Sequence[np.ndarray], fps: int = FPS,
                 hold_last: int = 15) -> None:
-    """Write ``frames`` (RGB uint8) to ``path``: ``.gif`` or ``.mp4``; any other path is a
-    directory that receives ``frame_0000.png``, ... . The last frame is held ``hold_last``
-    frames longer (videos only)."""
+    """Write ``frames`` (RGB uint8) to ``path``: ``.gif`` or ``.mp4``; a path without a media
+    suffix is a directory that receives ``frame_0000.png``, ... . The last frame is held
+    ``hold_last`` frames longer (videos only).
+
+    :raises ValueError: no frames, or a media suffix of another format (:func:`check_video_path`).
+    """
     import cv2
 
     path = pathlib.Path(path)
+    check_video_path(path, "path")
     if not frames:
         raise ValueError("no frames to write")
     seq = list(frames) + [frames[-1]] * hold_last

@@ -101,12 +101,15 @@ def test_command_line_writes_the_video_and_a_still(tmp_path, capsys):
     (["--still", "x.jpg"], ["--still", ".png"]),
     (["--tracker", "nonsense"], ["nonsense"]),
     (["--policy", "nope.zip"], ["nope.zip"]),
+    (["--out", "v.avi"], ["--out", ".avi", ".gif", ".mp4"]),
+    (["--out", "v.PNG"], ["--out", ".png", "directory"]),
 ])
 def test_bad_input_is_one_line(tmp_path, cli_fails, argv, words):
     out = tmp_path / "v.gif"
-    argv = [a if a != "x.jpg" else str(tmp_path / "x.jpg") for a in argv]
-    cli_fails(main, ["--out", str(out), *argv], *words)
-    assert not out.exists()
+    argv = [str(tmp_path / a) if a in ("x.jpg", "v.avi", "v.PNG") else a for a in argv]
+    cli_fails(main, ["--out", str(out), *argv], *words)   # a later --out replaces the first
+    assert not out.exists() and not (tmp_path / "v.avi").exists()
+    assert not (tmp_path / "v.PNG").exists()
 
 
 def test_unwritable_output_is_one_line(tmp_path, cli_fails):

@@ -6,7 +6,8 @@ policy's phase (see :mod:`experiments.rollout`).
     python scripts/rollout.py --tracker cpfrp --keypoint-noise-px 3 --ee-pos-noise-mm 1 \\
         --ee-rot-noise-deg 5 --policy learned --out runs/rollout.mp4 --still runs/frame.png
 
-``--out`` ending in ``.gif`` or ``.mp4`` is a video; any other path a directory of PNG frames.
+``--out`` ending in ``.gif`` or ``.mp4`` is a video; a path without a suffix a directory of PNG
+frames (another video or image suffix, ``.avi``, ``.png``, ..., is refused).
 ``--still PATH`` also writes one frame (``--still-step``, default: the last) as a PNG. The last
 line on stdout is a JSON summary of the episode.
 """
@@ -37,7 +38,8 @@ def parse_args(argv: list[str] | None = None):
                     help="tracker particles (default: the tracker config's)")
     ap.add_argument("--max-steps", type=cli.positive_int, default=150,
                     help="episode length (default: 150)")
-    ap.add_argument("--out", required=True, help=".gif, .mp4, or a directory for PNG frames")
+    ap.add_argument("--out", required=True,
+                    help=".gif, .mp4, or a directory (no suffix) for PNG frames")
     ap.add_argument("--still", default=None, help="also write one frame here (PNG)")
     ap.add_argument("--still-step", type=cli.nonneg_int, default=None,
                     help="the step of --still (default: the last)")
@@ -67,6 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.n_particles is not None and tracker not in (None, "oracle"):
         kwargs["tracker_overrides"] = {"n_particles": args.n_particles}
     try:
+        ro.check_video_path(out)
         target = out if out.suffix.lower() in ro.VIDEO_SUFFIXES else out / "frame_0000.png"
         check_writable(target.parent, [target.name])
         if args.still:
