@@ -32,16 +32,6 @@ OTHER_MEDIA_SUFFIXES = (".avi", ".mov", ".mkv", ".webm", ".wmv", ".m4v", ".mpg",
 """Suffixes of videos and images :func:`write_video` does not write: an output path ending in
 one is refused (:func:`check_video_path`) rather than made a directory of that name."""
 
-
-def check_video_path(path: pathlib.Path, flag: str = "--out") -> None:
-    """Refuse an output path that names a media file of a format not written here.
-
-    :raises ValueError: ``path`` ends in one of :data:`OTHER_MEDIA_SUFFIXES`.
-    """
-    suffix = pathlib.Path(path).suffix.lower()
-    if suffix in OTHER_MEDIA_SUFFIXES:
-        raise ValueError(f"{flag} {path}: {suffix} is not written here; use .gif or .mp4 for a "
-                         f"video, or a path without a suffix for a directory of PNG frames")
 SCALE = 2
 """The left image (256 px) is enlarged this many times."""
 PANEL_HEIGHT = 150
@@ -71,6 +61,17 @@ class Rollout:
     def summary(self) -> dict[str, Any]:
         return {"success": self.success, "failure_reason": self.failure_reason,
                 "steps": self.steps, "frames": len(self.frames)}
+
+
+def check_video_path(path: pathlib.Path, flag: str = "--out") -> None:
+    """Refuse an output path that names a media file of a format not written here.
+
+    :raises ValueError: ``path`` ends in one of :data:`OTHER_MEDIA_SUFFIXES`.
+    """
+    suffix = pathlib.Path(path).suffix.lower()
+    if suffix in OTHER_MEDIA_SUFFIXES:
+        raise ValueError(f"{flag} {path}: {suffix} is not written here; use .gif or .mp4 for a "
+                         f"video, or a path without a suffix for a directory of PNG frames")
 
 
 def policy_phase(policy: Any) -> str:

@@ -142,17 +142,14 @@ def run_task(task: Task) -> Record:
         message names the episode).
     """
     env, policy = make_env_and_policy(task)
-    try:
-        obs, info = env.reset(seed=task["seed"])
-    except TrackerError as exc:
-        raise TrackerError(f"{exc} (episode: {episode_name(task)})") from None
-    scene = initial_scene(info)
-    policy.reset()
-    t0 = time.perf_counter()
     steps = 0
     at_grasp = None
     errors = []
     try:
+        obs, info = env.reset(seed=task["seed"])
+        scene = initial_scene(info)
+        policy.reset()
+        t0 = time.perf_counter()
         while True:
             obs, reward, term, trunc, info = env.step(policy.act(obs))
             steps += 1
@@ -163,7 +160,7 @@ def run_task(task: Task) -> Record:
                     at_grasp = err
             if term or trunc:
                 break
-    except TrackerError as exc:   # name the episode, so that it can be replayed alone
+    except TrackerError as exc:   # the message names the episode
         raise TrackerError(f"{exc} (episode: {episode_name(task)})") from None
     seconds = time.perf_counter() - t0
     reason = None if info["is_success"] else (info.get("failure_reason") or "timeout")

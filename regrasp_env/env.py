@@ -124,7 +124,8 @@ class NeedleRegraspEnv(gym.Env):
         pose), or an :class:`~regrasp_env.perception.Estimator` (a tracker, as the tracker
         wrapper installs it). Every estimate it returns is checked
         (:func:`regrasp_env.perception.check_estimate`): ``reset`` and ``step`` raise
-        :class:`~regrasp_env.perception.TrackerError` on one that is not a finite rigid pose.
+        :class:`~regrasp_env.perception.TrackerError` on one that is not a finite rigid pose
+        (the episode cannot go on: ``reset`` before the next step).
     :param max_episode_steps: episode length; the registered env adds a ``TimeLimit`` of the same.
     :param goal_tolerance: success tolerance (m of arc) between PSM2's grasp and the goal point
         (:attr:`regrasp_env.task.JudgeConfig.goal_tolerance`; overrides ``judge``'s).
