@@ -335,7 +335,13 @@ def run_ray(tasks: Sequence[Task], on_result: OnResult, address: str | None, job
         while pending:
             done, pending = ray.wait(pending, num_returns=1)
             for ref in done:
-                on_result(ray.get(ref))
+                try:
+                    rec = ray.get(ref)
+                except ray.exceptions.RayTaskError as exc:
+                    if isinstance(exc.cause, TrackerError):   # its one line, not Ray's dump
+                        raise TrackerError(str(exc.cause)) from None
+                    raise
+                on_result(rec)
     finally:
         for ref in pending:
             ray.cancel(ref)

@@ -142,6 +142,24 @@ class SecondBreaks(CPFrp):
         if type(self).episodes > 1:
             est.H_e_n[:3, 3] = np.nan
         return est
+
+
+@dataclass(frozen=True, kw_only=True)
+class AlwaysBreaksConfig(CPFrpConfig):
+    method: str = "always_breaks"
+
+
+@register_tracker
+class AlwaysBreaks(CPFrp):
+    """NaN from its first update, in any process."""
+
+    name = "always_breaks"
+    config_class = AlwaysBreaksConfig
+
+    def update(self, measurement):
+        est = super().update(measurement)
+        est.H_e_n[:3, 3] = np.nan
+        return est
 '''
 
 
@@ -197,3 +215,19 @@ def test_the_tracking_experiment_stops_in_one_line(breaking_module, tmp_path, ca
     assert len(err) == 1 and "tracker 'second_breaks' at step 1" in err[0]
     assert err[0].endswith("nothing written")
     assert not (tmp_path / "t" / "summary.md").exists()
+
+
+def test_on_ray_the_error_is_the_trackers_line_not_rays_dump(breaking_module, tmp_path, capsys):
+    pytest.importorskip("ray")
+    from experiments.cli.evaluate import main
+
+    argv = ["--tracker", "always_breaks", "--tracker-module", str(breaking_module),
+            "--policy", "scripted", "--episodes", "1", "--keypoint-noise-px", "1",
+            "--ee-pos-noise-mm", "0", "--no-oracle-row", "--max-steps", "5",
+            "--n-particles", "200", "--out", str(tmp_path / "out"), "--no-progress",
+            "--backend", "ray", "--jobs", "1"]
+    assert main(argv) == 1
+    err = [x for x in capsys.readouterr().err.splitlines() if x.startswith("error:")]
+    assert len(err) == 1
+    assert err[0].startswith("error: tracker 'always_breaks' at step 1 returned an unusable")
+    assert "ray::" not in err[0] and "File " not in err[0] and "seed 0" in err[0]
