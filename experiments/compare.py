@@ -51,7 +51,7 @@ def load_run(out: pathlib.Path) -> tuple[Grid, dict[PairKey, dict[str, Any]]]:
         grid = Grid.from_dict(data, source=str(grid_file))
     except (ValueError, UnicodeDecodeError) as exc:
         raise StoreError(f"{grid_file} is not a readable grid ({exc})") from None
-    store = EpisodeStore(out, grid, log=lambda _msg: None)
+    store = EpisodeStore(out, grid, log=lambda _msg: None, check_inputs=False)
     runs: dict[PairKey, dict[str, Any]] = {}
     for r in store.records.values():
         runs[(str(r["tracker"]), float(r["ee_pos_noise_mm"]), float(r["ee_rot_noise_deg"]),

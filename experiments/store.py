@@ -7,6 +7,12 @@
 ``OUT/episodes.jsonl``
     One JSON record per finished episode (:mod:`experiments.runner`), each appended with a single
     write and fsynced, so a killed run loses only the episodes in flight.
+``OUT/inputs.json``
+    The SHA-256 of every file of the user's that the grid names (:func:`input_files`: tracker
+    config files, the modules that register trackers, the learned policy's checkpoint), written
+    with ``grid.json``. ``grid.json`` records those files by name only, so a tracker module edited
+    between two runs with the same ``--out`` would otherwise resume, or report "0 to run", on
+    episodes of its earlier version; reopening with any of them changed (or gone) is refused.
 
 On reopening, :class:`EpisodeStore` reads the records back and decides:
 
@@ -15,7 +21,10 @@ On reopening, :class:`EpisodeStore` reads the records back and decides:
   is moved to ``episodes.jsonl.corrupt`` (appended, never overwritten) and its episode runs again;
 * an unreadable line before it, a duplicate episode, or an episode that is not part of the grid
   (or whose fields disagree with the grid's task) is a :class:`StoreError`: the file was damaged
-  or mixed by hand, nothing is counted or changed, the user decides.
+  or mixed by hand, nothing is counted or changed, the user decides;
+* an input file whose content differs from ``inputs.json`` is a :class:`StoreError` naming it (a
+  directory written before ``inputs.json`` existed gets one, with a warning that its episodes'
+  inputs were not recorded).
 
 :func:`check_writable` tests an output directory (or the place it would be created) before
 anything runs. That the recorded episodes come from an environment that still resets their seeds
@@ -25,14 +34,24 @@ which needs the environment.
 
 from __future__ import annotations
 
+import hashlib
+import importlib.util
 import json
 import os
 import pathlib
+import sys
 import tempfile
 from collections.abc import Callable, Iterable
 from typing import Any
 
-from experiments.grid import OPTIONAL_TASK_FIELDS, TASK_FIELDS, Grid, TaskKey, task_key
+from experiments.grid import (
+    CONFIG_SUFFIXES,
+    OPTIONAL_TASK_FIELDS,
+    TASK_FIELDS,
+    Grid,
+    TaskKey,
+    task_key,
+)
 from regrasp_env.config import ConfigError
 
 Log = Callable[[str], None]
@@ -77,29 +96,115 @@ def check_writable(out: pathlib.Path, files: Iterable[str] = ()) -> None:
                     raise StoreError(f"{path}: cannot write ({exc.strerror or exc})") from None
 
 
+def _module_file(spec: str) -> pathlib.Path | None:
+    """The source file of a tracker module spec (a ``.py`` path or a dotted name)."""
+    if spec.endswith(".py"):
+        return pathlib.Path(spec)
+    module = sys.modules.get(spec)
+    origin = getattr(module, "__file__", None)
+    if origin is None:
+        try:
+            found = importlib.util.find_spec(spec)
+        except (ImportError, ValueError):
+            return None
+        origin = None if found is None else found.origin
+    return None if origin in (None, "built-in", "frozen") else pathlib.Path(origin)
+
+
+def input_files(grid: Grid) -> dict[str, pathlib.Path | None]:
+    """The files of the user's whose content decides the grid's episodes, by role:
+    ``"tracker PATH"`` for a tracker config file, ``"tracker module SPEC"`` for a module that
+    registers trackers, ``"policy SPEC"`` for a learned policy's checkpoint (``learned``: the
+    committed one). ``None``: the file cannot be found now."""
+    out: dict[str, pathlib.Path | None] = {}
+    for spec in grid.trackers:
+        if str(spec).endswith(CONFIG_SUFFIXES):
+            out[f"tracker {spec}"] = pathlib.Path(spec)
+    for spec in grid.tracker_modules:
+        out[f"tracker module {spec}"] = _module_file(str(spec))
+    if grid.policy.lower() != "scripted":
+        from policies.learned import DEFAULT_CHECKPOINT, resolve_checkpoint
+
+        try:
+            ckpt = (DEFAULT_CHECKPOINT if grid.policy.lower() == "learned"
+                    else resolve_checkpoint(grid.policy))
+        except (OSError, ValueError):
+            ckpt = None
+        out[f"policy {grid.policy}"] = ckpt
+    return out
+
+
+def file_digest(path: pathlib.Path | None) -> str | None:
+    """SHA-256 (hex) of a file's bytes; ``None`` when it is missing or unreadable."""
+    if path is None:
+        return None
+    try:
+        return hashlib.sha256(path.read_bytes()).hexdigest()
+    except OSError:
+        return None
+
+
 class EpisodeStore:
     """``episodes.jsonl`` and ``grid.json`` in ``out`` (see the module docstring).
 
     :param out: the output directory (created if needed).
     :param grid: the grid this run evaluates.
     :param log: where warnings go (one line each).
-    :raises StoreError: another grid, an unreadable ``grid.json``, or a damaged or foreign
-        ``episodes.jsonl``.
+    :param check_inputs: compare (or record) ``inputs.json`` (a run resuming); ``False`` for a
+        reader of finished results, which may be read after their input files changed.
+    :raises StoreError: another grid, an unreadable ``grid.json``, a damaged or foreign
+        ``episodes.jsonl``, or an input file changed since ``inputs.json``.
     """
 
-    def __init__(self, out: pathlib.Path, grid: Grid, log: Log = print) -> None:
+    def __init__(self, out: pathlib.Path, grid: Grid, log: Log = print,
+                 check_inputs: bool = True) -> None:
         self.out = out
         self.path = out / "episodes.jsonl"
         self.grid_path = out / "grid.json"
+        self.inputs_path = out / "inputs.json"
         self.grid = grid
         try:
             out.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             raise StoreError(f"output directory {out}: cannot create it "
                              f"({exc.strerror or exc})") from None
+        fresh = not self.grid_path.exists()
         self._check_grid()
+        if check_inputs:
+            self._check_inputs(fresh, log)
         self.records: dict[TaskKey, dict[str, Any]] = {}
         self._load(log)
+
+    def _check_inputs(self, fresh: bool, log: Log) -> None:
+        files = input_files(self.grid)
+        now = {role: file_digest(path) for role, path in files.items()}
+        if fresh or not self.inputs_path.exists():
+            if not fresh and now:
+                log(f"warning: {self.out} has no {self.inputs_path.name} (written by an earlier "
+                    f"version): the files its episodes were run with were not recorded; "
+                    f"recording them as they are now")
+            tmp = self.inputs_path.with_suffix(".json.tmp")
+            tmp.write_text(json.dumps(now, indent=2, sort_keys=True), encoding="utf-8")
+            os.replace(tmp, self.inputs_path)
+            return
+        try:
+            then = json.loads(self.inputs_path.read_text(encoding="utf-8"))
+            if not isinstance(then, dict):
+                raise ValueError("not a JSON object")
+        except (ValueError, UnicodeDecodeError) as exc:
+            raise StoreError(f"{self.inputs_path} is not readable ({exc}); move the directory "
+                             f"away or use a new --out directory") from None
+        for role, digest in sorted(now.items()):
+            old = then.get(role)
+            if digest == old:
+                continue
+            path = files[role]
+            where = role if path is None or str(path) in role else f"{role} ({path})"
+            state = ("cannot be read now" if digest is None
+                     else f"has changed since (sha256 {str(old)[:12]} then, {digest[:12]} now)")
+            raise StoreError(f"{self.out}: the episodes there were run with {where}, which "
+                             f"{state}; resuming would mix two versions in one table: use a new "
+                             f"--out directory, or delete this one")
 
     def _check_grid(self) -> None:
         spec = self.grid.to_dict()

@@ -142,3 +142,79 @@ def test_check_writable(tmp_path):
         check_writable(tmp_path / "f" / "sub")
     with pytest.raises(StoreError, match="cannot create"):
         EpisodeStore(tmp_path / "f" / "sub", GRID)
+
+
+# ------------------------------------------------------------------ the inputs' fingerprints
+def _tracker_config(tmp_path, name="mine.yaml"):
+    path = tmp_path / name
+    path.write_text("method: cpfrp\nn_particles: 100\n")
+    return path
+
+
+def _grid_with(config, policy="scripted"):
+    return Grid(name="t", policy=policy, trackers=(str(config),), ee_noise=((0.0, 0.0),),
+                keypoint_noise_px=(1.0,), trials=2, seed=5, n_particles=None, oracle_row=False)
+
+
+def test_the_inputs_are_recorded_by_their_sha256(tmp_path):
+    import hashlib
+
+    config = _tracker_config(tmp_path)
+    _store(tmp_path / "out", _grid_with(config), n=1)
+    recorded = json.loads((tmp_path / "out" / "inputs.json").read_text())
+    assert recorded == {f"tracker {config}": hashlib.sha256(config.read_bytes()).hexdigest()}
+    store, logs = _reopen(tmp_path / "out", _grid_with(config))   # unchanged: resumes
+    assert len(store.records) == 1 and logs == []
+
+
+def test_an_edited_tracker_config_is_refused_not_resumed(tmp_path):
+    config = _tracker_config(tmp_path)
+    out = tmp_path / "out"
+    _store(out, _grid_with(config), n=1)
+    before = (out / "episodes.jsonl").read_bytes()
+    config.write_text("method: cpfrp\nn_particles: 200\n")     # the same name, another tracker
+    with pytest.raises(StoreError, match=rf"{config}.*has changed since.*new --out"):
+        _reopen(out, _grid_with(config))
+    config.unlink()
+    with pytest.raises(StoreError, match="cannot be read now"):
+        _reopen(out, _grid_with(config))
+    assert (out / "episodes.jsonl").read_bytes() == before     # nothing touched
+
+
+def test_an_edited_checkpoint_is_refused(tmp_path):
+    from policies.learned import DEFAULT_CHECKPOINT
+
+    ckpt = tmp_path / "model.zip"
+    ckpt.write_bytes(DEFAULT_CHECKPOINT.read_bytes())
+    grid = Grid(name="t", policy=str(ckpt), trackers=("oracle",), ee_noise=((0.0, 0.0),),
+                keypoint_noise_px=(1.0,), trials=2, seed=5, n_particles=None)
+    _store(tmp_path / "out", grid, n=1)
+    ckpt.write_bytes(ckpt.read_bytes() + b"\0")                 # retrained in place, say
+    with pytest.raises(StoreError, match=r"policy .*model.zip.*has changed"):
+        _reopen(tmp_path / "out", grid)
+
+
+def test_a_run_from_before_inputs_json_gets_one_with_a_warning(tmp_path):
+    config = _tracker_config(tmp_path)
+    out = tmp_path / "out"
+    _store(out, _grid_with(config), n=1)
+    (out / "inputs.json").unlink()
+    store, logs = _reopen(out, _grid_with(config))
+    assert len(store.records) == 1 and (out / "inputs.json").exists()
+    assert len(logs) == 1 and "were not recorded" in logs[0]
+
+
+def test_a_scripted_grid_of_named_trackers_has_no_inputs(tmp_path):
+    _store(tmp_path, n=1)
+    assert json.loads((tmp_path / "inputs.json").read_text()) == {}
+
+
+def test_reading_finished_results_ignores_the_inputs(tmp_path):
+    from experiments.compare import load_run
+
+    config = _tracker_config(tmp_path)
+    out = tmp_path / "out"
+    _store(out, _grid_with(config), n=2)
+    config.write_text("method: cpfrp\nn_particles: 300\n")
+    _, runs = load_run(out)                                     # a comparison reads them still
+    assert len(runs) == 2

@@ -134,3 +134,37 @@ def test_a_users_tracker_is_a_row_of_the_tracking_experiment(user_module, tmp_pa
     assert exit_info.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--tracker-module" in err[0] and "missing.py" in err[0]
+
+
+EDITED_MODULE = """
+from dataclasses import dataclass
+
+from trackers.config import CPFrpConfig
+from trackers.constrained import CPFrp
+from trackers.registry import register_tracker
+
+
+@dataclass(frozen=True, kw_only=True)
+class EditedConfig(CPFrpConfig):
+    method: str = "edited_cpfrp"
+
+
+@register_tracker
+class Edited(CPFrp):
+    name = "edited_cpfrp"
+    config_class = EditedConfig
+"""
+
+
+def test_an_edited_module_is_not_resumed_on_its_old_episodes(tmp_path, cli_fails):
+    path = tmp_path / "edited_tracker.py"
+    path.write_text(EDITED_MODULE)
+    out = tmp_path / "out"
+    argv = ["--tracker", "edited_cpfrp", "--tracker-module", str(path), "--policy", "scripted",
+            "--episodes", "1", "--keypoint-noise-px", "1", "--ee-pos-noise-mm", "0",
+            "--no-oracle-row", "--max-steps", "5", "--n-particles", "100", "--out", str(out),
+            "--no-progress"]
+    assert main(argv) == 0
+    path.write_text(EDITED_MODULE + "# the user's next idea\n")
+    line = cli_fails(main, argv, "tracker module", str(path), "has changed", "new --out")
+    assert "0 to run" not in line

@@ -40,7 +40,7 @@ from experiments.runner import check_backend, check_setup, run_tasks, scene_mism
 from experiments.store import EpisodeStore, check_writable
 from regrasp_env.perception import TrackerError
 
-STORE_FILES = ("episodes.jsonl", "grid.json")
+STORE_FILES = ("episodes.jsonl", "grid.json", "inputs.json")
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -213,7 +213,7 @@ def main(argv: list[str] | None = None) -> int:
             bar.close()
         saved = "" if store is None else (
             f"; {len(records)} finished episode{'' if len(records) == 1 else 's'} saved in "
-            f"{store.path} (the same command resumes once the tracker is fixed)")
+            f"{store.path}")
         cli.fail(f"{exc}{saved}")
         return 1
     if bar is not None:
