@@ -1,5 +1,9 @@
 """needle-regrasp environment package: geometry, camera, noise, PSM kinematics, simulation and the
-``NeedleRegrasp-v0`` Gymnasium environment (registered on import)."""
+``NeedleRegrasp-v0`` Gymnasium environment (registered on import).
+
+In a process that has not imported this package (a ``SubprocVecEnv`` or pool worker started by
+``spawn`` / ``forkserver``), use the module-qualified id ``"regrasp_env:NeedleRegrasp-v0"``:
+gymnasium imports the package, and so registers the id, before it looks it up."""
 
 from typing import Any
 
