@@ -35,11 +35,9 @@ which needs the environment.
 from __future__ import annotations
 
 import hashlib
-import importlib.util
 import json
 import os
 import pathlib
-import sys
 import tempfile
 from collections.abc import Callable, Iterable
 from typing import Any
@@ -96,21 +94,6 @@ def check_writable(out: pathlib.Path, files: Iterable[str] = ()) -> None:
                     raise StoreError(f"{path}: cannot write ({exc.strerror or exc})") from None
 
 
-def _module_file(spec: str) -> pathlib.Path | None:
-    """The source file of a tracker module spec (a ``.py`` path or a dotted name)."""
-    if spec.endswith(".py"):
-        return pathlib.Path(spec)
-    module = sys.modules.get(spec)
-    origin = getattr(module, "__file__", None)
-    if origin is None:
-        try:
-            found = importlib.util.find_spec(spec)
-        except (ImportError, ValueError):
-            return None
-        origin = None if found is None else found.origin
-    return None if origin in (None, "built-in", "frozen") else pathlib.Path(origin)
-
-
 def input_files(grid: Grid) -> dict[str, pathlib.Path | None]:
     """The files of the user's whose content decides the grid's episodes, by role:
     ``"tracker PATH"`` for a tracker config file, ``"tracker module SPEC"`` for a module that
@@ -120,8 +103,13 @@ def input_files(grid: Grid) -> dict[str, pathlib.Path | None]:
     for spec in grid.trackers:
         if str(spec).endswith(CONFIG_SUFFIXES):
             out[f"tracker {spec}"] = pathlib.Path(spec)
-    for spec in grid.tracker_modules:
-        out[f"tracker module {spec}"] = _module_file(str(spec))
+    if grid.tracker_modules:   # imported by the grid already: the registry's cached modules
+        from trackers.registry import load_tracker_modules
+
+        for spec, module in zip(grid.tracker_modules,
+                                load_tracker_modules(grid.tracker_modules), strict=True):
+            origin = getattr(module, "__file__", None)
+            out[f"tracker module {spec}"] = None if origin is None else pathlib.Path(origin)
     if grid.policy.lower() != "scripted":
         from policies.learned import DEFAULT_CHECKPOINT, resolve_checkpoint
 
