@@ -77,6 +77,13 @@ __all__ = ["NeedleRegraspEnv", "Oracle", "EE_FILTERS", "KEYPOINT_MODES"]
 NEEDLE_RADIUS_RANGE = (3.0e-3, 30.0e-3)
 """Needle radii (m) for which reset finds scenes: below 3 mm the two tools cannot both reach
 the short arc without touching; above 30 mm the needle no longer fits the camera's view."""
+WIRE_RADIUS_MAX = 0.5e-3
+"""Largest wire radius (m): PSM1's shut fingers must keep clear of the wire beside its clamp, and
+with the shipped jaw reset stops finding such scenes for the default needle between 0.6 and
+0.65 mm (and for a 3 mm needle already below 0.5 mm in some seeds)."""
+COPY_REFUSED = ("NeedleRegraspEnv cannot be copied or pickled: it owns PyBullet connections, "
+                "which a copy would share (closing or collecting either disconnects both); make "
+                "another one instead: gym.make(env.spec) or NeedleRegraspEnv(**the same kwargs)")
 BASE_DRAWS = 16
 """Draws of jittered arm bases per reset before it gives up (``SceneLayout.base_jitter_*``)."""
 REWARD_TYPES = ("sparse", "dense")
@@ -111,6 +118,20 @@ def _check_flag(name: str, value: Any) -> bool:
     if not isinstance(value, (bool, np.bool_)):
         raise ValueError(f"{name} must be True or False, got {value!r}")
     return bool(value)
+
+
+def _copy_obs(obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    return {k: v.copy() for k, v in obs.items()}
+
+
+def _per_info(info: Any, fn: Any) -> Any:
+    """``fn(info)`` of one step's info dict, or a bool array of ``fn`` over a batch of them (a
+    sequence or an object array of dicts, as HER hands ``compute_reward``), of the batch's
+    shape."""
+    if isinstance(info, dict):
+        return fn(info)
+    infos = np.asarray(info, dtype=object)
+    return np.vectorize(fn, otypes=[bool])(infos) if infos.size else np.zeros(infos.shape, bool)
 
 
 class NeedleRegraspEnv(gym.Env):
@@ -224,14 +245,22 @@ class NeedleRegraspEnv(gym.Env):
                 goal_tolerance=_check_nonneg("goal_tolerance", goal_tolerance, positive=True))
         self.reward_tolerance = _check_nonneg("reward_tolerance", reward_tolerance, positive=True)
         self.wire_radius = _check_nonneg("wire_radius", wire_radius, positive=True)
+        if self.wire_radius > WIRE_RADIUS_MAX:
+            raise ValueError(f"wire_radius must be at most {WIRE_RADIUS_MAX * 1e3:g} mm (the "
+                             f"argument is in metres: {WIRE_RADIUS_MAX:g}), got "
+                             f"{self.wire_radius:g} m = {self.wire_radius * 1e3:g} mm")
         self.slip_step = None if slip_step is None else _check_int("slip_step", slip_step)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be None or one of "
                              f"{self.metadata['render_modes']}, got {render_mode!r}")
         self.render_mode = render_mode
         self.render_layers = rd.parse_overlay(render_overlay)
-        self.box = box or geo.DEFAULT_BOX
-        self.camera = camera or StereoCamera()
+        self.box = geo.DEFAULT_BOX if box is None else box
+        if not isinstance(self.box, geo.GraspBox):
+            raise ValueError(f"box must be a regrasp_env.geometry.GraspBox, got {box!r}")
+        self.camera = StereoCamera() if camera is None else camera
+        if not isinstance(self.camera, StereoCamera):
+            raise ValueError(f"camera must be a regrasp_env.camera.StereoCamera, got {camera!r}")
         self.layout = layout or SceneLayout()
         if not isinstance(self.layout, SceneLayout):
             raise ValueError(f"layout must be a regrasp_env.task.SceneLayout, got {layout!r}")
@@ -368,14 +397,14 @@ class NeedleRegraspEnv(gym.Env):
                                   H_c_n=scene.H_c_n, grasp_state=scene.grasp_state)
         self.sensor.reset()
         self._measurement = self._sense()
-        if self.estimator is not None:
+        if self.estimator is not None:   # (tracker=None draws nothing: see regrasp_env.sensor)
             est_rng = np.random.default_rng(int(self.np_random.integers(0, 2**63 - 1)))
             self._estimate = check_estimate(self.estimator.reset(self._measurement, est_rng),
                                             self.tracker_name, 0)
         else:
             self._estimate = None
         obs = self._get_obs()
-        self._last_obs = obs
+        self._last_obs = _copy_obs(obs)       # the caller may change what it is handed
         return obs, self._info(ik_failed=(False, False))
 
     def _place_bases(self) -> None:
@@ -408,13 +437,14 @@ class NeedleRegraspEnv(gym.Env):
         ends it at once. Only a success terminates."""
         if self._closed:
             raise RuntimeError("environment is closed; make a new one")
+        if self._last_obs is None:
+            raise RuntimeError("call reset() before step(): the environment has no episode yet")
         a = self._check_action(action)
         st = self.state
         st.steps += 1
         ik_failed = (False, False)
         if st.over:                                  # absorbing: the failed state stays
-            assert self._last_obs is not None
-            obs = {k: v.copy() for k, v in self._last_obs.items()}
+            obs = _copy_obs(self._last_obs)
         else:
             ik_failed = self._set_action(a)
             self._simulate()
@@ -424,7 +454,7 @@ class NeedleRegraspEnv(gym.Env):
                 self._estimate = check_estimate(self.estimator.update(self._measurement),
                                                 self.tracker_name, st.steps)
             obs = self._get_obs()
-            self._last_obs = obs
+            self._last_obs = _copy_obs(obs)
         if st.steps >= self.max_episode_steps and not st.over:
             st.fail(self.judge.classify_end(st))     # the episode's length is reached
         info = self._info(ik_failed=ik_failed)
@@ -565,17 +595,25 @@ class NeedleRegraspEnv(gym.Env):
         ok = (dist < self.reward_tolerance) & flag_ok
         return -(~ok).astype(np.float32)
 
-    def compute_terminated(self, achieved_goal, desired_goal, info) -> bool:
+    def compute_terminated(self, achieved_goal, desired_goal, info) -> bool | np.ndarray:
         """Only a success terminates (or, with ``end_on_failure``, a failure before the
-        episode's length). Success is judged on the true state (``info["is_success"]``)."""
-        if info["is_success"]:
-            return True
-        return bool(self.end_on_failure and info["failure_reason"] is not None
-                    and info["steps"] < self.max_episode_steps)
+        episode's length). Success is judged on the true state (``info["is_success"]``), so the
+        goals are not used; ``info`` is one step's dict (a bool) or a batch of them (a bool
+        array of the batch's shape)."""
+        def one(i: dict) -> bool:
+            return bool(i["is_success"] or (self.end_on_failure and i["failure_reason"] is not None
+                                            and i["steps"] < self.max_episode_steps))
+        return _per_info(info, one)
 
-    def compute_truncated(self, achieved_goal, desired_goal, info) -> bool:
-        """Truncated when the episode reaches its length without a success."""
-        return bool(not info["is_success"] and info["steps"] >= self.max_episode_steps)
+    def compute_truncated(self, achieved_goal, desired_goal, info) -> bool | np.ndarray:
+        """Truncated when the episode reaches its length without a success (``info`` as in
+        :meth:`compute_terminated`)."""
+        def one(i: dict) -> bool:
+            return bool(not i["is_success"] and i["steps"] >= self.max_episode_steps)
+        return _per_info(info, one)
+
+    def __reduce_ex__(self, protocol):
+        raise TypeError(COPY_REFUSED)
 
     # ---------------------------------------------------------------------------- close
     def close(self) -> None:

@@ -26,6 +26,9 @@ def make_env(tracker: Any = None, tracker_config: Any = None,
              tracker_overrides: dict[str, Any] | None = None, **kwargs: Any) -> gym.Env:
     """Build ``NeedleRegrasp-v0``; ``tracker_overrides`` replace tracker config fields (e.g.
     ``{"n_particles": 500}``); ``tracker_config`` is a synonym of ``tracker`` for configs."""
+    if tracker is not None and tracker_config is not None:
+        raise ValueError(f"give the tracker once: tracker={tracker!r} and "
+                         f"tracker_config={tracker_config!r} (tracker_config is a synonym)")
     spec = tracker if tracker_config is None else tracker_config
     builtin = spec is None or (isinstance(spec, str) and spec.lower() in ("none", "oracle"))
     if builtin:
@@ -49,4 +52,4 @@ class EpisodeLength(gym.Wrapper, gym.utils.RecordConstructorArgs):
         steps = env.spec.max_episode_steps if env.spec is not None else None
         base = env.unwrapped
         if steps is not None and isinstance(base, NeedleRegraspEnv):
-            base.set_max_episode_steps(int(steps))
+            base.set_max_episode_steps(steps)  # checked there (not True)

@@ -23,7 +23,11 @@ Each step :meth:`Sensor.sense` produces
     detection with its confidences is :attr:`Sensor.last_detection`.
 
 The draws happen in a fixed order (EE noise, then keypoint noise), so the noise stream is the same
-for every tracker and keypoint mode (paired trials).
+for every tracker (the oracle included) and keypoint mode (paired trials). Not for
+``tracker=None``: ``reset`` draws each estimator's generator seed from the environment's
+``np_random`` after the first frame, and without an estimator it draws nothing, so from the
+first step on the noise of a trackerless episode is another stream (the tracking experiment
+records its perception that way; its recordings are the ones its results were made on).
 """
 
 from __future__ import annotations

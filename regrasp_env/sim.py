@@ -235,6 +235,12 @@ class Sim:
         self._joint_index: dict[str, dict[str, int]] = {}
         self._closed = False
 
+    def __reduce_ex__(self, protocol):
+        # copying the BulletClient copies its connection id: the copy's close (or its garbage
+        # collection, BulletClient.__del__) would disconnect the original
+        raise TypeError("a PyBullet scene (regrasp_env.sim.Sim) cannot be copied or pickled: "
+                        "the copy would share its connection; build another one")
+
     # ------------------------------------------------------------------------- loading
     def load_psm(self, name: str, H_c_base: np.ndarray) -> int:
         # the URDF's visual cylinders as exact meshes (see the module docstring)

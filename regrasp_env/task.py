@@ -49,8 +49,8 @@ with PSM2 holding, the needle passes to PSM2: a success if PSM2's clamped point 
 holder drops the needle. A failure leaves the episode in an absorbing failed state (the
 environment's ``end_on_failure`` ends it instead). An episode that reaches its length is
 "unreachable" when PSM2's IK failed in more than ``unreachable_fraction`` of the steps, "missed"
-when PSM2 closed on the wire without a grasp (or held it without a handover), else
-"timeout".
+when PSM2 shut its jaw without keeping the wire (on nothing, the wire slipping out, or a second
+clamp that slid off) or held it without a handover, else "timeout".
 """
 
 from __future__ import annotations
@@ -732,7 +732,10 @@ class SceneSampler:
                                             jaw1=jaw1):
                     continue
                 return ResetScene(s1, H_c_n, H_e1_n, float(alpha_goal), res1.q)
-        raise RuntimeError("could not sample a feasible regrasp scene; check the layout")
+        raise RuntimeError(f"could not sample a feasible regrasp scene for a "
+                           f"{self.needle_radius * 1e3:g} mm needle of "
+                           f"{self.wire_radius * 1e3:g} mm wire radius; check the layout, the "
+                           f"needle and the wire")
 
 
 def home_pose(layout: SceneLayout, camera: StereoCamera, H_c_b2: np.ndarray) -> np.ndarray:

@@ -346,3 +346,111 @@ def test_no_memory_growth_over_200_open_render_close_cycles():
             cycle(i)
         gc.collect()
     assert _rss_mb() - before < 10.0, (before, _rss_mb())
+
+
+# ------------------------------------------------------------- copies, order, aliasing
+def test_copying_or_pickling_the_env_is_refused_and_the_original_runs_on():
+    """A copy would share the PyBullet connections (BulletClient copies its id): collecting or
+    closing it disconnected the original ('Not connected to physics server' on its next
+    step)."""
+    import copy
+
+    env = gym.make("NeedleRegrasp-v0", tracker="oracle")
+    env.reset(seed=0)
+    for attempt in (copy.deepcopy, copy.copy, pickle.dumps):
+        with pytest.raises(TypeError, match="cannot be copied or pickled"):
+            attempt(env.unwrapped)
+    with pytest.raises(TypeError, match="cannot be copied or pickled"):
+        copy.deepcopy(env)                        # through gymnasium's wrappers too
+    gc.collect()
+    for _ in range(3):
+        env.step(np.zeros(act.ACTION_SIZE, dtype=np.float32))
+    env.reset(seed=1)
+    env.close()
+
+
+def test_step_before_the_first_reset_names_reset():
+    env = NeedleRegraspEnv()
+    with pytest.raises(RuntimeError, match=r"call reset\(\) before step\(\)"):
+        env.step(np.zeros(act.ACTION_SIZE, dtype=np.float32))
+    env.reset(seed=0)
+    env.step(np.zeros(act.ACTION_SIZE, dtype=np.float32))  # then it runs
+    env.close()
+
+
+def test_changing_a_returned_observation_changes_no_later_one():
+    """The observations of the absorbing failed state repeat the failure step's; a caller that
+    edits what it was handed must not edit what the environment returns later."""
+    env = NeedleRegraspEnv(tracker="oracle")
+    obs, _ = env.reset(seed=0)
+    first = {k: v.copy() for k, v in obs.items()}
+    for v in obs.values():
+        v[...] = 0.0
+    open_jaw = act.make(jaw1=act.OPEN)            # PSM1 opens, nobody else holding: dropped
+    out = []
+    for _ in range(4):
+        obs, _, _, _, info = env.step(open_jaw)
+        out.append({k: v.copy() for k, v in obs.items()})
+        for v in obs.values():
+            v[...] = 0.0
+        if info["failure_reason"] == "dropped":
+            break
+    assert info["failure_reason"] == "dropped"
+    later, _, _, _, _ = env.step(open_jaw)
+    for k in later:
+        np.testing.assert_array_equal(later[k], out[-1][k])
+    assert np.abs(later["desired_goal"]).max() > 0.0
+    np.testing.assert_array_equal(env.reset(seed=0)[0]["desired_goal"], first["desired_goal"])
+    env.close()
+
+
+# --------------------------------------------------------- batched terminated / truncated
+def test_terminated_and_truncated_take_a_batch_of_infos():
+    env = NeedleRegraspEnv(tracker="oracle", end_on_failure=True, max_episode_steps=5)
+    g = np.zeros(4)
+    infos = [{"is_success": True, "failure_reason": None, "steps": 3},
+             {"is_success": False, "failure_reason": "collision", "steps": 2},
+             {"is_success": False, "failure_reason": "timeout", "steps": 5},
+             {"is_success": False, "failure_reason": None, "steps": 4}]
+    # by the rules: success, an early failure (end_on_failure), the length, neither
+    expected_term = np.array([True, True, False, False])
+    expected_trunc = np.array([False, False, True, False])
+    for batch in (infos, np.array(infos, dtype=object)):
+        term = env.compute_terminated(np.tile(g, (4, 1)), np.tile(g, (4, 1)), batch)
+        trunc = env.compute_truncated(np.tile(g, (4, 1)), np.tile(g, (4, 1)), batch)
+        np.testing.assert_array_equal(term, expected_term)
+        np.testing.assert_array_equal(trunc, expected_trunc)
+    grid = np.array(infos, dtype=object).reshape(2, 2)       # HER's (batch, k) shapes
+    assert env.compute_terminated(None, None, grid).shape == (2, 2)
+    for info, t, u in zip(infos, expected_term, expected_trunc, strict=True):
+        assert env.compute_terminated(g, g, info) is bool(t)
+        assert env.compute_truncated(g, g, info) is bool(u)
+    env.close()
+
+
+# ----------------------------------------------------------------------- bad arguments
+@pytest.mark.parametrize("kwargs, message", [
+    ({"box": "x"}, "box must be a regrasp_env.geometry.GraspBox"),
+    ({"camera": "x"}, "camera must be a regrasp_env.camera.StereoCamera"),
+    ({"wire_radius": 1.0}, "wire_radius must be at most 0.5 mm"),
+    ({"wire_radius": 0.6e-3}, "wire_radius must be at most 0.5 mm"),
+])
+def test_objects_of_the_wrong_kind_and_a_wire_too_thick_are_refused(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        NeedleRegraspEnv(**kwargs)
+
+
+def test_the_thickest_wire_allowed_resets():
+    from regrasp_env.env import WIRE_RADIUS_MAX
+
+    env = NeedleRegraspEnv(wire_radius=WIRE_RADIUS_MAX)
+    for seed in range(5):
+        env.reset(seed=seed)
+    env.close()
+
+
+def test_gym_make_refuses_two_trackers_and_a_bool_episode_length():
+    with pytest.raises(ValueError, match="give the tracker once"):
+        gym.make("NeedleRegrasp-v0", tracker="pf", tracker_config="cpfrp")
+    with pytest.raises(ValueError, match="max_episode_steps must be an integer"):
+        gym.make("NeedleRegrasp-v0", max_episode_steps=True)   # was a 1-step episode

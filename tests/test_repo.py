@@ -112,3 +112,17 @@ def test_a_built_wheel_holds_the_data_and_finds_the_named_grids(tmp_path):
                          env={**os.environ, "PYTHONPATH": str(site)}, timeout=300)
     assert out.returncode == 2 and "nothing to train" in out.stderr, out.stderr[-2000:]
     assert len(out.stderr.strip().splitlines()) == 1 and not (tmp_path / "o").exists()
+
+
+def test_the_readmes_python_imports_import():
+    """Every import line of the README's Python examples runs (one imported a name from a
+    package that does not have it)."""
+    import re
+
+    text = (ROOT / "README.md").read_text(encoding="utf-8")
+    lines = [line.split("#")[0].strip() for block in re.findall(r"```python\n(.*?)```", text, re.S)
+             for line in block.splitlines()
+             if re.match(r"\s*(from \S+ import |import )", line)]
+    assert len(lines) >= 10
+    for line in lines:
+        exec(line, {})  # noqa: S102 (the README's own lines)

@@ -199,3 +199,14 @@ def test_the_trackers_import_graph_is_acyclic():
     for node in sorted(graph):
         if state[node] == 0:
             visit(node, [])
+
+
+def test_a_relative_config_path_that_is_not_there_names_the_directory_and_the_names(
+        tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)          # the README's path is relative to a checkout's root
+    from regrasp_env.config import ConfigError
+
+    with pytest.raises(ConfigError, match="relative to the current directory") as e:
+        registry.load_config("configs/trackers/cpfrp.yaml")
+    assert str(tmp_path) in str(e.value) and "cpfrp_tuned" in str(e.value)
+    assert registry.load_config("cpfrp_tuned").method == "cpfrp"       # by name, from anywhere

@@ -92,3 +92,21 @@ def test_wrapper_installs_a_tracker_on_a_bare_env():
     assert info["tracking_error"]["pos_m"] < 0.02
     with pytest.raises(TypeError, match="NeedleRegrasp"):
         TrackerWrapper(gym.make("CartPole-v1"), "cpfrp")
+
+
+def test_a_built_tracker_for_another_needle_or_camera_is_refused():
+    """A tracker object is built for one needle and camera; in an environment with others it
+    weighed the keypoints with the wrong geometry (6.3 mm of error against 1.3 mm)."""
+    from regrasp_env.camera import StereoCamera
+    from trackers import make_tracker
+
+    with pytest.raises(ValueError, match=r"needle radius 5.4 mm, the environment's 11.5 mm"):
+        gym.make("NeedleRegrasp-v0", needle_radius=11.5e-3, tracker=make_tracker("cpfrp"))
+    wide = StereoCamera.from_fov(65.0)
+    with pytest.raises(ValueError, match="camera StereoCamera"):
+        gym.make("NeedleRegrasp-v0", camera=wide, tracker=make_tracker("pf"))
+    built = make_tracker("cpfrp", camera=wide, radius=11.5e-3)
+    env = gym.make("NeedleRegrasp-v0", needle_radius=11.5e-3, camera=wide, tracker=built)
+    assert env.unwrapped.estimator is built
+    env.reset(seed=0)
+    env.close()

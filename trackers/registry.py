@@ -227,6 +227,10 @@ def load_config(source: str | os.PathLike | Mapping[str, Any] | TrackerConfig) -
         if isinstance(source, str) and text.lower() in NAMED_CONFIGS:
             return load_yaml(named_config_path(text))
         if text.lower().endswith((".yaml", ".yml")) or os.path.isfile(text):
+            if not os.path.isabs(text) and not os.path.exists(text):
+                raise ConfigError(f"{text}: no such file (relative to the current directory "
+                                  f"{os.getcwd()}); the shipped configs are also given by "
+                                  f"name, from anywhere: {', '.join(config_names())}")
             return load_yaml(text)
         raise ConfigError(f"unknown tracker {source!r}: not a name in {config_names()} "
                           "and not a YAML file")

@@ -17,6 +17,7 @@ the truth (``info["tracking_error"]``, :func:`regrasp_env.perception.tracking_er
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import gymnasium as gym
@@ -36,6 +37,7 @@ def install_tracker(env: gym.Env, tracker: Any, **overrides: Any) -> Tracker:
     if isinstance(tracker, Tracker):
         if overrides:
             raise ValueError("tracker overrides need a tracker spec, not a built Tracker")
+        check_built_for(tracker, base)
         built = tracker
     else:
         built = make_tracker(tracker, camera=base.camera, radius=base.needle_radius,
@@ -44,6 +46,24 @@ def install_tracker(env: gym.Env, tracker: Any, **overrides: Any) -> Tracker:
     if isinstance(tracker, str) and tracker in config_names():
         base.tracker_name = tracker          # a named configuration reports its own name
     return built
+
+
+def check_built_for(tracker: Tracker, env: NeedleRegraspEnv) -> None:
+    """Raise ``ValueError`` unless a built ``tracker`` has ``env``'s needle radius, camera and
+    grasp box (it would weigh the keypoints with another needle's or camera's geometry)."""
+    problems = []
+    if not math.isclose(tracker.radius, env.needle_radius, rel_tol=1e-9):
+        problems.append(f"needle radius {tracker.radius * 1e3:g} mm, the environment's "
+                        f"{env.needle_radius * 1e3:g} mm")
+    if tracker.camera != env.camera:
+        problems.append(f"camera {tracker.camera}, the environment's {env.camera}")
+    if tracker.box != env.box:
+        problems.append(f"grasp box {tracker.box}, the environment's {env.box}")
+    if problems:
+        raise ValueError(f"the {type(tracker).__name__} given was built for another set-up ("
+                         + "; ".join(problems) + "): pass its name or config instead, which is "
+                         "built for the environment, or build it with camera=, radius= and box= "
+                         "of env.unwrapped")
 
 
 class TrackerWrapper(gym.Wrapper):
