@@ -30,6 +30,7 @@ planner is part of what it was trained with). Its tasks carry the options as the
 
 from __future__ import annotations
 
+import contextvars
 import math
 import pathlib
 from dataclasses import dataclass
@@ -78,10 +79,11 @@ TASK_FIELDS: tuple[str, ...] = (
     "needle_radius_mm")
 """The keys of a task; every episode record repeats them."""
 
-OPTIONAL_TASK_FIELDS: tuple[str, ...] = ("planner", "tracker_modules")
+OPTIONAL_TASK_FIELDS: tuple[str, ...] = ("planner", "tracker_modules", "base_jitter")
 """Keys a task (and its records) has only when the grid sets them: ``planner``, the scripted
 planner's options (a plain dict); ``tracker_modules``, the modules that register the user's
-trackers (imported wherever the task's environment is made)."""
+trackers (imported wherever the task's environment is made); ``base_jitter``, the rig drawn
+anew at every reset (the record's environment is the task's, so a resumed run can reset it)."""
 
 PLANNER_FROM_ENV = ("needle_radius", "wire_radius", "box", "candidates", "goal_tolerance",
                     "ee_noise", "ee_filter", "max_retries")
@@ -122,20 +124,20 @@ def _noise_pair(where: str, value: Any) -> tuple[float, ...]:
 # ------------------------------------------------- settings every experiment's config shares
 def ee_noise_field(default: tuple[tuple[float, float], ...]) -> Any:
     """Config field: end-effector noise levels ``(sigma_ep [mm], sigma_eo [deg])``."""
-    return C.param(default, C.sequence(_noise_pair, min_length=1),
+    return C.param(default, C.sequence(_noise_pair, min_length=1, unique=True),
                    "end-effector noise levels, pairs (sigma_ep [mm], sigma_eo [deg])")
 
 
 def keypoint_noise_field(default: tuple[float, ...]) -> Any:
     """Config field: keypoint noise levels ``sigma_n`` (px)."""
-    return C.param(default, C.sequence(C.nonneg, min_length=1),
+    return C.param(default, C.sequence(C.nonneg, min_length=1, unique=True),
                    "keypoint noise levels sigma_n (px)")
 
 
-def n_particles_field(default: int | None) -> Any:
+def n_particles_field(default: int | None,
+                      doc: str = "particles per tracker (null: each config's own)") -> Any:
     """Config field: particles per tracker (``None``: each tracker config's own)."""
-    return C.param(default, C.optional(C.integer(min=1)),
-                   "particles per tracker (null: each config's own)")
+    return C.param(default, C.optional(C.integer(min=1)), doc)
 
 
 def tracker_modules_field() -> Any:
@@ -184,6 +186,10 @@ def needle_radius_field() -> Any:
                    "needle radius (mm); the environment checks its range")
 
 
+_RECORDED: contextvars.ContextVar[bool] = contextvars.ContextVar("grid_recorded", default=False)
+"""Set while :meth:`Grid.recorded` builds a finished run's grid."""
+
+
 @dataclass(frozen=True, kw_only=True)
 class Grid(C.Config):
     """An evaluation grid (see the module docstring). Trackers are names or config paths."""
@@ -199,7 +205,9 @@ class Grid(C.Config):
     keypoint_noise_px: tuple[float, ...] = keypoint_noise_field(PAPER_KEYPOINT_NOISE_PX)
     trials: int = C.param(30, C.integer(min=1), "trials (episodes) per cell")
     seed: int = seed_field()
-    n_particles: int | None = n_particles_field(2000)
+    n_particles: int | None = n_particles_field(
+        2000, "particles per tracker given by name (a tracker config file keeps its own "
+              "n_particles; null: every tracker its own)")
     max_steps: int = C.param(150, C.integer(min=1), "episode length (steps)")
     keypoints: str = keypoints_field()
     ee_filter: str = ee_filter_field()
@@ -216,13 +224,37 @@ class Grid(C.Config):
                            "scripted-planner options (policies.scripted.ScriptedPlanner keyword "
                            "arguments, e.g. max_settle_steps: 60); only with policy: scripted")
 
+    @classmethod
+    def recorded(cls, data: Any, source: str | None = None) -> Grid:
+        """The grid of a finished run (its ``grid.json``), for reading its results: the user's
+        tracker modules are not imported and the trackers' names not looked up (the run
+        checked them; a reader may be elsewhere, without the modules)."""
+        token = _RECORDED.set(True)
+        try:
+            return cls.from_dict(data, source=source)
+        finally:
+            _RECORDED.reset(token)
+
     def __post_init__(self) -> None:
         super().__post_init__()
         # a user's trackers, before their names are checked (every task carries them too, so
         # that each worker process imports them where it makes the task's environment)
-        import_tracker_modules("Grid.tracker_modules ('tracker_modules')", self.tracker_modules)
+        recorded = _RECORDED.get()
+        if not recorded:
+            import_tracker_modules("Grid.tracker_modules ('tracker_modules')",
+                                   self.tracker_modules)
         for t in self.trackers:
-            tracker_name(t)     # an unknown name or suffix is refused here, naming it
+            where = "Grid.trackers ('trackers')"
+            if str(t).lower().endswith(".toml"):
+                raise C.ConfigError(f"{where}: {t}: tracker configs are YAML files (.yaml, "
+                                    f"or .json), not TOML")
+            if is_config_path(t) and tracker_label(t).lower() in RESERVED_LABELS:
+                raise C.ConfigError(f"{where}: the tracker config {t} would be labelled "
+                                    f"{tracker_label(t)!r}, which names "
+                                    f"{RESERVED_LABELS[tracker_label(t).lower()]}; rename the "
+                                    f"file")
+            if not recorded:
+                tracker_name(t)     # an unknown name or suffix is refused here, naming it
         if self.planner and self.policy.lower() != "scripted":
             raise C.ConfigError(f"Grid.planner ('planner') sets options of the scripted planner; "
                                 f"it needs policy: scripted, got policy {self.policy!r} (a learned "
@@ -256,17 +288,26 @@ class Grid(C.Config):
         return [{"tracker": label, "tracker_spec": spec, "ee_pos_noise_mm": ep,
                  "ee_rot_noise_deg": eo, "keypoint_noise_px": kp, "trial": trial,
                  "seed": self.seed + trial, "policy": self.policy,
-                 "n_particles": self.n_particles, "max_steps": self.max_steps,
+                 "n_particles": None if is_config_path(spec) else self.n_particles,
+                 "max_steps": self.max_steps,
                  "keypoints": self.keypoints, "ee_filter": self.ee_filter,
                  "needle_radius_mm": self.needle_radius_mm, **extra}
                 for label, spec, ep, eo, kp in self.cells() for trial in range(self.trials)]
 
 
-CONFIG_SUFFIXES = (".yaml", ".yml", ".toml", ".json")
-"""A grid's tracker entry ending in one of these is a config path, else a name."""
+CONFIG_SUFFIXES = (".yaml", ".yml", ".json")
+"""A grid's tracker entry ending in one of these is a config path (YAML, or JSON, which YAML
+reads), else a name."""
+
+
+def is_config_path(spec: Any) -> bool:
+    """Whether a grid's tracker entry is a config path (:data:`CONFIG_SUFFIXES`)."""
+    return str(spec).lower().endswith(CONFIG_SUFFIXES)
 
 ORACLE_LABEL = "oracle"
 """The label (and tracker) of the oracle row."""
+RESERVED_LABELS = {ORACLE_LABEL: "the oracle's row", "none": "the run without a tracker"}
+"""Row labels a tracker config's file stem may not take."""
 
 
 def tracker_label(spec: str) -> str:
@@ -275,7 +316,7 @@ def tracker_label(spec: str) -> str:
     :param spec: a tracker name (``"cPFrp"``) or a config path (``"configs/trackers/a.yaml"``).
     """
     s = str(spec)
-    if s.endswith(CONFIG_SUFFIXES):
+    if is_config_path(s):
         return pathlib.Path(s).stem
     return s.lower()
 
@@ -330,7 +371,7 @@ def tracker_name(spec: Any) -> tuple[str | None, bool]:
     :raises ConfigError: an unknown name or suffix.
     """
     s = None if spec is None else str(spec)
-    if s is None or s.lower() in ("none", "oracle") or s.endswith(CONFIG_SUFFIXES):
+    if s is None or s.lower() in ("none", "oracle") or is_config_path(s):
         return None, False
     return tracker_spec(s.lower(), "grid tracker")
 

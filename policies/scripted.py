@@ -261,14 +261,10 @@ class ScriptedPlanner(Policy):
                  fallback_azimuths: int = FALLBACK_AZIMUTHS, avoid_failed: bool = True) -> None:
         if ee_filter not in EE_FILTERS:
             raise ValueError(f"ee_filter must be 'none' or 'kinematic', got {ee_filter!r}")
-        if not filter_fraction > 0.0:
-            raise ValueError(f"filter_fraction must be > 0, got {filter_fraction!r}")
-        if int(max_filter_settle_steps) < 0:
-            raise ValueError(f"max_filter_settle_steps must be >= 0, got "
-                             f"{max_filter_settle_steps!r}")
+        steps = cfg.integer(min=0)
         self.ee_filter = ee_filter
-        self.filter_fraction = float(filter_fraction)
-        self.max_filter_settle_steps = int(max_filter_settle_steps)
+        self.filter_fraction = cfg.positive("filter_fraction", filter_fraction)
+        self.max_filter_settle_steps = steps("max_filter_settle_steps", max_filter_settle_steps)
         if sweep not in SWEEPS:
             raise ValueError(f"sweep must be one of {SWEEPS}, got {sweep!r}")
         self.sweep = sweep
@@ -276,23 +272,24 @@ class ScriptedPlanner(Policy):
         if not self.sweep_angle <= math.pi / 4:
             raise ValueError(f"sweep_angle must be in (0, pi/4] rad, got {sweep_angle!r}")
         self.sweep_max_ee_fraction = cfg.nonneg("sweep_max_ee_fraction", sweep_max_ee_fraction)
-        self.approach_jaw = float(approach_jaw)
+        self.approach_jaw = cfg.in_range(0.0, act.JAW_MAX)("approach_jaw", approach_jaw)
         self.capture_jaw = cfg.in_range(0.0, act.JAW_MAX)("capture_jaw", capture_jaw)
-        self.planning = GraspPlanner(needle_radius, wire_radius, box, candidates, pos_tol,
-                                     rot_tol, smoothing)
+        self.planning = GraspPlanner(needle_radius, wire_radius, box, candidates,
+                                     cfg.positive("pos_tol", pos_tol),
+                                     cfg.positive("rot_tol", rot_tol), smoothing)
         self.fallback_azimuths = cfg.integer(min=0)("fallback_azimuths", fallback_azimuths)
         self.avoid_failed = cfg.boolean("avoid_failed", avoid_failed)
-        self.phase_budget = dict(zip(("approach_far", "approach", "insert"), phase_budget,
-                                     strict=True))
-        self.max_attempts = int(max_attempts if max_retries is None else max_retries + 1)
-        if self.max_attempts < 1:
-            raise ValueError(f"max_attempts must be >= 1, got {self.max_attempts}")
-        self.goal_tolerance = float(goal_tolerance)
-        self.ee_noise = (float(ee_noise[0]), float(ee_noise[1]))
-        self.settle_std = settle_fraction * self.goal_tolerance
-        self.max_settle_steps = int(max_settle_steps)
-        self.verify_tol = verify_fraction * self.goal_tolerance
-        self.clearance_gain = float(clearance_gain)
+        budget = cfg.sequence(cfg.integer(min=1), length=3)("phase_budget", phase_budget)
+        self.phase_budget = dict(zip(("approach_far", "approach", "insert"), budget, strict=True))
+        self.max_attempts = (cfg.integer(min=1)("max_attempts", max_attempts) if max_retries is None
+                             else cfg.integer(min=0)("max_retries", max_retries) + 1)
+        self.goal_tolerance = cfg.positive("goal_tolerance", goal_tolerance)
+        noise = cfg.sequence(cfg.nonneg, length=2)("ee_noise", ee_noise)
+        self.ee_noise = (noise[0], noise[1])
+        self.settle_std = cfg.nonneg("settle_fraction", settle_fraction) * self.goal_tolerance
+        self.max_settle_steps = steps("max_settle_steps", max_settle_steps)
+        self.verify_tol = cfg.positive("verify_fraction", verify_fraction) * self.goal_tolerance
+        self.clearance_gain = cfg.nonneg("clearance_gain", clearance_gain)
         self.estimate_mean = cfg.choice(*ESTIMATE_MEANS)("estimate_mean", estimate_mean)
         memory = cfg.integer(min=1)("estimate_memory", estimate_memory)
         self._ema = EstimateSmoother(estimate_smoothing)

@@ -172,8 +172,9 @@ def optional(inner: Check) -> Check:
     return check
 
 
-def sequence(inner: Check, length: int | None = None, min_length: int = 0) -> Check:
-    """A list (stored as a tuple) whose items pass ``inner``."""
+def sequence(inner: Check, length: int | None = None, min_length: int = 0,
+             unique: bool = False) -> Check:
+    """A list (stored as a tuple) whose items pass ``inner`` (with ``unique``, none twice)."""
 
     def check(where: str, value: Any) -> tuple:
         if isinstance(value, (str, bytes, Mapping)) or not isinstance(value, Sequence):
@@ -182,7 +183,13 @@ def sequence(inner: Check, length: int | None = None, min_length: int = 0) -> Ch
             raise ConfigError(f"{where} must be a list of {length} values, got {value!r}")
         if len(value) < min_length:
             raise ConfigError(f"{where} must have at least {min_length} entries, got {value!r}")
-        return tuple(inner(f"{where}[{i}]", v) for i, v in enumerate(value))
+        items = tuple(inner(f"{where}[{i}]", v) for i, v in enumerate(value))
+        if unique:
+            twice = [v for i, v in enumerate(items) if v in items[:i]]
+            if twice:
+                raise ConfigError(f"{where} lists {twice[0]!r} twice (each value once), got "
+                                  f"{value!r}")
+        return items
 
     return check
 

@@ -333,6 +333,15 @@ def test_grid_planner_options_reach_the_planner_and_the_records(tmp_path, capsys
     ({"ee_noise": [0.001, 0.1]}, ["ee_noise", "come from the environment"]),
     ({"ee_filter": "kinematic"}, ["ee_filter", "come from the environment"]),
     ({"filter_fraction": -1}, ["filter_fraction must be > 0"]),
+    # each reached the first episode before (a traceback there) or ran silently
+    ({"clearance_gain": float("nan")}, ["clearance_gain must be finite"]),
+    ({"phase_budget": [-1, -1, -1]}, ["phase_budget[0] must be >= 1"]),
+    ({"verify_fraction": -1}, ["verify_fraction must be > 0"]),
+    ({"max_settle_steps": -5}, ["max_settle_steps must be >= 0"]),
+    ({"max_settle_steps": 1.5}, ["max_settle_steps must be an integer"]),
+    ({"approach_jaw": -100}, ["approach_jaw must lie in [0, 1.39626]"]),
+    ({"approach_jaw": float("inf")}, ["approach_jaw must be finite"]),
+    ({"pos_tol": -1}, ["pos_tol must be > 0"]),
 ])
 def test_bad_grid_planner_options_are_one_line_naming_them(tmp_path, cli_fails, planner, words):
     grid = _grid_yaml(tmp_path, planner=planner)
@@ -344,3 +353,112 @@ def test_grid_planner_options_need_the_scripted_planner(tmp_path, cli_fails):
     grid = _grid_yaml(tmp_path, policy="learned", planner={"max_settle_steps": 60})
     cli_fails(main, ["--grid", str(grid), "--out", str(tmp_path / "o"), "--no-progress"],
               str(grid), "policy: scripted")
+
+
+def test_a_jitter_grid_resumes(tmp_path, capsys):
+    """The rig drawn anew at every reset (base_jitter) is part of the record, so a resumed run
+    resets its episodes' environment as they ran (it was refused as 'another scene')."""
+    grid = _grid_yaml(tmp_path, trackers=["oracle"], trials=2, max_steps=5, base_jitter=[5, 5],
+                      oracle_row=False)
+    out = tmp_path / "out"
+    argv = ["--grid", str(grid), "--out", str(out), "--no-progress"]
+    assert main(argv) == 0
+    assert all(r["base_jitter"] == [5.0, 5.0] for r in _lines(out))
+    path = out / "episodes.jsonl"
+    path.write_text(path.read_text().splitlines(keepends=True)[0])   # as if interrupted
+    capsys.readouterr()
+    assert main(argv) == 0
+    err = capsys.readouterr().err
+    assert "1 episodes done, 1 to run" in err and "another scene" not in err
+    assert sorted(r["trial"] for r in _lines(out)) == [0, 1]
+
+
+@pytest.mark.parametrize("key, value, words", [
+    ("keypoint_noise_px", [5, 5], ["keypoint_noise_px", "lists 5.0 twice"]),
+    ("ee_noise", [[1, 5], [2, 10], [1, 5]], ["ee_noise", "lists (1.0, 5.0) twice"]),
+])
+def test_a_noise_level_given_twice_is_refused(tmp_path, cli_fails, key, value, words):
+    """A repeated level made two identical columns and a table that counted each pair twice
+    (McNemar over 4 'paired' episodes of 2)."""
+    grid = _grid_yaml(tmp_path, **{key: value})
+    cli_fails(main, ["--grid", str(grid), "--out", str(tmp_path / "o"), "--no-progress"],
+              str(grid), *words)
+
+
+def test_a_tracker_config_keeps_its_own_particles(tmp_path):
+    """The grid's n_particles is for trackers given by name: the README's ablation with a
+    500-particle config ran 2000 particles in the row labelled with the config's name."""
+    from experiments.grid import Grid
+
+    cfg = yaml.safe_load((ROOT / "configs" / "trackers" / "cpfrp.yaml").read_text())
+    cfg["n_particles"] = 50
+    mine = tmp_path / "my_cpfrp_50.yaml"
+    mine.write_text(yaml.safe_dump(cfg))
+    grid = Grid.from_yaml(_grid_yaml(tmp_path, trackers=[str(mine), "pf"], n_particles=123,
+                                     oracle_row=False))
+    made = {}
+    for task in grid.tasks()[::3]:                    # one per tracker (3 trials each)
+        env, _ = make_env_and_policy(task)
+        made[task["tracker"]] = (task["n_particles"], env.unwrapped.estimator.config.n_particles)
+    assert made == {"my_cpfrp_50": (None, 50), "pf": (123, 123)}
+
+
+@pytest.mark.parametrize("name, words", [
+    ("oracle.yaml", ["oracle.yaml", "labelled 'oracle'", "rename the file"]),
+    ("None.yaml", ["None.yaml", "labelled 'None'", "without a tracker"]),
+    ("mine.toml", ["mine.toml", "not TOML"]),
+])
+def test_tracker_config_names_the_table_cannot_take(tmp_path, cli_fails, name, words):
+    path = tmp_path / name
+    path.write_text((ROOT / "configs" / "trackers" / "pf.yaml").read_text())
+    cli_fails(main, ["--grid", "quick", "--tracker-config", str(path), "--out",
+                     str(tmp_path / "o"), "--no-progress"], *words)
+
+
+@pytest.mark.parametrize("flags, words", [
+    (["--quick", "--grid", "paper"], ["--quick and --grid paper"]),
+    (["--tracker", "pf", "--tracker-config", "configs/trackers/cpfrp.yaml"],
+     ["--tracker and --tracker-config"]),
+    (["--grid", "quick", "--json"], ["--json prints the result of one cell"]),
+    (["--ray-address", "auto"], ["--ray-address auto needs --backend ray"]),
+])
+def test_flags_that_contradict_each_other_are_refused(tmp_path, cli_fails, flags, words):
+    cli_fails(main, [*flags, "--out", str(tmp_path / "o"), "--no-progress"], *words)
+    assert not (tmp_path / "o").exists()
+
+
+def test_ctrl_c_while_setting_up_is_one_line(tmp_path, capsys, monkeypatch):
+    import experiments.cli.evaluate as ev
+
+    def interrupt(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(ev, "check_setup", interrupt)
+    assert main(["--out", str(tmp_path / "o"), "--episodes", "2", *SMALL]) == 130
+    err = capsys.readouterr().err
+    assert err.strip() == "interrupted before the first episode ran; rerun the same command"
+
+
+def test_ctrl_c_while_writing_the_reports_keeps_the_episodes_and_no_half_report(
+        tmp_path, capsys, monkeypatch):
+    import experiments.cli.evaluate as ev
+
+    out = tmp_path / "o"
+    assert main(["--out", str(out), "--episodes", "2", *SMALL]) == 0
+    assert (out / "table.md").exists()
+
+    def interrupt(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(ev, "write_failures", interrupt)   # after table.md was rewritten
+    capsys.readouterr()
+    assert main(["--out", str(out), "--episodes", "2", *SMALL]) == 130
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and err[1].startswith("interrupted while writing the reports: the 2 "
+                                               "episodes are saved")
+    assert len(_lines(out)) == 2
+    assert not any((out / name).exists() for name in ("table.md", "results.csv", "success.png",
+                                                      "failures.md"))
+    monkeypatch.undo()
+    assert main(["--out", str(out), "--episodes", "2", *SMALL]) == 0   # the rerun writes them
+    assert (out / "table.md").exists() and (out / "failures.md").exists()

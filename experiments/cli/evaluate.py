@@ -57,7 +57,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--max-steps", type=cli.positive_int, default=None,
                     help="episode length (default 150)")
     ap.add_argument("--n-particles", type=cli.positive_int, default=None,
-                    help="particles per tracker")
+                    help="particles per tracker given by name (a --tracker-config file keeps "
+                         "its own n_particles)")
     cli.add_needle_radius(ap)
     ap.add_argument("--keypoints", choices=("projected", "rendered", "detector"), default=None,
                     help="keypoints from the analytic projection (default), the rendered "
@@ -92,11 +93,29 @@ def is_single(args: argparse.Namespace) -> bool:
     return not (args.grid or args.quick or args.out or args.tracker_config)
 
 
+def check_flags(args: argparse.Namespace) -> None:
+    """Refuse flags that contradict each other (one of them would be dropped silently).
+
+    :raises ValueError: naming the flags.
+    """
+    if args.quick and args.grid:
+        raise ValueError(f"--quick and --grid {args.grid}: give one grid")
+    if args.tracker is not None and args.tracker_config:
+        raise ValueError("--tracker and --tracker-config both set the trackers: give the "
+                         "configs as --tracker-config (repeatable), or one --tracker")
+    if args.json and not is_single(args):
+        raise ValueError("--json prints the result of one cell; a grid (--grid, --quick, --out "
+                         "or --tracker-config) writes table.md and results.csv instead")
+    if args.ray_address is not None and args.backend != "ray":
+        raise ValueError(f"--ray-address {args.ray_address} needs --backend ray")
+
+
 def grid_from_args(args: argparse.Namespace) -> tuple[Grid, str]:
     """The grid the command line asks for, and the name of its file (or "command line").
 
     :raises ValueError: an invalid grid file or flag combination (naming the file or flag).
     """
+    check_flags(args)
     if is_single(args):
         grid = Grid(name="single", policy="scripted", trackers=("oracle",),
                     ee_noise=((0.0, 0.0),), keypoint_noise_px=(0.0,), trials=200, seed=0,
@@ -180,6 +199,9 @@ def main(argv: list[str] | None = None) -> int:
             log(f"warning: {stale}; the report below is of the recorded episodes")
     except cli.USAGE_ERRORS as exc:
         return cli.fail(exc)
+    except KeyboardInterrupt:  # while checking the set-up: no episode ran
+        log("interrupted before the first episode ran; rerun the same command")
+        return 130
     if store is not None and len(records):
         log(f"resuming {out}: {len(records)} episodes done, {len(tasks)} to run")
     bar = None
@@ -222,8 +244,16 @@ def main(argv: list[str] | None = None) -> int:
     if out is None:
         _print_single(single_cell(grid, records, elapsed), args.json)
         return 0
-    table = write_reports(out, grid, summarize(grid, records))
-    write_failures(out, grid, records)
+    try:
+        table = write_reports(out, grid, summarize(grid, records))
+        write_failures(out, grid, records)
+    except KeyboardInterrupt:  # the reports are the episodes': none is left half written
+        for name in REPORT_FILES:
+            (out / name).unlink(missing_ok=True)
+        log(f"interrupted while writing the reports: the {len(records)} episodes are saved in "
+            f"{store.path if store else out}; rerun the same command to write "
+            f"{', '.join(REPORT_FILES)}")
+        return 130
     print(table)
     print(f"{len(records)} episodes in {out} ({elapsed:.1f} s this run): episodes.jsonl, "
           f"table.md, results.csv, success.png, failures.md")
