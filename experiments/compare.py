@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import pathlib
+import sys
 from collections import Counter
 from collections.abc import Mapping
 from typing import Any
@@ -37,7 +38,9 @@ class CompareError(ValueError):
 def load_run(out: pathlib.Path) -> tuple[Grid, dict[PairKey, dict[str, Any]]]:
     """The grid and the finished episodes of a run directory, keyed for pairing.
 
-    :param out: a directory written by ``scripts/evaluate.py --out``.
+    :param out: a directory written by ``scripts/evaluate.py --out``; read only (an unreadable
+        last line of ``episodes.jsonl``, a run interrupted mid-write, is skipped with a warning
+        on stderr and left in the file).
     :raises CompareError: not a run directory, or no finished episode in it.
     :raises StoreError: a damaged ``grid.json`` or ``episodes.jsonl`` (the message names it).
     """
@@ -48,10 +51,11 @@ def load_run(out: pathlib.Path) -> tuple[Grid, dict[PairKey, dict[str, Any]]]:
                            f"scripts/evaluate.py --out)")
     try:
         data = json.loads(grid_file.read_text(encoding="utf-8"))
-        grid = Grid.from_dict(data, source=str(grid_file))
+        grid = Grid.recorded(data, source=str(grid_file))   # the user's modules not needed
     except (ValueError, UnicodeDecodeError) as exc:
         raise StoreError(f"{grid_file} is not a readable grid ({exc})") from None
-    store = EpisodeStore(out, grid, log=lambda _msg: None, check_inputs=False)
+    store = EpisodeStore(out, grid, log=lambda msg: print(msg, file=sys.stderr),
+                         check_inputs=False, read_only=True)
     runs: dict[PairKey, dict[str, Any]] = {}
     for r in store.records.values():
         runs[(str(r["tracker"]), float(r["ee_pos_noise_mm"]), float(r["ee_rot_noise_deg"]),

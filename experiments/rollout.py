@@ -7,7 +7,12 @@ relative to PSM1's end-effector so far (position in mm, orientation in deg: what
 needs) and the policy's phase, the step and the outcome. :func:`record_rollout` runs the episode
 (``render_mode="rgb_array"``, ``info_level="full"``) and returns the frames and a summary;
 :func:`write_video` writes them as ``.gif`` (Pillow), ``.mp4`` (OpenCV's ``mp4v``) or a
-directory of PNGs, and :func:`write_still` one frame as PNG (the README's).
+directory of PNGs, and :func:`write_still` one frame as PNG (the README's). Both write under a
+temporary name beside the target and move it into place when it is complete
+(:class:`experiments.store.Staging`; pass one ``stage`` to both to move the video and the still
+together), so a write stopped halfway (Ctrl-C, an error) leaves no file; a frames directory
+written again holds exactly the new episode's frames (the earlier ``frame_*.png`` are replaced,
+other files in it are left alone).
 
 The policy's phase is the scripted planner's (``policy.phase``; for the learned policy the phase
 of the planner it corrects, ``policy.inputs.planner.phase``); other policies show none.
@@ -15,13 +20,17 @@ of the planner it corrects, ``policy.inputs.planner.phase``); other policies sho
 
 from __future__ import annotations
 
+import contextlib
 import math
 import pathlib
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+
+from experiments.store import Staging
 
 VIDEO_SUFFIXES = (".gif", ".mp4")
 """The video formats :func:`write_video` writes (a path without a media suffix: a directory of
@@ -31,6 +40,10 @@ OTHER_MEDIA_SUFFIXES = (".avi", ".mov", ".mkv", ".webm", ".wmv", ".m4v", ".mpg",
                         ".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".apng")
 """Suffixes of videos and images :func:`write_video` does not write: an output path ending in
 one is refused (:func:`check_video_path`) rather than made a directory of that name."""
+
+FRAME_NAME = re.compile(r"frame_\d{4,}\.png")
+"""The names of the frames :func:`write_video` writes into a directory (``frame_0000.png``, ...):
+those a rerun into the same directory replaces."""
 
 SCALE = 2
 """The left image (256 px) is enlarged this many times."""
@@ -175,12 +188,16 @@ def record_rollout(env: Any, policy: Any, seed: int, title: str = "") -> Rollout
 
 
 def write_video(path: pathlib.Path, frames: Sequence[np.ndarray], fps: int = FPS,
-                hold_last: int = 15) -> None:
+                hold_last: int = 15, stage: Staging | None = None) -> None:
     """Write ``frames`` (RGB uint8) to ``path``: ``.gif`` or ``.mp4``; a path without a media
-    suffix is a directory that receives ``frame_0000.png``, ... . The last frame is held
-    ``hold_last`` frames longer (videos only).
+    suffix is a directory that receives ``frame_0000.png``, ... (replacing the
+    :data:`FRAME_NAME` files of an earlier run there). The last frame is held ``hold_last``
+    frames longer (videos only).
 
+    :param stage: where to stage the output (moved into place when it ends; default: a staging
+        of its own, moved into place on return).
     :raises ValueError: no frames, or a media suffix of another format (:func:`check_video_path`).
+    :raises OSError: the file cannot be written (nothing is left of it).
     """
     import cv2
 
@@ -190,37 +207,45 @@ def write_video(path: pathlib.Path, frames: Sequence[np.ndarray], fps: int = FPS
         raise ValueError("no frames to write")
     seq = list(frames) + [frames[-1]] * hold_last
     suffix = path.suffix.lower()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if suffix == ".gif":
-        from PIL import Image
+    with Staging() if stage is None else contextlib.nullcontext(stage) as st:
+        if suffix == ".gif":
+            from PIL import Image
 
-        images = [Image.fromarray(f) for f in seq]
-        images[0].save(path, save_all=True, append_images=images[1:],
-                       duration=int(1000 / fps), loop=0, optimize=True)
-    elif suffix == ".mp4":
-        h, w = frames[0].shape[:2]
-        fourcc = cv2.VideoWriter.fourcc(*"mp4v")
-        writer = cv2.VideoWriter(str(path), fourcc, fps, (w, h))
-        if not writer.isOpened():
-            raise OSError(f"{path}: OpenCV cannot write mp4 here; use a .gif path")
-        for f in seq:
-            writer.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
-        writer.release()
-    else:
-        path.mkdir(parents=True, exist_ok=True)
-        for i, f in enumerate(frames):
-            cv2.imwrite(str(path / f"frame_{i:04d}.png"), cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
+            images = [Image.fromarray(f) for f in seq]
+            images[0].save(st.file(path), format="GIF", save_all=True,
+                           append_images=images[1:], duration=int(1000 / fps), loop=0,
+                           optimize=True)
+        elif suffix == ".mp4":
+            h, w = frames[0].shape[:2]
+            fourcc = cv2.VideoWriter.fourcc(*"mp4v")
+            writer = cv2.VideoWriter(str(st.file(path)), fourcc, fps, (w, h))
+            if not writer.isOpened():
+                raise OSError(f"{path}: OpenCV cannot write mp4 here; use a .gif path")
+            try:
+                for f in seq:
+                    writer.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
+            finally:
+                writer.release()
+        else:
+            tmp = st.directory(path, lambda name: FRAME_NAME.fullmatch(name) is not None)
+            for i, f in enumerate(frames):
+                name = f"frame_{i:04d}.png"
+                if not cv2.imwrite(str(tmp / name), cv2.cvtColor(f, cv2.COLOR_RGB2BGR)):
+                    raise OSError(f"{path / name}: cannot write the image")
 
 
-def write_still(path: pathlib.Path, frame: np.ndarray) -> None:
-    """Write one frame (RGB uint8) as a PNG."""
+def write_still(path: pathlib.Path, frame: np.ndarray, stage: Staging | None = None) -> None:
+    """Write one frame (RGB uint8) as a PNG.
+
+    :param stage: as for :func:`write_video`.
+    """
     import cv2
 
     path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(path), cv2.cvtColor(frame, cv2.COLOR_RGB2BGR)):
-        raise OSError(f"{path}: cannot write the image")
+    with Staging() if stage is None else contextlib.nullcontext(stage) as st:
+        if not cv2.imwrite(str(st.file(path)), cv2.cvtColor(frame, cv2.COLOR_RGB2BGR)):
+            raise OSError(f"{path}: cannot write the image")
 
 
-__all__ = ["FPS", "Rollout", "compose_frame", "policy_phase", "record_rollout",
+__all__ = ["FPS", "FRAME_NAME", "Rollout", "compose_frame", "policy_phase", "record_rollout",
            "write_still", "write_video"]

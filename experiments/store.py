@@ -30,16 +30,31 @@ On reopening, :class:`EpisodeStore` reads the records back and decides:
 anything runs. That the recorded episodes come from an environment that still resets their seeds
 to the same scenes is checked by the command line (:func:`experiments.runner.scene_mismatch`),
 which needs the environment.
+
+A reader of finished results (:mod:`experiments.compare`) opens the directory with
+``read_only=True``: nothing is written, created or moved; an unreadable last line is skipped in
+memory, with a warning that the file is left as it is.
+
+:class:`Staging` writes the outputs of a command that writes at the end all or nothing: each
+under a temporary name beside its target, moved into place together when all are complete, and
+removed if the run stops before (Ctrl-C, an error), so an interrupted run leaves no file and an
+earlier run's outputs as they were.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
 import pathlib
+import secrets
+import shutil
+import signal
 import tempfile
-from collections.abc import Callable, Iterable
+import threading
+from collections.abc import Callable, Iterable, Iterator
+from types import TracebackType
 from typing import Any
 
 from experiments.grid import (
@@ -94,6 +109,141 @@ def check_writable(out: pathlib.Path, files: Iterable[str] = ()) -> None:
                     raise StoreError(f"{path}: cannot write ({exc.strerror or exc})") from None
 
 
+@contextlib.contextmanager
+def interrupts_deferred() -> Iterator[None]:
+    """Run the block with Ctrl-C (SIGINT) held back, for the steps that must not stop halfway
+    (moving finished outputs into place, removing temporaries). A Ctrl-C meanwhile is dropped,
+    as if it had come after the block. Outside the main thread (which alone receives signals),
+    or where SIGINT's handler was not set from Python, the block runs as it is."""
+    if (threading.current_thread() is not threading.main_thread()
+            or signal.getsignal(signal.SIGINT) is None):
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, lambda _signum, _frame: None)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+class Staging:
+    """Outputs written under temporary names beside their targets and moved into place together
+    (see the module docstring)::
+
+        with Staging() as stage:
+            write_steps_csv(stage.file(out / "steps.csv"), rows)
+            plot(stage.file(out / "errors.png"), summary, cfg)
+
+    Leaving the block normally moves every output into place (:meth:`commit`); an exception
+    (``KeyboardInterrupt`` included) removes the temporaries and the directories made for them
+    (:meth:`discard`) and propagates. Both run with Ctrl-C held back
+    (:func:`interrupts_deferred`).
+    """
+
+    PARTIAL = ".partial-"
+    """Temporary names are ``.NAME.partial-XXXXXXXX`` (then the target's suffix), hidden."""
+
+    def __init__(self) -> None:
+        self._files: list[tuple[pathlib.Path, pathlib.Path]] = []
+        self._gone: list[pathlib.Path] = []
+        self._dirs: list[tuple[pathlib.Path, pathlib.Path, Callable[[str], bool]]] = []
+        self._made: list[pathlib.Path] = []
+
+    def __enter__(self) -> Staging:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        if exc_type is not None:
+            self.discard()
+            return
+        try:
+            self.commit()
+        except BaseException:
+            self.discard()
+            raise
+
+    def file(self, target: pathlib.Path) -> pathlib.Path:
+        """A new empty temporary file beside ``target`` with its suffix (writers that take the
+        format from the suffix work), moved to ``target`` by :meth:`commit`; its directory is
+        made if needed."""
+        target = pathlib.Path(target)
+        with interrupts_deferred():
+            self._make_dirs(target.parent)
+            while True:
+                tmp = target.with_name(f".{target.stem}{self.PARTIAL}{secrets.token_hex(4)}"
+                                       f"{target.suffix}")
+                try:
+                    os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
+                except FileExistsError:
+                    continue
+                self._files.append((tmp, target))
+                return tmp
+
+    def remove(self, target: pathlib.Path) -> None:
+        """Remove ``target`` (if there is one) when the outputs are moved into place: an earlier
+        run's output that this run does not write, which would otherwise sit beside its own."""
+        self._gone.append(pathlib.Path(target))
+
+    def directory(self, target: pathlib.Path, replaces: Callable[[str], bool]) -> pathlib.Path:
+        """A new empty temporary directory beside directory ``target``, for its files. On
+        :meth:`commit` it becomes ``target`` if there is none; else the files of ``target`` whose
+        names ``replaces`` accepts (the earlier run's) are removed and the new files moved in,
+        the other files left alone."""
+        target = pathlib.Path(target)
+        with interrupts_deferred():
+            self._make_dirs(target.parent)
+            while True:
+                tmp = target.with_name(f".{target.name}{self.PARTIAL}{secrets.token_hex(4)}")
+                try:
+                    tmp.mkdir()
+                except FileExistsError:
+                    continue
+                self._dirs.append((tmp, target, replaces))
+                return tmp
+
+    def _make_dirs(self, path: pathlib.Path) -> None:
+        missing = []
+        while not path.exists() and path.parent != path:
+            missing.append(path)
+            path = path.parent
+        for d in reversed(missing):
+            d.mkdir()
+            self._made.append(d)
+
+    def commit(self) -> None:
+        """Move every staged output into place."""
+        with interrupts_deferred():
+            for tmp, target in self._files:
+                os.replace(tmp, target)
+            for gone in self._gone:
+                gone.unlink(missing_ok=True)
+            for tmp, target, replaces in self._dirs:
+                if not target.exists():
+                    os.rename(tmp, target)
+                    continue
+                for old in sorted(target.iterdir()):
+                    if replaces(old.name) and old.is_file():
+                        old.unlink()
+                for new in sorted(tmp.iterdir()):
+                    os.replace(new, target / new.name)
+                tmp.rmdir()
+            self._files, self._dirs, self._made, self._gone = [], [], [], []
+
+    def discard(self) -> None:
+        """Remove the temporaries that are left, and the directories made for them if empty."""
+        with interrupts_deferred():
+            for tmp, _ in self._files:
+                with contextlib.suppress(OSError):
+                    tmp.unlink(missing_ok=True)
+            for tmp, _, _ in self._dirs:
+                shutil.rmtree(tmp, ignore_errors=True)
+            for d in reversed(self._made):
+                with contextlib.suppress(OSError):
+                    d.rmdir()
+            self._files, self._dirs, self._made, self._gone = [], [], [], []
+
+
 def input_files(grid: Grid) -> dict[str, pathlib.Path | None]:
     """The files of the user's whose content decides the grid's episodes, by role:
     ``"tracker PATH"`` for a tracker config file, ``"tracker module SPEC"`` for a module that
@@ -140,22 +290,31 @@ class EpisodeStore:
     :param log: where warnings go (one line each).
     :param check_inputs: compare (or record) ``inputs.json`` (a run resuming); ``False`` for a
         reader of finished results, which may be read after their input files changed.
-    :raises StoreError: another grid, an unreadable ``grid.json``, a damaged or foreign
-        ``episodes.jsonl``, or an input file changed since ``inputs.json``.
+    :param read_only: for a reader of finished results: nothing is written, created or moved
+        (``grid.json`` must exist; ``inputs.json`` is compared if there is one, never written;
+        an unreadable last line of ``episodes.jsonl`` is skipped in memory and logged, the file
+        left as it is); :meth:`append` is refused.
+    :raises StoreError: another grid, an unreadable (or, read-only, missing) ``grid.json``, a
+        damaged or foreign ``episodes.jsonl``, or an input file changed since ``inputs.json``.
     """
 
     def __init__(self, out: pathlib.Path, grid: Grid, log: Log = print,
-                 check_inputs: bool = True) -> None:
+                 check_inputs: bool = True, read_only: bool = False) -> None:
         self.out = out
         self.path = out / "episodes.jsonl"
         self.grid_path = out / "grid.json"
         self.inputs_path = out / "inputs.json"
         self.grid = grid
-        try:
-            out.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise StoreError(f"output directory {out}: cannot create it "
-                             f"({exc.strerror or exc})") from None
+        self.read_only = read_only
+        if read_only:
+            if not self.grid_path.is_file():
+                raise StoreError(f"{out} is not a run directory (no {self.grid_path.name})")
+        else:
+            try:
+                out.mkdir(parents=True, exist_ok=True)
+            except OSError as exc:
+                raise StoreError(f"output directory {out}: cannot create it "
+                                 f"({exc.strerror or exc})") from None
         fresh = not self.grid_path.exists()
         self._check_grid()
         if check_inputs:
@@ -166,6 +325,8 @@ class EpisodeStore:
     def _check_inputs(self, fresh: bool, log: Log) -> None:
         files = input_files(self.grid)
         now = {role: file_digest(path) for role, path in files.items()}
+        if self.read_only and not self.inputs_path.exists():
+            return                    # nothing recorded to compare with; recording is a write
         if fresh or not self.inputs_path.exists():
             if not fresh and now:
                 log(f"warning: {self.out} has no {self.inputs_path.name} (written by an earlier "
@@ -207,7 +368,7 @@ class EpisodeStore:
             raise StoreError(f"{self.grid_path} is not a readable grid ({exc}); move it away "
                              f"or use a new --out directory") from None
         try:
-            old = Grid.from_dict(data, source=str(self.grid_path)).to_dict()
+            old = Grid.recorded(data, source=str(self.grid_path)).to_dict()
         except ConfigError as exc:
             raise StoreError(f"{exc}; move it away or use a new --out directory") from None
         if old != spec:
@@ -236,6 +397,10 @@ class EpisodeStore:
                 key = task_key(rec)
                 rec["success"]  # noqa: B018 (a record without an outcome is unreadable)
             except (ValueError, KeyError, TypeError) as exc:
+                if i == last and self.read_only:
+                    log(f"warning: the last line of {self.path} is incomplete or corrupt "
+                        f"({exc}); skipped, and left in the file as it is (read only)")
+                    break
                 if i == last:
                     self._set_aside(raw, good_end, exc, log)
                     break
@@ -278,6 +443,8 @@ class EpisodeStore:
 
         :param rec: the episode's record (:func:`experiments.runner.run_task`).
         """
+        if self.read_only:
+            raise StoreError(f"{self.path} was opened read-only; cannot append to it")
         key = task_key(rec)
         if key in self.records:
             return

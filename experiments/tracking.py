@@ -65,6 +65,7 @@ from experiments.grid import (
     tracker_spec,
 )
 from experiments.metrics import DISPLAY_ERROR_KEYS, ERROR_TITLES, to_display_units
+from experiments.store import Staging
 from policies.base import EstimateSmoother
 from regrasp_env import config as C
 from regrasp_env.camera import StereoCamera
@@ -145,9 +146,17 @@ class TrackingConfig(C.Config):
         if len(set(self.trackers)) != len(self.trackers):
             raise C.ConfigError(f"TrackingConfig.trackers ('trackers'): a row twice in "
                                 f"{list(self.trackers)}")
-        if self.slip_step is not None and self.slip_step >= self.steps:
-            raise C.ConfigError(f"TrackingConfig.slip_step ('slip_step') must be a step between 1 "
-                              f"and steps - 1 = {self.steps - 1}, got {self.slip_step}")
+        for name, values in (("keypoint_noise_px", self.keypoint_noise_px),
+                             ("ee_noise", self.ee_noise)):
+            if len(set(values)) != len(values):   # its rows would be written twice
+                raise C.ConfigError(f"TrackingConfig.{name} ('{name}'): a level twice in "
+                                    f"{list(values)}")
+        if self.slip_step is not None and min_steps_for_slip(self.slip_step) > self.steps:
+            raise C.ConfigError(f"TrackingConfig.slip_step ('slip_step'): a slip at step "
+                                f"{self.slip_step} needs steps >= "
+                                f"{min_steps_for_slip(self.slip_step)} (re-acquired means "
+                                f"{REACQUIRED_STEPS} consecutive steps within tolerance, the "
+                                f"slip's the first), got steps {self.steps}")
         if self.reference:
             problem = reference_problem(self.ee_noise, self.slip_step, self.keypoint_noise_px)
             if problem:
@@ -411,10 +420,22 @@ def run_reference(recording: Recording) -> list[Row]:
 
 
 # ------------------------------------------------------------------------------------- slips
+REACQUIRED_STEPS = 5
+"""Consecutive steps within tolerance that count as re-acquired (:func:`reacquisition_steps`),
+the slip's step the first that can count: a slip at step ``s`` can only be seen re-acquired in
+a trial of at least ``s + REACQUIRED_STEPS - 1`` steps (:func:`min_steps_for_slip`)."""
+
+
+def min_steps_for_slip(slip_step: int) -> int:
+    """The fewest steps per trial in which a slip at ``slip_step`` can be re-acquired: the slip's
+    step and the :data:`REACQUIRED_STEPS` - 1 after it."""
+    return slip_step + REACQUIRED_STEPS - 1
+
+
 def reacquisition_steps(rows: Sequence[Row], slip_step: int, pos_tol_mm: float,
                         rot_tol_deg: float) -> int | None:
-    """Steps after the slip until the relative-pose error is back within tolerance for 5
-    consecutive steps.
+    """Steps after the slip until the relative-pose error is back within tolerance for
+    :data:`REACQUIRED_STEPS` consecutive steps.
 
     :param rows: one tracker's rows of one trial (``rel_pos_mm``, ``rel_rot_deg`` used).
     :param slip_step: the step at which the needle slipped.
@@ -423,8 +444,8 @@ def reacquisition_steps(rows: Sequence[Row], slip_step: int, pos_tol_mm: float,
     :return: the steps, or ``None`` if the error never settles within tolerance.
     """
     ok = [(r["rel_pos_mm"] <= pos_tol_mm and r["rel_rot_deg"] <= rot_tol_deg) for r in rows]
-    for k in range(slip_step, len(ok) - 4):
-        if all(ok[k:k + 5]):
+    for k in range(slip_step, len(ok) - REACQUIRED_STEPS + 1):
+        if all(ok[k:k + REACQUIRED_STEPS]):
             return k - slip_step
     return None
 
@@ -562,9 +583,20 @@ def trial_scenes_line(cfg: TrackingConfig) -> str:
                              cfg.camera_fov_deg)
 
 
+def particles(cfg: TrackingConfig) -> dict[str, int]:
+    """The particles each tracker row runs with (:func:`build_tracker`): the experiment's
+    ``n_particles``, else its tracker config's own."""
+    from trackers import load_config
+
+    return {label: cfg.n_particles if cfg.n_particles is not None
+            else int(load_config(tracker_spec(label)[0]).n_particles)
+            for label in cfg.trackers}
+
+
 def markdown(summary: Summary, cfg: TrackingConfig) -> str:
     """``summary.md``: per EE-noise level and error, a table of trackers x keypoint noise, and
-    the update time and feasible share per tracker.
+    the update time and feasible share per tracker; the title gives the particles the trackers
+    ran with (:func:`particles`; per tracker when they differ).
 
     :param summary: :func:`summarize` of the experiment.
     :param cfg: the experiment.
@@ -574,8 +606,13 @@ def markdown(summary: Summary, cfg: TrackingConfig) -> str:
     camera = cfg.camera()
     if camera is not None:
         radius += f", camera field of view {camera.fov_deg:g} deg (f = {camera.focal_px:.0f} px)"
+    counts = particles(cfg)
+    if len(set(counts.values())) == 1:
+        n_text = f"{next(iter(counts.values()))} particles"
+    else:
+        n_text = "particles: " + " / ".join(f"{t} {n}" for t, n in counts.items())
     lines = [f"# Tracking errors ({cfg.trials} trials x {cfg.steps} steps, "
-             f"{cfg.n_particles or 2000} particles{radius}; mean +- std over trials of the "
+             f"{n_text}{radius}; mean +- std over trials of the "
              f"per-trial mean error, first frame excluded)", "", noise_note(cfg), ""]
     levels = cfg.levels()
     ee_levels = sorted({lvl[:2] for lvl in levels})
@@ -673,7 +710,7 @@ def slip_markdown(slips: Sequence[dict[str, Any]], cfg: TrackingConfig) -> str:
     """
     lines = [f"# Re-acquisition after a slip at step {cfg.slip_step}", "",
              "Steps until the relative-pose error is back within max(1 mm, 2x the pre-slip "
-             "median) and max(5 deg, 2x) for 5 consecutive steps.", "",
+             f"median) and max(5 deg, 2x) for {REACQUIRED_STEPS} consecutive steps.", "",
              "| tracker | trials | re-acquired | median steps | max steps |",
              "|---|---|---|---|---|"]
     for name in cfg.trackers:
@@ -702,22 +739,27 @@ def write_steps_csv(path: pathlib.Path, rows: Sequence[Row]) -> None:
 
 def write_reports(out: pathlib.Path, cfg: TrackingConfig,
                   result: TrackingResult) -> tuple[str, str | None]:
-    """Write ``steps.csv``, ``summary.md``, ``errors.png`` (and ``slip.md``) into ``out``.
+    """Write ``steps.csv``, ``summary.md``, ``errors.png`` (and ``slip.md``) into ``out``, all
+    or none: each under a temporary name, moved into place together when all are complete
+    (:class:`experiments.store.Staging`), so a write stopped halfway (Ctrl-C, an error) leaves
+    none of them and an earlier run's as they were.
 
-    :param out: an existing output directory.
+    :param out: the output directory (made if needed).
     :param cfg: the experiment.
     :param result: :func:`run_experiment` of it.
     :return: the texts of ``summary.md`` and ``slip.md`` (``None`` without a slip).
     """
-    write_steps_csv(out / "steps.csv", result.rows)
     summary = summarize(result.rows, cfg.rows(), cfg.levels())
     text = markdown(summary, cfg)
-    (out / "summary.md").write_text(text, encoding="utf-8")
-    plot(out / "errors.png", summary, cfg)
-    slip_text = None
-    if cfg.slip_step is not None:
-        slip_text = slip_markdown(result.slips, cfg)
-        (out / "slip.md").write_text(slip_text, encoding="utf-8")
+    slip_text = None if cfg.slip_step is None else slip_markdown(result.slips, cfg)
+    with Staging() as stage:
+        write_steps_csv(stage.file(out / "steps.csv"), result.rows)
+        stage.file(out / "summary.md").write_text(text, encoding="utf-8")
+        plot(stage.file(out / "errors.png"), summary, cfg)
+        if slip_text is not None:
+            stage.file(out / "slip.md").write_text(slip_text, encoding="utf-8")
+        else:                     # an earlier run's with a slip is not this run's
+            stage.remove(out / "slip.md")
     return text, slip_text
 
 

@@ -90,3 +90,38 @@ def test_refusals_are_one_line_and_write_nothing(tmp_path, capsys):
         err = capsys.readouterr().err
         assert message in err and err.count("\n") == 1, err
     assert not (tmp_path / "cmp").exists()
+
+
+def test_a_torn_last_line_is_skipped_with_a_warning_and_left_in_the_file(tmp_path, capsys):
+    # a run interrupted mid-write: the comparison reads it, and changes nothing in it
+    a = _run(tmp_path, "a", lambda t: True)
+    b = _run(tmp_path, "b", lambda t: True)
+    path = a / "episodes.jsonl"
+    torn = path.read_bytes()[:-30]
+    path.write_bytes(torn)
+    before = sorted(p.name for p in a.iterdir())
+    assert main([str(a), str(b), "--names", "x,y"]) == 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and str(path) in err[0] and "left in the file as it is" in err[0], err
+    assert path.read_bytes() == torn and sorted(p.name for p in a.iterdir()) == before
+    assert len(load_run(a)[1]) == len(load_run(b)[1]) - 1
+
+
+def test_a_run_of_a_users_tracker_is_read_without_its_module(tmp_path, monkeypatch):
+    """The comparison reads finished results: the run's tracker module need not be importable
+    where it is read (a relative .py path from another directory was refused)."""
+    grid = Grid.recorded({"name": "mine", "policy": "scripted", "trackers": ["pf", "mine"],
+                          "tracker_modules": ["my_tracker.py"], "ee_noise": [[0, 0]],
+                          "keypoint_noise_px": [1], "trials": 2, "oracle_row": False})
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "grid.json").write_text(json.dumps(grid.to_dict()), encoding="utf-8")
+    with open(out / "episodes.jsonl", "w", encoding="utf-8") as f:
+        for t in grid.tasks():
+            f.write(json.dumps({**t, "success": True, "failure_reason": None, "steps": 10,
+                                "ms_per_step": 1.0, "scene": _scene(t["seed"])}) + "\n")
+    monkeypatch.chdir(tmp_path)          # no my_tracker.py here, and 'mine' is not registered
+    with pytest.raises(ValueError, match="my_tracker.py"):
+        Grid.from_dict(grid.to_dict())   # a grid to run needs its modules
+    loaded, runs = load_run(out)
+    assert loaded == grid and len(runs) == 4 and {k[0] for k in runs} == {"pf", "mine"}

@@ -7,7 +7,7 @@ import json
 import pytest
 
 from experiments.grid import Grid
-from experiments.store import EpisodeStore, StoreError, check_writable
+from experiments.store import EpisodeStore, Staging, StoreError, check_writable
 
 GRID = Grid(name="t", policy="scripted", trackers=("oracle",), ee_noise=((0.0, 0.0),),
             keypoint_noise_px=(1.0,), trials=3, seed=5, n_particles=None)
@@ -218,3 +218,83 @@ def test_reading_finished_results_ignores_the_inputs(tmp_path):
     config.write_text("method: cpfrp\nn_particles: 300\n")
     _, runs = load_run(out)                                     # a comparison reads them still
     assert len(runs) == 2
+
+
+# ------------------------------------------------------------- read only (a reader's store)
+def _cut_last_line(path):
+    text = path.read_text()
+    cut = text[: len(text) - len(text.splitlines()[-1]) // 2 - 1]
+    path.write_text(cut)
+    return cut.encode()
+
+
+def test_read_only_skips_a_torn_last_line_and_leaves_the_file_as_it_is(tmp_path):
+    _store(tmp_path)
+    path = tmp_path / "episodes.jsonl"
+    before = _cut_last_line(path)
+    logs = []
+    store = EpisodeStore(tmp_path, GRID, log=logs.append, check_inputs=False, read_only=True)
+    assert sorted(k[-1] for k in store.records) == [0, 1]
+    assert path.read_bytes() == before and not (tmp_path / "episodes.jsonl.corrupt").exists()
+    assert len(logs) == 1 and str(path) in logs[0] and "left in the file as it is" in logs[0]
+    with pytest.raises(StoreError, match="read-only"):
+        store.append(_record(GRID.tasks()[2]))
+    assert path.read_bytes() == before
+    store, logs = _reopen(tmp_path)          # a writing store still sets the line aside
+    assert len(store.records) == 2 and "set aside" in logs[0]
+    assert (tmp_path / "episodes.jsonl.corrupt").exists()
+
+
+def test_read_only_creates_and_records_nothing(tmp_path):
+    with pytest.raises(StoreError, match="not a run directory"):
+        EpisodeStore(tmp_path / "none", GRID, read_only=True)
+    assert not (tmp_path / "none").exists()
+    config = _tracker_config(tmp_path)
+    out = tmp_path / "out"
+    _store(out, _grid_with(config), n=1)
+    (out / "inputs.json").unlink()
+    names = sorted(p.name for p in out.iterdir())
+    store = EpisodeStore(out, _grid_with(config), read_only=True)   # inputs checked, not written
+    assert len(store.records) == 1 and sorted(p.name for p in out.iterdir()) == names
+
+
+# ----------------------------------------------------------------- outputs all or nothing
+def test_staging_moves_every_output_into_place_together(tmp_path):
+    out = tmp_path / "new" / "out"
+    with Staging() as stage:
+        a, b = stage.file(out / "a.csv"), stage.file(out / "b.png")
+        assert a.parent == out and a.suffix == ".csv" and b.suffix == ".png"
+        a.write_text("a")
+        b.write_text("b")
+        assert not (out / "a.csv").exists()             # nothing in place before the end
+    assert sorted(p.name for p in out.iterdir()) == ["a.csv", "b.png"]
+    assert (out / "a.csv").read_text() == "a"
+
+
+@pytest.mark.parametrize("error", [KeyboardInterrupt, OSError])
+def test_staging_stopped_halfway_leaves_nothing_and_the_earlier_outputs(tmp_path, error):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "a.csv").write_text("earlier")
+    with pytest.raises(error):
+        with Staging() as stage:
+            stage.file(out / "a.csv").write_text("half")
+            stage.file(tmp_path / "made" / "b.png").write_text("half")
+            raise error()
+    assert [p.name for p in out.iterdir()] == ["a.csv"] and (out / "a.csv").read_text() == \
+        "earlier"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]    # "made" removed again
+
+
+def test_staging_a_directory_replaces_only_the_earlier_runs_files(tmp_path):
+    out = tmp_path / "frames"
+    with Staging() as stage:
+        d = stage.directory(out, lambda name: name.startswith("f"))
+        for n in ("f1", "f2", "f3"):
+            (d / n).write_text("old")
+    (out / "notes.txt").write_text("mine")
+    with Staging() as stage:
+        (stage.directory(out, lambda name: name.startswith("f")) / "f1").write_text("new")
+    assert sorted(p.name for p in out.iterdir()) == ["f1", "notes.txt"]
+    assert (out / "f1").read_text() == "new" and sorted(p.name for p in tmp_path.iterdir()) == [
+        "frames"]

@@ -116,3 +116,76 @@ def test_unwritable_output_is_one_line(tmp_path, cli_fails):
     blocker = tmp_path / "file"
     blocker.write_text("not a directory")
     cli_fails(main, ["--out", str(blocker / "v.gif")], str(blocker))
+
+
+# ------------------------------------------------------ interrupted, rerun: all or nothing
+def _interrupt_after(monkeypatch, owner, name, calls, real_sigint=False):
+    """Make ``owner.name`` do its work ``calls`` times, then write a stray partial file beside
+    its target (as an interrupted write would) and stop with Ctrl-C (a real SIGINT, or a
+    ``KeyboardInterrupt``)."""
+    import os
+    import signal
+
+    real = getattr(owner, name)
+    count = [0]
+
+    def stop(*args, **kwargs):
+        count[0] += 1
+        if count[0] <= calls:
+            return real(*args, **kwargs)
+        target = args[1] if owner is Image.Image else args[0]   # (self, path) or (path, image)
+        with open(target, "wb") as fh:
+            fh.write(b"half")
+        if real_sigint:
+            os.kill(os.getpid(), signal.SIGINT)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(owner, name, stop)
+
+
+def test_an_interrupted_write_leaves_no_file_and_the_earlier_one(tmp_path, episode, monkeypatch):
+    import cv2
+
+    result, _, _ = episode
+    gif, frames = tmp_path / "a.gif", tmp_path / "frames"
+    ro.write_video(gif, result.frames[:2], hold_last=0)
+    earlier = gif.read_bytes()
+    with monkeypatch.context() as patch:
+        _interrupt_after(patch, Image.Image, "save", 0)
+        with pytest.raises(KeyboardInterrupt):
+            ro.write_video(gif, result.frames[:5])
+        _interrupt_after(patch, cv2, "imwrite", 2)
+        with pytest.raises(KeyboardInterrupt):
+            ro.write_video(frames, result.frames[:5])
+    assert gif.read_bytes() == earlier and sorted(p.name for p in tmp_path.iterdir()) == ["a.gif"]
+
+
+def test_frames_written_again_are_the_new_episodes_only(tmp_path, episode):
+    result, _, _ = episode
+    frames = tmp_path / "frames"
+    ro.write_video(frames, result.frames[:11])
+    (frames / "notes.txt").write_text("mine")
+    ro.write_video(frames, result.frames[:4])
+    assert sorted(p.name for p in frames.iterdir()) == [
+        *(f"frame_{i:04d}.png" for i in range(4)), "notes.txt"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["frames"]
+
+
+@pytest.mark.parametrize("where", ["video", "still"])
+def test_ctrl_c_while_writing_is_one_line_and_leaves_no_file(tmp_path, capsys, monkeypatch,
+                                                             where):
+    import cv2
+
+    out, still = tmp_path / "r.gif", tmp_path / "s.png"
+    if where == "video":   # a real SIGINT in the GIF's encoding
+        _interrupt_after(monkeypatch, Image.Image, "save", 0, real_sigint=True)
+    else:                  # the video is complete, the still is not: neither is kept
+        _interrupt_after(monkeypatch, cv2, "imwrite", 0)
+    try:
+        code = main(["--tracker", "oracle", "--max-steps", "3", "--out", str(out), "--still",
+                     str(still)])
+    except KeyboardInterrupt:
+        pytest.fail("Ctrl-C left the command line as a KeyboardInterrupt (a traceback)")
+    err = capsys.readouterr().err
+    assert code == 130 and err.strip() == "interrupted: nothing written", err
+    assert list(tmp_path.iterdir()) == []

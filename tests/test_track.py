@@ -198,6 +198,11 @@ def test_track_quick_end_to_end(tmp_path, capsys):
     (["--camera-fov-deg", "180"], ["--camera-fov-deg", "between 0 and 180"]),
     (["--camera-fov-deg", "wide"], ["--camera-fov-deg"]),
     (["--camera-fov-deg", "3"], ["--camera-fov-deg", "in view"]),
+    # a level twice would write its rows twice (a short run if it were accepted)
+    (["--quick", "--trials", "1", "--steps", "2", "--trackers", "pf", "--keypoint-noise-px",
+      "1,1"], ["--keypoint-noise-px", "twice", "'1,1'"]),
+    (["--quick", "--trials", "1", "--steps", "2", "--trackers", "pf", "--keypoint-noise-px",
+      "2,1,2.0"], ["--keypoint-noise-px", "twice"]),
 ])
 def test_bad_input_is_one_line_and_writes_nothing(tmp_path, cli_fails, argv, words):
     out = tmp_path / "t"
@@ -338,3 +343,117 @@ def test_track_with_the_new_rows_end_to_end(tmp_path, capsys):
     with open(out / "steps.csv") as fh:
         trackers = [r["tracker"] for r in csv.DictReader(fh)]
     assert trackers.count("reference") == trackers.count("cpfrp_tuned:untold") == 5
+
+
+# ------------------------------------------- slips, particles, help, Ctrl-C while writing
+def test_a_slip_too_late_to_be_reacquired_is_refused(capsys):
+    # re-acquisition is REACQUIRED_STEPS steps within tolerance, the slip's step the first
+    n = tracking.REACQUIRED_STEPS
+    ok = [{"rel_pos_mm": 0.1, "rel_rot_deg": 0.1}]
+    steps = tracking.min_steps_for_slip(27)
+    assert steps == 27 + n - 1 == 31
+    assert reacquisition_steps(ok * (steps + 1), 27, 1.0, 5.0) == 0   # frames 0..steps
+    assert reacquisition_steps(ok * steps, 27, 1.0, 5.0) is None
+    for argv, cap in ((["--steps", "30", "--slip", "27"], ""),
+                      (["--quick", "--slip", "27"], "--quick runs at most 30")):
+        with pytest.raises(SystemExit) as exc:
+            parse_args(argv)
+        err = capsys.readouterr().err.strip().splitlines()
+        assert exc.value.code == 2 and len(err) == 1, err
+        assert all(w in err[0] for w in ("--slip", "--steps >= 31", "got --steps 30", cap)), err
+    assert parse_args(["--steps", "31", "--slip", "27"]).config.slip_step == 27
+    with pytest.raises(ConfigError, match="slip_step.*steps >= 31"):
+        TrackingConfig(steps=30, slip_step=27)
+
+
+def test_duplicate_levels_are_refused_by_the_config():
+    with pytest.raises(ConfigError, match="keypoint_noise_px.*twice"):
+        TrackingConfig(keypoint_noise_px=(1.0, 1.0))
+    with pytest.raises(ConfigError, match="ee_noise.*twice"):
+        TrackingConfig(ee_noise=((1.0, 5.0), (1, 5)))
+
+
+SMALL_TRACKER = """
+from dataclasses import dataclass
+
+from trackers.config import CPFrpConfig
+from trackers.constrained import CPFrp
+from trackers.registry import register_tracker
+
+
+@dataclass(frozen=True, kw_only=True)
+class Small300Config(CPFrpConfig):
+    method: str = "track_small300"
+    n_particles: int = 300
+
+
+@register_tracker
+class Small300(CPFrp):
+    name = "track_small300"
+    config_class = Small300Config
+"""
+
+
+def test_the_summary_names_the_particles_each_tracker_ran_with(tmp_path):
+    path = tmp_path / "small300.py"
+    path.write_text(SMALL_TRACKER)
+    cfg = TrackingConfig(trackers=("cpfrp", "track_small300"), tracker_modules=(str(path),),
+                         trials=1, steps=2)
+    assert tracking.particles(cfg) == {"cpfrp": 2000, "track_small300": 300}
+    assert [make_tracker(t).n_particles for t in cfg.trackers] == [2000, 300]
+    title = tracking.markdown({}, cfg).splitlines()[0]
+    assert "particles: cpfrp 2000 / track_small300 300" in title and "2000 particles" not in title
+    one = tracking.markdown({}, cfg.replace(trackers=("track_small300",))).splitlines()[0]
+    assert "300 particles" in one
+    told = tracking.markdown({}, cfg.replace(n_particles=50)).splitlines()[0]
+    assert "50 particles" in told
+
+
+def test_help_gives_the_quick_runs_default_out(capsys):
+    with pytest.raises(SystemExit):
+        parse_args(["--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "default runs/track; with --quick runs/track_quick" in text
+
+
+TINY = ["--quick", "--trials", "1", "--steps", "2", "--trackers", "pf", "--keypoint-noise-px",
+        "1", "--no-progress"]
+
+
+@pytest.mark.parametrize("real_sigint", [False, True], ids=["interrupt", "sigint"])
+def test_ctrl_c_while_writing_the_reports_leaves_none_of_them(tmp_path, capsys, monkeypatch,
+                                                              real_sigint):
+    import os
+    import signal
+
+    out = tmp_path / "t"
+    assert main([*TINY, "--out", str(out)]) == 0
+    capsys.readouterr()
+    earlier = {p.name: p.read_bytes() for p in out.iterdir()}
+
+    def plot(path, *args):   # steps.csv and summary.md are written by then
+        path.write_bytes(b"half")
+        if real_sigint:
+            os.kill(os.getpid(), signal.SIGINT)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(tracking, "plot", plot)
+    for where in (out, tmp_path / "new"):
+        try:
+            code = main([*TINY, "--seed", "3", "--out", str(where)])
+        except KeyboardInterrupt:
+            pytest.fail("Ctrl-C left the command line as a KeyboardInterrupt (a traceback)")
+        err = capsys.readouterr().err
+        assert code == 130 and err.strip() == "interrupted: nothing written", err
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == earlier
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["t"]
+
+
+def test_a_rerun_without_a_slip_leaves_no_slip_report_of_before(tmp_path, capsys):
+    out = tmp_path / "t"
+    base = ["--quick", "--trials", "1", "--steps", "12", "--trackers", "pf",
+            "--keypoint-noise-px", "1", "--no-progress", "--out", str(out)]
+    assert main([*base, "--slip", "6"]) == 0 and (out / "slip.md").exists()
+    assert main(base) == 0
+    assert not (out / "slip.md").exists()          # it was the earlier run's
+    assert {p.name for p in out.iterdir()} == {"steps.csv", "summary.md", "errors.png"}

@@ -10,10 +10,16 @@ policy's phase (see :mod:`experiments.rollout`).
 frames (another video or image suffix, ``.avi``, ``.png``, ..., is refused).
 ``--still PATH`` also writes one frame (``--still-step``, default: the last) as a PNG. The last
 line on stdout is a JSON summary of the episode.
+
+The outputs are written under temporary names beside their targets and moved into place together
+when complete: Ctrl-C at any point is ``interrupted: nothing written`` (exit code 130) and
+leaves no file, an earlier run's as they were. A frames directory written again holds exactly
+the new episode's frames (its earlier ``frame_*.png`` are replaced, other files left alone).
 """
 
 from __future__ import annotations
 
+import argparse
 import math
 import pathlib
 import sys
@@ -50,10 +56,19 @@ def parse_args(argv: list[str] | None = None):
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
+    try:
+        return _run(args)
+    except KeyboardInterrupt:  # anywhere in the run: the outputs are staged, none is left
+        return cli.interrupted()
+
+
+def _run(args: argparse.Namespace) -> int:
+    """The rollout of ``main`` after the parsing (Ctrl-C is ``main``'s)."""
     import gymnasium as gym
 
     import regrasp_env  # noqa: F401  (registers the env)
     from experiments import rollout as ro
+    from experiments.store import Staging
     from policies import load_policy
 
     out = pathlib.Path(args.out)
@@ -86,21 +101,20 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     try:
         result = ro.record_rollout(env, policy, args.seed, title)
-    except KeyboardInterrupt:
-        return cli.interrupted()
     except TrackerError as exc:
         cli.fail(f"{exc}; nothing written")
         return 1
     finally:
         env.close()
-    try:
-        ro.write_video(out, result.frames, fps=args.fps)
-        if args.still:
-            k = len(result.frames) - 1 if args.still_step is None else min(
-                args.still_step, len(result.frames) - 1)
-            ro.write_still(pathlib.Path(args.still), result.frames[k])
+    try:   # the video and the still under temporary names, moved into place together
+        with Staging() as stage:
+            ro.write_video(out, result.frames, fps=args.fps, stage=stage)
+            if args.still:
+                k = len(result.frames) - 1 if args.still_step is None else min(
+                    args.still_step, len(result.frames) - 1)
+                ro.write_still(pathlib.Path(args.still), result.frames[k], stage=stage)
     except OSError as exc:
-        return cli.fail(exc)
+        return cli.fail(f"{exc}; nothing written")
     cli.print_json({**result.summary(), "out": str(out),
                     "seconds": round(time.perf_counter() - t0, 1)})
     return 0

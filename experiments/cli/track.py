@@ -17,7 +17,12 @@ horizontal field of view (the default camera's is 31.8 deg), which every tracker
 Outputs in ``--out``: ``steps.csv`` (one row per tracker and step; errors in the columns
 ``pos_mm``, ``rot_deg``, ``rel_pos_mm``, ``rel_rot_deg``), ``summary.md`` (per tracker and noise
 level, mean over trials of the per-trial mean error, +- std), ``errors.png``; with ``--slip``,
-``slip.md`` with the steps each tracker needs to re-acquire the needle.
+``slip.md`` with the steps each tracker needs to re-acquire the needle (a slip at step S needs
+``--steps`` >= S + 4: re-acquired means 5 consecutive steps within tolerance, the slip's the
+first; :data:`experiments.tracking.REACQUIRED_STEPS`).
+The files are written under temporary names and moved into place together at the end: Ctrl-C
+at any point is ``interrupted: nothing written`` (exit code 130) and leaves none of them, an
+earlier run's in ``--out`` as they were.
 """
 
 from __future__ import annotations
@@ -26,6 +31,7 @@ import argparse
 import math
 import pathlib
 import sys
+from typing import Any
 
 from experiments import cli
 from experiments.grid import DEFAULT_NEEDLE_RADIUS_MM, default_runs_dir
@@ -35,10 +41,12 @@ from experiments.tracking import (
     EE_LEVELS,
     KEYPOINT_LEVELS,
     OUTPUT_FILES,
+    REACQUIRED_STEPS,
     REFERENCE,
     TRACKER_ORDER,
     TrackingConfig,
     check_camera,
+    min_steps_for_slip,
     reference_problem,
     run_experiment,
     tracker_spec,
@@ -63,6 +71,8 @@ def _levels(text: str) -> tuple[float, ...]:
             from None
     if any(not math.isfinite(v) or v < 0 for v in values):
         raise argparse.ArgumentTypeError(f"values must be finite and >= 0, got {text!r}")
+    if len(set(values)) != len(values):   # the level's rows would be written twice
+        raise argparse.ArgumentTypeError(f"a level named twice in {text!r}")
     return values
 
 
@@ -91,7 +101,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                     help="default: each config's")
     ap.add_argument("--seed", type=cli.nonneg_int, default=0)
     ap.add_argument("--slip", type=int, default=None, metavar="STEP",
-                    help="the needle slips in PSM1's jaws to a new grasp at this step")
+                    help="the needle slips in PSM1's jaws to a new grasp at this step (at "
+                         f"most --steps - {REACQUIRED_STEPS - 1}: re-acquisition is judged over "
+                         f"{REACQUIRED_STEPS} steps)")
     ap.add_argument("--keypoints", choices=("projected", "rendered", "detector"),
                     default="projected",
                     help="keypoints: analytic projection + noise, the rendered segmentation, or "
@@ -103,7 +115,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                     help="a module that registers a tracker of your own (a dotted name or a .py "
                          "file; repeatable), imported before --trackers is read")
     ap.add_argument("--quick", action="store_true", help="a small run (seconds)")
-    ap.add_argument("--out", default=None, help="output directory (default runs/track)")
+    ap.add_argument("--out", default=None,
+                    help="output directory (default runs/track; with --quick runs/track_quick)")
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
     kps = args.keypoint_noise_px
@@ -132,9 +145,14 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         ap.error(f"argument --trackers: a tracker named twice in {args.trackers!r}")
     if args.steps < 2:
         ap.error(f"argument --steps: must be >= 2, got {args.steps}")
-    if args.slip is not None and not 1 <= args.slip < args.steps:
-        ap.error(f"argument --slip: must be a step between 1 and --steps - 1 = "
-                 f"{args.steps - 1}, got {args.slip}")
+    if args.slip is not None and args.slip < 1:
+        ap.error(f"argument --slip: must be a step >= 1, got {args.slip}")
+    if args.slip is not None and min_steps_for_slip(args.slip) > args.steps:
+        cap = f" (--quick runs at most {QUICK_STEPS})" if args.quick else ""
+        ap.error(f"argument --slip: a slip at step {args.slip} needs --steps >= "
+                 f"{min_steps_for_slip(args.slip)} (re-acquired means {REACQUIRED_STEPS} "
+                 f"consecutive steps within tolerance, the slip's the first), got --steps "
+                 f"{args.steps}{cap}")
     ee_levels = EE_LEVELS if args.ee_noise else EE_LEVELS[:1]
     kps = KEYPOINT_LEVELS if kps is None else kps
     problem = reference_problem(ee_levels, args.slip, kps) if args.reference else None
@@ -160,6 +178,16 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 def main(argv: list[str] | None = None) -> int:
     """Run the tracking experiment the command line asks for; return the exit code."""
     args = parse_args(argv)
+    bars: list[Any] = []       # the progress bar, for Ctrl-C to close
+    try:
+        return _run(args, bars)
+    except KeyboardInterrupt:  # anywhere in the run: the reports are staged, none is left
+        return cli.interrupted(*bars)
+
+
+def _run(args: argparse.Namespace, bars: list[Any]) -> int:
+    """The experiment of ``main`` after the parsing (Ctrl-C is ``main``'s); its progress bar
+    goes into ``bars``."""
     cfg: TrackingConfig = args.config
     out = pathlib.Path(args.out) if args.out else default_runs_dir() / (
         "track_quick" if args.quick else "track")
@@ -170,7 +198,6 @@ def main(argv: list[str] | None = None) -> int:
             check_camera(cfg)
         except ValueError as exc:
             raise ValueError(f"--camera-fov-deg: {exc}") from None
-        out.mkdir(parents=True, exist_ok=True)
     except cli.USAGE_ERRORS as exc:
         return cli.fail(exc)
     bar = None
@@ -179,10 +206,9 @@ def main(argv: list[str] | None = None) -> int:
 
         bar = tqdm(total=len(cfg.levels()) * cfg.trials * len(cfg.rows()),
                    desc="tracker runs", unit="run", file=sys.stderr)
+        bars.append(bar)
     try:
         result = run_experiment(cfg, on_run=None if bar is None else lambda: bar.update(1))
-    except KeyboardInterrupt:
-        return cli.interrupted(bar)
     except TrackerError as exc:   # a tracker of the user's that broke
         if bar is not None:
             bar.close()
@@ -190,7 +216,10 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     if bar is not None:
         bar.close()
-    text, slip_text = write_reports(out, cfg, result)
+    try:
+        text, slip_text = write_reports(out, cfg, result)   # all or none of the files
+    except OSError as exc:
+        return cli.fail(f"{exc}; nothing written")
     print(text)
     if slip_text is not None:
         print(slip_text)
