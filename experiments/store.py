@@ -58,11 +58,11 @@ from types import TracebackType
 from typing import Any
 
 from experiments.grid import (
-    CONFIG_SUFFIXES,
     OPTIONAL_TASK_FIELDS,
     TASK_FIELDS,
     Grid,
     TaskKey,
+    is_config_path,
     task_key,
 )
 from regrasp_env.config import ConfigError
@@ -251,7 +251,7 @@ def input_files(grid: Grid) -> dict[str, pathlib.Path | None]:
     committed one). ``None``: the file cannot be found now."""
     out: dict[str, pathlib.Path | None] = {}
     for spec in grid.trackers:
-        if str(spec).endswith(CONFIG_SUFFIXES):
+        if is_config_path(spec):
             out[f"tracker {spec}"] = pathlib.Path(spec)
     if grid.tracker_modules:   # imported by the grid already: the registry's cached modules
         from trackers.registry import load_tracker_modules

@@ -37,6 +37,7 @@ invisible), the tracker's estimated needle (magenta) and, on request, the true n
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import Any
 
 import gymnasium as gym
@@ -124,7 +125,7 @@ def _copy_obs(obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     return {k: v.copy() for k, v in obs.items()}
 
 
-def _per_info(info: Any, fn: Any) -> Any:
+def _per_info(info: Any, fn: Callable[[dict], bool]) -> Any:
     """``fn(info)`` of one step's info dict, or a bool array of ``fn`` over a batch of them (a
     sequence or an object array of dicts, as HER hands ``compute_reward``), of the batch's
     shape."""

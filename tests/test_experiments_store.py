@@ -298,3 +298,12 @@ def test_staging_a_directory_replaces_only_the_earlier_runs_files(tmp_path):
     assert sorted(p.name for p in out.iterdir()) == ["f1", "notes.txt"]
     assert (out / "f1").read_text() == "new" and sorted(p.name for p in tmp_path.iterdir()) == [
         "frames"]
+
+
+def test_a_config_path_in_capitals_is_a_config_and_fingerprinted(tmp_path):
+    from experiments.store import input_files
+
+    config = _tracker_config(tmp_path, "Mine.YAML")
+    grid = _grid_with(config)
+    assert grid.tasks()[0]["tracker"] == "Mine"
+    assert input_files(grid) == {f"tracker {config}": config}
