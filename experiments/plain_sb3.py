@@ -85,7 +85,9 @@ def run(steps: int, seed: int = 0, eval_episodes: int = 50, eval_seed: int = 100
                 progress(1)
             return True
 
-    model = make_model(env, seed, learning_starts=min(1000, max(1, steps // 2)))
+    # learning starts once an episode has ended (HER relabels from finished episodes only)
+    first = int(env.unwrapped.max_episode_steps) + 1  # type: ignore[attr-defined]
+    model = make_model(env, seed, learning_starts=max(min(1000, steps // 2), first))
     t0 = time.perf_counter()
     model.learn(total_timesteps=steps, callback=_Progress())
     train_s = time.perf_counter() - t0

@@ -66,6 +66,7 @@ from regrasp_env.config import (
     param,
     parse_yaml,
     positive,
+    sequence,
     unit_interval,
 )
 from regrasp_env.detector_data import Appearance, Frames, SceneVariation, photometric
@@ -115,7 +116,7 @@ class DetectorTrainConfig(Config):
     torch_threads: int = param(1, integer(min=1), "torch threads while training")
     thresholds: tuple[float, ...] = param(
         (0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5, 0.55, 0.6, 0.7),
-        lambda w, v: tuple(unit_interval(f"{w}[{i}]", x) for i, x in enumerate(v)),
+        sequence(unit_interval, min_length=1),
         "confidence thresholds tried on the validation frames")
     net: det.DetectorConfig = param(det.DetectorConfig(), _sub(det.DetectorConfig),
                                     "the network and its decoding")

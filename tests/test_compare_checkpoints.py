@@ -31,13 +31,14 @@ def _bad(tmp_path):
         "missing": ([str(tmp_path / "nope.zip")], ["nope.zip"]),
         "not_a_checkpoint": ([ok, str(not_zip), "--config", str(TINY)], ["junk.zip"]),
         "names": ([ok, ok, "--names", "a"], ["--names", "1 names for 2 checkpoints"]),
+        "names_twice": ([ok, ok, "--names", "a,a"], ["--names", "a named twice"]),
         "episodes": ([ok, "--episodes", "0"], ["--episodes 0"]),
         "config_missing": ([ok, "--config", str(tmp_path / "c.yaml")], ["c.yaml", "no such"]),
         "no_config_beside": ([str(no_config)], ["config.yaml", "--config"]),
     }
 
 
-@pytest.mark.parametrize("case", ["missing", "not_a_checkpoint", "names", "episodes",
+@pytest.mark.parametrize("case", ["missing", "not_a_checkpoint", "names", "names_twice", "episodes",
                                   "config_missing", "no_config_beside"])
 def test_bad_input_is_one_line_exit_2(tmp_path, capsys, case):
     argv, needles = _bad(tmp_path)[case]

@@ -130,6 +130,8 @@ def test_configs_validate_and_overrides_name_the_key():
         DetectorTrainConfig(train_seed=0, n_train=500, val_seed=100)
     with pytest.raises(ConfigError, match="blur_sigma"):
         dd.Appearance(blur_sigma=(2.0, 1.0))
+    with pytest.raises(ConfigError, match="thresholds.*at least 1"):   # max() of none, later
+        DetectorTrainConfig(thresholds=[])
     cfg = apply_overrides(DetectorTrainConfig(), ["net.threshold=0.3", "epochs=2",
                                                   "appearance.blur_prob=0"])
     assert cfg.net.threshold == 0.3 and cfg.epochs == 2 and cfg.appearance.blur_prob == 0.0

@@ -46,3 +46,14 @@ def test_baseline_reports_full_length_episodes():
     assert ev["mean_episode_length"] == 150.0
     assert result["train_episodes_mean_length"] == 150.0
     assert ev["mean_failure_step"] is None or ev["mean_failure_step"] > 1
+
+
+@pytest.mark.slow
+def test_fewer_steps_than_two_episodes_train_without_a_crash():
+    """HER samples only from finished episodes: learning started at steps // 2 = 100, before
+    the first 150-step episode ended (SB3's 'Unable to sample before the end of the first
+    episode')."""
+    from experiments.plain_sb3 import run
+
+    result = run(200, eval_episodes=1)
+    assert result["steps"] == 200

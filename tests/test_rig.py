@@ -54,3 +54,13 @@ def test_an_interrupted_rig_check_writes_nothing(tmp_path, monkeypatch, capsys):
     assert cli_rig.main(["--episodes", "2", "--out", str(tmp_path), "--no-progress"]) == 130
     assert "interrupted: nothing written" in capsys.readouterr().err
     assert not (tmp_path / "rig.md").exists()
+
+
+def test_one_episode_is_refused(capsys):
+    """With one episode the test set took it and the probe learned from none (NaN mm rms)."""
+    from experiments.cli import rig as cli_rig
+
+    with pytest.raises(SystemExit) as e:
+        cli_rig.main(["--episodes", "1", "--no-progress"])
+    assert e.value.code == 2
+    assert "argument --episodes: at least 2" in capsys.readouterr().err

@@ -123,6 +123,11 @@ def test_written_record_round_trips(tmp_path):
     ("default: {variants: 3}\n", r"c\.yaml.*'variants'"),
     ("default: [1, 2]\n", r"c\.yaml, section 'default': must be a mapping"),
     ("- 1\n- 2\n", r"c\.yaml: a training config is a mapping keyed by environment id"),
+    # a typo in the environment id: its keys applied to no run, silently
+    ("NeedleRegrsp-v0: {bc_epochs: 1}\n",
+     r"c\.yaml: section 'NeedleRegrsp-v0' is neither 'default' nor a registered environment "
+     r"id.*did you mean 'NeedleRegrasp-v0'"),
+    ("defualt: {bc_epochs: 1}\n", r"section 'defualt'.*did you mean 'default'"),
 ])
 def test_bad_file_names_the_file_and_the_key(tmp_path, text, pattern):
     path = tmp_path / "c.yaml"

@@ -63,13 +63,14 @@ def _bad_inputs(tmp_path):
         "nothing": (["--set", "demo_episodes=0", "--total-timesteps", "0"], ["nothing to train"]),
         "bad_jobs": (["--jobs", "0"], ["--jobs must be at least 1"]),
         "stale_check": (["--set", "confirm_seed=500050"], ["confirm_seed", "eval seeds"]),
+        "unknown_env": (["--env-id", "Foo-v0"], ["--env-id Foo-v0", "NeedleRegrasp-v0"]),
     }
 
 
 @pytest.mark.parametrize("case", ["malformed", "unknown_key", "missing_file", "unknown_name",
                                   "bad_set",
                                   "unknown_set", "bad_flag", "env_refuses", "nothing",
-                                  "bad_jobs", "stale_check"])
+                                  "bad_jobs", "stale_check", "unknown_env"])
 def test_bad_input_is_one_line_exit_2_nothing_written(tmp_path, capsys, case):
     argv, needles = _bad_inputs(tmp_path)[case]
     out = tmp_path / "out"
@@ -422,3 +423,29 @@ def test_interrupt_saves_what_exists(tmp_path, monkeypatch):
     with open(out / "log.csv") as f:
         assert [r["stage"] for r in csv.DictReader(f)] == ["bc"]
     LearnedPolicy(out / "model.zip")
+
+
+def test_an_rl_network_interrupted_before_the_check_does_not_ship(monkeypatch, tmp_path):
+    """An RL best evaluation becomes model.zip only by passing the fresh check: a run
+    interrupted in RL (or in the check) shipped it unchecked ("ships": "rl")."""
+    rec = _Recorder(monkeypatch, tmp_path, [])
+    run = rec.run
+    run.model = type("M", (), {"policy": None, "n_updates": 3, "num_timesteps": 7})()
+    run.close = lambda: None
+    monkeypatch.setattr(pipeline, "plot_curve", lambda *args, **kwargs: None)
+    (tmp_path / "bc_model.zip").write_bytes(b"bc")
+    (tmp_path / "model.zip").write_bytes(b"rl")          # the best evaluation was RL's
+    run.meta.update(best={"stage": "rl"}, stages={"bc": {}}, interrupted=True,
+                    interrupted_in="rl")
+    pipeline.finish(run)
+    meta = json.loads((tmp_path / "meta.json").read_text())
+    assert (tmp_path / "model.zip").read_bytes() == b"bc"
+    assert (tmp_path / "rl_model.zip").read_bytes() == b"rl"
+    assert meta["ships"] == "bc" and meta["confirmation"]["why"].startswith("interrupted")
+    # with the check switched off (confirm_episodes 0) the best evaluation ships, as configured
+    (tmp_path / "model.zip").write_bytes(b"rl")
+    (tmp_path / "rl_model.zip").unlink()
+    run.cfg = dataclasses.replace(run.cfg, confirm_episodes=0)
+    run.meta.pop("confirmation")
+    pipeline.finish(run)
+    assert (tmp_path / "model.zip").read_bytes() == b"rl"

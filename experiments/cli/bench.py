@@ -14,7 +14,8 @@ from experiments import cli
 
 def main(argv: list[str] | None = None) -> int:
     """Run the benchmarks and print them; return the exit code."""
-    ap = cli.Parser(description=(__doc__ or "").splitlines()[0])
+    ap = cli.Parser(description="Benchmarks of the environment, the trackers, the tool-collision "
+                                "check and the policies; prints figures, asserts nothing.")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--steps", type=cli.positive_int, default=5000,
                     help="steps per throughput figure")

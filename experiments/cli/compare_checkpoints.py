@@ -81,6 +81,10 @@ def _names(args: argparse.Namespace) -> list[str]:
     names = [n.strip() for n in args.names.split(",")]
     if len(names) != len(args.checkpoints) or not all(names):
         raise ValueError(f"--names: {len(names)} names for {len(args.checkpoints)} checkpoints")
+    twice = sorted({n for n in names if names.count(n) > 1})
+    if twice:
+        raise ValueError(f"--names: {', '.join(twice)} named twice (the report's columns and "
+                         f"episodes.csv's are told apart by name)")
     return names
 
 

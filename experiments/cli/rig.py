@@ -39,6 +39,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = ap.parse_args(argv)
+    if args.episodes < 2:
+        ap.error(f"argument --episodes: at least 2 (the last fifth, at least one, is the test "
+                 f"set, and the probe needs one to learn from), got {args.episodes}")
     from regrasp_env.task import MAX_BASE_JITTER_ROT
 
     if args.jitter_deg > math.degrees(MAX_BASE_JITTER_ROT):

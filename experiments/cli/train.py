@@ -108,6 +108,16 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     if args.jobs < 1:
         return cli.fail(f"--jobs must be at least 1, got {args.jobs}")
+    import gymnasium as gym
+
+    import regrasp_env  # noqa: F401  (registers the environments)
+
+    try:
+        gym.spec(args.env_id)
+    except gym.error.Error as exc:
+        ours = sorted(k for k in gym.registry if k.startswith("NeedleRegrasp"))
+        return cli.fail(f"--env-id {args.env_id}: not a registered environment ({exc}); "
+                        f"this package registers {', '.join(ours)}")
     try:
         cfg = resolve(args)
     except ConfigError as exc:

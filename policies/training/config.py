@@ -311,13 +311,20 @@ class TrainConfig(Config):
 def file_layers(path: str | os.PathLike, env_id: str = DEFAULT_ENV_ID) -> list[Layer]:
     """The ``default`` section and the ``env_id`` section of a config file, as layers.
 
-    Every section is checked (:meth:`TrainConfig.check_layer`), also other environments'.
+    Every section is checked (:meth:`TrainConfig.check_layer`), also other environments'; a
+    section whose name is close to ``default`` or a registered id but is neither is refused.
 
     :param path: a YAML file keyed by environment id.
     :param env_id: the environment whose section applies.
     :raises ConfigError: the file is missing or malformed (naming its line), is not keyed by
         environment id, or a section holds an unknown key or an invalid value (naming both).
     """
+    import difflib
+
+    import gymnasium as gym
+
+    import regrasp_env  # noqa: F401  (registers the environments)
+
     p = os.fspath(path)
     raw = read_yaml(p)
     if raw is None:
@@ -325,8 +332,15 @@ def file_layers(path: str | os.PathLike, env_id: str = DEFAULT_ENV_ID) -> list[L
     if not isinstance(raw, Mapping):
         raise ConfigError(f"{p}: a training config is a mapping keyed by environment id (with a "
                           f"'default' section), got {type(raw).__name__}")
+    known = ["default", *gym.registry]
     sections: dict[str, Mapping[str, Any]] = {}
     for name, part in raw.items():
+        # a section named like a known one but not it is a typo: its keys would apply to no run
+        near = difflib.get_close_matches(str(name), known, n=1, cutoff=0.85)
+        if str(name) not in known and near:
+            raise ConfigError(f"{p}: section {name!r} is neither 'default' nor a registered "
+                              f"environment id (its keys would apply to no run); did you mean "
+                              f"{near[0]!r}?")
         part = {} if part is None else part
         TrainConfig.check_layer(part, f"{p}, section {name!r}")
         sections[str(name)] = part

@@ -46,7 +46,8 @@ evaluation, the fresh check, ``ships``: the stage ``model.zip`` comes from), ``l
 ``curve.png`` (:mod:`policies.training.records`). Nothing is written before the environments
 and the model exist, so a configuration the environment refuses leaves ``out`` untouched. A
 ``KeyboardInterrupt`` stops the current stage and saves what exists (``meta["interrupted"]``;
-interrupted during the fresh check, ``model.zip`` stays the best evaluation and
+interrupted before the fresh check decided, an RL best evaluation is kept as ``rl_model.zip``
+and ``model.zip`` is behaviour cloning's, as when the check refuses it, and
 ``meta["confirmation"]`` says the check did not finish).
 
 A directory that holds an earlier run's outputs (any of :data:`OUTPUTS`) is refused
@@ -445,6 +446,17 @@ def finish(run: Run) -> None:
     if not (run.out / "model.zip").exists():
         save_model(run.model, run.out / "model.zip")
     conf = meta.get("confirmation", {})
+    cloned = "bc" in meta.get("stages", {}) and (run.out / "bc_model.zip").is_file()
+    if (meta.get("interrupted") and meta.get("best", {}).get("stage") == "rl" and cloned
+            and run.cfg.confirm_episodes > 0 and conf.get("ships") is None):
+        # an RL network ships only after passing the fresh check, which did not finish
+        if not (run.out / "rl_model.zip").exists():
+            shutil.copyfile(run.out / "model.zip", run.out / "rl_model.zip")
+        shutil.copyfile(run.out / "bc_model.zip", run.out / "model.zip")
+        conf = meta["confirmation"] = {
+            "ran": False, "ships": "bc", **{k: v for k, v in conf.items() if k == "seeds"},
+            "why": "interrupted before the fresh check decided: model.zip is behaviour "
+                   "cloning's; the unchecked RL candidate is rl_model.zip"}
     meta["ships"] = conf.get("ships") or meta.get("best", {}).get("stage")
     (run.out / "meta.json").write_text(json.dumps(json_ready(meta), indent=1,
                                                   default=json_default))
