@@ -244,6 +244,13 @@ class Staging:
             self._files, self._dirs, self._made, self._gone = [], [], [], []
 
 
+def _write_json(path: pathlib.Path, obj: Any, sort_keys: bool = False) -> None:
+    """Write ``obj`` as indented JSON to ``path`` whole (a temporary file, then renamed)."""
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(obj, indent=2, sort_keys=sort_keys), encoding="utf-8")
+    os.replace(tmp, path)
+
+
 def input_files(grid: Grid) -> dict[str, pathlib.Path | None]:
     """The files of the user's whose content decides the grid's episodes, by role:
     ``"tracker PATH"`` for a tracker config file, ``"tracker module SPEC"`` for a module that
@@ -332,9 +339,7 @@ class EpisodeStore:
                 log(f"warning: {self.out} has no {self.inputs_path.name} (written by an earlier "
                     f"version): the files its episodes were run with were not recorded; "
                     f"recording them as they are now")
-            tmp = self.inputs_path.with_suffix(".json.tmp")
-            tmp.write_text(json.dumps(now, indent=2, sort_keys=True), encoding="utf-8")
-            os.replace(tmp, self.inputs_path)
+            _write_json(self.inputs_path, now, sort_keys=True)
             return
         try:
             then = json.loads(self.inputs_path.read_text(encoding="utf-8"))
@@ -358,9 +363,7 @@ class EpisodeStore:
     def _check_grid(self) -> None:
         spec = self.grid.to_dict()
         if not self.grid_path.exists():
-            tmp = self.grid_path.with_suffix(".json.tmp")
-            tmp.write_text(json.dumps(spec, indent=2), encoding="utf-8")
-            os.replace(tmp, self.grid_path)
+            _write_json(self.grid_path, spec)
             return
         try:
             data = json.loads(self.grid_path.read_text(encoding="utf-8"))

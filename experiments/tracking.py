@@ -146,11 +146,6 @@ class TrackingConfig(C.Config):
         if len(set(self.trackers)) != len(self.trackers):
             raise C.ConfigError(f"TrackingConfig.trackers ('trackers'): a row twice in "
                                 f"{list(self.trackers)}")
-        for name, values in (("keypoint_noise_px", self.keypoint_noise_px),
-                             ("ee_noise", self.ee_noise)):
-            if len(set(values)) != len(values):   # its rows would be written twice
-                raise C.ConfigError(f"TrackingConfig.{name} ('{name}'): a level twice in "
-                                    f"{list(values)}")
         if self.slip_step is not None and min_steps_for_slip(self.slip_step) > self.steps:
             raise C.ConfigError(f"TrackingConfig.slip_step ('slip_step'): a slip at step "
                                 f"{self.slip_step} needs steps >= "

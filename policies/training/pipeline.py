@@ -378,6 +378,12 @@ def confirm_decision(rl: Sequence[bool], bc: Sequence[bool], alpha: float) -> di
     return {"ships": ships, "gained": gained, "lost": lost, "mcnemar_p": p, "alpha": alpha}
 
 
+def _cloned(run: Run) -> bool:
+    """Whether this run cloned a policy (``bc_model.zip`` of its own, not one an earlier run
+    left in ``out``)."""
+    return "bc" in run.meta.get("stages", {}) and (run.out / "bc_model.zip").is_file()
+
+
 def confirmation(run: Run) -> None:
     """Stage 4, the fresh check (module docstring): nothing unless ``confirm_episodes`` > 0,
     there were demonstrations and an RL evaluation is the best; then ``rl_model.zip``,
@@ -385,8 +391,7 @@ def confirmation(run: Run) -> None:
     ``bc_model.zip`` unless the RL candidate passes :func:`confirm_decision`."""
     c, out = run.cfg, run.out
     best = run.meta.get("best", {})
-    # this run's behaviour cloning, not a bc_model.zip an earlier run left in ``out``
-    cloned = "bc" in run.meta.get("stages", {}) and (out / "bc_model.zip").is_file()
+    cloned = _cloned(run)
     if c.confirm_episodes <= 0 or not cloned:
         why = ("confirm_episodes is 0" if c.confirm_episodes <= 0
                else "no behaviour-cloned policy (no demonstrations)")
@@ -446,8 +451,7 @@ def finish(run: Run) -> None:
     if not (run.out / "model.zip").exists():
         save_model(run.model, run.out / "model.zip")
     conf = meta.get("confirmation", {})
-    cloned = "bc" in meta.get("stages", {}) and (run.out / "bc_model.zip").is_file()
-    if (meta.get("interrupted") and meta.get("best", {}).get("stage") == "rl" and cloned
+    if (meta.get("interrupted") and meta.get("best", {}).get("stage") == "rl" and _cloned(run)
             and run.cfg.confirm_episodes > 0 and conf.get("ships") is None):
         # an RL network ships only after passing the fresh check, which did not finish
         if not (run.out / "rl_model.zip").exists():
