@@ -32,6 +32,36 @@ def test_sb3_check_env():
     env.close()
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("wrap", ["make", "tracker_wrapper"])
+def test_sb3_check_env_on_made_env(wrap):
+    """SB3's checker calls the goal-environment methods on the outermost wrapper (gymnasium 1.x
+    wrappers forward no attributes: it raised AttributeError on gym.make's EpisodeLength)."""
+    from stable_baselines3.common.env_checker import check_env as sb3_check
+
+    from trackers.wrapper import TrackerWrapper
+
+    env = gym.make("NeedleRegrasp-v0", tracker="oracle")
+    if wrap == "tracker_wrapper":
+        env = TrackerWrapper(gym.make("NeedleRegrasp-v0"), "pf", n_particles=200)
+    sb3_check(env, warn=True)
+    env.close()
+
+
+def test_made_env_goal_methods_are_the_environments():
+    env = gym.make("NeedleRegrasp-v0", tracker="oracle")
+    obs, info = env.reset(seed=3)
+    achieved = np.stack([obs["achieved_goal"], obs["desired_goal"]])
+    desired = np.stack([obs["desired_goal"], obs["desired_goal"]])
+    # the second pair is a goal reached exactly: reward 0; the first is the start, far from it
+    np.testing.assert_array_equal(env.compute_reward(achieved, desired, [info, info]),
+                                  env.unwrapped.compute_reward(achieved, desired, [info, info]))
+    assert env.compute_reward(desired, desired, [info, info]).tolist() == [0.0, 0.0]
+    assert env.compute_terminated(obs["achieved_goal"], obs["desired_goal"], info) is False
+    assert env.compute_truncated(obs["achieved_goal"], obs["desired_goal"], info) is False
+    env.close()
+
+
 def _rollout(env, seed, n=40):
     obs, _ = env.reset(seed=seed)
     rng = np.random.default_rng(99)

@@ -23,6 +23,7 @@ from typing import Any
 import gymnasium as gym
 
 from regrasp_env.env import NeedleRegraspEnv
+from regrasp_env.registration import GoalWrapper
 from trackers.base import Tracker
 from trackers.registry import config_names, make_tracker
 
@@ -66,7 +67,7 @@ def check_built_for(tracker: Tracker, env: NeedleRegraspEnv) -> None:
                          "of env.unwrapped")
 
 
-class TrackerWrapper(gym.Wrapper):
+class TrackerWrapper(GoalWrapper):
     """Run ``tracker`` (a name, config dict, YAML path, config object or :class:`Tracker`)
     in the wrapped ``NeedleRegrasp-v0``; ``overrides`` replace config fields."""
 
