@@ -344,21 +344,43 @@ def tracker_spec(label: str, where: str = "tracker") -> tuple[str, bool]:
     if name not in names or (sep and suffix not in (TOLD, UNTOLD)):
         raise C.ConfigError(f"{where}: unknown tracker {label!r}; choose from "
                             f"{list(names)}, optionally with ':{TOLD}' or ':{UNTOLD}'")
-    return name, (suffix == TOLD if sep else name in NAMED_CONFIGS)
+    told = suffix == TOLD if sep else name in NAMED_CONFIGS
+    if told:
+        cfg, weighs_ee = _told_parts(name)
+        if not (cfg.reads_keypoint_noise or weighs_ee):
+            raise C.ConfigError(
+                f"{where}: {label!r} would be told nothing: {name} takes no keypoint noise "
+                f"(sigma_o_mode '{cfg.sigma_o_mode}') and does not weigh the EE noise (cPFrp "
+                f"and cHFrp do); write {name!r}, or a config file with sigma_o_mode: auto")
+    return name, told
 
 
 def told_noise(name: str, ee_pos_noise_mm: float, ee_rot_noise_deg: float,
                keypoint_noise_px: float) -> dict[str, float]:
-    """The overrides that tell tracker configuration ``name`` the noise it will see:
-    ``keypoint_noise_px`` = sigma_n (at 0 px the config's ``sigma_o_min``, the smallest value a
-    told ``sigma_o`` takes anyway), ``ee_pos_noise_m`` = sigma_ep, ``ee_rot_noise_rad`` =
-    sigma_eo. The tracking experiment (:func:`experiments.tracking.build_tracker`) and the
-    evaluation grids (:func:`experiments.runner.env_kwargs`) both use it."""
-    from trackers import load_config
+    """The overrides that tell tracker configuration ``name`` the noise it will see, those it
+    uses: ``keypoint_noise_px`` = sigma_n (at 0 px the config's ``sigma_o_min``, the smallest
+    value a told ``sigma_o`` takes anyway) when its ``sigma_o_mode`` reads it
+    (``keypoint_noise``, ``auto``), ``ee_pos_noise_m`` = sigma_ep and ``ee_rot_noise_rad`` =
+    sigma_eo when its tracker weighs them (cPFrp, cHFrp). The tracking experiment
+    (:func:`experiments.tracking.build_tracker`) and the evaluation grids
+    (:func:`experiments.runner.env_kwargs`) both use it."""
+    out: dict[str, float] = {}
+    cfg, weighs_ee = _told_parts(name)
+    if cfg.reads_keypoint_noise:
+        out["keypoint_noise_px"] = max(keypoint_noise_px, cfg.sigma_o_min)
+    if weighs_ee:
+        out["ee_pos_noise_m"] = ee_pos_noise_mm * 1e-3
+        out["ee_rot_noise_rad"] = math.radians(ee_rot_noise_deg)
+    return out
 
-    return {"keypoint_noise_px": max(keypoint_noise_px, load_config(name).sigma_o_min),
-            "ee_pos_noise_m": ee_pos_noise_mm * 1e-3,
-            "ee_rot_noise_rad": math.radians(ee_rot_noise_deg)}
+
+def _told_parts(name: str) -> tuple[Any, bool]:
+    """Tracker configuration ``name`` and whether its tracker weighs a told EE noise."""
+    from trackers import load_config
+    from trackers.registry import tracker_class
+
+    cfg = load_config(name)
+    return cfg, tracker_class(cfg.method).weighs_ee_noise
 
 
 def tracker_name(spec: Any) -> tuple[str | None, bool]:

@@ -118,8 +118,10 @@ def in_range(lo: float, hi: float) -> Check:
     return check
 
 
-def integer(min: int | None = None) -> Check:  # noqa: A002 (reads well at the call site)
-    """An integer (an integral float is accepted), at least ``min``."""
+def integer(min: int | None = None,  # noqa: A002 (reads well at the call site)
+            max: int | None = None, why_max: str = "") -> Check:  # noqa: A002
+    """An integer (an integral float is accepted), at least ``min`` and at most ``max``
+    (``why_max`` says why, in the message)."""
 
     def check(where: str, value: Any) -> int:
         if isinstance(value, (bool, np.bool_)) or not isinstance(
@@ -132,6 +134,9 @@ def integer(min: int | None = None) -> Check:  # noqa: A002 (reads well at the c
             value = int(value)
         if min is not None and value < min:
             raise ConfigError(f"{where} must be >= {min}, got {value}")
+        if max is not None and value > max:
+            raise ConfigError(f"{where} must be <= {max:,}{f' ({why_max})' if why_max else ''}"
+                              f", got {value:,}")
         return int(value)
 
     return check

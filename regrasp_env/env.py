@@ -37,6 +37,7 @@ invisible), the tracker's estimated needle (magenta) and, on request, the true n
 from __future__ import annotations
 
 import math
+import weakref
 from collections.abc import Callable
 from typing import Any
 
@@ -291,7 +292,11 @@ class NeedleRegraspEnv(gym.Env):
         self._prior = self.box.centre_needle_pose(self.needle_radius)
         self.estimator: Estimator | None = None
         self.tracker_name = "none"
-        self.set_tracker(tracker)
+        try:
+            self.set_tracker(tracker)
+        except BaseException:
+            self.close()                      # the PyBullet connections opened above
+            raise
 
         lo, hi = ob.bounds(self.goal_in_observation)
         glo, ghi = ob.goal_bounds()
@@ -340,8 +345,9 @@ class NeedleRegraspEnv(gym.Env):
             raise ValueError(
                 f"tracker {tracker!r}: NeedleRegraspEnv itself knows only None and 'oracle'; "
                 "use gymnasium.make('NeedleRegrasp-v0', tracker=...) or "
-                "trackers.TrackerWrapper for particle-filter trackers")
+                "trackers.wrapper.TrackerWrapper for particle-filter trackers")
         elif hasattr(tracker, "reset") and hasattr(tracker, "update"):
+            _claim(tracker, self)
             self.estimator = tracker
             self.tracker_name = getattr(tracker, "name", type(tracker).__name__)
         else:
@@ -517,8 +523,15 @@ class NeedleRegraspEnv(gym.Env):
                 st.fail("collision", "the tools touch")
 
     def _sense(self) -> Measurement:
-        holder = 0 if self.state.holder is None else self.state.holder
-        return self.sensor.sense(self.psms, self.state.H_c_n, holder, self.np_random)
+        """This step's measurement, with PSM1 as its holder in every step: the estimate is the
+        needle relative to PSM1 for the whole episode, as the observation's ``est_*`` block,
+        both goals and the oracle take it. The episode is over in the step PSM1 lets go (a
+        handover, or a failure), and in that last frame the needle is where PSM1 let go of it,
+        settled in PSM2's seat within the second clamp's drift limits
+        (:meth:`regrasp_env.task.GraspJudge.check_second_grasp_drift`). Measured with PSM2 as the
+        holder there, a tracker would weigh its grasp in PSM1's jaw against PSM2's pose, and the
+        observation would give that estimate as relative to PSM1."""
+        return self.sensor.sense(self.psms, self.state.H_c_n, 0, self.np_random)
 
     def _get_obs(self) -> dict[str, np.ndarray]:
         st = self.state
@@ -621,6 +634,28 @@ class NeedleRegraspEnv(gym.Env):
         self.scene.close()
         self.tools.close()
         self._closed = True
+
+
+_RUNS_IN: dict[int, weakref.ref] = {}
+"""The environment each installed tracker object runs in, by the object's ``id``."""
+
+
+def _claim(tracker: Any, env: NeedleRegraspEnv) -> None:
+    """Record that ``env`` runs ``tracker``; ``ValueError`` if another open environment runs
+    that object: its state is one episode's, and each environment's reset would re-initialise
+    it for the other (one object given to two ``gym.make`` calls, as a vector environment's
+    closure over it does)."""
+    for key in [k for k, ref in _RUNS_IN.items() if ref() is None]:
+        del _RUNS_IN[key]
+    ref = _RUNS_IN.get(id(tracker))
+    owner = ref() if ref is not None else None
+    if (owner is not None and owner is not env and not owner._closed
+            and owner.estimator is tracker):
+        raise ValueError(f"this {type(tracker).__name__} object already runs in another open "
+                         "NeedleRegrasp-v0 environment, whose resets would re-initialise it "
+                         "for both: give each environment its own tracker (a name or config, "
+                         "built for each) or close the other environment first")
+    _RUNS_IN[id(tracker)] = weakref.ref(env)
 
 
 class Oracle:

@@ -58,7 +58,9 @@ class Measurement:
     """One frame of perception (see the module docstring for the shapes). Arrays are copied and
     made read-only; ``visible`` defaults to "every finite keypoint".
 
-    :raises ValueError: shapes that do not fit, non-finite poses, a holder out of range.
+    :raises ValueError: shapes that do not fit, non-finite poses or poses that are not rigid
+        transforms (within :data:`RIGID_TOL`), ``visible`` values other than booleans or 0 / 1,
+        a holder out of range.
     """
 
     ee_poses: np.ndarray
@@ -75,6 +77,10 @@ class Measurement:
                              f"got {H.shape}")
         if not np.all(np.isfinite(H)):
             raise ValueError("Measurement.ee_poses contains NaN or inf")
+        for k in range(H.shape[0]):
+            problem = _pose_problem(H[k], f"Measurement.ee_poses[{k}]")
+            if problem:   # e.g. a transposed (column-major) pose
+                raise ValueError(problem)
         kp = np.array(self.keypoints, dtype=float)
         if kp.ndim != 3 or kp.shape[0] != 2 or kp.shape[2] != 2 or kp.shape[1] < 2:
             raise ValueError(f"Measurement.keypoints must have shape (2, K, 2) with K >= 2, "
@@ -83,7 +89,13 @@ class Measurement:
         if self.visible is None:
             vis = finite
         else:
-            vis = np.array(self.visible, dtype=bool)
+            given = np.asarray(self.visible)
+            if given.dtype != bool and not (
+                    given.dtype.kind in "iuf" and np.all((given == 0) | (given == 1))):
+                raise ValueError("Measurement.visible must be booleans (or 0 / 1): a detection "
+                                 "is used or not; got values such as "
+                                 f"{given.ravel()[:3].tolist()}")
+            vis = given.astype(bool)
             if vis.shape != kp.shape[:2]:
                 raise ValueError(f"Measurement.visible must have shape {kp.shape[:2]}, "
                                  f"got {vis.shape}")
@@ -114,7 +126,7 @@ class Measurement:
 
 @dataclass(frozen=True, eq=False)
 class NeedleEstimate:
-    """A needle estimate for one frame.
+    """A needle estimate for one frame. Its arrays are copied and made read-only.
 
     :param H_e_n: needle pose relative to the (detected) holding end-effector, ``(4, 4)``.
     :param H_c_n: needle pose in the camera frame ``(4, 4)``, or ``None`` when the estimator
@@ -167,6 +179,15 @@ class NeedleEstimate:
     # unhashable: ``info`` is mutable
     __hash__ = None  # type: ignore[assignment]
 
+    def __post_init__(self) -> None:
+        # the arrays are the estimate's own, read-only copies: a tracker may keep working on
+        # the arrays it built the estimate from (cPFrp linearises the EE-noise likelihood at
+        # its last estimate), and a caller who edits an estimate in place would change them
+        for name in ("H_e_n", "H_c_n", "state", "state_unit", "state_std"):
+            value = getattr(self, name)
+            if value is not None:
+                object.__setattr__(self, name, _frozen(np.array(value, dtype=float)))
+
     @property
     def ess_fraction(self) -> float:
         """``ess / n_particles`` in ``(0, 1]``."""
@@ -198,8 +219,9 @@ class TrackerError(RuntimeError):
 
 
 RIGID_TOL = 1e-6
-"""Largest deviation of an estimate's rotation block from orthonormality (``|R^T R - I|``, max
-entry) and of its last row from ``(0, 0, 0, 1)`` that :func:`check_estimate` accepts: float
+"""Largest deviation of a pose's rotation block from orthonormality (``|R^T R - I|``, max
+entry) and of its last row from ``(0, 0, 0, 1)`` that :class:`Measurement` (its EE poses) and
+:func:`check_estimate` (an estimate's poses) accept: float
 round-off of composed rigid transforms is ~1e-15; a weighted mean of rotation matrices (a
 classic averaging slip) is off by 1e-3 or more."""
 

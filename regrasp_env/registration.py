@@ -15,6 +15,7 @@ same step (and ``max_episode_steps=-1`` leaves the environment's own length, 150
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any
 
 import gymnasium as gym
@@ -29,6 +30,10 @@ def make_env(tracker: Any = None, tracker_config: Any = None,
     if tracker is not None and tracker_config is not None:
         raise ValueError(f"give the tracker once: tracker={tracker!r} and "
                          f"tracker_config={tracker_config!r} (tracker_config is a synonym)")
+    if tracker_overrides is not None and not isinstance(tracker_overrides, Mapping):
+        raise TypeError(f"tracker_overrides must be a mapping of tracker config fields, e.g. "
+                        f"{{'n_particles': 500}}, got {type(tracker_overrides).__name__} "
+                        f"{tracker_overrides!r}")
     spec = tracker if tracker_config is None else tracker_config
     builtin = spec is None or (isinstance(spec, str) and spec.lower() in ("none", "oracle"))
     if builtin:
@@ -38,7 +43,11 @@ def make_env(tracker: Any = None, tracker_config: Any = None,
     env = NeedleRegraspEnv(tracker=None, **kwargs)
     from trackers.wrapper import install_tracker
 
-    install_tracker(env, spec, **(tracker_overrides or {}))
+    try:
+        install_tracker(env, spec, **(tracker_overrides or {}))
+    except BaseException:
+        env.close()                           # its PyBullet connections
+        raise
     return env
 
 

@@ -10,8 +10,9 @@ Each step :meth:`Sensor.sense` produces
 * **stereo needle keypoints**, 5 per image at evenly spaced needle angles from tail to tip, then
   ``N(0, sigma_n^2)`` pixel noise from the same generator in both modes:
 
-  - ``keypoints="projected"`` (default, the fast path): the analytic projection; visible means in
-    front of the camera and inside the image;
+  - ``keypoints="projected"`` (default, the fast path): the analytic projection; visible means
+    the true point is in front of the camera and inside the image (its noisy detection may then
+    fall outside the image, as a detector's near the border does);
   - ``keypoints="rendered"``: read off the stereo pair that PyBullet renders
     (:meth:`regrasp_env.scene.StereoScene.rendered_keypoints`): hidden by a jaw or a tool, or
     outside the image, means invisible (and NaN);

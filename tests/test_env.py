@@ -377,3 +377,37 @@ def test_scripted_planner_hands_over_on_a_jittered_rig():
             done = term or trunc
         assert info["is_success"], (seed, info["failure_reason"])
     env.close()
+
+
+@pytest.mark.parametrize("tracker", ["oracle", "cpfrp"])
+def test_the_handover_step_keeps_the_estimate_relative_to_psm1(tracker):
+    """In the step PSM1 lets go, the estimate, the observation's est_* block and the goals stay
+    in PSM1's frame (the measurement's holder stays PSM1): without EE noise the oracle's error
+    is exactly zero there, and a tracker's error does not jump. With PSM2 as that frame's
+    holder, the oracle's camera-frame error was 2.5 mm there (PSM2's pose composed with the
+    needle in PSM1), and cPFrp's relative error rose from 0.2 to 0.9 mm (seed 0)."""
+    from policies import load_policy
+
+    env = gym.make("NeedleRegrasp-v0", tracker=tracker, keypoint_noise_px=1.0,
+                   info_level="full", end_on_failure=True)
+    pol = load_policy("scripted", env)
+    obs, info = env.reset(seed=0)
+    pol.reset()
+    errors = []
+    done = False
+    while not done:
+        obs, reward, term, trunc, info = env.step(pol.act(obs))
+        errors.append(info["tracking_error"])
+        done = term or trunc
+    assert info["is_success"] and info["holder"] == 1
+    true_e1 = info["needle_pose_in_ee1"]
+    o = ob.decode_dict(obs)
+    last, before = errors[-1], errors[-2]
+    if tracker == "oracle":
+        assert last["pos_m"] < 1e-9 and last["rel_pos_m"] < 1e-9
+        np.testing.assert_allclose(o["est_pos"], true_e1[:3, 3], atol=1e-6)
+        assert reward == 0.0                     # the exact goals meet at the handover
+    else:
+        assert last["rel_pos_m"] < before["rel_pos_m"] + 0.5e-3, (before, last)
+        assert np.linalg.norm(o["est_pos"] - true_e1[:3, 3]) < 1.5e-3
+    env.close()

@@ -133,8 +133,9 @@ def test_untold_and_the_papers_methods_get_no_noise():
         kw = _kwargs(spec)
         assert kw["tracker"] == name
         assert kw["tracker_overrides"] == {"n_particles": 2000}
+    # told what it uses: the EE noise (the paper's fixed sigma_o reads no keypoint noise)
     told = _kwargs("cpfrp:told")["tracker_overrides"]
-    assert told["keypoint_noise_px"] == 3.0 and told["ee_pos_noise_m"] == pytest.approx(2e-3)
+    assert "keypoint_noise_px" not in told and told["ee_pos_noise_m"] == pytest.approx(2e-3)
 
 
 def test_an_unknown_tracker_name_is_refused_with_the_grid():

@@ -111,13 +111,20 @@ def test_the_environment_stops_at_the_step_the_tracker_breaks():
 
 
 USER_MODULE = '''
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from trackers.config import CPFrpConfig
 from trackers.constrained import CPFrp
 from trackers.registry import register_tracker
+
+
+def broken(est):
+    """The estimate with its position NaN (an estimate's arrays are read-only: a new one)."""
+    H = est.H_e_n.copy()
+    H[:3, 3] = np.nan
+    return replace(est, H_e_n=H)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -140,7 +147,7 @@ class SecondBreaks(CPFrp):
     def update(self, measurement):
         est = super().update(measurement)
         if type(self).episodes > 1:
-            est.H_e_n[:3, 3] = np.nan
+            return broken(est)
         return est
 
 
@@ -157,9 +164,7 @@ class AlwaysBreaks(CPFrp):
     config_class = AlwaysBreaksConfig
 
     def update(self, measurement):
-        est = super().update(measurement)
-        est.H_e_n[:3, 3] = np.nan
-        return est
+        return broken(super().update(measurement))
 '''
 
 

@@ -458,3 +458,46 @@ def test_cpfrj_proposals_are_tested_in_the_needle_frame_exactly():
                                         E=rodrigues(omega))
         np.testing.assert_array_equal(fast, ref)
         assert 0.05 < fast.mean() < 0.95
+
+
+def test_measurement_refuses_poses_that_are_not_rigid_and_visibility_that_is_not_boolean():
+    """A transposed (column-major) pose has its translation in the last row: refused by the
+    measurement, naming the pose (it reached the trackers, and PF reported updated=True)."""
+    kp = np.zeros((2, 5, 2))
+    H = np.eye(4)
+    H[:3, :3] = Rotation.from_rotvec([0.3, -0.2, 0.5]).as_matrix()
+    H[:3, 3] = [0.004, -0.001, 0.104]
+    Measurement(H, kp)                                    # rigid: accepted
+    with pytest.raises(ValueError, match=r"ee_poses\[0\] is not a rigid transform"):
+        Measurement(H.T, kp)
+    scaled = H.copy()
+    scaled[:3, :3] *= 2.0
+    with pytest.raises(ValueError, match=r"ee_poses\[1\] is not a rigid transform"):
+        Measurement(np.stack([H, scaled]), kp)
+    mirrored = H.copy()
+    mirrored[:3, 0] *= -1.0                               # orthonormal, determinant -1
+    with pytest.raises(ValueError, match="rigid"):
+        Measurement(mirrored, kp)
+    assert Measurement(H, kp, np.ones((2, 5), int)).n_visible == 10   # 0 / 1 are flags
+    with pytest.raises(ValueError, match="visible must be booleans"):
+        Measurement(H, kp, np.full((2, 5), 0.3))          # a confidence is not a flag
+    with pytest.raises(ValueError, match="visible must be booleans"):
+        Measurement(H, kp, np.full((2, 5), np.nan))
+
+
+@pytest.mark.parametrize("name", ["cpfrp", "chfrp", "pf"])
+def test_an_estimate_is_its_own_read_only_copy(name):
+    """Editing a returned estimate in place (say, converting it to mm) is refused: cPFrp and
+    cHFrp told the EE noise linearise their likelihood at the array they returned, so an edit
+    changed their later estimates (2.6 mm of error became 3.7 mm)."""
+    seq = _seq(1, n_steps=4, noise=NoiseModel(2.0, 1e-3, 0.087))
+    told = {} if name == "pf" else {"ee_pos_noise_m": 1e-3, "ee_rot_noise_rad": 0.087}
+    tracker = make_tracker(name, n_particles=SMALL, **told)
+    est = tracker.reset(seq.measurements[0], np.random.default_rng(0))
+    for H in (est.H_e_n, est.H_c_n):
+        with pytest.raises(ValueError, match="read-only"):
+            H[:3, 3] *= 1e3
+    kept = est.H_e_n.copy()
+    nxt = tracker.update(seq.measurements[1])
+    np.testing.assert_array_equal(est.H_e_n, kept)       # the next update leaves it as it was
+    assert not np.shares_memory(nxt.H_e_n, est.H_e_n)

@@ -210,3 +210,63 @@ def test_a_relative_config_path_that_is_not_there_names_the_directory_and_the_na
         registry.load_config("configs/trackers/cpfrp.yaml")
     assert str(tmp_path) in str(e.value) and "cpfrp_tuned" in str(e.value)
     assert registry.load_config("cpfrp_tuned").method == "cpfrp"       # by name, from anywhere
+
+
+def test_a_told_noise_the_tracker_would_not_use_is_refused():
+    """Told values that change nothing were accepted and ignored (bit-identical estimates): the
+    keypoint noise under the paper's fixed sigma_o, the EE noise by PF, cPFrj and cHFrj."""
+    from regrasp_env.config import ConfigError
+
+    with pytest.raises(ConfigError, match=r"keypoint_noise_px is not used with sigma_o_mode "
+                                          r"'fixed' \(sigma_o is fixed\)"):
+        make_tracker("cpfrp", keypoint_noise_px=3.0)
+    with pytest.raises(ConfigError, match="sigma_o_mode 'online'"):
+        make_tracker("pf", keypoint_noise_px=3.0, sigma_o_mode="online")
+    told = make_tracker("cpfrp", keypoint_noise_px=3.0, sigma_o_mode="keypoint_noise")
+    assert told.config.keypoint_noise_px == 3.0
+    for name in ("pf", "cpfrj", "chfrj"):
+        with pytest.raises(ValueError, match="does not weigh the EE-detection noise"):
+            make_tracker(name, n_particles=50, ee_pos_noise_m=1e-3)
+        assert not tracker_class(name).weighs_ee_noise
+    for name in ("cpfrp", "chfrp"):
+        assert make_tracker(name, n_particles=50, ee_rot_noise_rad=0.087).weighs_ee_noise
+
+
+def test_told_rows_are_told_what_their_tracker_uses():
+    from experiments.grid import told_noise, tracker_spec
+    from regrasp_env.config import ConfigError
+
+    assert set(told_noise("cpfrp", 2.0, 10.0, 3.0)) == {"ee_pos_noise_m", "ee_rot_noise_rad"}
+    tuned = told_noise("cpfrp_tuned", 2.0, 10.0, 3.0)
+    assert tuned == {"keypoint_noise_px": 3.0, "ee_pos_noise_m": 2e-3,
+                     "ee_rot_noise_rad": pytest.approx(math.radians(10.0))}
+    make_tracker("cpfrp_tuned", **tuned)                 # every told value taken
+    make_tracker("cpfrp", **told_noise("cpfrp", 2.0, 10.0, 3.0))
+    for name in ("pf", "cpfrj", "chfrj"):                # fixed sigma_o, no EE-noise model
+        with pytest.raises(ConfigError, match=f"'{name}:told' would be told nothing"):
+            tracker_spec(f"{name}:told")
+        assert tracker_spec(name) == (name, False)
+
+
+def test_init_particles_at_or_below_n_particles_is_refused():
+    """It draws that many states and resamples down to n_particles: 500 of 2000 was accepted
+    and did nothing (estimates identical to 0)."""
+    from regrasp_env.config import ConfigError
+
+    for n in (500, 2000):
+        with pytest.raises(ConfigError, match=f"init_particles {n} is not above n_particles 2000"):
+            make_tracker("cpfrp", init_particles=n)
+    assert make_tracker("cpfrp", init_particles=2001).config.init_particles == 2001
+    assert make_tracker("cpfrp", init_particles=0).config.init_particles == 0
+
+
+def test_a_particle_count_past_any_use_is_one_line():
+    """10^12 particles failed inside numpy (MemoryError: 29.1 TiB) at the first reset."""
+    from regrasp_env.config import ConfigError
+    from trackers.config import MAX_PARTICLES
+
+    for field in ("n_particles", "init_particles"):
+        with pytest.raises(ConfigError, match=rf"{field}.*must be <= 10,000,000 \(more takes "
+                                              r"several GB.*got 1,000,000,000,000"):
+            make_tracker("cpfrp", **{field: 10**12})
+    assert make_tracker("pf", n_particles=MAX_PARTICLES).n_particles == MAX_PARTICLES

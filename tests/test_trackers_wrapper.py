@@ -110,3 +110,69 @@ def test_a_built_tracker_for_another_needle_or_camera_is_refused():
     assert env.unwrapped.estimator is built
     env.reset(seed=0)
     env.close()
+
+
+def test_one_tracker_object_runs_in_one_open_environment():
+    """A second open environment given the same tracker object refuses it: its resets
+    re-initialised the first environment's tracker (the first step's error 0.76 -> 2.21 mm).
+    Once the first is closed, the object may move on."""
+    from trackers import make_tracker
+
+    tracker = make_tracker("pf", n_particles=100)
+    a = gym.make("NeedleRegrasp-v0", tracker=tracker)
+    with pytest.raises(ValueError, match="already runs in another open NeedleRegrasp-v0"):
+        gym.make("NeedleRegrasp-v0", tracker=tracker)
+    with pytest.raises(ValueError, match="already runs in another open"):
+        TrackerWrapper(gym.make("NeedleRegrasp-v0"), tracker)
+    a.unwrapped.set_tracker(tracker)             # the same environment again: fine
+    a.close()
+    b = gym.make("NeedleRegrasp-v0", tracker=tracker)
+    assert b.unwrapped.estimator is tracker
+    b.reset(seed=0)
+    b.close()
+
+
+def test_the_tracker_label_of_a_named_configuration_or_a_config_file(tmp_path):
+    """info['tracker'] names what runs: a named configuration in any case by its name, a
+    config file by its stem (as a grid's row); before, both reported 'cpfrp', the label of
+    the paper's method."""
+    import pathlib
+
+    tuned = pathlib.Path(__file__).resolve().parent.parent / "configs" / "trackers" / (
+        "cpfrp_tuned.yaml")
+    mine = tmp_path / "my_cpfrp_500.yaml"
+    mine.write_text("method: cpfrp\nn_particles: 500\n")
+    for spec, label in (("CPFRP_TUNED", "cpfrp_tuned"), (str(tuned), "cpfrp_tuned"),
+                        (mine, "my_cpfrp_500"), ("cpfrp", "cpfrp"),
+                        ({"method": "pf", "n_particles": 100}, "pf")):
+        env = gym.make("NeedleRegrasp-v0", tracker=spec, tracker_overrides=FAST)
+        _, info = env.reset(seed=0)
+        assert info["tracker"] == label, spec
+        env.close()
+
+
+def test_bad_tracker_arguments_are_one_clear_line():
+    from trackers import make_tracker, register_tracker
+    from trackers.config import PFConfig
+    from trackers.pf import PF
+
+    with pytest.raises(TypeError, match="tracker_overrides must be a mapping"):
+        gym.make("NeedleRegrasp-v0", tracker="pf", tracker_overrides=["n_particles", 5])
+    for radius in ("5.4e-3", True):
+        with pytest.raises(TypeError, match="radius must be a number"):
+            make_tracker("cpfrp", radius=radius)
+    with pytest.raises(ValueError, match=r"radius must be between 1 mm and 50 mm .*got 5.4"):
+        make_tracker("cpfrp", radius=5.4)                 # millimetres given as metres
+    with pytest.raises(TypeError, match="camera must be a regrasp_env.camera.StereoCamera"):
+        make_tracker("pf", camera="left")
+    assert make_tracker("pf", radius=np.float32(7e-3)).radius == pytest.approx(7e-3)
+
+    class OracleConfig(PFConfig):
+        method = "oracle"
+
+    class MyOracle(PF):
+        name = "oracle"
+        config_class = OracleConfig
+
+    with pytest.raises(ValueError, match="'oracle' is taken: the environment's built-in"):
+        register_tracker(MyOracle)

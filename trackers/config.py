@@ -92,13 +92,21 @@ NOISE_SPACES: tuple[str, ...] = ("state", "physical")
 BOUNDARIES: tuple[str, ...] = ("clip", "reflect")
 
 
+MAX_PARTICLES = 10_000_000
+"""The most particles (``n_particles``, ``init_particles``) a config takes: at 10^6 a cPFrp or
+PF frame took 0.14-0.22 s and 0.63-0.67 GB on the project's 2-core machine, so 10^7 is several
+seconds and several GB per frame, past any use (the paper runs 2000); beyond it an allocation
+fails inside numpy."""
+MAX_PARTICLES_WHY = "more takes several GB and seconds per frame; the paper runs 2000"
+
+
 @dataclass(frozen=True, kw_only=True)
 class TrackerConfig(Config):
     """Fields shared by every tracker. Subclasses set ``method``."""
 
     method: ClassVar[str] = ""
 
-    n_particles: int = _f(2000, integer(min=1),
+    n_particles: int = _f(2000, integer(min=1, max=MAX_PARTICLES, why_max=MAX_PARTICLES_WHY),
                           "number of particles / pre-collected states (paper: 2000)")
     sigma_o: float = _f(3.0, positive, "observation-model std (px) of tail/tip and body residuals")
     recovery_loglik: float = _f(-708.0, negative,
@@ -144,6 +152,18 @@ class TrackerConfig(Config):
         if self.sigma_o_mode == "keypoint_noise" and self.keypoint_noise_px is None:
             raise ConfigError(f"{type(self).__name__}.sigma_o_mode 'keypoint_noise' needs "
                               "keypoint_noise_px ('keypoint_noise_px')")
+        if self.keypoint_noise_px is not None and not self.reads_keypoint_noise:
+            raise ConfigError(f"{type(self).__name__}.keypoint_noise_px is not used with "
+                              f"sigma_o_mode '{self.sigma_o_mode}' (sigma_o "
+                              f"{'is fixed' if self.sigma_o_mode == 'fixed' else 'is estimated'}"
+                              "); set sigma_o_mode to 'keypoint_noise' or 'auto' to use it, or "
+                              "leave it null ('keypoint_noise_px')")
+
+    @property
+    def reads_keypoint_noise(self) -> bool:
+        """Whether a told ``keypoint_noise_px`` sets ``sigma_o`` (``sigma_o_mode``
+        ``'keypoint_noise'`` or ``'auto'``)."""
+        return self.sigma_o_mode in ("keypoint_noise", "auto")
 
     def to_dict(self) -> dict[str, Any]:
         """Plain dict with the ``method`` key (YAML-serialisable; tuples become lists)."""
@@ -231,9 +251,17 @@ class CPFrpConfig(ParticleFilterConfig):
                        "keep noisy states in G by clipping (paper) or by reflection")
     reseed_fraction: float = _f(0.0, unit_interval,
                                 "share of particles redrawn from U(G) every frame")
-    init_particles: int = _f(0, integer(min=0),
+    init_particles: int = _f(0, integer(min=0, max=MAX_PARTICLES, why_max=MAX_PARTICLES_WHY),
                              "particles drawn from U(G) at (re)initialisation, resampled down "
-                             "to n_particles (0: n_particles)")
+                             "to n_particles (0: n_particles; else more than n_particles)")
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if 0 < self.init_particles <= self.n_particles:
+            raise ConfigError(f"{type(self).__name__}.init_particles {self.init_particles} is "
+                              f"not above n_particles {self.n_particles}: the first frame weighs "
+                              f"that many draws from G and resamples them down to n_particles, so "
+                              f"it must exceed it (0: n_particles) ('init_particles')")
 
 
 @dataclass(frozen=True, kw_only=True)

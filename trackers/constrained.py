@@ -86,6 +86,8 @@ from trackers.resampling import normalize_log_weights, weights_from_log
 class _ReparameterisedTracker(FilterTracker):
     """Shared parts of cPFrp and cHFrp: states ``_S`` and their EE-frame poses ``_F_e``."""
 
+    weighs_ee_noise = True
+
     _S: np.ndarray
     _axes_fresh: bool = False
 

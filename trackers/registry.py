@@ -84,12 +84,21 @@ def config_names() -> tuple[str, ...]:
     return tracker_names() + tuple(n for n in NAMED_CONFIGS if n not in _REGISTRY)
 
 
+RESERVED_NAMES = {"oracle": "the environment's built-in oracle",
+                  "none": "the environment without a tracker"}
+"""Names the environment itself resolves (:meth:`regrasp_env.env.NeedleRegraspEnv.set_tracker`),
+which no registered tracker may take."""
+
+
 def register_tracker(cls: type[Tracker]) -> type[Tracker]:
     """Class decorator: register ``cls`` under ``cls.name`` with its ``config_class``."""
     name = str(getattr(cls, "name", "")).lower()
     cfg = getattr(cls, "config_class", None)
     if not name:
         raise ValueError(f"{cls.__name__} needs a non-empty class attribute 'name'")
+    if name in RESERVED_NAMES:
+        raise ValueError(f"{cls.__name__}.name {name!r} is taken: {RESERVED_NAMES[name]} "
+                         f"(gym.make(..., tracker={name!r}) would never run it); choose another")
     if cfg is None or getattr(cfg, "method", None) != name:
         raise ValueError(f"{cls.__name__}.config_class must be a TrackerConfig whose method is "
                          f"{name!r}, got {cfg!r}")

@@ -18,6 +18,8 @@ the truth (``info["tracking_error"]``, :func:`regrasp_env.perception.tracking_er
 from __future__ import annotations
 
 import math
+import os
+from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
@@ -44,8 +46,10 @@ def install_tracker(env: gym.Env, tracker: Any, **overrides: Any) -> Tracker:
         built = make_tracker(tracker, camera=base.camera, radius=base.needle_radius,
                              box=base.box, **overrides)
     base.set_tracker(built)
-    if isinstance(tracker, str) and tracker in config_names():
-        base.tracker_name = tracker          # a named configuration reports its own name
+    if isinstance(tracker, str) and tracker.lower() in config_names():
+        base.tracker_name = tracker.lower()  # a named configuration reports its own name
+    elif isinstance(tracker, (str, os.PathLike)):
+        base.tracker_name = Path(tracker).stem   # a config file: its stem, as a grid's row
     return built
 
 
