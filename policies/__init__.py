@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import pathlib
 
 from policies.base import Policy
@@ -23,18 +24,46 @@ def load_policy(name: str | pathlib.Path, env=None, **kwargs) -> Policy:
     :raises ValueError: an unknown name, or an unreadable or incompatible checkpoint.
     :raises FileNotFoundError: a checkpoint path that does not exist.
     """
-    key = str(name).lower()
+    _check_env(env)
+    if isinstance(name, str) and not name.strip():
+        raise ValueError("policy name is empty; available: 'scripted', 'learned', or the path "
+                         "of a checkpoint written by scripts/train.py")
+    key = "" if isinstance(name, os.PathLike) else str(name).lower()   # a Path is a path
     if key == "scripted":
         from policies.scripted import ScriptedPlanner
 
-        return ScriptedPlanner.for_env(env, **kwargs) if env is not None else ScriptedPlanner(
-            **kwargs)
+        if env is None:
+            return ScriptedPlanner(**kwargs)
+        given = sorted(set(kwargs) & set(ENV_CONSTANTS))
+        if given:
+            raise TypeError(f"load_policy('scripted', env, {', '.join(given)}=...): the "
+                            f"environment gives {', '.join(given)}; leave "
+                            f"{'them' if len(given) > 1 else 'it'} out, or pass no env")
+        return ScriptedPlanner.for_env(env, **kwargs)
     if key == "learned" or _looks_like_path(name):
         from policies.learned import DEFAULT_CHECKPOINT, LearnedPolicy
 
         return LearnedPolicy(DEFAULT_CHECKPOINT if key == "learned" else name, env=env, **kwargs)
     raise ValueError(f"unknown policy {name!r}; available: 'scripted', 'learned', or the path of "
                      "a checkpoint written by scripts/train.py (a .zip, or its run directory)")
+
+
+ENV_CONSTANTS = ("needle_radius", "wire_radius", "box")
+"""The scripted planner's arguments an environment gives it (:meth:`ScriptedPlanner.for_env`)."""
+
+
+def _check_env(env) -> None:
+    if env is None:
+        return
+    from regrasp_env.env import NeedleRegraspEnv
+
+    base = getattr(env, "unwrapped", None)
+    if not isinstance(base, NeedleRegraspEnv):
+        raise TypeError(f"env must be a NeedleRegrasp-v0 environment (gymnasium.make("
+                        f"'NeedleRegrasp-v0', ...)), got {type(base or env).__name__}")
+    if env.observation_space != base.observation_space:
+        raise TypeError(f"env must give NeedleRegrasp-v0's observation dict, but a wrapper "
+                        f"changes it ({type(env).__name__}): a policy reads that dict")
 
 
 def _looks_like_path(name) -> bool:

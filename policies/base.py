@@ -42,6 +42,11 @@ def run_episode(policy: Any, env: Any, seed: int) -> tuple[dict[str, Any], int]:
 
     :return: the last step's ``info`` and the number of steps.
     """
+    if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer)):
+        raise TypeError(f"seed must be an integer, got {seed!r}")
+    check = getattr(policy, "check_env", None)
+    if check is not None:                 # built for this environment's needle and layout
+        check(env)
     obs, info = env.reset(seed=int(seed))
     policy.reset()
     steps = 0

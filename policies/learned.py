@@ -212,6 +212,7 @@ class PolicyInputs:
         self.planner_action = act.make()
 
     def __call__(self, observation: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        ob.check_observation(observation)
         raw = np.asarray(observation["observation"], dtype=np.float32)
         if raw.shape != (ob.OBS_SIZE,):
             raise ValueError(f"observation vector must have {ob.OBS_SIZE} entries (the "
@@ -467,17 +468,26 @@ class LearnedPolicy(Policy):
         return self.inputs.planner.status()
 
     def check_env(self, env: gym.Env) -> None:
-        """Raise ``ValueError`` unless ``env``'s spaces are the ones this policy was trained on;
-        warn (once per policy) if its needle radius is not one the policy was trained with."""
+        """Raise ``ValueError`` unless ``env``'s spaces are the ones this policy was trained on
+        and its planner was built for ``env``'s needle, wire and grasp box
+        (:meth:`policies.scripted.ScriptedPlanner.check_env`); warn (once per policy) if its
+        needle radius is not one the policy was trained with."""
         space = env.observation_space
         where = self.path if self.path is not None else "the learned policy"
-        if (not isinstance(space, spaces.Dict) or "observation" not in space.spaces
-                or space["observation"].shape != (ob.OBS_SIZE,)):
-            raise ValueError(f"{where}: the environment's observation space {space} is not the "
-                             f"NeedleRegrasp-v0 layout ({ob.OBS_SIZE} entries)")
+        if not isinstance(space, spaces.Dict) or "observation" not in space.spaces:
+            raise ValueError(f"{where}: the environment's observation space is a "
+                             f"{type(space).__name__}, not NeedleRegrasp-v0's observation dict")
+        shape = space["observation"].shape
+        if shape != (ob.OBS_SIZE,):
+            hint = (": the environment was made with goal_in_observation=True, which the "
+                    "policy was not trained on; make it without" if shape == (
+                        ob.OBS_SIZE_WITH_GOAL,) else "")
+            raise ValueError(f"{where}: the environment's observation vector has shape {shape}, "
+                             f"not the NeedleRegrasp-v0 layout's ({ob.OBS_SIZE},){hint}")
         if env.action_space.shape != self.policy.action_space.shape:
             raise ValueError(f"{where}: action space {env.action_space} does not match the "
                              f"policy's {self.policy.action_space}")
+        self.inputs.planner.check_env(env)
         radius = getattr(env.unwrapped, "needle_radius", None)
         trained = self.trained_radii
         if (trained and isinstance(radius, (int, float)) and not self._radius_warned

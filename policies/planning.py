@@ -29,9 +29,11 @@ import numpy as np
 
 from policies.base import ArmsRelativeFilter, check_smoothing
 from regrasp_env import actions as act
+from regrasp_env import config as C
 from regrasp_env import geometry as geo
 from regrasp_env import kinematics as kin
 from regrasp_env import observation as ob
+from regrasp_env.env import NEEDLE_RADIUS_RANGE, WIRE_RADIUS_MAX
 from regrasp_env.psm import Psm
 from regrasp_env.scene import ToolModel
 from regrasp_env.task import GraspCandidates, PlanCache, converged, feasible_psm2_grasps
@@ -61,8 +63,16 @@ class GraspPlanner:
                  candidates: GraspCandidates | None = None, pos_tol: float = 0.15e-3,
                  rot_tol: float = 0.01, smoothing: str = "none",
                  tool_clearance: bool = True) -> None:
-        self.needle_radius = float(needle_radius)
-        self.wire_radius = float(wire_radius)
+        self.needle_radius = C.in_range(*NEEDLE_RADIUS_RANGE)("needle_radius (m)", needle_radius)
+        self.wire_radius = C.in_range(0.0, WIRE_RADIUS_MAX)("wire_radius (m)", wire_radius)
+        if self.wire_radius <= 0.0:
+            raise C.ConfigError(f"wire_radius (m) must be positive, got {wire_radius!r}")
+        if box is not None and not isinstance(box, geo.GraspBox):
+            raise TypeError(f"box must be a regrasp_env.geometry.GraspBox, got "
+                            f"{type(box).__name__}")
+        if candidates is not None and not isinstance(candidates, GraspCandidates):
+            raise TypeError(f"candidates must be a regrasp_env.task.GraspCandidates, got "
+                            f"{type(candidates).__name__}")
         self.box = box or geo.DEFAULT_BOX
         self.candidates = candidates or GraspCandidates()
         self.pos_tol = pos_tol

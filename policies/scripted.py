@@ -206,7 +206,7 @@ class ScriptedPlanner(Policy):
     :param pos_tol, rot_tol: servo convergence tolerances (m, rad).
     :param phase_budget: steps after which ``approach_far``, ``approach`` and ``insert`` end even
         if the servo has not converged (with noisy detections it may never).
-    :param max_attempts: clamp attempts per episode.
+    :param max_attempts: clamp attempts per episode (``None``: 3).
     :param settle_fraction: plan once the estimate's spread is below this fraction of the goal
         tolerance ...
     :param max_settle_steps: ... or after this many steps (also after each failed attempt).
@@ -244,7 +244,8 @@ class ScriptedPlanner(Policy):
                  wire_radius: float = geo.WIRE_RADIUS, box: geo.GraspBox | None = None,
                  pos_tol: float = 0.15e-3, rot_tol: float = 0.01,
                  candidates: GraspCandidates | None = None,
-                 phase_budget: tuple[int, int, int] = (40, 15, 12), max_attempts: int = 3,
+                 phase_budget: tuple[int, int, int] = (40, 15, 12),
+                 max_attempts: int | None = None,
                  goal_tolerance: float = 2.5e-3, ee_noise: tuple[float, float] = (0.0, 0.0),
                  settle_fraction: float = SETTLE_STD / 2.5e-3,
                  max_settle_steps: int = MAX_SETTLE_STEPS, verify_fraction: float = 0.8,
@@ -281,8 +282,13 @@ class ScriptedPlanner(Policy):
         self.avoid_failed = cfg.boolean("avoid_failed", avoid_failed)
         budget = cfg.sequence(cfg.integer(min=1), length=3)("phase_budget", phase_budget)
         self.phase_budget = dict(zip(("approach_far", "approach", "insert"), budget, strict=True))
-        self.max_attempts = (cfg.integer(min=1)("max_attempts", max_attempts) if max_retries is None
-                             else cfg.integer(min=0)("max_retries", max_retries) + 1)
+        if max_attempts is not None and max_retries is not None:
+            raise ValueError(f"give max_attempts or its legacy name max_retries, not both (got "
+                             f"{max_attempts!r} and {max_retries!r})")
+        self.max_attempts = (cfg.integer(min=0)("max_retries", max_retries) + 1
+                             if max_retries is not None else
+                             cfg.integer(min=1)("max_attempts", 3 if max_attempts is None
+                                                else max_attempts))
         self.goal_tolerance = cfg.positive("goal_tolerance", goal_tolerance)
         noise = cfg.sequence(cfg.nonneg, length=2)("ee_noise", ee_noise)
         self.ee_noise = (noise[0], noise[1])
@@ -300,6 +306,24 @@ class ScriptedPlanner(Policy):
     def for_env(cls, env: Any, **kwargs: Any) -> ScriptedPlanner:
         u = env.unwrapped
         return cls(u.needle_radius, u.wire_radius, u.box, **{**told(env), **kwargs})
+
+    def check_env(self, env: Any) -> None:
+        """Raise ``ValueError`` unless this planner was built for ``env``'s needle radius, wire
+        radius and grasp box: it plans every grasp with them, and a planner made for another
+        needle (``load_policy("scripted")`` without the environment, used in one with a 10 mm
+        needle) fails every episode, silently."""
+        u = env.unwrapped
+        P = self.planning
+        problems = [f"{what} {mine * 1e3:g} mm, the environment's {theirs * 1e3:g} mm"
+                    for what, mine, theirs in (("needle radius", P.needle_radius, u.needle_radius),
+                                               ("wire radius", P.wire_radius, u.wire_radius))
+                    if not math.isclose(mine, theirs, rel_tol=1e-9)]
+        if P.box != u.box:
+            problems.append(f"grasp box {P.box}, the environment's {u.box}")
+        if problems:
+            raise ValueError("the scripted planner was built for another set-up ("
+                             + "; ".join(problems) + "): build it for the environment, "
+                             "load_policy('scripted', env)")
 
     def tell(self, env: Any) -> None:
         """Take the sensor setup of ``env`` (its EE noise and EE filter; they change between the
@@ -474,6 +498,7 @@ class ScriptedPlanner(Policy):
 
     # ------------------------------------------------------------------------------- act
     def act(self, observation: dict[str, np.ndarray]) -> np.ndarray:
+        ob.check_observation(observation)
         o = ob.decode_dict(observation)
         P = self.planning
         H_e1_e2 = P.arms_relative(o)

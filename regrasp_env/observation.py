@@ -44,6 +44,8 @@ episode has not failed)]; ``desired_goal`` (4) = [estimated goal needle point in
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 
@@ -181,6 +183,43 @@ def decode(obs: np.ndarray) -> dict[str, np.ndarray]:
         raise ValueError(f"observation vector must have {OBS_SIZE} entries (or "
                          f"{OBS_SIZE_WITH_GOAL} with goal_in_observation), got {n}")
     return {name: obs[..., s] for name, s in L.items()}
+
+
+OBSERVATION_KEYS = ("observation", "achieved_goal", "desired_goal")
+
+
+def check_observation(observation: Any) -> None:
+    """Raise ``ValueError`` in one line unless ``observation`` is one observation dict of
+    ``NeedleRegrasp-v0`` (either layout) with finite entries, naming what is wrong: the
+    ``(obs, info)`` pair ``reset`` returns, a bare vector, a vector environment's batch (a
+    policy keeps one episode's state: one policy per environment), a wrong size, or the layout
+    fields holding NaN or inf."""
+    if isinstance(observation, tuple):
+        raise ValueError("a policy acts on the observation dict, got a tuple (pass obs, not the "
+                         "(obs, info) pair that reset returns)")
+    if not isinstance(observation, Mapping) or any(k not in observation
+                                                   for k in OBSERVATION_KEYS):
+        raise ValueError(f"a policy acts on the observation dict with keys {OBSERVATION_KEYS}, "
+                         f"got {type(observation).__name__}")
+    vec = np.asarray(observation["observation"], dtype=float)
+    if vec.ndim == 2:
+        raise ValueError(f"a policy acts on one observation, got a batch of {vec.shape[0]} (a "
+                         "vector environment's): it keeps one episode's state, so give each "
+                         "environment its own policy and pass it that environment's observation")
+    if vec.shape not in ((OBS_SIZE,), (OBS_SIZE_WITH_GOAL,)):
+        raise ValueError(f"observation['observation'] must have {OBS_SIZE} entries (or "
+                         f"{OBS_SIZE_WITH_GOAL} with goal_in_observation), got shape {vec.shape}")
+    goals = {k: np.asarray(observation[k], dtype=float) for k in OBSERVATION_KEYS[1:]}
+    for key, goal in goals.items():
+        if goal.shape != (GOAL_SIZE,):
+            raise ValueError(f"observation[{key!r}] must have {GOAL_SIZE} entries, got shape "
+                             f"{goal.shape}")
+    finite = np.isfinite(vec)
+    bad = [] if finite.all() else [name for name, sl in layout(
+        vec.shape[0] == OBS_SIZE_WITH_GOAL).items() if not finite[sl].all()]
+    bad += [key for key, goal in goals.items() if not np.isfinite(goal).all()]
+    if bad:
+        raise ValueError(f"the observation has NaN or inf in {', '.join(bad)}")
 
 
 def decode_dict(observation: dict[str, np.ndarray]) -> dict[str, np.ndarray]:

@@ -213,7 +213,8 @@ def test_checkpoint_for_another_env_layout_is_refused(env):
     other.observation_space = gym.spaces.Dict({
         **other.observation_space.spaces,
         "observation": gym.spaces.Box(-1, 1, (ob.OBS_SIZE + 1,), np.float32)})
-    with pytest.raises(ValueError, match="observation space"):
+    with pytest.raises(ValueError, match=r"observation vector has shape \(91,\), not the "
+                                         r"NeedleRegrasp-v0 layout"):
         LearnedPolicy(DEFAULT_CHECKPOINT).check_env(other)
     other.close()
 
