@@ -38,7 +38,13 @@ from typing import Any
 
 from regrasp_env import config as C
 from regrasp_env.geometry import DEFAULT_NEEDLE_RADIUS
-from regrasp_env.noise import PAPER_EE_NOISE_MM_DEG, PAPER_KEYPOINT_NOISE_PX
+from regrasp_env.noise import (
+    EE_POS_NOISE_MAX,
+    EE_ROT_NOISE_MAX,
+    KEYPOINT_NOISE_MAX,
+    PAPER_EE_NOISE_MM_DEG,
+    PAPER_KEYPOINT_NOISE_PX,
+)
 from regrasp_env.task import MAX_BASE_JITTER_ROT
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parent.parent
@@ -117,20 +123,35 @@ def _planner_options(where: str, value: Any) -> Any:
     return options
 
 
-def _noise_pair(where: str, value: Any) -> tuple[float, ...]:
-    return C.sequence(C.nonneg, length=2)(where, value)
+def _ee_pair(where: str, value: Any) -> tuple[float, ...]:
+    """``(sigma_ep [mm], sigma_eo [deg])``, within the environment's maxima
+    (:data:`regrasp_env.noise.EE_POS_NOISE_MAX`, :data:`~regrasp_env.noise.EE_ROT_NOISE_MAX`)."""
+    pos, rot = C.sequence(C.nonneg, length=2)(where, value)
+    top_mm, top_deg = EE_POS_NOISE_MAX * 1e3, math.degrees(EE_ROT_NOISE_MAX)
+    if pos > top_mm or rot > top_deg + 1e-9:
+        raise C.ConfigError(f"{where} must be at most ({top_mm:g} mm, {top_deg:g} deg) (past "
+                            f"it the noise is most likely in another unit), got {list(value)}")
+    return pos, rot
+
+
+def _keypoint_level(where: str, value: Any) -> float:
+    v = C.nonneg(where, value)
+    if v > KEYPOINT_NOISE_MAX:
+        raise C.ConfigError(f"{where} must be at most {KEYPOINT_NOISE_MAX:g} px (past it the "
+                            f"keypoints no longer tell the needle's pose), got {value!r}")
+    return v
 
 
 # ------------------------------------------------- settings every experiment's config shares
 def ee_noise_field(default: tuple[tuple[float, float], ...]) -> Any:
     """Config field: end-effector noise levels ``(sigma_ep [mm], sigma_eo [deg])``."""
-    return C.param(default, C.sequence(_noise_pair, min_length=1, unique=True),
+    return C.param(default, C.sequence(_ee_pair, min_length=1, unique=True),
                    "end-effector noise levels, pairs (sigma_ep [mm], sigma_eo [deg])")
 
 
 def keypoint_noise_field(default: tuple[float, ...]) -> Any:
     """Config field: keypoint noise levels ``sigma_n`` (px)."""
-    return C.param(default, C.sequence(C.nonneg, min_length=1, unique=True),
+    return C.param(default, C.sequence(_keypoint_level, min_length=1, unique=True),
                    "keypoint noise levels sigma_n (px)")
 
 

@@ -51,7 +51,7 @@ from regrasp_env import observation as ob
 from regrasp_env import render as rd
 from regrasp_env.camera import StereoCamera
 from regrasp_env.config import ConfigError
-from regrasp_env.noise import NoiseModel
+from regrasp_env.noise import NOISE_MAXIMA, NoiseModel
 from regrasp_env.perception import (
     Estimator,
     Measurement,
@@ -106,6 +106,18 @@ def _check_nonneg(name: str, value: Any, positive: bool = False) -> float:
     if not math.isfinite(v) or v < 0 or (positive and v == 0):
         raise ValueError(f"{name} must be a finite number {'> 0' if positive else '>= 0'}, "
                          f"got {value!r}")
+    return v
+
+
+def _check_noise(name: str, value: Any) -> float:
+    v = _check_nonneg(name, value)
+    top = NOISE_MAXIMA[name]
+    if v > top:
+        unit, why = {"keypoint_noise_px": ("px", "the keypoints no longer tell the needle's pose"),
+                     "ee_pos_noise_m": ("m", "the value is most likely in millimetres"),
+                     "ee_rot_noise_rad": ("rad", "the value is most likely in degrees")}[name]
+        raise ValueError(f"{name} must be at most {top:g} {unit} (regrasp_env.noise; past it "
+                         f"{why}), got {value!r}")
     return v
 
 
@@ -226,9 +238,9 @@ class NeedleRegraspEnv(gym.Env):
                              f"{hi_r * 1e3:g} mm (the range in which reset finds scenes; the "
                              f"argument is in metres: {lo_r:g} to {hi_r:g}), got "
                              f"{self.needle_radius:g} m = {self.needle_radius * 1e3:g} mm")
-        noise = NoiseModel(_check_nonneg("keypoint_noise_px", keypoint_noise_px),
-                           _check_nonneg("ee_pos_noise_m", ee_pos_noise_m),
-                           _check_nonneg("ee_rot_noise_rad", ee_rot_noise_rad))
+        noise = NoiseModel(_check_noise("keypoint_noise_px", keypoint_noise_px),
+                           _check_noise("ee_pos_noise_m", ee_pos_noise_m),
+                           _check_noise("ee_rot_noise_rad", ee_rot_noise_rad))
         self.max_episode_steps = _check_int("max_episode_steps", max_episode_steps)
         if reward_type not in REWARD_TYPES:
             raise ValueError(f"reward_type must be one of {REWARD_TYPES}, got {reward_type!r}")

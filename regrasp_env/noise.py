@@ -29,6 +29,21 @@ PAPER_EE_NOISE_MM_DEG = tuple((round(p * 1e3, 9), round(math.degrees(o), 9))
                               for p, o in PAPER_EE_NOISE)
 """The same levels in the units of the command line and the tables: ``(mm, deg)``."""
 
+EE_POS_NOISE_MAX = 20.0e-3
+"""Largest EE-detection position noise std (m) the environment takes: ten times the paper's
+worst 2 mm and twice the needle's diameter, far past any arm's calibration error, so that a
+value above it is most likely millimetres given as metres (``1`` for 1 mm)."""
+EE_ROT_NOISE_MAX = math.radians(45.0)
+"""Largest EE-detection rotation noise std (rad): 45 deg, 4.5 times the paper's worst 10 deg, so
+that a value above it is most likely degrees given as radians (``5`` for 5 deg)."""
+KEYPOINT_NOISE_MAX = 50.0
+"""Largest keypoint noise std (px): ten times the paper's worst 5 px and twice the needle's
+image radius in the workspace (about 24 px for the 5.4 mm needle 10 cm from the default
+camera), past which the keypoints no longer tell the needle's pose."""
+NOISE_MAXIMA = {"keypoint_noise_px": KEYPOINT_NOISE_MAX, "ee_pos_noise_m": EE_POS_NOISE_MAX,
+                "ee_rot_noise_rad": EE_ROT_NOISE_MAX}
+"""The maxima by the environment's argument names."""
+
 
 def _check_sigma(name: str, value) -> float:
     try:

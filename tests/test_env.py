@@ -1,5 +1,7 @@
 """NeedleRegrasp-v0: API conformance, determinism, independence, validation, task judging."""
 
+import math
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -410,4 +412,19 @@ def test_the_handover_step_keeps_the_estimate_relative_to_psm1(tracker):
     else:
         assert last["rel_pos_m"] < before["rel_pos_m"] + 0.5e-3, (before, last)
         assert np.linalg.norm(o["est_pos"] - true_e1[:3, 3]) < 1.5e-3
+    env.close()
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"ee_pos_noise_m": 1.0}, r"ee_pos_noise_m must be at most 0.02 m .*millimetres"),
+    ({"ee_rot_noise_rad": 5.0}, r"ee_rot_noise_rad must be at most 0.785398 rad .*degrees"),
+    ({"keypoint_noise_px": 1e6}, r"keypoint_noise_px must be at most 50 px"),
+])
+def test_a_noise_level_in_the_wrong_unit_is_refused(kwargs, match):
+    """1 for 1 mm built a 1 m EE noise (every episode failed, none said why); the maxima
+    (regrasp_env.noise) sit 4.5 to ten times past the paper's worst levels."""
+    with pytest.raises(ValueError, match=match):
+        NeedleRegraspEnv(**kwargs)
+    env = NeedleRegraspEnv(ee_pos_noise_m=0.02, ee_rot_noise_rad=math.radians(45.0),
+                           keypoint_noise_px=50.0)       # the maxima themselves: taken
     env.close()

@@ -156,3 +156,15 @@ def test_a_jittered_grid_builds_jittered_environments_and_others_stay_as_they_we
     plain = Grid(trackers=("cpfrp",), trials=1).tasks()[0]
     assert "base_jitter" not in plain
     assert "base_jitter_pos_m" not in _kwargs("cpfrp")
+
+
+def test_a_grid_noise_level_past_the_environments_maxima_is_refused_with_the_grid():
+    from regrasp_env.config import ConfigError
+
+    with pytest.raises(ConfigError, match=r"ee_noise.*must be at most \(20 mm, 45 deg\)"):
+        Grid(ee_noise=((30.0, 0.0),))                    # 30 mm: metres read as mm?
+    with pytest.raises(ConfigError, match=r"ee_noise.*got \[0.0, 60.0\]"):
+        Grid(ee_noise=((0.0, 60.0),))
+    with pytest.raises(ConfigError, match="keypoint_noise_px.*must be at most 50 px"):
+        Grid(keypoint_noise_px=(100.0,))
+    Grid(ee_noise=((20.0, 45.0),), keypoint_noise_px=(50.0,))
