@@ -566,6 +566,19 @@ def _one_line(exc: BaseException, limit: int = 240) -> str:
     return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
 
 
+def _load_reason(exc: BaseException) -> str:
+    """Why a checkpoint did not load, on one line. torch's refusal of a ``policy.pth`` that is
+    not plain tensors is reduced to its cause: the rest of its message advises loading with
+    ``weights_only=False``, which would run whatever code the file holds."""
+    text = str(exc)
+    if text.startswith("Weights only load failed"):
+        cause = text.split("WeightsUnpickler error:", 1)[-1].split("Check the documentation")[0]
+        cause = " ".join(cause.split()) or "an entry that is not a tensor"
+        return (f"its policy.pth is not plain tensors (torch's safe loader: {cause}): damaged, "
+                "or not written by stable-baselines3; do not load it with weights_only=False")
+    return _one_line(exc)
+
+
 def _check_archive(path: pathlib.Path) -> None:
     """Raise ``ValueError`` naming ``path`` unless it is an intact zip archive with the entries
     of an SB3 checkpoint: ``data`` (a JSON object naming the policy class and the spaces) and
@@ -625,7 +638,7 @@ def load_sb3_policy(path: str | pathlib.Path) -> Any:
             warnings.simplefilter("ignore")  # entries SB3 cannot unpickle are checked below
             loaded, params, _ = load_from_zip_file(path, device="cpu")
     except Exception as exc:  # weights or pickles that do not load
-        raise ValueError(f"{what} cannot be read ({_one_line(exc)})") from exc
+        raise ValueError(f"{what} cannot be read ({_load_reason(exc)})") from exc
     data: dict[str, Any] = loaded or {}
     unread = [k for k in ("policy_class", "observation_space", "action_space") if k not in data]
     if unread:

@@ -155,6 +155,10 @@ def _bad_checkpoint(tmp_path, kind):
         with zipfile.ZipFile(DEFAULT_CHECKPOINT) as src, zipfile.ZipFile(bad, "w") as z:
             for name in src.namelist():
                 z.writestr(name, buf.getvalue() if name == "policy.pth" else src.read(name))
+    elif kind == "weights_not_tensors":  # policy.pth that torch's safe loader refuses
+        with zipfile.ZipFile(DEFAULT_CHECKPOINT) as src, zipfile.ZipFile(bad, "w") as z:
+            for name in src.namelist():
+                z.writestr(name, b"garbage" if name == "policy.pth" else src.read(name))
     elif kind == "dir_without_model":
         bad = tmp_path / kind
         bad.mkdir()
@@ -173,6 +177,7 @@ BAD_CHECKPOINTS = {
     "damaged_member": "damaged zip archive",
     "other_weights": "weights do not fit",
     "dir_without_model": "holds no model.zip",
+    "weights_not_tensors": "policy.pth is not plain tensors",
 }
 
 
@@ -184,6 +189,9 @@ def test_bad_checkpoint_is_one_clear_line_naming_the_file(tmp_path, kind):
     msg = str(info.value)
     assert str(bad) in msg and BAD_CHECKPOINTS[kind] in msg
     assert "\n" not in msg and "NoneType" not in msg
+    # torch's advice to load with weights_only=False (which would run the file's code) is
+    # not passed on as a way out
+    assert "will likely succeed" not in msg
 
 
 def test_directory_of_run_directories_names_them():
