@@ -31,6 +31,7 @@ planner is part of what it was trained with). Its tasks carry the options as the
 from __future__ import annotations
 
 import contextvars
+import functools
 import math
 import pathlib
 from dataclasses import dataclass
@@ -395,8 +396,11 @@ def told_noise(name: str, ee_pos_noise_mm: float, ee_rot_noise_deg: float,
     return out
 
 
+@functools.cache
 def _told_parts(name: str) -> tuple[Any, bool]:
-    """Tracker configuration ``name`` and whether its tracker weighs a told EE noise."""
+    """Tracker configuration ``name`` and whether its tracker weighs a told EE noise (read
+    once per process: a named configuration's file is package data, and the runner asks for
+    every episode)."""
     from trackers import load_config
     from trackers.registry import tracker_class
 

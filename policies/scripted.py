@@ -60,6 +60,7 @@ from regrasp_env import config as cfg
 from regrasp_env import geometry as geo
 from regrasp_env import kinematics as kin
 from regrasp_env import observation as ob
+from regrasp_env.env import setup_mismatches
 from regrasp_env.task import GraspCandidates
 
 PHASES = ("settle", "approach_far", "approach", "insert", "close", "verify", "release",
@@ -312,14 +313,9 @@ class ScriptedPlanner(Policy):
         radius and grasp box: it plans every grasp with them, and a planner made for another
         needle (``load_policy("scripted")`` without the environment, used in one with a 10 mm
         needle) fails every episode, silently."""
-        u = env.unwrapped
         P = self.planning
-        problems = [f"{what} {mine * 1e3:g} mm, the environment's {theirs * 1e3:g} mm"
-                    for what, mine, theirs in (("needle radius", P.needle_radius, u.needle_radius),
-                                               ("wire radius", P.wire_radius, u.wire_radius))
-                    if not math.isclose(mine, theirs, rel_tol=1e-9)]
-        if P.box != u.box:
-            problems.append(f"grasp box {P.box}, the environment's {u.box}")
+        problems = setup_mismatches(env, needle_radius=P.needle_radius,
+                                    wire_radius=P.wire_radius, box=P.box)
         if problems:
             raise ValueError("the scripted planner was built for another set-up ("
                              + "; ".join(problems) + "): build it for the environment, "

@@ -648,6 +648,28 @@ class NeedleRegraspEnv(gym.Env):
         self._closed = True
 
 
+def setup_mismatches(env: Any, needle_radius: float | None = None,
+                     wire_radius: float | None = None, camera: Any = None,
+                     box: Any = None) -> list[str]:
+    """What of a set-up an object was built for differs from ``env``'s (``None``: not
+    compared), each as ``"<what> <its>, the environment's <env's>"``: for the checks of a
+    tracker or a planner given to the environment already built."""
+    u = env.unwrapped
+    out = []
+    for what, attr, mine in (("needle radius", "needle_radius", needle_radius),
+                             ("wire radius", "wire_radius", wire_radius),
+                             ("camera", "camera", camera), ("grasp box", "box", box)):
+        if mine is None:
+            continue
+        theirs = getattr(u, attr)
+        if attr.endswith("radius"):
+            if not math.isclose(mine, theirs, rel_tol=1e-9):
+                out.append(f"{what} {mine * 1e3:g} mm, the environment's {theirs * 1e3:g} mm")
+        elif mine != theirs:
+            out.append(f"{what} {mine}, the environment's {theirs}")
+    return out
+
+
 _RUNS_IN: dict[int, weakref.ref] = {}
 """The environment each installed tracker object runs in, by the object's ``id``."""
 

@@ -17,14 +17,13 @@ the truth (``info["tracking_error"]``, :func:`regrasp_env.perception.tracking_er
 
 from __future__ import annotations
 
-import math
 import os
 from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
 
-from regrasp_env.env import NeedleRegraspEnv
+from regrasp_env.env import NeedleRegraspEnv, setup_mismatches
 from regrasp_env.registration import GoalWrapper
 from trackers.base import Tracker
 from trackers.registry import config_names, make_tracker
@@ -56,14 +55,8 @@ def install_tracker(env: gym.Env, tracker: Any, **overrides: Any) -> Tracker:
 def check_built_for(tracker: Tracker, env: NeedleRegraspEnv) -> None:
     """Raise ``ValueError`` unless a built ``tracker`` has ``env``'s needle radius, camera and
     grasp box (it would weigh the keypoints with another needle's or camera's geometry)."""
-    problems = []
-    if not math.isclose(tracker.radius, env.needle_radius, rel_tol=1e-9):
-        problems.append(f"needle radius {tracker.radius * 1e3:g} mm, the environment's "
-                        f"{env.needle_radius * 1e3:g} mm")
-    if tracker.camera != env.camera:
-        problems.append(f"camera {tracker.camera}, the environment's {env.camera}")
-    if tracker.box != env.box:
-        problems.append(f"grasp box {tracker.box}, the environment's {env.box}")
+    problems = setup_mismatches(env, needle_radius=tracker.radius, camera=tracker.camera,
+                                box=tracker.box)
     if problems:
         raise ValueError(f"the {type(tracker).__name__} given was built for another set-up ("
                          + "; ".join(problems) + "): pass its name or config instead, which is "
