@@ -51,7 +51,12 @@ Engineering defaults of the box (see :class:`GraspBox`)
 * ``d`` in [2, 9] mm: inside the 10.2 mm jaw of the large needle driver, clear of the clevis.
 * ``phi`` in [15, 60] deg: the jaw axis is at least 30 deg away from the needle plane, so the jaw
   crosses the plane only at the clamp and the wire meets the jaw at no less than 30 deg; the lower
-  bound keeps ``theta`` well defined (at ``phi = 0`` it is not).
+  bound keeps ``theta`` well defined (at ``phi = 0`` it is not). The box is not wholly a stable
+  grasp of the 5.4 mm needle in the large needle driver: in 22.5 % of it (none below 35 deg of
+  ``phi``; 11 % at 35-45, 39 % at 45-52, 47 % at 52-60 deg) the wire more than 1.5 mm of arc from
+  the clamp lies between the fingers where they close on the clamp, so that they would rest on
+  it there instead. The reset skips those states (``SceneLayout.psm1_clamp_clearance``), so its
+  grasps are uniform on the rest of G; the trackers' prior is the whole box, as in the paper.
 * ``theta`` in [90, 270] deg: the end-effector sits on the side of the grasped point away from the
   needle's open side (the needle occupies x <= 0), and the interval does not wrap around 2 pi.
 """

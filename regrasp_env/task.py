@@ -22,7 +22,9 @@ few millimetres of ``W`` with its plane facing the camera (tilted up to 35 deg, 
 rotation); the sample is kept only if PSM1 reaches it, all five keypoints are visible in both
 images, PSM1's jaws touch the wire only at the clamp, and PSM2 has at least one reachable,
 collision-free grasp at the goal. The goal is a needle angle ``alpha_goal`` at least
-``min_goal_separation`` of arc away from PSM1's grasp, so that both jaws fit.
+``min_goal_separation`` of arc away from PSM1's grasp, so that both jaws fit. The clamp test skips
+22.5 % of G (all of it at ``phi`` above 35 deg, where the wire can lie along the jaw; see
+:mod:`regrasp_env.geometry`), so the reset's grasps are uniform on the rest of G, not on G.
 
 Judging (true state only)
 -------------------------
@@ -717,7 +719,12 @@ class SceneSampler:
                     continue
                 psm1.set_state(res1.q, 0.0)
                 psm2.set_state(home_q2, L.psm2_home_jaw)
-                # PSM1's fingers may touch the wire only at the clamp
+                # PSM1's fingers may touch the wire only at the clamp: shut (jaw 0), they penetrate
+                # no wire beyond psm1_clamp_clearance. That decides as the fingers closed onto the
+                # clamped point would (2 atan(rho / d), a few degrees; the same 900 of 4000 states
+                # of G fail both), where a wire beyond it between them would hold them open and
+                # the squeeze would turn the needle off the sampled grasp. (At the angle the
+                # fingers rest at, which such a wire sets, almost nothing fails: 1 in 4000.)
                 H_e1_n = geo.invert_transform(H_n_e1)
                 far = (np.abs(self.wire_g - s1[0]) * self.needle_radius
                        > L.psm1_clamp_clearance)

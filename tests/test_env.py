@@ -14,7 +14,7 @@ from regrasp_env import kinematics as kin
 from regrasp_env import observation as ob
 from regrasp_env.env import NeedleRegraspEnv
 from regrasp_env.sim import Sim
-from regrasp_env.task import home_pose
+from regrasp_env.task import home_pose, wire_points
 
 
 @pytest.mark.parametrize("env_id", regrasp_env.ENV_IDS)
@@ -173,6 +173,17 @@ def test_reset_scene_facts():
         assert abs(info["alpha_goal"] - s[0]) * env.needle_radius >= 4.5e-3 - 1e-12
         # the observation never carries the truth except via the oracle block
         assert env.observation_space.contains(obs)
+        # PSM1's fingers, closed onto the clamped point (the angle at which they meet a wire
+        # centred at the grasp depth), touch no wire farther than psm1_clamp_clearance of arc from
+        # it: the needle rests on the clamp alone, so PSM1 holds the sampled grasp
+        H_e_n = geo.invert_transform(geo.state_to_pose(s, env.needle_radius))
+        g, pts = wire_points(env.needle_radius)
+        far = np.abs(g - s[0]) * env.needle_radius > env.layout.psm1_clamp_clearance
+        wire_e = pts[far] @ H_e_n[:3, :3].T + H_e_n[:3, 3]
+        depth = np.cbrt(s[1])
+        closed = 2.0 * np.arctan(env.wire_radius / depth)
+        assert env.psms[0].finger_penetration(wire_e, env.wire_radius,
+                                              jaw_angle=closed).max() == 0.0, seed
 
 
 def test_none_tracker_block_is_zero_and_invalid():
