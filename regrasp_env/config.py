@@ -118,6 +118,19 @@ def in_range(lo: float, hi: float) -> Check:
     return check
 
 
+def at_most(inner: Check, top: float, why: str) -> Check:
+    """``inner``'s number, at most ``top`` (``why`` says why, in the message: most often the
+    unit a value past it was given in)."""
+
+    def check(where: str, value: Any) -> float:
+        v = inner(where, value)
+        if v > top:
+            raise ConfigError(f"{where} must be <= {top:g} ({why}), got {v:g}")
+        return v
+
+    return check
+
+
 def integer(min: int | None = None,  # noqa: A002 (reads well at the call site)
             max: int | None = None, why_max: str = "") -> Check:  # noqa: A002
     """An integer (an integral float is accepted), at least ``min`` and at most ``max``

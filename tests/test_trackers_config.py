@@ -8,6 +8,7 @@ import pytest
 import yaml
 
 from regrasp_env.camera import StereoCamera
+from regrasp_env.config import ConfigError
 from trackers import TRACKERS, config_class, make_tracker, registry, tracker_class
 from trackers import config as cfgmod
 
@@ -270,3 +271,49 @@ def test_a_particle_count_past_any_use_is_one_line():
                                               r"several GB.*got 1,000,000,000,000"):
             make_tracker("cpfrp", **{field: 10**12})
     assert make_tracker("pf", n_particles=MAX_PARTICLES).n_particles == MAX_PARTICLES
+
+
+@pytest.mark.parametrize("method, key, value, match", [
+    # millimetres given as metres: PF's 0.5 mm random walk as 0.5 built a 0.5 m walk whose
+    # estimate was kilometres off, silently
+    ("pf", "motion_pos_std", 0.5, r"<= 0\.05 \(50 mm; millimetres given as metres\?\)"),
+    ("pf", "init_pos_std", 3.0, r"<= 0\.05"), ("cpfrj", "motion_pos_std", 1.0, r"<= 0\.05"),
+    ("chfrj", "proposal_pos_std", 4.0, r"<= 0\.05"), ("chfrj", "kernel_pos_std", 1.0, r"<= 0\.05"),
+    # degrees given as radians
+    ("pf", "motion_rot_std", 2.0 * math.pi, r"<= 3\.14159 \(pi rad is a uniform rotation"),
+    ("pf", "init_rot_std", 17.0, r"<= 3\.14159"), ("chfrj", "proposal_rot_std", 34.0, "3.14159"),
+    ("chfrj", "kernel_rot_std", 5.7, r"<= 3\.14159"),
+    ("cpfrp", "ee_rot_noise_rad", 10.0, r"<= 0\.785398 \(the environment's maximum; deg"),
+    ("cpfrp", "ee_pos_noise_m", 2.0, r"<= 0\.02 \(the environment's maximum; mm given as m"),
+    # pixels past any use: a sigma_o of 1e300 weighed no detection, silently
+    ("cpfrp", "sigma_o", 1e300, r"<= 50 \(twice the needle's image radius"),
+    ("pf", "sigma_o_min", 51.0, r"<= 50"),
+    ("chfrp", "kernel_std", 1.5, r"<= 1 \(the box's width"),
+    ("chfrj", "max_proposals", 10**12, r"<= 1,000,000,000 \(about 8 min of sampling\)"),
+])
+def test_a_spread_past_any_use_is_refused_naming_the_unit(method, key, value, match):
+    with pytest.raises(ConfigError, match=rf"{key}.*{match}"):
+        registry.config_from_dict({"method": method, key: value})
+
+
+def test_spreads_at_their_maxima_are_taken():
+    from trackers.config import MAX_POS_STD, MAX_PROPOSALS, MAX_ROT_STD, MAX_SIGMA_O
+
+    cfg = registry.config_from_dict({"method": "pf", "motion_pos_std": MAX_POS_STD,
+                                     "init_rot_std": MAX_ROT_STD, "sigma_o": MAX_SIGMA_O})
+    assert (cfg.motion_pos_std, cfg.init_rot_std, cfg.sigma_o) == (0.05, math.pi, 50.0)
+    assert registry.config_from_dict(
+        {"method": "chfrj", "max_proposals": MAX_PROPOSALS}).max_proposals == 10**9
+    told = {"method": "cpfrp", "sigma_o_mode": "keypoint_noise", "keypoint_noise_px": 50.0}
+    assert registry.config_from_dict(told).keypoint_noise_px == 50.0
+    with pytest.raises(ConfigError, match="keypoint_noise_px.*<= 50"):
+        registry.config_from_dict({**told, "keypoint_noise_px": 50.5})
+
+
+def test_a_rejection_round_past_any_use_is_one_line():
+    """copies_per_round 10^7 failed inside numpy (MemoryError: 149 GiB) at the first step."""
+    with pytest.raises(ConfigError, match=r"copies_per_round 10,000,000 x n_particles 2,000 "
+                                          r"proposals a round must be <= 10,000,000"):
+        registry.config_from_dict({"method": "cpfrj", "copies_per_round": 10**7})
+    assert registry.config_from_dict(
+        {"method": "cpfrj", "copies_per_round": 5000}).copies_per_round == 5000

@@ -60,6 +60,7 @@ module of the package but :mod:`trackers.resampling`). Unknown keys and invalid 
 
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import dataclass
 from typing import Any, ClassVar
@@ -67,6 +68,7 @@ from typing import Any, ClassVar
 from regrasp_env.config import (
     Config,
     ConfigError,
+    at_most,
     choice,
     fraction,
     in_range,
@@ -79,6 +81,7 @@ from regrasp_env.config import (
     sequence,
     unit_interval,
 )
+from regrasp_env.noise import EE_POS_NOISE_MAX, EE_ROT_NOISE_MAX, KEYPOINT_NOISE_MAX
 from trackers.resampling import RESAMPLERS
 
 RESAMPLING_SCHEMES: tuple[str, ...] = tuple(RESAMPLERS)
@@ -99,6 +102,35 @@ seconds and several GB per frame, past any use (the paper runs 2000); beyond it 
 fails inside numpy."""
 MAX_PARTICLES_WHY = "more takes several GB and seconds per frame; the paper runs 2000"
 
+MAX_POS_STD = 0.05
+"""The widest position spread (m) a config takes (motion, initial, proposal and kernel stds):
+50 mm is nine radii of the paper's needle and half the working distance, so a value past it is
+most likely millimetres given as metres (``0.5`` for 0.5 mm)."""
+MAX_ROT_STD = math.pi
+"""The widest rotation spread (rad) a config takes: past pi rad a rotation spread is a uniform
+rotation, so a value past it is most likely degrees given as radians (``17`` for 17 deg)."""
+MAX_SIGMA_O = KEYPOINT_NOISE_MAX
+"""The widest observation std (px): :data:`regrasp_env.noise.KEYPOINT_NOISE_MAX`, twice the
+needle's image radius, past which the likelihood weighs no detection."""
+MAX_PROPOSALS = 1_000_000_000
+"""cHFrj's largest rejection-sampling budget: about 8 min of sampling on the project's 2-core
+machine (the default 2 * 10^6 takes about 1 s), where 10^12 would take days before it gave up."""
+_POS_WHY = "50 mm; millimetres given as metres?"
+_ROT_WHY = "pi rad is a uniform rotation; degrees given as radians?"
+_PX_WHY = "twice the needle's image radius, past which no detection weighs"
+
+
+def _pos_std(check):
+    return at_most(check, MAX_POS_STD, _POS_WHY)
+
+
+def _rot_std(check):
+    return at_most(check, MAX_ROT_STD, _ROT_WHY)
+
+
+def _px(check):
+    return at_most(check, MAX_SIGMA_O, _PX_WHY)
+
 
 @dataclass(frozen=True, kw_only=True)
 class TrackerConfig(Config):
@@ -108,7 +140,8 @@ class TrackerConfig(Config):
 
     n_particles: int = _f(2000, integer(min=1, max=MAX_PARTICLES, why_max=MAX_PARTICLES_WHY),
                           "number of particles / pre-collected states (paper: 2000)")
-    sigma_o: float = _f(3.0, positive, "observation-model std (px) of tail/tip and body residuals")
+    sigma_o: float = _f(3.0, _px(positive),
+                        "observation-model std (px) of tail/tip and body residuals")
     recovery_loglik: float = _f(-708.0, negative,
                                 "re-initialise when max(log w + log L) falls below this")
     lost_loglik_per_point: float = _f(-18.0, negative,
@@ -127,16 +160,19 @@ class TrackerConfig(Config):
                            "observation std: 'fixed' (sigma_o, the paper), 'keypoint_noise' "
                            "(the keypoint noise the tracker is told), 'online' (residuals) or "
                            "'auto' (told if keypoint_noise_px is given, else online)")
-    keypoint_noise_px: float | None = _f(None, optional(positive),
+    keypoint_noise_px: float | None = _f(None, optional(_px(positive)),
                                          "keypoint noise (px) the tracker is told about "
                                          "(sigma_o_mode 'keypoint_noise'); null: unknown")
-    sigma_o_min: float = _f(0.5, positive, "lower bound (px) of a told or estimated sigma_o")
+    sigma_o_min: float = _f(0.5, _px(positive), "lower bound (px) of a told or estimated sigma_o")
     sigma_o_window: int = _f(20, integer(min=1),
                              "frames averaged by the online sigma_o estimate")
-    ee_pos_noise_m: float = _f(0.0, nonneg,
+    ee_pos_noise_m: float = _f(0.0, at_most(nonneg, EE_POS_NOISE_MAX, "the environment's "
+                                                                     "maximum; mm given as m?"),
                                "EE-detection position noise std (m) the tracker is told about; "
                                "> 0: marginalised in the likelihood (cPFrp, cHFrp)")
-    ee_rot_noise_rad: float = _f(0.0, nonneg,
+    ee_rot_noise_rad: float = _f(0.0, at_most(nonneg, EE_ROT_NOISE_MAX, "the environment's "
+                                                                         "maximum; deg given as "
+                                                                         "rad?"),
                                  "EE-detection rotation noise std (rad, about the jaw axis) the "
                                  "tracker is told about; > 0: marginalised (cPFrp, cHFrp)")
     ee_noise_floor: float = _f(3.0, nonneg,
@@ -189,10 +225,10 @@ class PFConfig(ParticleFilterConfig):
     """
 
     method: ClassVar[str] = "pf"
-    motion_pos_std: float = _f(0.5e-3, nonneg, "per-step position noise (m)")
-    motion_rot_std: float = _f(0.03, nonneg, "per-step rotation noise (rad)")
-    init_pos_std: float = _f(3.0e-3, nonneg, "initial position spread (m)")
-    init_rot_std: float = _f(0.3, nonneg, "initial rotation spread (rad)")
+    motion_pos_std: float = _f(0.5e-3, _pos_std(nonneg), "per-step position noise (m)")
+    motion_rot_std: float = _f(0.03, _rot_std(nonneg), "per-step rotation noise (rad)")
+    init_pos_std: float = _f(3.0e-3, _pos_std(nonneg), "initial position spread (m)")
+    init_rot_std: float = _f(0.3, _rot_std(nonneg), "initial rotation spread (rad)")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -274,7 +310,9 @@ class CHFrpConfig(TrackerConfig):
     """
 
     method: ClassVar[str] = "chfrp"
-    kernel_std: float = _f(0.05, positive, "transition-kernel std (normalised box units)")
+    kernel_std: float = _f(0.05, at_most(positive, 1.0, "the box's width; a wider kernel is "
+                                                           "flat"),
+                           "transition-kernel std (normalised box units)")
     kernel_cutoff: float = _f(3.0, positive, "kernel truncation radius (in kernel stds)")
 
 
@@ -299,6 +337,13 @@ class CPFrjConfig(PFConfig):
                                "(the first accepted is kept)")
     init_rounds: int = _f(50, integer(min=1), "rejection rounds at (re-)initialisation")
 
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.copies_per_round * self.n_particles > MAX_PARTICLES:
+            raise ConfigError(f"{type(self).__name__}.copies_per_round {self.copies_per_round:,} "
+                              f"x n_particles {self.n_particles:,} proposals a round must be <= "
+                              f"{MAX_PARTICLES:,} ({MAX_PARTICLES_WHY}) ('copies_per_round')")
+
 
 @dataclass(frozen=True, kw_only=True)
 class CHFrjConfig(TrackerConfig):
@@ -313,12 +358,14 @@ class CHFrjConfig(TrackerConfig):
     """
 
     method: ClassVar[str] = "chfrj"
-    proposal_pos_std: float = _f(4.0e-3, positive, "proposal position spread (m)")
-    proposal_rot_std: float = _f(0.6, positive, "proposal rotation spread (rad)")
-    max_proposals: int = _f(2_000_000, integer(min=1), "rejection-sampling budget")
+    proposal_pos_std: float = _f(4.0e-3, _pos_std(positive), "proposal position spread (m)")
+    proposal_rot_std: float = _f(0.6, _rot_std(positive), "proposal rotation spread (rad)")
+    max_proposals: int = _f(2_000_000, integer(min=1, max=MAX_PROPOSALS,
+                                               why_max="about 8 min of sampling"),
+                            "rejection-sampling budget")
     collection_seed: int = _f(0, integer(min=0), "seed of the pre-collection (cached per config)")
-    kernel_pos_std: float = _f(1.0e-3, positive, "transition-kernel position std (m)")
-    kernel_rot_std: float = _f(0.1, positive, "transition-kernel rotation std (rad)")
+    kernel_pos_std: float = _f(1.0e-3, _pos_std(positive), "transition-kernel position std (m)")
+    kernel_rot_std: float = _f(0.1, _rot_std(positive), "transition-kernel rotation std (rad)")
     kernel_cutoff: float = _f(3.0, positive, "kernel truncation radius (in kernel stds)")
 
 
