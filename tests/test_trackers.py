@@ -13,7 +13,7 @@ from regrasp_env.observation import ESTIMATE_FIELDS, ESTIMATE_SIZE, estimate_blo
 from regrasp_env.perception import Measurement
 from trackers import TRACKERS, make_tracker
 from trackers.feasibility import grasp_feasibility
-from trackers.pf import stereo_reconstruction
+from trackers.pf import refine_reprojection, stereo_reconstruction
 from trackers.poses import axes_to_matrices, kabsch, rotate_body, rotation_from_6d
 from trackers.rejection import collect_feasible_poses, feasible_mask
 from trackers.synthetic import make_sequence, observe, run_tracker, tracking_errors
@@ -76,6 +76,54 @@ def test_stereo_reconstruction_recovers_the_needle_frame():
     vis = np.zeros((2, 5), bool)
     vis[:, :2] = True  # only 2 matched points: no reconstruction
     assert stereo_reconstruction(Measurement(seq.H_c_e[0], kp, vis), CAM, RADIUS) is None
+    for fit in ("reprojection", "kabsch"):
+        np.testing.assert_allclose(stereo_reconstruction(seq.measurements[0], CAM, RADIUS, fit),
+                                   seq.H_c_n[0], atol=1e-9)
+
+
+def _pixel_cost(H, m):
+    uv = np.transpose(CAM.project(G.Needle(RADIUS).keypoints(5) @ H[:3, :3].T + H[:3, 3]),
+                      (1, 0, 2))
+    return float(np.sum((uv - m.keypoints)[m.visible] ** 2))
+
+
+def test_the_reprojection_fit_removes_most_of_the_triangulations_depth_error():
+    """At 3 px the rigid fit to triangulated keypoints divides by noisy disparities (about 22 px
+    at the working distance): it lies behind the needle and scatters along the line of sight.
+    The pose fitted to the pixels themselves has a smaller pixel residual in every frame (it is
+    started there and only takes steps that lower it) and, against the true pose, a much
+    smaller error along the line of sight and across it."""
+    along, across = {"kabsch": [], "reprojection": []}, {"kabsch": [], "reprojection": []}
+    for seed in range(120):
+        seq = _seq(seed, n_steps=1, noise=NoiseModel(3.0))
+        m, truth = seq.measurements[0], seq.H_c_n[0]
+        sight = truth[:3, 3] / np.linalg.norm(truth[:3, 3])
+        fits = {fit: stereo_reconstruction(m, CAM, RADIUS, fit) for fit in along}
+        if fits["kabsch"] is None:
+            continue
+        assert _pixel_cost(fits["reprojection"], m) <= _pixel_cost(fits["kabsch"], m) + 1e-9
+        for fit, H in fits.items():
+            d = H[:3, 3] - truth[:3, 3]
+            along[fit].append(d @ sight)
+            across[fit].append(np.linalg.norm(d - (d @ sight) * sight))
+    assert len(along["kabsch"]) >= 100
+
+    def rms(x):
+        return float(np.sqrt(np.mean(np.square(x))))
+
+    assert rms(along["reprojection"]) < 0.6 * rms(along["kabsch"])
+    assert rms(across["reprojection"]) < 0.5 * rms(across["kabsch"])
+
+
+def test_the_reprojection_fit_keeps_the_start_without_enough_pixels():
+    seq = _seq(4, n_steps=1, noise=NoiseModel(3.0))
+    m = seq.measurements[0]
+    H = stereo_reconstruction(m, CAM, RADIUS, "kabsch")
+    vis = np.zeros((2, 5), bool)
+    vis[0, :2] = True
+    few = Measurement(seq.H_c_e[0], m.keypoints, vis)
+    np.testing.assert_array_equal(
+        refine_reprojection(H, few, CAM, G.Needle(RADIUS).keypoints(5)), H)
 
 
 def test_feasibility_of_exact_and_perturbed_grasps():

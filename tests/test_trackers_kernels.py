@@ -214,7 +214,8 @@ def test_trackers_decide_the_same_with_and_without_kernels_on_recorded_sequences
 
 # mean camera-frame position (mm) / orientation (deg) errors over frames 1..24 of two recorded
 # sequences (scripts/track.py, seeds 0 at 1 px and 1 at 3 px, 300 particles), computed by the
-# trackers as they were before the kernels and options existed
+# trackers as they were before the kernels and options existed (PF and cPFrj then started from
+# the rigid fit alone: init_fit "kabsch")
 BEFORE = {
     (0, "pf"): (2.850952236270932, 14.892625715544876),
     (0, "cpfrp"): (0.5307012186803909, 5.667117861167566),
@@ -234,7 +235,8 @@ BEFORE = {
 def test_faithful_configurations_reproduce_the_figures_from_before(seed, kp):
     frames, truth = _recorded(seed, kp)
     for name in TRACKERS:
-        est = _run(name, frames, seed, n_particles=300)
+        earlier = {"init_fit": "kabsch"} if name in ("pf", "cpfrj") else {}
+        est = _run(name, frames, seed, n_particles=300, **earlier)
         pos = [1e3 * np.linalg.norm(e.H_c_n[:3, 3] - t[0][:3, 3])
                for e, t in zip(est, truth, strict=True)]
         rot = [math.degrees(G.rotation_angle(e.H_c_n[:3, :3], t[0][:3, :3]))

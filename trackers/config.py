@@ -93,6 +93,7 @@ SIGMA_O_MODES: tuple[str, ...] = ("fixed", "keypoint_noise", "online", "auto")
 MOVES: tuple[str, ...] = ("gaussian", "resample_move")
 NOISE_SPACES: tuple[str, ...] = ("state", "physical")
 BOUNDARIES: tuple[str, ...] = ("clip", "reflect")
+INIT_FITS: tuple[str, ...] = ("reprojection", "kabsch")
 
 
 MAX_PARTICLES = 10_000_000
@@ -229,6 +230,11 @@ class PFConfig(ParticleFilterConfig):
     motion_rot_std: float = _f(0.03, _rot_std(nonneg), "per-step rotation noise (rad)")
     init_pos_std: float = _f(3.0e-3, _pos_std(nonneg), "initial position spread (m)")
     init_rot_std: float = _f(0.3, _rot_std(nonneg), "initial rotation spread (rad)")
+    init_fit: str = _f("reprojection", choice(*INIT_FITS),
+                       "first-frame pose of the stereo reconstruction: 'reprojection' (the pose "
+                       "whose projected keypoints fit the detected pixels best, started from the "
+                       "Kabsch fit) or 'kabsch' (the rigid fit to the triangulated keypoints "
+                       "alone, biased and wide along the line of sight)")
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -18,9 +18,13 @@ Initialisation: stereo reconstruction (:func:`stereo_reconstruction`)
     tip ``pi/2``, point ``r [cos g_k, sin g_k, 0]``: the middle keypoint ``g = pi`` is at
     ``-r x_n``, the tip at ``+r y_n``, the tail at ``-r y_n``), so the pose is the least-squares
     rigid fit (Kabsch) of the model points to the triangulated ones: it fixes the centre, the
-    plane normal and the in-plane orientation at once. Needs 3 matched points; otherwise (or if
-    the fit lands behind the camera) the fallback is the detected EE pose composed with the
-    box-centre grasp. Particles are drawn around it with ``init_pos_std`` / ``init_rot_std``.
+    plane normal and the in-plane orientation at once. That fit is then refined to the pose
+    whose projected keypoints fit the detected pixels best (``init_fit: reprojection``, the
+    default; :func:`refine_reprojection`): triangulation divides by each point's noisy
+    disparity, which leaves the rigid fit alone behind the needle and wide along the line of
+    sight (``init_fit: kabsch`` keeps it). Needs 3 matched points; otherwise (or if the fit
+    lands behind the camera) the fallback is the detected EE pose composed with the box-centre
+    grasp. Particles are drawn around it with ``init_pos_std`` / ``init_rot_std``.
 
 Update / resampling / output
     Points-to-ellipse log-likelihood; resampling (``resampling`` scheme) when
@@ -57,12 +61,14 @@ from trackers.poses import (
 from trackers.registry import register_tracker
 
 
-def stereo_reconstruction(m: Measurement, camera: StereoCamera,
-                          radius: float) -> np.ndarray | None:
-    """Needle pose ``H_c_n`` (4, 4) fitted to the triangulated keypoints, or ``None``.
+def stereo_reconstruction(m: Measurement, camera: StereoCamera, radius: float,
+                          fit: str = "reprojection") -> np.ndarray | None:
+    """Needle pose ``H_c_n`` (4, 4) reconstructed from one stereo frame's keypoints, or ``None``.
 
-    ``None`` when fewer than 3 keypoints are usable in both images (or triangulate), or the fit
-    is not in front of the camera.
+    The rigid (Kabsch) fit of the needle's keypoints to their triangulations, then, with
+    ``fit="reprojection"``, refined to the pose whose projected keypoints lie nearest the
+    detected pixels (:func:`refine_reprojection`). ``None`` when fewer than 3 keypoints are
+    usable in both images (or triangulate), or the fit is not in front of the camera.
     """
     both = m.visible[0] & m.visible[1]
     if both.sum() < 3:
@@ -70,10 +76,71 @@ def stereo_reconstruction(m: Measurement, camera: StereoCamera,
     X, valid = camera.triangulate(np.transpose(m.keypoints[:, both], (1, 0, 2)))
     if valid.sum() < 3:
         return None
-    model = geo.Needle(radius).keypoints(m.n_keypoints)[both][valid]
-    R, t = kabsch(model, X[valid])
+    points = geo.Needle(radius).keypoints(m.n_keypoints)
+    R, t = kabsch(points[both][valid], X[valid])
     if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t)) and t[2] > camera.near + radius):
         return None
+    H = geo.make_transform(R, t)
+    if fit == "reprojection":
+        H = refine_reprojection(H, m, camera, points)
+    return H
+
+
+REFINE_ITERATIONS = 10
+"""Levenberg-Marquardt iterations of :func:`refine_reprojection`: from the Kabsch fit the
+pixel residual stops falling after 4-6 (at 1-5 px of keypoint noise)."""
+
+
+def refine_reprojection(H: np.ndarray, m: Measurement, camera: StereoCamera,
+                        points: np.ndarray, iterations: int = REFINE_ITERATIONS) -> np.ndarray:
+    """The pose near ``H`` whose projected needle keypoints ``points`` (``(K, 3)``, needle frame)
+    fit the frame's visible detections best (least squares in pixels, both images; a point
+    seen in one image counts there): the maximum-likelihood pose under white pixel noise.
+
+    Triangulating each point first divides by its noisy disparity, so the rigid fit to the
+    triangulations lies behind the needle and scatters widely along the line of sight (at 3 px
+    of keypoint noise +4.5 mm and 11.7 mm std over 300 scenes, against -2.6 mm and 5.0 mm after
+    this refinement; across the line of sight 1.9 against 0.44 mm rms). Levenberg-Marquardt on
+    the pose (body-frame rotation, translation), a forward-difference Jacobian; ``H`` is
+    returned unchanged when no step lowers the residual or the result is not in front of the
+    camera.
+    """
+    vis = np.asarray(m.visible, dtype=bool)
+    detected = np.asarray(m.keypoints, dtype=float)[vis]
+    if detected.shape[0] < 3:   # fewer than 6 residuals for 6 unknowns
+        return H
+
+    def residual(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+        uv = np.transpose(camera.project(points @ R.T + t), (1, 0, 2))   # [camera, point, uv]
+        return (uv[vis] - detected).ravel()
+
+    R, t = H[:3, :3].copy(), H[:3, 3].copy()
+    r = residual(R, t)
+    cost = float(r @ r)
+    lam, h_rot, h_pos = 1e-3, 1e-7, 1e-7
+    J = np.empty((r.size, 6))
+    for _ in range(iterations):
+        for j in range(3):
+            e = np.zeros(3)
+            e[j] = h_rot
+            J[:, j] = (residual(R @ geo.exp_so3(e), t) - r) / h_rot
+            e[j] = h_pos
+            J[:, 3 + j] = (residual(R, t + e) - r) / h_pos
+        A, g = J.T @ J, J.T @ r
+        try:
+            step = -np.linalg.solve(A + lam * np.diag(np.diag(A)), g)
+        except np.linalg.LinAlgError:
+            break
+        R_new, t_new = R @ geo.exp_so3(step[:3]), t + step[3:]
+        r_new = residual(R_new, t_new)
+        c_new = float(r_new @ r_new)
+        if np.isfinite(c_new) and c_new < cost:
+            R, t, r, cost = R_new, t_new, r_new, c_new
+            lam *= 0.3
+        else:
+            lam *= 10.0
+    if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t)) and t[2] > camera.near):
+        return H
     return geo.make_transform(R, t)
 
 
@@ -113,7 +180,7 @@ class PF(FilterTracker):
         if recovery and self._last is not None:
             info["init"] = "last_estimate"
             return m.H_c_e @ self._last.H_e_n
-        H = stereo_reconstruction(m, self.camera, self.radius)
+        H = stereo_reconstruction(m, self.camera, self.radius, self.config.init_fit)
         if H is not None:
             info["init"] = "stereo"
             return H

@@ -25,6 +25,7 @@ motion_pos_std: 0.0005      # per-step position noise (m)
 motion_rot_std: 0.03        # per-step rotation noise (rad)
 init_pos_std: 0.003         # proposal spread (m) at (re-)initialisation
 init_rot_std: 0.3           # proposal spread (rad) at (re-)initialisation
+init_fit: reprojection      # stereo reconstruction: reprojection (least squares on the pixels, from the Kabsch fit) | kabsch (rigid fit to the triangulated points)
 max_rounds: 20              # rejection rounds per step; still infeasible -> noise-free prediction
 copies_per_round: 1         # minimum proposals per still-infeasible particle in each round
 init_rounds: 50             # rejection rounds (of n_particles proposals) at initialisation

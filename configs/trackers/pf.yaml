@@ -27,3 +27,4 @@ motion_pos_std: 0.0005      # per-step position noise (m), added after the EE mo
 motion_rot_std: 0.03        # per-step rotation noise (rad), body frame, about the needle centre
 init_pos_std: 0.003         # initial spread (m) around the stereo reconstruction
 init_rot_std: 0.3           # initial spread (rad) around the stereo reconstruction
+init_fit: reprojection      # stereo reconstruction: reprojection (least squares on the pixels, from the Kabsch fit) | kabsch (rigid fit to the triangulated points)
