@@ -115,6 +115,21 @@ def test_the_reprojection_fit_removes_most_of_the_triangulations_depth_error():
     assert rms(across["reprojection"]) < 0.5 * rms(across["kabsch"])
 
 
+def test_the_reprojection_fit_does_not_run_away_from_a_far_start():
+    """At 5 px a disparity near zero puts the rigid fit up to metres off; the fit to the pixels,
+    from the better of its two starts, stays within centimetres of the needle."""
+    worst = {"kabsch": 0.0, "reprojection": 0.0}
+    for seed in range(150):
+        seq = _seq(seed, n_steps=1, noise=NoiseModel(5.0))
+        m, truth = seq.measurements[0], seq.H_c_n[0]
+        for fit in worst:
+            H = stereo_reconstruction(m, CAM, RADIUS, fit)
+            if H is not None:
+                worst[fit] = max(worst[fit], float(np.linalg.norm(H[:3, 3] - truth[:3, 3])))
+    assert worst["kabsch"] > 0.05            # the triangulation's outliers are there
+    assert worst["reprojection"] < 0.03
+
+
 def test_the_reprojection_fit_keeps_the_start_without_enough_pixels():
     seq = _seq(4, n_steps=1, noise=NoiseModel(3.0))
     m = seq.measurements[0]

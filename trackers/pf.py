@@ -67,7 +67,9 @@ def stereo_reconstruction(m: Measurement, camera: StereoCamera, radius: float,
 
     The rigid (Kabsch) fit of the needle's keypoints to their triangulations, then, with
     ``fit="reprojection"``, refined to the pose whose projected keypoints lie nearest the
-    detected pixels (:func:`refine_reprojection`). ``None`` when fewer than 3 keypoints are
+    detected pixels (:func:`refine_reprojection`), from that fit and from its rotation moved
+    along the line of sight to where the triangulations' spread is the needle's, whichever
+    ends nearer the pixels. ``None`` when fewer than 3 keypoints are
     usable in both images (or triangulate), or the fit is not in front of the camera.
     """
     both = m.visible[0] & m.visible[1]
@@ -77,18 +79,37 @@ def stereo_reconstruction(m: Measurement, camera: StereoCamera, radius: float,
     if valid.sum() < 3:
         return None
     points = geo.Needle(radius).keypoints(m.n_keypoints)
-    R, t = kabsch(points[both][valid], X[valid])
+    model, data = points[both][valid], X[valid]
+    R, t = kabsch(model, data)
     if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t)) and t[2] > camera.near + radius):
         return None
     H = geo.make_transform(R, t)
-    if fit == "reprojection":
-        H = refine_reprojection(H, m, camera, points)
-    return H
+    if fit != "reprojection":
+        return H
+    # two starts: the rigid fit, and the same rotation moved along its line of sight until the
+    # triangulated points' spread is the needle's (noisy disparities stretch it with depth)
+    spread = np.sqrt(np.sum((data - data.mean(0)) ** 2) / np.sum((model - model.mean(0)) ** 2))
+    starts = [H]
+    if np.isfinite(spread) and spread > 0.0:
+        starts.append(geo.make_transform(R, t / spread))
+    fits = [refine_reprojection(S, m, camera, points) for S in starts]
+    costs = [reprojection_cost(F, m, camera, points) for F in fits]
+    return fits[int(np.argmin(costs))]
 
 
-REFINE_ITERATIONS = 10
-"""Levenberg-Marquardt iterations of :func:`refine_reprojection`: from the Kabsch fit the
-pixel residual stops falling after 4-6 (at 1-5 px of keypoint noise)."""
+def reprojection_cost(H: np.ndarray, m: Measurement, camera: StereoCamera,
+                      points: np.ndarray) -> float:
+    """Sum of squared pixel distances (both images, visible detections) between the needle
+    keypoints ``points`` (needle frame) at pose ``H`` and the frame's detections."""
+    uv = np.transpose(camera.project(points @ H[:3, :3].T + H[:3, 3]), (1, 0, 2))
+    vis = np.asarray(m.visible, dtype=bool)
+    return float(np.sum((uv[vis] - np.asarray(m.keypoints, dtype=float)[vis]) ** 2))
+
+
+REFINE_ITERATIONS = 50
+"""Most Levenberg-Marquardt iterations of :func:`refine_reprojection` (it stops earlier once a
+step no longer lowers the residual by a part in 10^6): from a rigid fit metres off, as noisy
+disparities near zero give, 10 did not reach the needle."""
 
 
 def refine_reprojection(H: np.ndarray, m: Measurement, camera: StereoCamera,
@@ -98,12 +119,13 @@ def refine_reprojection(H: np.ndarray, m: Measurement, camera: StereoCamera,
     seen in one image counts there): the maximum-likelihood pose under white pixel noise.
 
     Triangulating each point first divides by its noisy disparity, so the rigid fit to the
-    triangulations lies behind the needle and scatters widely along the line of sight (at 3 px
-    of keypoint noise +4.5 mm and 11.7 mm std over 300 scenes, against -2.6 mm and 5.0 mm after
-    this refinement; across the line of sight 1.9 against 0.44 mm rms). Levenberg-Marquardt on
-    the pose (body-frame rotation, translation), a forward-difference Jacobian; ``H`` is
-    returned unchanged when no step lowers the residual or the result is not in front of the
-    camera.
+    triangulations lies behind the needle and scatters widely along the line of sight (the
+    first frames of 300 reset scenes, along the line of sight mean and std, across it rms: at
+    3 px +4.5, 11.7 and 1.9 mm, refined from the better of two starts by
+    :func:`stereo_reconstruction` -2.6, 4.9 and 0.43 mm; at 5 px +21.1, 72.5 and 4.9 mm against
+    -4.6, 7.7 and 0.69 mm). Levenberg-Marquardt on the pose (body-frame rotation, translation),
+    a forward-difference Jacobian; ``H`` is returned unchanged when no step lowers the residual
+    or the result is not in front of the camera.
     """
     vis = np.asarray(m.visible, dtype=bool)
     detected = np.asarray(m.keypoints, dtype=float)[vis]
@@ -135,10 +157,15 @@ def refine_reprojection(H: np.ndarray, m: Measurement, camera: StereoCamera,
         r_new = residual(R_new, t_new)
         c_new = float(r_new @ r_new)
         if np.isfinite(c_new) and c_new < cost:
+            done = cost - c_new <= 1e-6 * cost
             R, t, r, cost = R_new, t_new, r_new, c_new
             lam *= 0.3
+            if done:
+                break
         else:
             lam *= 10.0
+            if lam > 1e8:
+                break
     if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t)) and t[2] > camera.near):
         return H
     return geo.make_transform(R, t)
