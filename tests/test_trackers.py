@@ -79,6 +79,8 @@ def test_stereo_reconstruction_recovers_the_needle_frame():
     for fit in ("reprojection", "kabsch"):
         np.testing.assert_allclose(stereo_reconstruction(seq.measurements[0], CAM, RADIUS, fit),
                                    seq.H_c_n[0], atol=1e-9)
+    with pytest.raises(ValueError, match="fit must be one of reprojection, kabsch, got 'pnp'"):
+        stereo_reconstruction(seq.measurements[0], CAM, RADIUS, "pnp")
 
 
 def _pixel_cost(H, m):

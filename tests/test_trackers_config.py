@@ -65,7 +65,8 @@ def test_invalid_values_raise_naming_the_key(key, value):
 @pytest.mark.parametrize("method, key, value", [
     ("pf", "motion_pos_std", -1.0), ("pf", "init_rot_std", math.nan),
     ("chfrp", "kernel_std", 0.0), ("cpfrj", "max_rounds", 0), ("chfrj", "collection_seed", -1),
-    ("chfrj", "max_proposals", 0), ("chfrj", "kernel_rot_std", -0.1),
+    ("chfrj", "max_proposals", 0), ("chfrj", "kernel_rot_std", -0.1), ("pf", "init_fit", "pnp"),
+    ("cpfrj", "init_fit", None),
 ])
 def test_method_specific_validation(method, key, value):
     with pytest.raises(ValueError, match=key):

@@ -46,7 +46,7 @@ from regrasp_env import geometry as geo
 from regrasp_env.camera import StereoCamera
 from regrasp_env.perception import Measurement, NeedleEstimate
 from trackers import kernels
-from trackers.config import PFConfig
+from trackers.config import INIT_FITS, PFConfig
 from trackers.filtering import FilterTracker
 from trackers.poses import (
     _COSC_ARRAY,
@@ -72,6 +72,9 @@ def stereo_reconstruction(m: Measurement, camera: StereoCamera, radius: float,
     ends nearer the pixels. ``None`` when fewer than 3 keypoints are
     usable in both images (or triangulate), or the fit is not in front of the camera.
     """
+    if fit not in INIT_FITS:
+        raise ValueError(f"stereo_reconstruction: fit must be one of {', '.join(INIT_FITS)}, "
+                         f"got {fit!r}")
     both = m.visible[0] & m.visible[1]
     if both.sum() < 3:
         return None
