@@ -100,13 +100,22 @@ def stereo_reconstruction(m: Measurement, camera: StereoCamera, radius: float,
     return fits[int(np.argmin(costs))]
 
 
+def _pixel_residuals(R: np.ndarray, t: np.ndarray, points: np.ndarray, camera: StereoCamera,
+                     vis: np.ndarray, detected: np.ndarray) -> np.ndarray:
+    """Pixel offsets (flat) of the needle keypoints ``points`` at pose ``(R, t)`` from the
+    visible detections ``detected`` (``keypoints[vis]``), both images."""
+    uv = np.transpose(camera.project(points @ R.T + t), (1, 0, 2))   # [camera, point, uv]
+    return (uv[vis] - detected).ravel()
+
+
 def reprojection_cost(H: np.ndarray, m: Measurement, camera: StereoCamera,
                       points: np.ndarray) -> float:
     """Sum of squared pixel distances (both images, visible detections) between the needle
     keypoints ``points`` (needle frame) at pose ``H`` and the frame's detections."""
-    uv = np.transpose(camera.project(points @ H[:3, :3].T + H[:3, 3]), (1, 0, 2))
     vis = np.asarray(m.visible, dtype=bool)
-    return float(np.sum((uv[vis] - np.asarray(m.keypoints, dtype=float)[vis]) ** 2))
+    r = _pixel_residuals(H[:3, :3], H[:3, 3], points, camera, vis,
+                         np.asarray(m.keypoints, dtype=float)[vis])
+    return float(r @ r)
 
 
 REFINE_ITERATIONS = 50
@@ -136,8 +145,7 @@ def refine_reprojection(H: np.ndarray, m: Measurement, camera: StereoCamera,
         return H
 
     def residual(R: np.ndarray, t: np.ndarray) -> np.ndarray:
-        uv = np.transpose(camera.project(points @ R.T + t), (1, 0, 2))   # [camera, point, uv]
-        return (uv[vis] - detected).ravel()
+        return _pixel_residuals(R, t, points, camera, vis, detected)
 
     R, t = H[:3, :3].copy(), H[:3, 3].copy()
     r = residual(R, t)
