@@ -297,6 +297,55 @@ def test_a_spread_past_any_use_is_refused_naming_the_unit(method, key, value, ma
         registry.config_from_dict({"method": method, key: value})
 
 
+@pytest.mark.parametrize("key, value, match", [
+    # a w = d^3 step given as a depth step in metres: 1 mm is 10^-3 m^3, a cube 10 cm wide
+    ("motion_std", [0.0314, 1e-3, 0.005, 0.00233], r"motion_std\[1\] \(w = d\^3 \[m\^3\]\) must "
+                                                 r"be <= 0\.000125"),
+    ("motion_std", [1e9, 7.21e-9, 0.005, 0.00233], r"motion_std\[0\] \(alpha \[rad\]\) must be "
+                                                 r"<= 3\.14159"),
+    ("motion_std", [0.0314, 7.21e-9, 1.8, 0.00233], r"motion_std\[2\].*<= 1 "),
+    ("motion_std", [0.0314, 7.21e-9, 0.005, 2.0], r"motion_std\[3\].*<= 1 "),
+    ("motion_std_params", [0.0314, 7.0e-5, 1.8, 0.00785], None),  # 1.8 rad: a valid step
+    ("motion_std_params", [0.0314, 0.07, 0.0314, 0.00785], r"motion_std_params\[1\] \(d \[m\]\) "
+                                                          r"must be <= 0\.05 \(50 mm"),
+    ("motion_std_params", [0.0314, 7.0e-5, 0.0314, 15.0], r"motion_std_params\[3\] \(phi \[rad\]\)"
+                                                         r" must be <= 3\.14159 \(pi rad"),
+])
+def test_a_cpfrp_step_past_any_use_is_refused_naming_the_component(key, value, match):
+    """A step of 1e9 in any of cPFrp's state components clipped every particle to G's faces,
+    silently; past the bounds a step redraws the state anywhere in G."""
+    if match is None:
+        assert registry.config_from_dict({"method": "cpfrp", key: value}).__dict__[key] == \
+            tuple(value)
+        return
+    with pytest.raises(ConfigError, match=match):
+        registry.config_from_dict({"method": "cpfrp", key: value})
+
+
+def test_cpfrp_steps_and_kernel_cutoffs_at_their_maxima_are_taken():
+    from trackers.config import MAX_KERNEL_CUTOFF, MAX_STATE_STEP
+
+    assert registry.config_from_dict(
+        {"method": "cpfrp", "motion_std": list(MAX_STATE_STEP)}).motion_std == MAX_STATE_STEP
+    assert MAX_STATE_STEP[1] == pytest.approx(0.05 ** 3)
+    for method in ("chfrp", "chfrj"):
+        assert registry.config_from_dict(
+            {"method": method, "kernel_cutoff": MAX_KERNEL_CUTOFF}).kernel_cutoff == 39.0
+        with pytest.raises(ConfigError, match=r"kernel_cutoff.*<= 39 \(past it the kernel's "
+                                              r"weights underflow to zero\)"):
+            registry.config_from_dict({"method": method, "kernel_cutoff": 1e9})
+
+
+def test_the_kernel_cutoff_bound_is_where_the_weights_underflow():
+    """Past MAX_KERNEL_CUTOFF stds the Gaussian weight is exactly 0.0 in float64, before it not."""
+    import numpy as np
+
+    from trackers.config import MAX_KERNEL_CUTOFF
+
+    assert np.exp(-0.5 * MAX_KERNEL_CUTOFF ** 2) == 0.0
+    assert np.exp(-0.5 * (MAX_KERNEL_CUTOFF - 0.5) ** 2) > 0.0
+
+
 def test_spreads_at_their_maxima_are_taken():
     from trackers.config import MAX_POS_STD, MAX_PROPOSALS, MAX_ROT_STD, MAX_SIGMA_O
 

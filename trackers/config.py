@@ -116,6 +116,17 @@ needle's image radius, past which the likelihood weighs no detection."""
 MAX_PROPOSALS = 1_000_000_000
 """cHFrj's largest rejection-sampling budget: about 8 min of sampling on the project's 2-core
 machine (the default 2 * 10^6 takes about 1 s), where 10^12 would take days before it gave up."""
+MAX_KERNEL_CUTOFF = 39.0
+"""The widest kernel truncation (in kernel stds): the Gaussian weight ``exp(-x^2 / 2)`` is 5e-324,
+float64's smallest number, at 38.6 stds and exactly 0.0 past 38.61, so a cutoff past 39 keeps
+only zeros; a value past it is most likely not in stds."""
+MAX_STATE_STEP = (math.pi, MAX_POS_STD ** 3, 1.0, 1.0)
+"""The widest per-step std of cPFrp's state ``(alpha [rad], w = d^3 [m^3], u = theta / 2 pi,
+v = (cos phi + 1) / 2)``: pi rad (a uniform rotation about the jaw axis), the cube of
+:data:`MAX_POS_STD` (a depth step of 50 mm), a whole turn of the arc and the whole range of
+``cos phi``. Past them a step redraws the state anywhere and clipping piles every particle on G's
+faces; a value past them is most likely in another unit (``d`` in metres for ``w = d^3``, degrees
+for radians)."""
 _POS_WHY = "50 mm; millimetres given as metres?"
 _ROT_WHY = "pi rad is a uniform rotation; degrees given as radians?"
 _PX_WHY = "twice the needle's image radius, past which no detection weighs"
@@ -127,6 +138,10 @@ def _pos_std(check):
 
 def _rot_std(check):
     return at_most(check, MAX_ROT_STD, _ROT_WHY)
+
+
+def _cutoff(check):
+    return at_most(check, MAX_KERNEL_CUTOFF, "past it the kernel's weights underflow to zero")
 
 
 def _px(check):
@@ -276,6 +291,7 @@ class CPFrpConfig(ParticleFilterConfig):
     motion_std: tuple[float, float, float, float] = _f(
         (0.0314, 7.21e-9, 0.005, 0.00233), sequence(nonneg, length=4),
         "per-step std of (alpha, w, u, v)")
+    # (each component is also at most MAX_STATE_STEP's; checked in __post_init__)
     move: str = _f("gaussian", choice(*MOVES),
                    "'gaussian' (every particle, every frame: the paper) or 'resample_move' "
                    "(jitter only the resampled duplicates, scaled to the spread)")
@@ -287,6 +303,7 @@ class CPFrpConfig(ParticleFilterConfig):
                           "parameters (alpha, d, theta, phi)")
     motion_std_params: tuple[float, float, float, float] = _f(
         (0.0314, 7.0e-5, 0.0314, 0.00785), sequence(nonneg, length=4),
+        # (alpha, theta, phi at most MAX_ROT_STD, d at most MAX_POS_STD; in __post_init__)
         "per-step std of (alpha [rad], d [m], theta [rad], phi [rad]) when noise_space is "
         "'physical' and move 'gaussian' (1% of the default ranges)")
     boundary: str = _f("clip", choice(*BOUNDARIES),
@@ -299,6 +316,22 @@ class CPFrpConfig(ParticleFilterConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        step_why = ("a wider step redraws the state anywhere and clipping piles every "
+                    "particle on G's faces; another unit?")
+        bounds = {"motion_std": tuple(
+                      (name, top, step_why) for name, top in zip(
+                          ("alpha [rad]", "w = d^3 [m^3]", "u = theta / 2pi",
+                           "v = (cos phi + 1) / 2"), MAX_STATE_STEP, strict=True)),
+                  "motion_std_params": (("alpha [rad]", MAX_ROT_STD, _ROT_WHY),
+                                        ("d [m]", MAX_POS_STD, _POS_WHY),
+                                        ("theta [rad]", MAX_ROT_STD, _ROT_WHY),
+                                        ("phi [rad]", MAX_ROT_STD, _ROT_WHY))}
+        for key, components in bounds.items():
+            for i, (v, (name, top, why)) in enumerate(zip(getattr(self, key), components,
+                                                          strict=True)):
+                if v > top:
+                    raise ConfigError(f"{type(self).__name__}.{key}[{i}] ({name}) must be <= "
+                                      f"{top:g} ({why}), got {v:g} ('{key}')")
         if 0 < self.init_particles <= self.n_particles:
             raise ConfigError(f"{type(self).__name__}.init_particles {self.init_particles} is "
                               f"not above n_particles {self.n_particles}: the first frame weighs "
@@ -319,7 +352,7 @@ class CHFrpConfig(TrackerConfig):
     kernel_std: float = _f(0.05, at_most(positive, 1.0, "the box's width; a wider kernel is "
                                                            "flat"),
                            "transition-kernel std (normalised box units)")
-    kernel_cutoff: float = _f(3.0, positive, "kernel truncation radius (in kernel stds)")
+    kernel_cutoff: float = _f(3.0, _cutoff(positive), "kernel truncation radius (in kernel stds)")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -372,7 +405,7 @@ class CHFrjConfig(TrackerConfig):
     collection_seed: int = _f(0, integer(min=0), "seed of the pre-collection (cached per config)")
     kernel_pos_std: float = _f(1.0e-3, _pos_std(positive), "transition-kernel position std (m)")
     kernel_rot_std: float = _f(0.1, _rot_std(positive), "transition-kernel rotation std (rad)")
-    kernel_cutoff: float = _f(3.0, positive, "kernel truncation radius (in kernel stds)")
+    kernel_cutoff: float = _f(3.0, _cutoff(positive), "kernel truncation radius (in kernel stds)")
 
 
 def save_yaml(config: TrackerConfig, path: str | os.PathLike) -> None:
