@@ -596,6 +596,9 @@ class NeedleRegraspEnv(gym.Env):
             return None
         if self._closed:
             raise RuntimeError("environment is closed")
+        if self._last_obs is None:
+            raise RuntimeError("call reset() before render(): the environment has no episode "
+                               "yet, so there is no scene to draw")
         images = self.scene.images(self.state.H_c_n, self.sensor.frames)
         m = self._measurement
         estimate_pose = None

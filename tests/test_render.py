@@ -148,6 +148,21 @@ def test_render_shape_dtype_and_overlay():
         assert min(dist, key=dist.get) == layer, (layer, mean)
 
 
+def test_render_before_reset_is_one_line_naming_reset():
+    """The environment class itself (gym.make's order check aside) drew the scene it was built
+    with, a needle no episode had; it now asks for reset() as step() does."""
+    from regrasp_env.env import NeedleRegraspEnv
+
+    env = NeedleRegraspEnv(render_mode="rgb_array")
+    try:
+        with pytest.raises(RuntimeError, match=r"call reset\(\) before render\(\)"):
+            env.render()
+        env.reset(seed=0)
+        assert env.render().shape == (256, 512, 3)
+    finally:
+        env.close()
+
+
 def test_render_without_render_mode_returns_none():
     env = NeedleRegraspEnv()
     env.reset(seed=0)
