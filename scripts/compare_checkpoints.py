@@ -6,7 +6,11 @@ line is :mod:`experiments.cli.compare_checkpoints` and the work is done by the p
 
 import sys
 
-from experiments.cli.compare_checkpoints import main
+try:
+    from experiments.cli.compare_checkpoints import main
+except KeyboardInterrupt:  # Ctrl-C while the libraries load (seconds): nothing has run
+    print("interrupted while loading: nothing run", file=sys.stderr)
+    sys.exit(130)
 
 if __name__ == "__main__":
     sys.exit(main())

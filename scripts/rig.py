@@ -6,7 +6,11 @@ Usage: ``python scripts/rig.py --help``. This is a front end only: the command l
 
 import sys
 
-from experiments.cli.rig import main
+try:
+    from experiments.cli.rig import main
+except KeyboardInterrupt:  # Ctrl-C while the libraries load (seconds): nothing has run
+    print("interrupted while loading: nothing run", file=sys.stderr)
+    sys.exit(130)
 
 if __name__ == "__main__":
     sys.exit(main())

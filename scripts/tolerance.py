@@ -6,7 +6,11 @@ Usage: ``python scripts/tolerance.py --help``. This is a front end only: the com
 
 import sys
 
-from experiments.cli.tolerance import main
+try:
+    from experiments.cli.tolerance import main
+except KeyboardInterrupt:  # Ctrl-C while the libraries load (seconds): nothing has run
+    print("interrupted while loading: nothing run", file=sys.stderr)
+    sys.exit(130)
 
 if __name__ == "__main__":
     sys.exit(main())

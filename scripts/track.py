@@ -6,7 +6,11 @@ Usage: ``python scripts/track.py --help``. This is a front end only: the command
 
 import sys
 
-from experiments.cli.track import main
+try:
+    from experiments.cli.track import main
+except KeyboardInterrupt:  # Ctrl-C while the libraries load (seconds): nothing has run
+    print("interrupted while loading: nothing run", file=sys.stderr)
+    sys.exit(130)
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -76,6 +76,36 @@ def test_the_package_lists_its_command_lines(tmp_path):
     assert "run python -m experiments.cli.train" in bad.stderr
 
 
+CTRL_C_WHILE_LOADING = """
+import contextlib, io, json, runpy, sys
+class CtrlC:  # a Ctrl-C arriving while the command line's module is imported
+    def find_spec(self, name, path=None, target=None):
+        if name == "experiments.cli." + sys.argv[2]:
+            raise KeyboardInterrupt
+sys.meta_path.insert(0, CtrlC())
+out = {}
+for name in sys.argv[1].split(","):
+    sys.argv[2:] = [name]
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err):
+        try:
+            runpy.run_path(f"scripts/{name}.py", run_name="__main__")
+            code = None
+        except SystemExit as e:
+            code = e.code
+    out[name] = [code, err.getvalue()]
+print(json.dumps(out))
+"""
+
+
+def test_ctrl_c_while_a_front_end_loads_is_one_line_and_130():
+    """The libraries take seconds to import; a Ctrl-C then was a traceback through them."""
+    out = _run("-c", CTRL_C_WHILE_LOADING, ",".join(FRONT_ENDS), "")
+    got = json.loads(out.stdout.strip().splitlines()[-1])
+    for name in FRONT_ENDS:
+        assert got[name] == [130, "interrupted while loading: nothing run\n"], name
+
+
 def test_evaluate_json_single_cell():
     out = _run("scripts/evaluate.py", "--policy", "scripted", "--tracker", "oracle",
                "--episodes", "5", "--seed", "0", "--json", "--no-progress")

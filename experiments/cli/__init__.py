@@ -17,7 +17,8 @@ finite is ``null``).
 Ctrl-C during a run that writes its outputs at the end is one line, ``interrupted: nothing
 written``, and return code 130 (:func:`interrupted`); the grid (which keeps the episodes that
 ended), the trainings and ``compare_checkpoints.py`` (which finish with what they have) say what
-they kept.
+they kept. A Ctrl-C while a ``scripts/`` front end imports its command line (the libraries
+take seconds) is one line, ``interrupted while loading: nothing run``, and 130.
 """
 
 from __future__ import annotations
