@@ -97,10 +97,13 @@ sigma_eo)``, is at most this fraction of the goal tolerance (1.25 mm of the 2.5 
 without EE noise cPFrp 298 against 284 of 300 (McNemar p = 5e-4), PF 214 against 195 (p = 0.03);
 at 1 mm / 5 deg cPFrp 238 against 222 (p = 0.04), PF 127 against 125; at 2 mm / 10 deg cPFrp 161
 against 161, PF 64 against 59, and there its 20 steps are time a retry no longer has (cPFrp's
-timeouts 5 -> 12 of 300); that was the planner before its wide capture and transit check (the
-re-run with this one is in ``sweep.md``). Checked with this planner on fresh seeds 90..149, used
-for no choice: at 1 mm / 5 deg cPFrp 160 against 145 of 180 (p = 0.01). Levels between the two
-measured ones are not measured. The threshold
+timeouts 5 -> 12 of 300); that was the planner before its wide capture and transit check.
+Re-measured at the current version (``sweep.md``): without EE noise cPFrp 299 against 289 (p =
+0.006), PF 271 against 255 (p = 0.01); at 1 mm / 5 deg cPFrp 280 against 261 (p = 5e-4), PF 250
+against 238; at 2 mm / 10 deg cPFrp 230 against 237 (p = 0.41; timeouts 5 -> 11), PF 189 against
+179. On fresh seeds 90..149, used for no choice, at 1 mm / 5 deg: cPFrp 169 against 158 of 180
+(p = 0.052; 160 against 145, p = 0.01, at the version before). Levels between the two measured
+ones are not measured. The threshold
 was set after Table I's seeds had been run with the sweep in every episode (cPFrp 75 against 91
 of 150 at 2 mm / 10 deg, 130 against 124 at 1 mm / 5 deg), so at 2 mm / 10 deg those seeds are
 not an independent check of it."""
