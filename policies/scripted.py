@@ -181,8 +181,9 @@ well (157 / 126), 20 worse (155 / 104), restarts of the mean no better. Without 
 (cPFrp 179 against 180, PF 128 against 134) and with the kinematic filter (170 against 167,
 155 against 158) no gain: there the estimates improve with time, and ``"auto"`` keeps the moving
 average. Not chosen on Table I's seeds; measured before the judge's reopening rule
-(:meth:`regrasp_env.task.GraspJudge.check_collision`); re-run with it, 159 against 152 and 128
-against 112 (p = 0.016, 0.02)."""
+(:meth:`regrasp_env.task.GraspJudge.check_collision`); re-measured at the current version,
+167 against 160 and 142 against 128 (p = 0.016, 0.03), without EE noise 179 against 179, with
+the filter 177 against 174 and 161 against 159."""
 SHUT_ANGLE = 0.02
 """A jaw that stops at or below this angle (rad) holds nothing: a wire between the fingers
 keeps them at least ``2 atan(rho / L)`` (0.039 rad for a 0.2 mm wire at the 10.2 mm tip)
