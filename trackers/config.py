@@ -123,10 +123,10 @@ only zeros; a value past it is most likely not in stds."""
 MAX_STATE_STEP = (math.pi, MAX_POS_STD ** 3, 1.0, 1.0)
 """The widest per-step std of cPFrp's state ``(alpha [rad], w = d^3 [m^3], u = theta / 2 pi,
 v = (cos phi + 1) / 2)``: pi rad (a uniform rotation about the jaw axis), the cube of
-:data:`MAX_POS_STD` (a depth step of 50 mm), a whole turn of the arc and the whole range of
-``cos phi``. Past them a step redraws the state anywhere and clipping piles every particle on G's
-faces; a value past them is most likely in another unit (``d`` in metres for ``w = d^3``, degrees
-for radians)."""
+:data:`MAX_POS_STD` (the ``w`` of a 50 mm depth, 170 times the default box's range of ``w``), a
+whole turn of the arc and the whole range of ``cos phi``. Past them a step redraws the state
+anywhere and clipping piles every particle on G's faces; a value past them is most likely in
+another unit (``d`` in metres for ``w = d^3``, degrees for radians)."""
 _POS_WHY = "50 mm; millimetres given as metres?"
 _ROT_WHY = "pi rad is a uniform rotation; degrees given as radians?"
 _PX_WHY = "twice the needle's image radius, past which no detection weighs"
