@@ -132,6 +132,20 @@ _ROT_WHY = "pi rad is a uniform rotation; degrees given as radians?"
 _PX_WHY = "twice the needle's image radius, past which no detection weighs"
 
 
+_STEP_WHY = ("a wider step redraws the state anywhere and clipping piles every particle on G's "
+             "faces; another unit?")
+_STEP_BOUNDS = {
+    "motion_std": tuple((name, top, _STEP_WHY) for name, top in zip(
+        ("alpha [rad]", "w = d^3 [m^3]", "u = theta / 2pi", "v = (cos phi + 1) / 2"),
+        MAX_STATE_STEP, strict=True)),
+    "motion_std_params": (("alpha [rad]", MAX_ROT_STD, _ROT_WHY), ("d [m]", MAX_POS_STD, _POS_WHY),
+                          ("theta [rad]", MAX_ROT_STD, _ROT_WHY),
+                          ("phi [rad]", MAX_ROT_STD, _ROT_WHY)),
+}
+"""cPFrp's per-component bounds of its two step fields, ``(name, bound, reason)`` each, checked in
+:meth:`CPFrpConfig.__post_init__` (one field validator checks every item against one bound)."""
+
+
 def _pos_std(check):
     return at_most(check, MAX_POS_STD, _POS_WHY)
 
@@ -290,8 +304,7 @@ class CPFrpConfig(ParticleFilterConfig):
     method: ClassVar[str] = "cpfrp"
     motion_std: tuple[float, float, float, float] = _f(
         (0.0314, 7.21e-9, 0.005, 0.00233), sequence(nonneg, length=4),
-        "per-step std of (alpha, w, u, v)")
-    # (each component is also at most MAX_STATE_STEP's; checked in __post_init__)
+        "per-step std of (alpha, w, u, v)")   # each at most _STEP_BOUNDS' (__post_init__)
     move: str = _f("gaussian", choice(*MOVES),
                    "'gaussian' (every particle, every frame: the paper) or 'resample_move' "
                    "(jitter only the resampled duplicates, scaled to the spread)")
@@ -303,9 +316,8 @@ class CPFrpConfig(ParticleFilterConfig):
                           "parameters (alpha, d, theta, phi)")
     motion_std_params: tuple[float, float, float, float] = _f(
         (0.0314, 7.0e-5, 0.0314, 0.00785), sequence(nonneg, length=4),
-        # (alpha, theta, phi at most MAX_ROT_STD, d at most MAX_POS_STD; in __post_init__)
         "per-step std of (alpha [rad], d [m], theta [rad], phi [rad]) when noise_space is "
-        "'physical' and move 'gaussian' (1% of the default ranges)")
+        "'physical' and move 'gaussian' (1% of the default ranges)")   # and _STEP_BOUNDS'
     boundary: str = _f("clip", choice(*BOUNDARIES),
                        "keep noisy states in G by clipping (paper) or by reflection")
     reseed_fraction: float = _f(0.0, unit_interval,
@@ -316,17 +328,7 @@ class CPFrpConfig(ParticleFilterConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        step_why = ("a wider step redraws the state anywhere and clipping piles every "
-                    "particle on G's faces; another unit?")
-        bounds = {"motion_std": tuple(
-                      (name, top, step_why) for name, top in zip(
-                          ("alpha [rad]", "w = d^3 [m^3]", "u = theta / 2pi",
-                           "v = (cos phi + 1) / 2"), MAX_STATE_STEP, strict=True)),
-                  "motion_std_params": (("alpha [rad]", MAX_ROT_STD, _ROT_WHY),
-                                        ("d [m]", MAX_POS_STD, _POS_WHY),
-                                        ("theta [rad]", MAX_ROT_STD, _ROT_WHY),
-                                        ("phi [rad]", MAX_ROT_STD, _ROT_WHY))}
-        for key, components in bounds.items():
+        for key, components in _STEP_BOUNDS.items():
             for i, (v, (name, top, why)) in enumerate(zip(getattr(self, key), components,
                                                           strict=True)):
                 if v > top:
