@@ -21,6 +21,7 @@ from typing import Any
 import gymnasium as gym
 
 from regrasp_env.env import NeedleRegraspEnv
+from regrasp_env.wrappers import GoalWrapper
 
 
 def make_env(tracker: Any = None, tracker_config: Any = None,
@@ -49,27 +50,6 @@ def make_env(tracker: Any = None, tracker_config: Any = None,
         env.close()                           # its PyBullet connections
         raise
     return env
-
-
-class GoalWrapper(gym.Wrapper):
-    """A wrapper that keeps the environment's goal-environment methods (``compute_reward``,
-    ``compute_terminated``, ``compute_truncated``).
-
-    Gymnasium 1.x wrappers forward no attributes: without these, ``gym.make(...).compute_reward``
-    is an ``AttributeError``, and so is stable-baselines3's ``check_env`` of the made
-    environment, which calls them on the outermost wrapper. Each method goes to the nearest
-    inner one (``get_wrapper_attr``): the environment's own unless a wrapper in between
-    defines it."""
-
-    def compute_reward(self, achieved_goal: Any, desired_goal: Any, info: Any) -> Any:
-        return self.env.get_wrapper_attr("compute_reward")(achieved_goal, desired_goal, info)
-
-    def compute_terminated(self, achieved_goal: Any, desired_goal: Any, info: Any) -> Any:
-        return self.env.get_wrapper_attr("compute_terminated")(achieved_goal, desired_goal,
-                                                               info)
-
-    def compute_truncated(self, achieved_goal: Any, desired_goal: Any, info: Any) -> Any:
-        return self.env.get_wrapper_attr("compute_truncated")(achieved_goal, desired_goal, info)
 
 
 class EpisodeLength(GoalWrapper, gym.utils.RecordConstructorArgs):

@@ -24,7 +24,7 @@ from typing import Any
 import gymnasium as gym
 
 from regrasp_env.env import NeedleRegraspEnv, setup_mismatches
-from regrasp_env.registration import GoalWrapper
+from regrasp_env.wrappers import GoalWrapper
 from trackers.base import Tracker
 from trackers.registry import config_names, make_tracker
 
