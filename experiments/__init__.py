@@ -10,7 +10,8 @@ they run lives here, documented and tested:
   environment/policy cache, and the serial, process-pool and Ray backends.
 * :mod:`experiments.store`: :class:`~experiments.store.EpisodeStore`, the resumable, append-only
   ``episodes.jsonl`` of a grid run.
-* :mod:`experiments.stats`: Wilson score interval, McNemar's exact test.
+* the tables' statistics (Wilson score interval, McNemar's exact test) are
+  :mod:`regrasp_env.stats`, which the trainer's fresh check (:mod:`policies.training`) uses too.
 * :mod:`experiments.report`: per-cell summaries, the Table I markdown, CSV and plot.
 * :mod:`experiments.metrics`: tracking errors in display units (mm, deg), the one key scheme
   shared by the grid's records and the tracking experiment's tables.

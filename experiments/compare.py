@@ -5,7 +5,7 @@ configurations under one label) are compared episode by episode: an episode of r
 run B are a pair when they share the tracker label, the noise levels and the seed. For every
 cell both runs have, the report gives the two success rates; for every tracker and EE-noise
 level, the totals, the discordant pairs and McNemar's exact test
-(:func:`experiments.stats.mcnemar_exact`), and the failure reasons of each run.
+(:func:`regrasp_env.stats.mcnemar_exact`), and the failure reasons of each run.
 
 A pair is only a pair if its two episodes started from the same scene: the records keep their
 initial scene (:func:`experiments.report.initial_scene`), and two runs whose shared seeds start
@@ -24,8 +24,8 @@ from typing import Any
 
 from experiments.grid import ORACLE_LABEL, Grid
 from experiments.report import finish_panels, grid_options, scene_fingerprint, scenes_line
-from experiments.stats import mcnemar_exact
 from experiments.store import EpisodeStore, StoreError
+from regrasp_env.stats import mcnemar_exact
 
 PairKey = tuple[str, float, float, float, int]
 """``(tracker label, sigma_ep [mm], sigma_eo [deg], sigma_n [px], seed)``."""

@@ -42,7 +42,7 @@ from typing import Any
 import numpy as np
 
 from experiments.grid import ORACLE_LABEL, Grid, TaskKey, tracker_label
-from experiments.stats import mcnemar_exact, wilson_interval
+from regrasp_env.stats import mcnemar_exact, wilson_interval
 from regrasp_env.task import FAILURE_REASONS
 
 Records = dict[TaskKey, dict[str, Any]]

@@ -156,7 +156,7 @@ def summary(result: ToleranceResult) -> dict[str, dict[str, float]]:
 
 def markdown(result: ToleranceResult, title: str) -> str:
     """The curve as markdown tables (one per kind) with 95 % Wilson intervals and reasons."""
-    from experiments.stats import wilson_interval
+    from regrasp_env.stats import wilson_interval
 
     lines = [f"# {title}", ""]
     for kind, values in result.levels.items():
@@ -195,7 +195,7 @@ def plot(path: Any, result: ToleranceResult, title: str = "") -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from experiments.stats import wilson_interval
+    from regrasp_env.stats import wilson_interval
 
     kinds = list(result.levels)
     fig, axes = plt.subplots(1, len(kinds), figsize=(4.4 * len(kinds), 3.4), sharey=True,

@@ -1,11 +1,11 @@
-"""experiments.stats and experiments.metrics against hand-computed values."""
+"""regrasp_env.stats and experiments.metrics against hand-computed values."""
 
 import math
 
 import pytest
 
 from experiments.metrics import DISPLAY_ERROR_KEYS, ERROR_TITLES, to_display_units
-from experiments.stats import mcnemar_exact, wilson_interval
+from regrasp_env.stats import mcnemar_exact, wilson_interval
 
 
 def test_wilson_interval_known_values():

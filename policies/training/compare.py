@@ -4,7 +4,7 @@ Every checkpoint runs the same episodes: one reset seed per episode gives the co
 variant of the config's mixture, :meth:`~policies.training.wrappers.EnvVariants.variant_of`), the
 scene and the noise, so two checkpoints differ only where their actions do. A difference is read
 as McNemar's exact test on the episodes only one of them succeeds in
-(:func:`experiments.stats.mcnemar_exact`), which is how an RL phase is checked against the
+(:func:`regrasp_env.stats.mcnemar_exact`), which is how an RL phase is checked against the
 behaviour cloning it started from (``bc_model.zip`` of a training run) on seeds the training
 never evaluated on. The trainer's own evaluations (``log.csv``) use 100 fixed episodes that also
 choose ``model.zip``; this is the check on fresh ones.
@@ -23,10 +23,10 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from experiments.stats import mcnemar_exact
 from policies.base import episode_outcome
 from policies.training.config import DEFAULT_ENV_ID, TrainConfig
 from policies.training.wrappers import EnvVariants, make_raw_env
+from regrasp_env.stats import mcnemar_exact
 
 
 @dataclass(frozen=True)

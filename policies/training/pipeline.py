@@ -78,7 +78,6 @@ from stable_baselines3.common.utils import set_random_seed
 from stable_baselines3.common.vec_env import DummyVecEnv
 from tqdm import tqdm
 
-from experiments.stats import mcnemar_exact
 from policies.base import episode_outcome
 from policies.learned import LearnedPolicy
 from policies.training.compare import Episode, report, run_paired, write_csv
@@ -88,6 +87,7 @@ from policies.training.records import CsvLog, json_default, library_versions, pl
 from policies.training.td3bc import TD3BC, build_model, save_model
 from policies.training.wrappers import make_raw_env, make_train_env
 from regrasp_env.config import json_ready
+from regrasp_env.stats import mcnemar_exact
 from regrasp_env.task import FAILURE_REASONS
 
 OUTPUTS = ("model.zip", "last_model.zip", "bc_model.zip", "rl_model.zip", "confirm.md",

@@ -1,5 +1,10 @@
 """Statistics of success rates: the Wilson score interval and McNemar's exact test.
 
+They sit at the foundation of the package graph because two layers use them: the evaluation's
+tables (:mod:`experiments.report`, :mod:`experiments.compare`) and the trainer's fresh check
+of an RL phase against behaviour cloning (:mod:`policies.training`), which must not import
+:mod:`experiments`.
+
 * :func:`wilson_interval`: for ``k`` successes in ``n`` Bernoulli trials, the score interval
   (Wilson 1927) ``(p + z^2/2n +- z sqrt(p(1-p)/n + z^2/4n^2)) / (1 + z^2/n)`` with ``p = k/n``;
   unlike the normal (Wald) interval it stays inside [0, 1] and is sensible at ``k = 0`` or ``n``.
