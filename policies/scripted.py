@@ -415,9 +415,32 @@ class ScriptedPlanner(Policy):
         """The needle estimate ``H_e1_n`` the last :meth:`act` acted on: the average of the
         estimates (:attr:`estimate_running`) when the tracker's estimate was valid, else the
         prior."""
+        self._start_q2: np.ndarray | None = None
+        """PSM2's joints in this episode's first observation (:meth:`_check_episode`)."""
+        self._q2_moved = False
 
     def status(self) -> dict[str, Any]:
         return {"phase": self.phase, "failed_clamps": self.attempts}
+
+    def _check_episode(self, q2: np.ndarray) -> None:
+        """Refuse an observation that only a new episode gives: PSM2 back at exactly (to the
+        last bit) the joints of this episode's first observation, after it has moved. A reset
+        puts PSM2 at its start pose; within an episode nothing commands it back there. So a
+        forgotten :meth:`reset` between episodes is caught at the new episode's first step, and
+        one planner stepped over two environments of the same rig once PSM2 has moved. It cannot
+        tell before PSM2's first motion, nor on a rig drawn anew at every reset (``base_jitter``),
+        where the start pose differs between episodes; it never fires within an episode."""
+        if self._start_q2 is None:
+            self._start_q2 = np.array(q2, dtype=float)
+            return
+        same = bool(np.array_equal(q2, self._start_q2))
+        if not self._q2_moved:
+            self._q2_moved = not same
+        elif same:
+            raise RuntimeError("the observation is from a new episode (PSM2 is back at its "
+                               "start pose after moving), but the policy was not reset: call "
+                               "policy.reset() after every env.reset(), one policy per "
+                               "environment")
 
     # ------------------------------------------------------------------------ helpers
     def _estimate(self, o: dict[str, np.ndarray]) -> np.ndarray:
@@ -500,6 +523,7 @@ class ScriptedPlanner(Policy):
     def act(self, observation: dict[str, np.ndarray]) -> np.ndarray:
         ob.check_observation(observation)
         o = ob.decode_dict(observation)
+        self._check_episode(o["q2"])
         P = self.planning
         H_e1_e2 = P.arms_relative(o)
         H_e1_n = self._estimate(o)

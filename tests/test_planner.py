@@ -9,6 +9,7 @@ import pytest
 
 import regrasp_env  # noqa: F401
 from policies import load_policy
+from regrasp_env import observation as ob
 from regrasp_env.task import GraspCandidates
 
 PLANNED = GraspCandidates()
@@ -541,3 +542,52 @@ def test_rank_bias_reorders_the_feasible_grasps_and_keeps_them():
         task.feasible_psm2_grasps(*args, rank_bias=bias[:-1])
     with pytest.raises(ValueError, match="rank_bias"):
         task.feasible_psm2_grasps(*args, rank_bias=np.where(bias > 0, np.nan, 0.0))
+
+
+def _until_psm2_moved(env, policy, seed):
+    """Run an episode until PSM2's joints have left their start (or the episode ends)."""
+    obs, _ = env.reset(seed=seed)
+    policy.reset()
+    start = ob.decode_dict(obs)["q2"].copy()
+    for _ in range(150):
+        obs, _, term, trunc, _ = env.step(policy.act(obs))
+        if not np.array_equal(ob.decode_dict(obs)["q2"], start):
+            return obs
+        assert not (term or trunc)
+    raise AssertionError("PSM2 never moved")
+
+
+@pytest.mark.parametrize("name", ["scripted", "learned"])
+def test_a_forgotten_reset_is_refused_in_one_line(name):
+    """A new episode's observation (PSM2 back at its start pose after it moved) acted on
+    without ``policy.reset()`` raises, naming the fix; with the reset the episode runs."""
+    env = gym.make("NeedleRegrasp-v0", tracker="oracle")
+    policy = load_policy(name, env)
+    obs = _until_psm2_moved(env, policy, seed=0)
+    policy.act(obs)                           # the same episode: PSM2 away from its start
+    obs, _ = env.reset(seed=1)                # a new episode, the policy not reset
+    with pytest.raises(RuntimeError, match=r"policy\.reset\(\) after every env\.reset\(\)"):
+        policy.act(obs)
+    policy.reset()
+    info, _ = _run(env, policy, seed=1)
+    assert info["is_success"]
+
+
+def test_one_planner_over_two_environments_is_refused():
+    env_a = gym.make("NeedleRegrasp-v0", tracker="oracle")
+    env_b = gym.make("NeedleRegrasp-v0", tracker="oracle")
+    policy = load_policy("scripted", env_a)
+    obs_b, _ = env_b.reset(seed=5)
+    policy.act(_until_psm2_moved(env_a, policy, seed=4))   # it has seen PSM2 away from start
+    with pytest.raises(RuntimeError, match="new episode"):
+        policy.act(obs_b)
+
+
+def test_the_episode_check_does_not_fire_on_a_rig_drawn_anew():
+    """With the rig drawn anew at every reset PSM2's start pose differs between episodes: the
+    check cannot see a forgotten reset there, and it must not fire within an episode."""
+    env = gym.make("NeedleRegrasp-v0", tracker="oracle", base_jitter_pos_m=0.005,
+                   base_jitter_rot_rad=0.05)
+    policy = load_policy("scripted", env)
+    info, _ = _run(env, policy, seed=2)
+    assert info["failure_reason"] is None or isinstance(info["failure_reason"], str)
