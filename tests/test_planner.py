@@ -545,7 +545,8 @@ def test_rank_bias_reorders_the_feasible_grasps_and_keeps_them():
 
 
 def _until_psm2_moved(env, policy, seed):
-    """Run an episode until PSM2's joints have left their start (or the episode ends)."""
+    """Run an episode until PSM2's joints have left their start; return that observation
+    (the policy has not acted on it yet). Fails if the episode ends first."""
     obs, _ = env.reset(seed=seed)
     policy.reset()
     start = ob.decode_dict(obs)["q2"].copy()
@@ -589,5 +590,6 @@ def test_the_episode_check_does_not_fire_on_a_rig_drawn_anew():
     env = gym.make("NeedleRegrasp-v0", tracker="oracle", base_jitter_pos_m=0.005,
                    base_jitter_rot_rad=0.05)
     policy = load_policy("scripted", env)
-    info, _ = _run(env, policy, seed=2)
+    info, _ = _run(env, policy, seed=2)            # the check is armed once PSM2 has moved:
+    assert policy.status()["phase"] != "settle"   # the episode ran past that without a raise
     assert info["failure_reason"] is None or isinstance(info["failure_reason"], str)
