@@ -250,6 +250,26 @@ def test_told_rows_are_told_what_their_tracker_uses():
         assert tracker_spec(name) == (name, False)
 
 
+def test_a_grids_told_suffix_outside_a_grid_says_how_to_tell_the_tracker():
+    import gymnasium as gym
+
+    import regrasp_env  # noqa: F401  (registers the environment)
+
+    with pytest.raises(ConfigError, match=r"'cpfrp:told'.*grid's notation.*give 'cpfrp'.*"
+                                          r"tracker_overrides"):
+        make_tracker("cpfrp:told")
+    with pytest.raises(ConfigError, match=r"'cpfrp_tuned:untold'.*give 'cpfrp_tuned'"):
+        make_tracker("cpfrp_tuned:untold")
+    with pytest.raises(ConfigError, match=r"'cpfrp:told'.*grid's notation"):
+        gym.make("NeedleRegrasp-v0", tracker="cpfrp:told")
+    for text in ("kalman:told", "cpfrp:maybe"):       # not a name, or not a suffix: as before
+        with pytest.raises(ConfigError, match=rf"unknown tracker '{text}': not a name in"):
+            make_tracker(text)
+    # what the message says works: the paper's cPFrp told the EE noise through the overrides
+    t = make_tracker("cpfrp", ee_pos_noise_m=0.002, ee_rot_noise_rad=0.1745)
+    assert (t.config.ee_pos_noise_m, t.config.ee_rot_noise_rad) == (0.002, 0.1745)
+
+
 def test_init_particles_at_or_below_n_particles_is_refused():
     """It draws that many states and resamples down to n_particles: 500 of 2000 was accepted
     and did nothing (estimates identical to 0)."""
