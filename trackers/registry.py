@@ -242,16 +242,13 @@ def load_config(source: str | os.PathLike | Mapping[str, Any] | TrackerConfig) -
                                   f"name, from anywhere: {', '.join(config_names())}")
             return load_yaml(text)
         name, _, suffix = text.partition(":")
-        if name.lower() in config_names() and suffix.lower() == "told":
-            raise ConfigError(
-                f"tracker {source!r}: ':told' is a grid's notation (a grid tells the tracker "
-                f"each cell's noise); outside a grid give {name!r} and tell it the noise in "
-                "tracker_overrides, e.g. {'ee_pos_noise_m': 0.002, 'ee_rot_noise_rad': 0.1745} "
-                "(README, Trackers)")
-        if name.lower() in config_names() and suffix.lower() == "untold":
-            raise ConfigError(
-                f"tracker {source!r}: ':untold' is a grid's notation; outside a grid give "
-                f"{name!r}, which is told nothing that tracker_overrides do not tell it")
+        if name.lower() in config_names() and suffix.lower() in ("told", "untold"):
+            how = ("tell it the noise in tracker_overrides, e.g. {'ee_pos_noise_m': 0.002, "
+                   "'ee_rot_noise_rad': 0.1745}" if suffix.lower() == "told" else
+                   "it is told nothing that tracker_overrides do not tell it")
+            raise ConfigError(f"tracker {source!r}: ':{suffix}' is a grid's notation (a grid "
+                              f"tells its tracker each cell's noise, or not); outside a grid "
+                              f"give {name!r}: {how} (README, Trackers)")
         raise ConfigError(f"unknown tracker {source!r}: not a name in {config_names()} "
                           "and not a YAML file")
     raise ConfigError(f"cannot build a tracker config from {type(source).__name__}")
