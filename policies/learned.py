@@ -128,7 +128,14 @@ command (traced with the unbounded residual, fresh seed 403, 2 mm / 10 deg EE no
 EE filter: near the far pre-grasp the residual was exactly opposite the planner's command, cosine
 -1.00, for 24 steps, and the episode ran out of time). Bounded, the correction vanishes where the
 planner's command does, so the planner's convergence is kept, and below 1 it can never reverse
-the planner's motion; 0.5 leaves it half the planner's speed to steer with."""
+the planner's motion; 0.5 leaves it half the planner's speed to steer with.
+
+What this leaves the residual (and so RL): the path to each waypoint, not the waypoint. PSM2
+converges where the planner's servo puts it, whatever the network outputs
+(``tests/test_training_parts.py`` checks it with adversarial residuals); where PSM2 closes its
+jaw is the planner's, from the tracker's estimate. Nor can it make PSM2 faster: the servo
+commands the whole remaining error each step, saturated at one step's bound, which PSM2's
+command sits at in most approach steps."""
 
 
 def compose(planner_action: np.ndarray, residual: np.ndarray,
