@@ -108,38 +108,32 @@ def test_the_residual_is_bounded_by_the_planners_own_command():
     np.testing.assert_array_equal(compose(np.zeros(14), residual), np.zeros(14))
 
 
-def _servo_translation(start: np.ndarray, waypoint: np.ndarray, residual_of, steps: int,
-                       bound: float | None = None) -> np.ndarray:
+def _servo_translation(start: np.ndarray, waypoint: np.ndarray, residual_of,
+                       steps: int) -> np.ndarray:
     """PSM2's position after ``steps`` steps of the planner's straight-line servo (the whole
     remaining error each step, saturated at one step, :func:`regrasp_env.actions.step_toward`'s
     translation) with ``residual_of(command)`` composed onto it, the arm moving exactly as
     commanded (``MAX_STEP_M`` per unit)."""
-    from policies import learned
     from regrasp_env.actions import MAX_STEP_M, saturate
 
     x = start.astype(float).copy()
-    old = learned.RESIDUAL_BOUND
-    if bound is not None:
-        learned.RESIDUAL_BOUND = bound
-    try:
-        for _ in range(steps):
-            planner = np.zeros(14, dtype=np.float32)
-            planner[7:13] = saturate(np.r_[(waypoint - x) / MAX_STEP_M, np.zeros(3)])
-            residual = np.zeros(14, dtype=np.float32)
-            residual[7:10] = residual_of(planner[7:10])
-            x += compose(planner, residual, "approach")[7:10] * MAX_STEP_M
-    finally:
-        learned.RESIDUAL_BOUND = old
+    for _ in range(steps):
+        planner = np.zeros(14, dtype=np.float32)
+        planner[7:13] = saturate(np.r_[(waypoint - x) / MAX_STEP_M, np.zeros(3)])
+        residual = np.zeros(14, dtype=np.float32)
+        residual[7:10] = residual_of(planner[7:10])
+        x += compose(planner, residual, "approach")[7:10] * MAX_STEP_M
     return x
 
 
-def test_a_bounded_residual_shapes_the_path_but_keeps_the_planners_waypoint():
+def test_a_bounded_residual_shapes_the_path_but_keeps_the_planners_waypoint(monkeypatch):
     """The consequence of the bound in the loop: whatever the network outputs, PSM2 still
     converges to the planner's waypoint (the correction vanishes with the planner's command, and
     below the bound it cannot cancel it), so the residual can bend the path to a waypoint but
     not move it. Checked with full-scale residuals against the command, across it and at random;
     with a bound of 1 the residual against the command holds PSM2 short of the waypoint, which
     is what the bound below 1 rules out."""
+    from policies import learned
     from regrasp_env.actions import MAX_STEP_M
 
     rng = np.random.default_rng(3)
@@ -152,13 +146,14 @@ def test_a_bounded_residual_shapes_the_path_but_keeps_the_planners_waypoint():
         v = np.cross(c, [0.0, 0.0, 1.0])
         return v / max(float(np.linalg.norm(v)), 1e-12)
 
-    def random(c: np.ndarray) -> np.ndarray:
+    def at_random(c: np.ndarray) -> np.ndarray:
         return rng.uniform(-1.0, 1.0, 3)
 
-    for residual_of in (against, across, random):
+    for residual_of in (against, across, at_random):
         x = _servo_translation(start, waypoint, residual_of, steps=200)
         assert np.linalg.norm(x - waypoint) < 1e-3 * MAX_STEP_M, residual_of.__name__
-    held = _servo_translation(start, waypoint, against, steps=200, bound=1.0)
+    monkeypatch.setattr(learned, "RESIDUAL_BOUND", 1.0)
+    held = _servo_translation(start, waypoint, against, steps=200)
     assert np.linalg.norm(held - waypoint) > 0.1 * MAX_STEP_M
 
 
