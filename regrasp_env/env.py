@@ -497,12 +497,14 @@ class NeedleRegraspEnv(gym.Env):
 
     # ------------------------------------------------------------------- step callbacks
     def _set_action(self, a: np.ndarray) -> tuple[bool, bool]:
-        """Move each arm by its ego-centric motion (exact; unreachable poses leave it)."""
+        """Move each arm by its ego-centric motion (exact; a goal beyond a joint limit is clamped
+        onto it, see :meth:`Psm.servo`; such a step counts as an IK failure: its pose is not
+        reached)."""
         ik_failed = [False, False]
         for k, psm in enumerate(self.psms):
             u = a[act.motion(k)]
             if np.any(u != 0.0):
-                ik_failed[k] = not psm.move_to(psm.H_c_e @ act.displacement(u)).success
+                ik_failed[k] = not psm.servo(psm.H_c_e @ act.displacement(u)).success
         if ik_failed[1]:
             self.state.ik_failures += 1
         return ik_failed[0], ik_failed[1]

@@ -330,10 +330,14 @@ class IKResult:
     """Result of :func:`ik`.
 
     ``q``: joint values (6,). On success, the valid solution nearest to ``q_ref``. On failure, the
-    best candidate (if any) clipped into the joint limits, else ``q_ref`` clipped -- a safe command
-    but *not* the requested pose; ``pos_err_m`` / ``rot_err_rad`` are then the errors of ``fk(q)``
-    with respect to the target, and ``reason`` says why. ``n_solutions``: number of valid
-    solutions found (the ``q4 +- 2 pi`` alternatives count separately).
+    geometric solution nearest to ``q_ref`` (if any) clamped into the joint limits, else ``q_ref``
+    clamped -- a safe command but *not* the requested pose; ``pos_err_m`` / ``rot_err_rad`` are
+    then the errors of ``fk(q)`` with respect to the target, and ``reason`` says why.
+    ``n_solutions``: number of valid solutions found (the ``q4 +- 2 pi`` alternatives count
+    separately). ``at_limit``: the failure is a joint limit only: the pose has a geometric
+    solution and ``q`` is it with the joints beyond their limits set onto them, the set point a
+    joint controller that clamps its goals into the limits servos to (see
+    :meth:`regrasp_env.psm.Psm.servo`).
     """
 
     q: np.ndarray
@@ -342,6 +346,7 @@ class IKResult:
     pos_err_m: float = float("nan")
     rot_err_rad: float = float("nan")
     n_solutions: int = 0
+    at_limit: bool = False
 
 
 _JOINT_UNITS = ("rad", "rad", "m", "rad", "rad", "rad")
@@ -410,7 +415,7 @@ def ik(H_base_tip, q_ref=None) -> IKResult:
         pe = re = float("nan")
         if finite:
             pe, re = _pose_errors(_fk6_scalar(*qf), p, R)
-        return IKResult(np.array(qf), False, reason, pe, re, 0)
+        return IKResult(np.array(qf), False, reason, pe, re, 0, at_limit=q is not None)
 
     if not finite or m[3] != [0.0, 0.0, 0.0, 1.0]:
         return fail("invalid pose (non-finite entries or last row not [0, 0, 0, 1])")
@@ -494,9 +499,19 @@ def ik(H_base_tip, q_ref=None) -> IKResult:
         pe, re = _pose_errors(_fk6_scalar(*q), p, R)
         if pe <= IK_POS_TOL and re <= IK_ROT_TOL:
             return IKResult(np.array(q), True, "", pe, re, len(valid))
-    # No valid solution: report the least-violating geometric (FK-verified) candidate.
-    bad = sorted((c for c in cands if c[0] > 0.0), key=lambda c: c[0])
-    for _viol, joints, q in bad:
+    # No valid solution: report the geometric (FK-verified) candidate nearest to q_ref, the one
+    # a controller iterating from q_ref would reach (its q4 +- 2 pi alternatives included).
+    bad = []
+    for viol, joints, q in cands:
+        if viol == 0.0:
+            continue
+        bad.append((joints, q))
+        for q4 in (q[3] + _TWO_PI, q[3] - _TWO_PI):
+            if _Q4_LO <= q4 <= _Q4_HI:
+                alt = (q[0], q[1], q[2], q4, q[4], q[5])
+                bad.append((_limit_violation(alt)[1], alt))
+    bad.sort(key=lambda c: sum((c[1][i] - qr[i]) ** 2 for i in range(6)))
+    for joints, q in bad:
         pe, re = _pose_errors(_fk6_scalar(*q), p, R)
         if pe <= IK_POS_TOL and re <= IK_ROT_TOL:
             parts = [

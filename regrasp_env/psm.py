@@ -2,7 +2,8 @@
 
 The arm is controlled kinematically (as the dVRK's position controllers are, at the rate of an
 environment step): a desired tool-tip pose goes through the closed-form inverse kinematics of
-:mod:`regrasp_env.kinematics`; an unreachable pose leaves the arm where it is and is reported. The
+:mod:`regrasp_env.kinematics` (:meth:`Psm.servo`: a goal beyond a joint limit is clamped onto it,
+as the dVRK's joint controller does; a pose with no solution leaves the arm). The
 PyBullet body (see :mod:`regrasp_env.sim`) mirrors the joint state for rendering and for the URDF
 forward-kinematics check; all geometry the task needs is computed here in closed form, in SI units.
 
@@ -75,6 +76,23 @@ class Psm:
         """Move to ``H_c_e`` if reachable; otherwise stay and return the failed result."""
         res = self.solve(H_c_e)
         if res.success:
+            self.set_state(res.q, self.jaw, self.jaw_setpoint)
+        return res
+
+    def servo(self, H_c_e: np.ndarray) -> kin.IKResult:
+        """One servo step towards ``H_c_e``, as the dVRK's arm and joint controllers take it.
+
+        The set point is the inverse kinematics' solution nearest to the current joints. A
+        solution beyond a joint limit is clamped onto that limit, joint by joint, and the arm
+        goes there (``IKResult.at_limit``): the dVRK's joint PID clamps every position goal into
+        the joint limits it is configured with and moves, rather than refusing the command. So an
+        arm asked to turn its wrist past its limit turns it to the limit and still translates. A
+        pose with no geometric solution (a singularity, a malformed pose) leaves the arm where it
+        is. The result is the inverse kinematics' (``success`` False at a limit: the pose asked
+        for was not reached).
+        """
+        res = self.solve(H_c_e)
+        if res.success or res.at_limit:
             self.set_state(res.q, self.jaw, self.jaw_setpoint)
         return res
 

@@ -140,6 +140,35 @@ def test_constructor_validation_names_field(kw, field):
         NeedleRegraspEnv(**kw)
 
 
+def test_a_step_past_a_joint_limit_moves_the_arm_to_the_limit():
+    # PSM2 stands 0.6 deg inside its wrist-yaw limit and is asked, in one step, for the pose
+    # 1 deg past it with 0.5 mm more insertion. As the dVRK's joint controller does, the goal is
+    # clamped onto the limit and the other joints still move; the step reports an IK failure.
+    env = NeedleRegraspEnv(tracker="oracle")
+    env.reset(seed=0)
+    psm2 = env.psms[1]
+    hi = kin.JOINT_LIMITS[1]
+    q0 = psm2.q.copy()
+    q0[5] = hi[5] - math.radians(0.6)
+    psm2.set_state(q0, psm2.jaw)
+    failures = env.state.ik_failures
+    goal = q0.copy()
+    goal[5] = hi[5] + math.radians(1.0)
+    goal[2] += 0.5e-3
+    H_goal = psm2.H_c_base @ kin.fk(goal)
+    a = act.make(jaw1=act.CLOSE)
+    a[act.motion(act.PSM2)] = act.step_toward(geo.invert_transform(psm2.H_c_e) @ H_goal)
+    env.step(a)
+    expected = goal.copy()
+    expected[5] = hi[5]
+    np.testing.assert_allclose(psm2.q, expected, atol=1e-7)
+    assert env.state.ik_failures == failures + 1
+    # The same goal through move_to (the strict rule the scene sampler keeps) leaves the arm.
+    psm2.set_state(q0, psm2.jaw)
+    assert not psm2.move_to(H_goal).success
+    np.testing.assert_array_equal(psm2.q, q0)
+
+
 def test_nan_action_raises_and_out_of_range_is_clipped():
     env = NeedleRegraspEnv(tracker="oracle")
     env.reset(seed=0)

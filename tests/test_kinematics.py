@@ -359,6 +359,47 @@ def test_ik_out_of_workspace(q, joint):
     assert res.pos_err_m > 1e-4 or res.rot_err_rad > 1e-3
 
 
+@pytest.mark.parametrize("joint", [0, 1, 2, 4, 5])
+def test_a_pose_just_past_a_joint_limit_gives_its_solution_clamped_onto_the_limit(joint):
+    # The pose of a known configuration with one joint 0.02 (rad or m) past its upper limit:
+    # its geometric solution is that configuration, so the clamped set point is it with that
+    # joint on the limit and every other joint unchanged.
+    q = np.array([0.3, 0.2, 0.12, 0.2, 0.1, 0.1])
+    q[joint] = REF_HI[joint] + 0.02
+    res = K.ik(ref_fk(q), q_ref=q)
+    assert not res.success and res.at_limit, res.reason
+    expected = q.copy()
+    expected[joint] = REF_HI[joint]
+    np.testing.assert_allclose(res.q, expected, atol=1e-9)
+
+
+def test_the_clamped_set_point_is_the_solution_nearest_the_reference():
+    # Both x5 branches of a pose past the wrist-yaw limit violate a limit; the one returned is
+    # the one the arm stands next to (q_ref), not another branch.
+    q = np.array([0.3, 0.2, 0.12, 0.2, 0.1, -82 * DEG])
+    near = q.copy()
+    near[5] = -79.5 * DEG
+    res = K.ik(ref_fk(q), q_ref=near)
+    assert res.at_limit
+    np.testing.assert_allclose(res.q[:5], q[:5], atol=1e-9)
+    assert res.q[5] == pytest.approx(REF_LO[5])
+    # The outer roll's q4 +- 2 pi twins break the wrist limit equally; the arm's own is kept.
+    q[3] = 200 * DEG
+    for q4_ref in (200 * DEG, -160 * DEG):
+        near[3] = q4_ref
+        res = K.ik(ref_fk(q), q_ref=near)
+        assert res.at_limit and res.q[3] == pytest.approx(q4_ref)
+
+
+def test_no_geometric_solution_is_not_at_a_limit():
+    assert not K.ik(np.full((4, 4), np.nan)).at_limit
+    bad = K.fk(np.zeros(6))
+    bad[:3, :3] *= 1.1
+    assert not K.ik(bad).at_limit
+    q = np.array([0.3, 0.2, 0.1, 0.2, 0.1, 0.1])
+    assert not K.ik(K.fk(q), q_ref=q).at_limit  # a success is not at a limit either
+
+
 def test_ik_far_away_and_malformed_poses_do_not_raise():
     H = K.fk(np.array([0.3, 0.2, 0.24, 0.2, 0.1, 0.1]))
     H[:3, 3] += 0.05 * H[:3, 1]  # 5 cm beyond full insertion along the jaw
