@@ -410,6 +410,7 @@ def ik(H_base_tip, q_ref=None) -> IKResult:
     finite = all(math.isfinite(x) for x in p + R)
 
     def fail(reason, q=None):
+        # q: a geometric solution past a joint limit (the result is then ``at_limit``)
         qf = qr if q is None else q
         qf = tuple(min(max(qf[i], _LIMITS_LO[i]), _LIMITS_HI[i]) for i in range(6))
         pe = re = float("nan")

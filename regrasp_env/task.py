@@ -50,7 +50,8 @@ with PSM2 holding, the needle passes to PSM2: a success if PSM2's clamped point 
 ``goal_tolerance`` of arc length from the goal point, else "missed". PSM1 opening with no other
 holder drops the needle. A failure leaves the episode in an absorbing failed state (the
 environment's ``end_on_failure`` ends it instead). An episode that reaches its length is
-"unreachable" when PSM2's IK failed in more than ``unreachable_fraction`` of the steps, "missed"
+"unreachable" when PSM2's IK failed (a pose past a joint limit, where the arm went only as far as
+the limit, or one with no solution) in more than ``unreachable_fraction`` of the steps, "missed"
 when PSM2 shut its jaw without keeping the wire (on nothing, the wire slipping out, or a second
 clamp that slid off) or held it without a handover, else "timeout".
 """
