@@ -507,10 +507,9 @@ def ik(H_base_tip, q_ref=None) -> IKResult:
         if viol == 0.0:
             continue
         bad.append((joints, q))
-        for q4 in (q[3] + _TWO_PI, q[3] - _TWO_PI):
+        for q4 in (q[3] + _TWO_PI, q[3] - _TWO_PI):   # the same joints break their limits
             if _Q4_LO <= q4 <= _Q4_HI:
-                alt = (q[0], q[1], q[2], q4, q[4], q[5])
-                bad.append((_limit_violation(alt)[1], alt))
+                bad.append((joints, (q[0], q[1], q[2], q4, q[4], q[5])))
     bad.sort(key=lambda c: sum((c[1][i] - qr[i]) ** 2 for i in range(6)))
     for joints, q in bad:
         pe, re = _pose_errors(_fk6_scalar(*q), p, R)

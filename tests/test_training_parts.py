@@ -114,15 +114,16 @@ def _servo_translation(start: np.ndarray, waypoint: np.ndarray, residual_of,
     remaining error each step, saturated at one step, :func:`regrasp_env.actions.step_toward`'s
     translation) with ``residual_of(command)`` composed onto it, the arm moving exactly as
     commanded (``MAX_STEP_M`` per unit)."""
-    from regrasp_env.actions import MAX_STEP_M, saturate
+    from regrasp_env import actions as act
 
+    move, shift = act.motion(act.PSM2), act.translation(act.PSM2)
     x = start.astype(float).copy()
     for _ in range(steps):
-        planner = np.zeros(14, dtype=np.float32)
-        planner[7:13] = saturate(np.r_[(waypoint - x) / MAX_STEP_M, np.zeros(3)])
-        residual = np.zeros(14, dtype=np.float32)
-        residual[7:10] = residual_of(planner[7:10])
-        x += compose(planner, residual, "approach")[7:10] * MAX_STEP_M
+        planner = np.zeros(act.ACTION_SIZE, dtype=np.float32)
+        planner[move] = act.saturate(np.r_[(waypoint - x) / act.MAX_STEP_M, np.zeros(3)])
+        residual = np.zeros(act.ACTION_SIZE, dtype=np.float32)
+        residual[shift] = residual_of(planner[shift])
+        x += compose(planner, residual, "approach")[shift] * act.MAX_STEP_M
     return x
 
 
