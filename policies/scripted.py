@@ -12,7 +12,8 @@ kinematic filter's or without EE noise a moving average (``estimate_smoothing``;
 1. ``settle``: unless told the EE detections are too noisy for it (``sweep="auto"``:
    :data:`SWEEP_MAX_EE_FRACTION`), first sweep the needle: PSM1's wrist pitches by
    ``sweep_angle`` about its tool x axis and back, both ways (:data:`SWEEP_ANGLE`;
-   :meth:`ScriptedPlanner.sweep_steps`). A semicircular needle seen in stereo has two poses
+   :meth:`ScriptedPlanner.sweep_steps`), each way only as far as PSM1's joint limits allow
+   (:data:`SWEEP_WITHIN_LIMITS`). A semicircular needle seen in stereo has two poses
    that explain its keypoints about equally (the mirror tilts of its plane against the line of
    sight); the tracker can settle on the wrong one, by ~5 mm / ~55 deg with a spread that does
    not show it, and tilting the plane against the view tells them apart. Then hold still until
@@ -86,6 +87,22 @@ tool x axis: up, back through the start to the other side, back to the start). C
 60 episodes), not on Table I's seeds."""
 SWEEP_AXIS = 0
 """The tool-frame axis (x) of the sweep's rotation."""
+SWEEP_WITHIN_LIMITS = True
+"""The sweep keeps PSM1 within its joint limits: before it starts, the planner runs it through
+PSM1's inverse kinematics from the exact joints (the servo's own steps, chained) and turns each
+way only as far as every step's pose is reached without a joint past its limit; the rest of that
+leg it holds still, so the sweep's length (and everything timed after it) is unchanged. A
+surgeon's wrist stops short of its end stop rather than push the instrument into it. Without it
+(``False``) the sweep is commanded in full, and at a limit the servo clamps the joint onto it, so
+PSM1 turns about another axis than commanded and need not come back to where it started: on
+Table I's seeds 0..29 the sweep reaches a limit in 4 of 30 scenes (seeds 8, 11, 27 and 28).
+Measured on held-out seeds 2300..2399, where it reaches one in 24 of 100 scenes (100 paired
+trials per cell, 1-5 px, scripted planner, raw EE detections; ``docs/results/sweep_limits.md``),
+within the limits against in full: without EE noise cPFrp 496 against 494 of 500, PF 451 against
+450, the oracle 100 against 99 of 100; at 1 mm / 5 deg cPFrp 454 against 452, PF 372 against
+375, the oracle 100 against 99 (in full, seed 2303's sweep ends with PSM1 turned off its start,
+and even the oracle times out there). Only those 24 scenes' episodes differ. Not chosen on Table
+I's seeds."""
 SWEEPS = ("auto", "always", "never")
 """``sweep``: ``"auto"`` (the default) sweeps when the told EE error at the needle is at most
 :data:`SWEEP_MAX_EE_FRACTION` of the goal tolerance; ``"always"`` in every episode."""
@@ -236,6 +253,8 @@ class ScriptedPlanner(Policy):
         ``"always"`` or ``"never"``.
     :param sweep_max_ee_fraction: see :data:`SWEEP_MAX_EE_FRACTION`.
     :param sweep_angle: the sweep's amplitude (rad; :data:`SWEEP_ANGLE`).
+    :param sweep_within_limits: turn each way only as far as PSM1's joint limits allow
+        (:data:`SWEEP_WITHIN_LIMITS`).
     :param max_retries: legacy name: ``max_attempts - 1``.
     :param fallback_azimuths: the finer set of azimuths tried when no candidate has fitted for
         as long as it waits for the estimate to settle (:data:`FALLBACK_AZIMUTHS`; 0: none).
@@ -244,6 +263,8 @@ class ScriptedPlanner(Policy):
     """
 
     name = "scripted"
+    _sweep_reach: tuple[int, int] | None
+    """The sweep's steps each way (:meth:`sweep_reach`), fixed at its first step."""
 
     def __init__(self, needle_radius: float = geo.DEFAULT_NEEDLE_RADIUS,
                  wire_radius: float = geo.WIRE_RADIUS, box: geo.GraspBox | None = None,
@@ -263,6 +284,7 @@ class ScriptedPlanner(Policy):
                  max_filter_settle_steps: int = MAX_FILTER_SETTLE_STEPS,
                  sweep: str = "auto", sweep_angle: float = SWEEP_ANGLE,
                  sweep_max_ee_fraction: float = SWEEP_MAX_EE_FRACTION,
+                 sweep_within_limits: bool = SWEEP_WITHIN_LIMITS,
                  max_retries: int | None = None,
                  fallback_azimuths: int = FALLBACK_AZIMUTHS, avoid_failed: bool = True) -> None:
         if ee_filter not in EE_FILTERS:
@@ -278,6 +300,7 @@ class ScriptedPlanner(Policy):
         if not self.sweep_angle <= math.pi / 4:
             raise ValueError(f"sweep_angle must be in (0, pi/4] rad, got {sweep_angle!r}")
         self.sweep_max_ee_fraction = cfg.nonneg("sweep_max_ee_fraction", sweep_max_ee_fraction)
+        self.sweep_within_limits = cfg.boolean("sweep_within_limits", sweep_within_limits)
         self.approach_jaw = cfg.in_range(0.0, act.JAW_MAX)("approach_jaw", approach_jaw)
         self.capture_jaw = cfg.in_range(0.0, act.JAW_MAX)("capture_jaw", capture_jaw)
         self.planning = GraspPlanner(needle_radius, wire_radius, box, candidates,
@@ -360,12 +383,43 @@ class ScriptedPlanner(Policy):
             return 0
         return 4 * math.ceil(self.sweep_angle / act.MAX_STEP_RAD - 1e-9)
 
-    def _sweep_action(self, a: np.ndarray) -> None:
+    def sweep_reach(self, q1: np.ndarray) -> tuple[int, int]:
+        """Steps of the sweep's leg PSM1 can take each way (``+``, ``-`` about its tool x axis)
+        from the joints ``q1`` without a joint past its limit: each step's pose, the servo's own
+        (the tool-tip pose times the commanded rotation), solved by the inverse kinematics
+        nearest to the previous step's joints, as the servo does. At most a full leg each way."""
+        leg = self.sweep_steps() // 4
+        entry = np.float32(self.sweep_angle / (leg * act.MAX_STEP_RAD)) if leg else 0.0
+        q0 = np.asarray(q1, dtype=float)
+        H0 = kin.fk(q0)
+        reach = []
+        for sign in (1.0, -1.0):
+            u = np.zeros(6)
+            u[3 + SWEEP_AXIS] = sign * float(entry)
+            step = act.displacement(u)
+            q, H, n = q0, H0, 0
+            while n < leg:
+                H = H @ step
+                res = kin.ik(H, q_ref=q)
+                if not res.success:
+                    break
+                q, n = res.q, n + 1
+            reach.append(n)
+        return reach[0], reach[1]
+
+    def _sweep_action(self, a: np.ndarray, q1: np.ndarray) -> None:
         """PSM1's wrist command of this step of the sweep (``a`` in place): legs up, down, down,
-        up, so it ends where it started."""
+        up, so it ends where it started. With ``sweep_within_limits`` each way turns only by
+        :meth:`sweep_reach`'s steps (from the joints of the sweep's first step) and holds still
+        for the rest of its two legs."""
         leg = self.sweep_steps() // 4
         k = self.steps - 1
-        sign = 1.0 if (k < leg or k >= 3 * leg) else -1.0
+        if self._sweep_reach is None:
+            self._sweep_reach = self.sweep_reach(q1) if self.sweep_within_limits else (leg, leg)
+        part, j = divmod(k, leg)
+        if j >= self._sweep_reach[0 if part < 2 else 1]:
+            return                                    # this way's limit: hold still
+        sign = 1.0 if part in (0, 3) else -1.0
         rotation = act.motion(act.PSM1).start + 3     # translation entries, then rotation
         a[rotation + SWEEP_AXIS] = sign * self.sweep_angle / (leg * act.MAX_STEP_RAD)
 
@@ -408,6 +462,7 @@ class ScriptedPlanner(Policy):
         """PSM2's approach axes (in the needle frame) of the attempts that failed."""
         self.plan_failures = 0
         """Re-plans in a row that found no grasp."""
+        self._sweep_reach = None
         self.arms: np.ndarray | None = None
         """The arms' relative pose ``H_e1_e2`` the last :meth:`act` acted on (the kinematic
         filter's with ``smoothing="kinematic"``), for the learned policy's inputs."""
@@ -536,7 +591,7 @@ class ScriptedPlanner(Policy):
         self.steps += 1
         if self.phase == "settle":
             if self.attempts == 0 and self.steps <= self.sweep_steps():
-                self._sweep_action(a)         # the spread's settling starts after it
+                self._sweep_action(a, o["q1"])  # the spread's settling starts after it
                 return a
             valid = o["est_valid"][0] > 0.5
             if self.attempts == 0 and self.steps <= self.filter_settle_steps():

@@ -197,6 +197,58 @@ def test_sweep_pitches_psm1_and_returns_it_with_psm2_still():
     np.testing.assert_allclose(_true_ee(env, 1), start2, atol=1e-12)
 
 
+def _sweep_psm1(seed, **kw):
+    """PSM1's joints at the start and after each step of the planner's needle sweep."""
+    env = gym.make("NeedleRegrasp-v0", tracker="oracle")
+    policy = load_policy("scripted", env, **kw)
+    obs, _ = env.reset(seed=seed)
+    policy.reset()
+    qs = [env.unwrapped.psms[0].q.copy()]
+    for _ in range(policy.sweep_steps()):
+        obs, *_ = env.step(policy.act(obs))
+        qs.append(env.unwrapped.psms[0].q.copy())
+    return np.array(qs), policy
+
+
+def test_sweep_stops_short_of_psm1s_joint_limits():
+    """Table I's seed 8: PSM1's tool can pitch the sweep's full 0.4 rad one way (-x) but only
+    two 0.08 rad steps the other before a joint of the wrist would pass its limit. The sweep
+    then turns 0.16 rad that way, holds for the rest of the leg, keeps every joint inside its
+    limits and ends where it started. Commanded in full (``sweep_within_limits=False``), the
+    servo clamps a joint onto its limit and PSM1 does not come back to its start."""
+    from scipy.spatial.transform import Rotation
+
+    from regrasp_env import geometry as geo
+    from regrasp_env import kinematics as kin
+
+    lo, hi = kin.JOINT_LIMITS
+    qs, policy = _sweep_psm1(8)
+    assert policy.sweep_reach(qs[0]) == (5, 2)
+    leg = policy.sweep_steps() // 4
+    # the third step the short way, from the start, puts a joint past its limit (the IK's
+    # geometric solution, unclamped, is outside), the second does not
+    for n, inside in ((2, True), (3, False)):
+        H = kin.fk(qs[0]) @ geo.make_transform(Rotation.from_rotvec([-n * 0.08, 0, 0]).as_matrix())
+        assert kin.ik(H, q_ref=qs[0]).success is inside, n
+    assert np.all((qs > lo + 1e-9) & (qs < hi - 1e-9))        # never on a limit
+    np.testing.assert_allclose(qs[-1], qs[0], atol=1e-9)
+    turned = [geo.rotation_angle(kin.fk(q)[:3, :3], kin.fk(qs[0])[:3, :3]) for q in qs]
+    assert abs(turned[leg] - 0.4) < 1e-6                      # the full way
+    assert abs(turned[2 * leg + 2] - 0.16) < 1e-6             # two steps the short way ...
+    np.testing.assert_allclose(qs[2 * leg + 2:3 * leg + 1], qs[[2 * leg + 2] * (leg - 1)])
+    full, _ = _sweep_psm1(8, sweep_within_limits=False)      # ... held, not pushed on
+    assert np.any(np.isclose(full, lo) | np.isclose(full, hi))
+    assert np.abs(full[-1] - full[0]).max() > 1e-3
+
+
+def test_sweep_reach_is_a_full_leg_away_from_limits():
+    """Where no joint comes near its limit (seed 1), both ways take the whole leg."""
+    qs, policy = _sweep_psm1(1)
+    assert policy.sweep_reach(qs[0]) == (5, 5)
+    with pytest.raises(ValueError, match="sweep_within_limits"):
+        load_policy("scripted", sweep_within_limits="yes")
+
+
 def test_sweep_at_1_mm_5_deg_and_none_at_2_mm_10_deg():
     """Told 1 mm / 5 deg EE noise, the default planner pitches PSM1 (by 5 x 0.08 rad after the
     first leg); told 2 mm / 10 deg, PSM1 holds still, unless ``sweep="always"``."""
