@@ -96,6 +96,8 @@ surgeon's wrist stops short of its end stop rather than push the instrument into
 (``False``) the sweep is commanded in full, and at a limit the servo clamps the joint onto it, so
 PSM1 turns about another axis than commanded and need not come back to where it started: on
 Table I's seeds 0..29 the sweep reaches a limit in 4 of 30 scenes (seeds 8, 11, 27 and 28).
+The planner's prediction and the servo solve the same poses up to rounding (the servo composes
+them in the camera frame); in the 990 episodes of Table I's default grid PSM1 reaches no limit.
 Measured on held-out seeds 2300..2399, where it reaches one in 24 of 100 scenes (100 paired
 trials per cell, 1-5 px, scripted planner, raw EE detections; ``docs/results/sweep_limits.md``),
 within the limits against in full: without EE noise cPFrp 496 against 494 of 500, PF 451 against
