@@ -391,13 +391,12 @@ class ScriptedPlanner(Policy):
         (the tool-tip pose times the commanded rotation), solved by the inverse kinematics
         nearest to the previous step's joints, as the servo does. At most a full leg each way."""
         leg = self.sweep_steps() // 4
-        entry = np.float32(self.sweep_angle / (leg * act.MAX_STEP_RAD)) if leg else 0.0
         q0 = np.asarray(q1, dtype=float)
         H0 = kin.fk(q0)
         reach = []
         for sign in (1.0, -1.0):
             u = np.zeros(6)
-            u[3 + SWEEP_AXIS] = sign * float(entry)
+            u[3 + SWEEP_AXIS] = sign * self._sweep_entry()
             step = act.displacement(u)
             q, H, n = q0, H0, 0
             while n < leg:
@@ -408,6 +407,12 @@ class ScriptedPlanner(Policy):
                 q, n = res.q, n + 1
             reach.append(n)
         return reach[0], reach[1]
+
+    def _sweep_entry(self) -> float:
+        """The rotation entry of a sweep step, as the float32 action carries it (0 without a
+        sweep): :meth:`sweep_reach` predicts the steps :meth:`_sweep_action` commands."""
+        leg = self.sweep_steps() // 4
+        return float(np.float32(self.sweep_angle / (leg * act.MAX_STEP_RAD))) if leg else 0.0
 
     def _sweep_action(self, a: np.ndarray, q1: np.ndarray) -> None:
         """PSM1's wrist command of this step of the sweep (``a`` in place): legs up, down, down,
@@ -423,7 +428,7 @@ class ScriptedPlanner(Policy):
             return                                    # this way's limit: hold still
         sign = 1.0 if part in (0, 3) else -1.0
         rotation = act.motion(act.PSM1).start + 3     # translation entries, then rotation
-        a[rotation + SWEEP_AXIS] = sign * self.sweep_angle / (leg * act.MAX_STEP_RAD)
+        a[rotation + SWEEP_AXIS] = sign * self._sweep_entry()
 
     @property
     def estimate_smoothing(self) -> float:
