@@ -118,11 +118,11 @@ at 1 mm / 5 deg cPFrp 238 against 222 (p = 0.04), PF 127 against 125; at 2 mm / 
 against 161, PF 64 against 59, and there its 20 steps are time a retry no longer has (cPFrp's
 timeouts 5 -> 12 of 300); that was the planner before its wide capture and transit check.
 Re-measured at the current version (``sweep.md``): without EE noise cPFrp 299 against 289 (p =
-0.006), PF 271 against 255 (p = 0.01); at 1 mm / 5 deg cPFrp 280 against 261 (p = 5e-4), PF 250
-against 238; at 2 mm / 10 deg cPFrp 230 against 237 (p = 0.41; timeouts 5 -> 11), PF 189 against
-179. On fresh seeds 90..149, used for no choice, at 1 mm / 5 deg: cPFrp 169 against 158 of 180
-(p = 0.052; 160 against 145, p = 0.01, at the version before). Levels between the two measured
-ones are not measured. The threshold
+0.006), PF 273 against 258 (p = 0.02); at 1 mm / 5 deg cPFrp 284 against 262 (p = 1e-5), PF 244
+against 239; at 2 mm / 10 deg cPFrp 240 against 246 (p = 0.46; unreachable 2 -> 7, timeouts
+5 -> 7), PF 195 against 177. On fresh seeds 90..149, used for no choice, at 1 mm / 5 deg: cPFrp
+171 against 158 of 180 (p = 0.007; 169 against 158, p = 0.052, at 3738572). Levels between the
+two measured ones are not measured. The threshold
 was set after Table I's seeds had been run with the sweep in every episode (cPFrp 75 against 91
 of 150 at 2 mm / 10 deg, 130 against 124 at 1 mm / 5 deg), so at 2 mm / 10 deg those seeds are
 not an independent check of it."""
@@ -201,8 +201,8 @@ well (157 / 126), 20 worse (155 / 104), restarts of the mean no better. Without 
 155 against 158) no gain: there the estimates improve with time, and ``"auto"`` keeps the moving
 average. Not chosen on Table I's seeds; measured before the judge's reopening rule
 (:meth:`regrasp_env.task.GraspJudge.check_collision`); re-measured at the current version,
-167 against 160 and 142 against 128 (p = 0.016, 0.03), without EE noise 179 against 179, with
-the filter 177 against 174 and 161 against 159."""
+170 against 166 and 147 against 134 (p = 0.13, 0.035), without EE noise 178 against 179, with
+the filter 176 against 176 and 161 against 159."""
 SHUT_ANGLE = 0.02
 """A jaw that stops at or below this angle (rad) holds nothing: a wire between the fingers
 keeps them at least ``2 atan(rho / L)`` (0.039 rad for a 0.2 mm wire at the 10.2 mm tip)
