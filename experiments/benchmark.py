@@ -210,8 +210,9 @@ the one with the most re-planning."""
 
 def bench_policies(episodes: int) -> dict[str, float]:
     """Time per ``act`` call (ms) of the scripted planner and of the learned policy (which runs
-    the planner and its network), over the same ``episodes`` seeds of :data:`POLICY_CELL`,
-    and the steps timed.
+    the planner and its network; only the planner when the network's residual is constant,
+    :func:`policies.learned.constant_residual`), over the same ``episodes`` seeds of
+    :data:`POLICY_CELL`, and the steps timed.
 
     :param episodes: episodes per policy (seeds ``0 .. episodes - 1``).
     """

@@ -216,18 +216,29 @@ class PolicyInputs:
         self._filter.reset()
         self._ema.reset()
         self._prev: np.ndarray | None = None
+        self._first = True
         self.planner_action = act.make()
 
-    def __call__(self, observation: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    def planner_step(self, observation: dict[str, np.ndarray]) -> np.ndarray:
+        """Check the observation, tell the planner the environment's sensors at an episode's
+        first one, and run the planner on it (its action in :attr:`planner_action`).
+
+        :return: the observation vector (float32).
+        """
         ob.check_observation(observation)
         raw = np.asarray(observation["observation"], dtype=np.float32)
         if raw.shape != (ob.OBS_SIZE,):
             raise ValueError(f"observation vector must have {ob.OBS_SIZE} entries (the "
                              f"environment's default layout, goal_in_observation=False), "
                              f"got shape {raw.shape}")
-        if self._prev is None and self.env is not None:   # an episode's first observation
+        if self._first and self.env is not None:   # an episode's first observation
             self.planner.tell(self.env)
+        self._first = False
         self.planner_action = self.planner.act(observation)
+        return raw
+
+    def __call__(self, observation: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        raw = self.planner_step(observation)
         out = dict(observation)
         if self.estimate_smoothing < 1.0 or self.smoothing == "kinematic":
             raw, out["achieved_goal"], out["desired_goal"] = self._smoothed(observation, raw)
@@ -463,6 +474,10 @@ class LearnedPolicy(Policy):
             self.policy = load_sb3_policy(self.path)
             self.trained_radii, self.radius_record = trained_needle_radii(self.path)
             self._actor = trace_actor(self.policy)
+        self.constant = None if self._actor is None else constant_residual(self.policy)
+        """The network's residual when it is the same for every observation (a loaded
+        checkpoint whose output layer is exactly zero: :func:`constant_residual`), else
+        ``None``."""
         self.inputs = PolicyInputs.for_env(env)
         if env is not None:
             self.check_env(env)
@@ -509,7 +524,12 @@ class LearnedPolicy(Policy):
 
     def act(self, observation: dict[str, np.ndarray]) -> np.ndarray:
         """The planner's action with the network's residual (:func:`compose`); in the phases
-        where :func:`compose` leaves the planner's action alone the network is not run."""
+        where :func:`compose` leaves the planner's action alone the network is not run, nor
+        anywhere when its residual is the same for every observation (:attr:`constant`: then
+        neither are its inputs computed)."""
+        if self.constant is not None:
+            self.inputs.planner_step(observation)
+            return compose(self.inputs.planner_action, self.constant, self.inputs.planner.phase)
         aug = self.inputs(observation)
         phase = self.inputs.planner.phase
         if phase not in RESIDUAL_PHASES:
@@ -688,6 +708,35 @@ class _ActorOnTensors(th.nn.Module):
                 desired_goal: th.Tensor) -> th.Tensor:
         return self.actor({"observation": observation, "achieved_goal": achieved_goal,
                            "desired_goal": desired_goal})
+
+
+def constant_residual(policy: Any) -> np.ndarray | None:
+    """The residual ``(14,)`` float32 that a deterministic actor gives for every observation,
+    or ``None`` when it is not constant.
+
+    The actor's head (``actor.mu``) ends in a ``Linear`` layer and a ``Tanh``. When that layer's
+    weights are all exactly zero, its output is its bias whatever the (finite) features are
+    (the products with zero weights are zeros), so the actor's output is ``tanh(bias)``: in
+    value the network's own output, which may differ from it only in
+    the sign bit of a zero entry (``0 * x`` is ``-0.0`` for a negative ``x``), a difference
+    that adding the residual to the planner's command does not show. Behaviour cloning's zero
+    residual (the trainer's initialisation, ``policies/training``) is such a network: the
+    policy then acts as its planner and need not compute the network's inputs.
+    """
+    mu = getattr(getattr(policy, "actor", None), "mu", None)
+    if not isinstance(mu, th.nn.Sequential) or len(mu) < 2:
+        return None
+    last, squash = mu[-2], mu[-1]
+    if not isinstance(last, th.nn.Linear) or not isinstance(squash, th.nn.Tanh):
+        return None
+    with th.no_grad():
+        if bool(th.any(last.weight != 0)):
+            return None
+        bias = last.bias if last.bias is not None else th.zeros(last.out_features)
+        c = th.tanh(bias.detach().to(th.float32)).cpu().numpy()
+    if c.shape != (act.ACTION_SIZE,) or not np.all(np.isfinite(c)):
+        return None
+    return np.clip(c, -1.0, 1.0).astype(np.float32)
 
 
 def trace_actor(policy: Any) -> Any:

@@ -27,12 +27,14 @@ from policies.learned import (
     PolicyInputs,
     RegraspFeatures,
     compose,
+    constant_residual,
     trained_needle_radii,
 )
 from policies.scripted import PHASES, ScriptedPlanner
 from regrasp_env import observation as ob
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
+RL_CANDIDATE = ROOT / "policies" / "checkpoints" / "residual_noisy" / "rl_model.zip"
 
 
 @pytest.fixture(scope="module")
@@ -279,8 +281,11 @@ def test_policy_action_is_the_planner_action_plus_the_residual(env):
 
 def test_network_runs_only_where_its_residual_is_used(env):
     """Outside the residual phases :func:`compose` discards the network's output, so the policy
-    does not compute it there (the action is the planner's either way, as tested above)."""
-    policy = LearnedPolicy(DEFAULT_CHECKPOINT, env)
+    does not compute it there (the action is the planner's either way, as tested above). The
+    RL candidate, whose output layer is not zero: the shipped network's residual is constant
+    and never computed (below)."""
+    policy = LearnedPolicy(RL_CANDIDATE, env)
+    assert policy.constant is None
     calls = []
     network = policy.act_augmented
     policy.act_augmented = lambda aug: calls.append(1) or network(aug)
@@ -294,6 +299,60 @@ def test_network_runs_only_where_its_residual_is_used(env):
         if term or trunc:
             break
     assert 0 < used < 80
+
+
+def test_a_zero_output_layer_is_a_constant_residual(env):
+    """An actor whose last Linear layer has all-zero weights outputs tanh(its bias) for every
+    observation: the shipped network (behaviour cloning's zero residual) is such a one, the RL
+    candidate is not; with a bias the constant is tanh of it, equal to what the network
+    computes on the observations of an episode."""
+    shipped = LearnedPolicy(DEFAULT_CHECKPOINT, env)
+    np.testing.assert_array_equal(constant_residual(shipped.policy), np.zeros(14, np.float32))
+    np.testing.assert_array_equal(shipped.constant, np.zeros(14, np.float32))
+    assert constant_residual(LearnedPolicy(RL_CANDIDATE, env).policy) is None
+    biased = LearnedPolicy(DEFAULT_CHECKPOINT, env)
+    head = biased.policy.actor.mu[-2]
+    with th.no_grad():
+        head.bias.copy_(th.linspace(-2.0, 2.0, 14))
+    c = constant_residual(biased.policy)
+    np.testing.assert_allclose(c, np.tanh(np.linspace(-2.0, 2.0, 14)), rtol=0, atol=1e-6)
+    obs, _ = env.reset(seed=4)
+    biased.reset()
+    for _ in range(10):
+        aug = biased.inputs(obs)
+        np.testing.assert_array_equal(_eager_actor(biased, aug), c)
+        obs, *_ = env.step(compose(biased.inputs.planner_action, c))
+    with th.no_grad():
+        head.weight[3, 7] = 1e-3                 # one weight off zero: not constant any more
+    assert constant_residual(biased.policy) is None
+    assert constant_residual(object()) is None
+
+
+def test_a_constant_network_acts_as_when_it_is_computed():
+    """With a constant residual the policy skips the network and its inputs; it acts exactly
+    as the same policy computing them, step by step through a noisy episode with retries
+    (cPFrp, 2 mm / 10 deg), and the computing one did run its network there."""
+    e = gym.make("NeedleRegrasp-v0", tracker="cpfrp", keypoint_noise_px=3,
+                 ee_pos_noise_m=2e-3, ee_rot_noise_rad=0.17)
+    fast = LearnedPolicy(DEFAULT_CHECKPOINT, e)
+    slow = LearnedPolicy(DEFAULT_CHECKPOINT, e)
+    slow.constant = None
+    calls = []
+    network = slow.act_augmented
+    slow.act_augmented = lambda aug: calls.append(1) or network(aug)
+    for seed in (2, 5):
+        obs, _ = e.reset(seed=seed)
+        fast.reset()
+        slow.reset()
+        for _ in range(150):
+            a = fast.act(obs)
+            np.testing.assert_array_equal(a, slow.act(obs))
+            assert fast.status() == slow.status()
+            obs, _, term, trunc, _ = e.step(a)
+            if term or trunc:
+                break
+    e.close()
+    assert calls
 
 
 def test_jaw_history_is_the_previous_step(env):
