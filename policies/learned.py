@@ -716,12 +716,12 @@ def constant_residual(policy: Any) -> np.ndarray | None:
 
     The actor's head (``actor.mu``) ends in a ``Linear`` layer and a ``Tanh``. When that layer's
     weights are all exactly zero, its output is its bias whatever the (finite) features are
-    (the products with zero weights are zeros), so the actor's output is ``tanh(bias)``: in
-    value the network's own output, which may differ from it only in
-    the sign bit of a zero entry (``0 * x`` is ``-0.0`` for a negative ``x``), a difference
-    that adding the residual to the planner's command does not show. Behaviour cloning's zero
-    residual (the trainer's initialisation, ``policies/training``) is such a network: the
-    policy then acts as its planner and need not compute the network's inputs.
+    (the products with zero weights are zeros), so the actor's output is ``tanh(bias)``. That is
+    the network's own output in value; it may differ only in the sign bit of a zero entry
+    (``0 * x`` is ``-0.0`` for a negative ``x``), which adding the residual to the planner's
+    command does not show. Behaviour cloning's zero residual (the trainer's initialisation,
+    ``policies/training``) is such a network: the policy then acts as its planner and need not
+    compute the network's inputs.
     """
     mu = getattr(getattr(policy, "actor", None), "mu", None)
     if not isinstance(mu, th.nn.Sequential) or len(mu) < 2:

@@ -330,8 +330,9 @@ def test_a_zero_output_layer_is_a_constant_residual(env):
 
 def test_a_constant_network_acts_as_when_it_is_computed():
     """With a constant residual the policy skips the network and its inputs; it acts exactly
-    as the same policy computing them, step by step through a noisy episode with retries
-    (cPFrp, 2 mm / 10 deg), and the computing one did run its network there."""
+    as the same policy computing them, step by step through two noisy episodes (cPFrp, 2 mm /
+    10 deg, where the planner is told the noise at each episode's start), and the computing
+    one did run its network there."""
     e = gym.make("NeedleRegrasp-v0", tracker="cpfrp", keypoint_noise_px=3,
                  ee_pos_noise_m=2e-3, ee_rot_noise_rad=0.17)
     fast = LearnedPolicy(DEFAULT_CHECKPOINT, e)
