@@ -474,7 +474,7 @@ class LearnedPolicy(Policy):
             self.policy = load_sb3_policy(self.path)
             self.trained_radii, self.radius_record = trained_needle_radii(self.path)
             self._actor = trace_actor(self.policy)
-        self.constant = None if self._actor is None else constant_residual(self.policy)
+        self.constant = None if self.path is None else constant_residual(self.policy)
         """The network's residual when it is the same for every observation (a loaded
         checkpoint whose output layer is exactly zero: :func:`constant_residual`), else
         ``None``."""
@@ -733,7 +733,7 @@ def constant_residual(policy: Any) -> np.ndarray | None:
         if bool(th.any(last.weight != 0)):
             return None
         bias = last.bias if last.bias is not None else th.zeros(last.out_features)
-        c = th.tanh(bias.detach().to(th.float32)).cpu().numpy()
+        c = th.tanh(bias.to(th.float32)).cpu().numpy()
     if c.shape != (act.ACTION_SIZE,) or not np.all(np.isfinite(c)):
         return None
     return np.clip(c, -1.0, 1.0).astype(np.float32)

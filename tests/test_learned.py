@@ -569,6 +569,7 @@ def test_traced_actor_computes_the_network_bit_for_bit():
             break
     training = LearnedPolicy(env=e, sb3_policy=policy.policy)
     assert training._actor is None
+    assert training.constant is None      # its weights change: never taken as constant
     aug = training.inputs(obs)
     before = training.act_augmented(aug)
     with th.no_grad():
